@@ -1,0 +1,260 @@
+//! HalfCheetah through MuJoCo, step for step as Gymnasium's HalfCheetah-v5 (SPEC 2.2).
+//!
+//! Model: Gymnasium's `half_cheetah.xml` (taken from the gymnasium wheel by
+//! `deploy/setup.sh`), timestep 0.01, `frame_skip` 5, so dt = 0.05 s.
+//! 6 actuators, ctrl in [-1, 1] (see the clipping rule in [`super`]).
+//!
+//! ```text
+//! obs    = qpos[1:] ++ qvel                                    (8 + 9 = 17)
+//! reset  : qpos = qpos0 + U(-noise, noise),  qvel = noise * N(0, 1),  then mj_forward
+//! step   : ctrl = a; mj_step x frame_skip
+//! v_x    = (x' - x) / dt                                        (root x, qpos[0])
+//! run      r = forward_weight * v_x - ctrl_weight * ||a||^2     (Gymnasium's reward)
+//! run_back r = -forward_weight * v_x - ctrl_weight * ||a||^2    (paper section 5.3)
+//! ```
+//!
+//! The reported state is qpos ++ qvel (18 numbers, root x first); the prior
+//! feature f(s) of the "manual prior" baseline is the root x velocity qvel[0],
+//! observation index 8.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use mujoco_rs::prelude::{MjData, MjModel};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use super::{check_len, check_step_batch, clip_actions, EnvError, EnvSpec, StepBatch, VecEnv};
+
+/// What the oracle rewards the cheetah for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum HalfCheetahTask {
+    /// Run forwards: Gymnasium's HalfCheetah-v5 reward.
+    Run,
+    /// Run backwards: `-(x' - x)/dt - 0.1 ||a||^2` (the paper's section 5.3 task).
+    #[default]
+    RunBack,
+}
+
+impl HalfCheetahTask {
+    fn direction(self) -> f64 {
+        match self {
+            Self::Run => 1.0,
+            Self::RunBack => -1.0,
+        }
+    }
+}
+
+/// Settings of HalfCheetah (`[env]` with `name = "half_cheetah"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HalfCheetahConfig {
+    /// The oracle's task: `run_back` (default, the paper's) or `run`.
+    pub task: HalfCheetahTask,
+    /// Steps per episode; the last is a truncation. Default 100 (skills); 1000 for standard RL.
+    pub episode_len: usize,
+    /// MuJoCo steps per env step. Default 5 (Gymnasium v5).
+    pub frame_skip: usize,
+    /// Scale of the reset noise on qpos (uniform) and qvel (Gaussian). Default 0.1; 0 for a fixed start.
+    pub reset_noise_scale: f64,
+    /// Weight of the x-velocity term of the reward. Default 1.0.
+    pub forward_reward_weight: f64,
+    /// Weight of the control cost `||a||^2`. Default 0.1.
+    pub ctrl_cost_weight: f64,
+    /// The MJCF model file. Default: `half_cheetah.xml` in the assets folder
+    /// (`$CDP_ASSETS_DIR`, else the folder deploy/setup.sh filled at build time).
+    pub xml: Option<PathBuf>,
+}
+
+impl Default for HalfCheetahConfig {
+    fn default() -> Self {
+        Self {
+            task: HalfCheetahTask::RunBack,
+            episode_len: 100,
+            frame_skip: 5,
+            reset_noise_scale: 0.1,
+            forward_reward_weight: 1.0,
+            ctrl_cost_weight: 0.1,
+            xml: None,
+        }
+    }
+}
+
+impl HalfCheetahConfig {
+    /// Reject settings that cannot run, naming the value.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let bad = |message: String| Err(EnvError::Config { env: "half_cheetah".into(), message });
+        if self.episode_len == 0 {
+            return bad("episode_len must be at least 1".into());
+        }
+        if self.frame_skip == 0 {
+            return bad("frame_skip must be at least 1".into());
+        }
+        for (name, v) in [
+            ("reset_noise_scale", self.reset_noise_scale),
+            ("forward_reward_weight", self.forward_reward_weight),
+            ("ctrl_cost_weight", self.ctrl_cost_weight),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{name} {v} must be a non-negative number"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The model file this config loads.
+    pub fn xml_path(&self) -> Result<PathBuf, EnvError> {
+        match &self.xml {
+            Some(p) => Ok(p.clone()),
+            None => crate::assets::file("half_cheetah.xml")
+                .map_err(|message| EnvError::Model { env: "half_cheetah".into(), path: "half_cheetah.xml".into(), message }),
+        }
+    }
+}
+
+/// Number of actuated joints.
+const ACT_DIM: usize = 6;
+/// qpos length (root x, root z, root angle, six joint angles).
+const NQ: usize = 9;
+/// qvel length.
+const NV: usize = 9;
+/// Observation: qpos without root x, then qvel.
+const OBS_DIM: usize = NQ - 1 + NV;
+
+/// One simulated cheetah with its own reset-noise generator.
+struct Cheetah {
+    data: MjData<Arc<MjModel>>,
+    rng: StdRng,
+    t: usize,
+}
+
+/// A batch of HalfCheetahs sharing one compiled model.
+pub struct HalfCheetah {
+    config: HalfCheetahConfig,
+    spec: EnvSpec,
+    envs: Vec<Cheetah>,
+    clipped: Vec<f32>,
+}
+
+impl HalfCheetah {
+    pub fn new(config: HalfCheetahConfig, num_envs: usize, seed: u64) -> Result<Self, EnvError> {
+        config.validate()?;
+        let path = config.xml_path()?;
+        let model_err = |message: String| EnvError::Model { env: "half_cheetah".into(), path: path.display().to_string(), message };
+        if !path.is_file() {
+            return Err(model_err("no such file (run deploy/setup.sh, or set xml in the config)".into()));
+        }
+        let model = Arc::new(MjModel::from_xml(&path).map_err(|e| model_err(e.to_string()))?);
+        let m = model.ffi();
+        if (m.nq as usize, m.nv as usize, m.nu as usize) != (NQ, NV, ACT_DIM) {
+            return Err(model_err(format!(
+                "expected nq = {NQ}, nv = {NV}, nu = {ACT_DIM}; the model has nq = {}, nv = {}, nu = {}",
+                m.nq, m.nv, m.nu
+            )));
+        }
+        let dt = m.opt.timestep * config.frame_skip as f64;
+        let spec = EnvSpec {
+            name: "half_cheetah".into(),
+            obs_dim: OBS_DIM,
+            act_dim: ACT_DIM,
+            state_dim: NQ + NV,
+            episode_len: config.episode_len,
+            dt,
+            prior_index: Some(NQ - 1),
+        };
+        let envs = (0..num_envs)
+            .map(|i| {
+                let data = MjData::try_new(model.clone()).map_err(|e| model_err(e.to_string()))?;
+                Ok(Cheetah { data, rng: StdRng::seed_from_u64(seed.wrapping_add(i as u64)), t: 0 })
+            })
+            .collect::<Result<_, EnvError>>()?;
+        Ok(Self { config, spec, envs, clipped: Vec::new() })
+    }
+
+    fn reset_one(&mut self, i: usize) {
+        let noise = self.config.reset_noise_scale;
+        let env = &mut self.envs[i];
+        env.data.reset();
+        if noise > 0.0 {
+            for q in env.data.qpos_mut().iter_mut() {
+                *q += env.rng.random_range(-noise..noise);
+            }
+            for v in env.data.qvel_mut().iter_mut() {
+                *v += noise * env.rng.sample::<f64, _>(StandardNormal);
+            }
+        }
+        env.data.forward();
+        env.t = 0;
+    }
+
+    fn write_obs(data: &MjData<Arc<MjModel>>, obs: &mut [f32]) {
+        let (qpos, qvel) = (data.qpos(), data.qvel());
+        for (o, v) in obs.iter_mut().zip(qpos[1..].iter().chain(qvel.iter())) {
+            *o = *v as f32;
+        }
+    }
+}
+
+impl VecEnv for HalfCheetah {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    fn reset_all(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
+        check_len(&self.spec, "obs", obs.len(), self.envs.len() * OBS_DIM)?;
+        for i in 0..self.envs.len() {
+            self.reset_one(i);
+            Self::write_obs(&self.envs[i].data, &mut obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+        }
+        Ok(())
+    }
+
+    fn step(&mut self, actions: &[f32], out: &mut StepBatch) -> Result<(), EnvError> {
+        let n = self.envs.len();
+        check_step_batch(&self.spec, n, out)?;
+        let actions = clip_actions(&self.spec, n, actions, &mut self.clipped)?;
+        let (dt, dir) = (self.spec.dt, self.config.task.direction());
+        let mut ended = Vec::new();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let a = &actions[i * ACT_DIM..(i + 1) * ACT_DIM];
+            let x_before = env.data.qpos()[0];
+            for (c, &ai) in env.data.ctrl_mut().iter_mut().zip(a) {
+                *c = f64::from(ai);
+            }
+            for _ in 0..self.config.frame_skip {
+                env.data.step();
+            }
+            let (qpos, qvel) = (env.data.qpos(), env.data.qvel());
+            if qpos.iter().chain(qvel.iter()).any(|v| !v.is_finite()) {
+                return Err(EnvError::Diverged { env: self.spec.name.clone(), index: i });
+            }
+            let x_velocity = (qpos[0] - x_before) / dt;
+            let ctrl_cost: f64 = a.iter().map(|&u| f64::from(u) * f64::from(u)).sum();
+            out.reward[i] =
+                (dir * self.config.forward_reward_weight * x_velocity - self.config.ctrl_cost_weight * ctrl_cost) as f32;
+            let obs = &mut out.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+            Self::write_obs(&env.data, obs);
+            for (s, v) in out.state[i * (NQ + NV)..(i + 1) * (NQ + NV)].iter_mut().zip(qpos.iter().chain(qvel.iter())) {
+                *s = *v as f32;
+            }
+            env.t += 1;
+            out.truncated[i] = env.t >= self.config.episode_len;
+            if out.truncated[i] {
+                ended.push(i);
+            }
+        }
+        out.obs.copy_from_slice(&out.next_obs);
+        for i in ended {
+            self.reset_one(i);
+            Self::write_obs(&self.envs[i].data, &mut out.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,299 @@
+//! Nav2D: the 2-D navigation room of SPEC 2.1 (the paper's section 5 setting).
+//!
+//! State s = (x, y) in the room [-1, 1]^2, bounded by walls; every episode
+//! starts at (0, 0). Action a in [-1, 1]^2 moves the agent deterministically:
+//!
+//! ```text
+//! s' = clip(s + step_size * a, -1, 1)        step_size = 0.05
+//! ```
+//!
+//! Episodes last `episode_len` (100) steps and end by truncation only. The
+//! true reward, seen only by the oracle teacher and the metrics, is
+//! `-||s' - g||` (`distance`) or `exp(-||s' - g||^2 / (2 sigma^2))`
+//! (`gaussian`), with goal g = (0.75, 0.75) by default. The *true preferred
+//! region* at beta is the set of states whose true reward, min-max normalised
+//! over the whole room, exceeds beta ([`Nav2dTask::in_region`]).
+
+use serde::{Deserialize, Serialize};
+
+use super::{check_len, check_step_batch, clip_actions, EnvError, EnvSpec, StepBatch, VecEnv};
+
+/// Half-width of the square room: states lie in [-ROOM, ROOM]^2.
+pub const ROOM: f64 = 1.0;
+
+/// The shape of Nav2D's true reward as a function of the distance to the goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Nav2dRewardShape {
+    /// `-||s - g||`.
+    #[default]
+    Distance,
+    /// `exp(-||s - g||^2 / (2 sigma^2))`.
+    Gaussian,
+}
+
+/// Settings of the Nav2D room (`[env]` with `name = "nav2d"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Nav2dConfig {
+    /// Goal g of the true reward, inside the room. Default (0.75, 0.75), the top-right corner region.
+    pub goal: [f64; 2],
+    /// Shape of the true reward: `distance` (default) or `gaussian`.
+    pub reward: Nav2dRewardShape,
+    /// Width sigma of the `gaussian` reward (ignored by `distance`). Default 0.3.
+    pub sigma: f64,
+    /// Steps per episode; the last is a truncation. Default 100.
+    pub episode_len: usize,
+    /// Distance moved by a full-scale action in one step. Default 0.05.
+    pub step_size: f64,
+}
+
+impl Default for Nav2dConfig {
+    fn default() -> Self {
+        Self { goal: [0.75, 0.75], reward: Nav2dRewardShape::Distance, sigma: 0.3, episode_len: 100, step_size: 0.05 }
+    }
+}
+
+impl Nav2dConfig {
+    /// Reject settings that cannot describe a room, naming the value.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let bad = |message: String| Err(EnvError::Config { env: "nav2d".into(), message });
+        if self.goal.iter().any(|g| !g.is_finite() || g.abs() > ROOM) {
+            return bad(format!("goal {:?} must lie inside the room [-1, 1]^2", self.goal));
+        }
+        if !(self.sigma.is_finite() && self.sigma > 0.0) {
+            return bad(format!("sigma {} must be a positive number", self.sigma));
+        }
+        if self.episode_len == 0 {
+            return bad("episode_len must be at least 1".into());
+        }
+        if !(self.step_size.is_finite() && self.step_size > 0.0) {
+            return bad(format!("step_size {} must be a positive number", self.step_size));
+        }
+        Ok(())
+    }
+
+    /// The oracle's task: goal and reward shape.
+    pub fn task(&self) -> Nav2dTask {
+        Nav2dTask { goal: self.goal, shape: self.reward, sigma: self.sigma }
+    }
+}
+
+/// The true reward of Nav2D and the true preferred region it induces.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Nav2dTask {
+    pub goal: [f64; 2],
+    pub shape: Nav2dRewardShape,
+    pub sigma: f64,
+}
+
+impl Nav2dTask {
+    /// The true reward at (x, y).
+    pub fn reward(&self, x: f64, y: f64) -> f64 {
+        let d = (x - self.goal[0]).hypot(y - self.goal[1]);
+        self.reward_at_distance(d)
+    }
+
+    fn reward_at_distance(&self, d: f64) -> f64 {
+        match self.shape {
+            Nav2dRewardShape::Distance => -d,
+            Nav2dRewardShape::Gaussian => (-d * d / (2.0 * self.sigma * self.sigma)).exp(),
+        }
+    }
+
+    /// Minimum and maximum of the true reward over the whole room. Both
+    /// shapes decrease with the distance to the goal, so the maximum is at
+    /// the goal (inside the room) and the minimum at the farthest corner.
+    pub fn reward_range(&self) -> (f64, f64) {
+        let far = (ROOM + self.goal[0].abs()).hypot(ROOM + self.goal[1].abs());
+        (self.reward_at_distance(far), self.reward_at_distance(0.0))
+    }
+
+    /// The true reward at (x, y), min-max normalised over the room into [0, 1].
+    pub fn normalised(&self, x: f64, y: f64) -> f64 {
+        let (lo, hi) = self.reward_range();
+        (self.reward(x, y) - lo) / (hi - lo)
+    }
+
+    /// Whether (x, y) lies in the true preferred region at `beta`.
+    pub fn in_region(&self, x: f64, y: f64, beta: f64) -> bool {
+        self.normalised(x, y) > beta
+    }
+
+    /// The points of an `n x n` grid over the room, row-major from (-1, -1),
+    /// the grid on which region precision and recall are measured (n = 101).
+    pub fn grid(n: usize) -> impl Iterator<Item = (f64, f64)> {
+        let step = if n > 1 { 2.0 * ROOM / (n - 1) as f64 } else { 0.0 };
+        (0..n * n).map(move |k| (-ROOM + (k % n) as f64 * step, -ROOM + (k / n) as f64 * step))
+    }
+
+    /// Fraction of the room (on the `n x n` grid) inside the true region at `beta`.
+    pub fn region_area_fraction(&self, beta: f64, n: usize) -> f64 {
+        let inside = Self::grid(n).filter(|&(x, y)| self.in_region(x, y, beta)).count();
+        inside as f64 / (n * n) as f64
+    }
+}
+
+/// A batch of Nav2D rooms.
+pub struct Nav2d {
+    config: Nav2dConfig,
+    task: Nav2dTask,
+    spec: EnvSpec,
+    /// (x, y) of each env, row-major.
+    pos: Vec<f64>,
+    /// Steps taken in the current episode of each env.
+    t: Vec<usize>,
+    clipped: Vec<f32>,
+}
+
+impl Nav2d {
+    pub fn new(config: Nav2dConfig, num_envs: usize) -> Result<Self, EnvError> {
+        config.validate()?;
+        let spec = EnvSpec {
+            name: "nav2d".into(),
+            obs_dim: 2,
+            act_dim: 2,
+            state_dim: 2,
+            episode_len: config.episode_len,
+            dt: 1.0,
+            prior_index: None,
+        };
+        Ok(Self { task: config.task(), config, spec, pos: vec![0.0; 2 * num_envs], t: vec![0; num_envs], clipped: Vec::new() })
+    }
+
+    /// The true reward and region of this room.
+    pub fn task(&self) -> Nav2dTask {
+        self.task
+    }
+}
+
+impl VecEnv for Nav2d {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn num_envs(&self) -> usize {
+        self.t.len()
+    }
+
+    fn reset_all(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
+        check_len(&self.spec, "obs", obs.len(), self.pos.len())?;
+        self.pos.fill(0.0);
+        self.t.fill(0);
+        obs.fill(0.0);
+        Ok(())
+    }
+
+    fn step(&mut self, actions: &[f32], out: &mut StepBatch) -> Result<(), EnvError> {
+        let n = self.num_envs();
+        check_step_batch(&self.spec, n, out)?;
+        let actions = clip_actions(&self.spec, n, actions, &mut self.clipped)?;
+        let h = self.config.step_size;
+        for i in 0..n {
+            let p = &mut self.pos[2 * i..2 * i + 2];
+            for d in 0..2 {
+                p[d] = (p[d] + h * f64::from(actions[2 * i + d])).clamp(-ROOM, ROOM);
+            }
+            let (x, y) = (p[0], p[1]);
+            out.next_obs[2 * i] = x as f32;
+            out.next_obs[2 * i + 1] = y as f32;
+            out.state[2 * i..2 * i + 2].copy_from_slice(&out.next_obs[2 * i..2 * i + 2]);
+            out.reward[i] = self.task.reward(x, y) as f32;
+            self.t[i] += 1;
+            out.truncated[i] = self.t[i] >= self.config.episode_len;
+            if out.truncated[i] {
+                p.fill(0.0);
+                self.t[i] = 0;
+            }
+            out.obs[2 * i] = p[0] as f32;
+            out.obs[2 * i + 1] = p[1] as f32;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn room(config: Nav2dConfig, n: usize) -> (Nav2d, StepBatch, Vec<f32>) {
+        let env = Nav2d::new(config, n).unwrap();
+        let out = StepBatch::new(env.spec(), n);
+        (env, out, vec![0.0; 2 * n])
+    }
+
+    #[test]
+    fn dynamics_walls_and_truncation() {
+        let (mut env, mut out, mut obs) = room(Nav2dConfig { episode_len: 30, ..Default::default() }, 2);
+        env.reset_all(&mut obs).unwrap();
+        assert_eq!(obs, [0.0; 4]);
+        // Env 0 moves right at full speed, env 1 half speed down-left, with an out-of-range action clipped.
+        env.step(&[1.0, 0.0, -0.5, -7.0], &mut out).unwrap();
+        assert_eq!(out.next_obs, [0.05, 0.0, -0.025, -0.05]);
+        assert_eq!(out.obs, out.next_obs);
+        let g = (0.75f64).hypot(0.75);
+        assert!((f64::from(out.reward[0]) + (0.70f64).hypot(0.75)).abs() < 1e-6);
+        assert!((f64::from(out.reward[1]) + (0.775f64).hypot(0.80)).abs() < 1e-6, "{} vs {g}", out.reward[1]);
+        for _ in 1..29 {
+            env.step(&[1.0, 0.0, -0.5, -7.0], &mut out).unwrap();
+            assert!(!out.truncated[0]);
+        }
+        // The wall at x = 1 stops env 0 after 20 steps; step 30 is a truncation.
+        assert_eq!(out.next_obs[0], 1.0);
+        env.step(&[1.0, 0.0, -0.5, -7.0], &mut out).unwrap();
+        assert_eq!(out.truncated, [true, true]);
+        assert_eq!(out.next_obs[0], 1.0);
+        assert_eq!(out.next_obs[3], -1.0);
+        assert_eq!(out.obs, [0.0; 4], "a truncated episode restarts at the origin");
+    }
+
+    #[test]
+    fn reward_shapes_and_range() {
+        let task = Nav2dConfig::default().task();
+        assert_eq!(task.reward(0.75, 0.75), 0.0);
+        let (lo, hi) = task.reward_range();
+        assert!((lo + (1.75f64).hypot(1.75)).abs() < 1e-12 && hi == 0.0);
+        assert!((task.normalised(-1.0, -1.0)).abs() < 1e-12);
+        let gauss = Nav2dConfig { reward: Nav2dRewardShape::Gaussian, ..Default::default() }.task();
+        let d2: f64 = 0.25 * 0.25 + 0.5 * 0.5;
+        assert!((gauss.reward(0.5, 0.25) - (-d2 / (2.0 * 0.09)).exp()).abs() < 1e-12);
+        assert_eq!(gauss.reward(0.75, 0.75), 1.0);
+    }
+
+    #[test]
+    fn true_region_is_a_disc_around_the_goal() {
+        let task = Nav2dConfig::default().task();
+        // norm > 0.75 <=> distance < 0.25 * 1.75 * sqrt(2) = 0.6187.
+        let radius = 0.25 * (1.75f64).hypot(1.75);
+        assert!(task.in_region(0.75, 0.75, 0.75));
+        assert!(task.in_region(0.75 - radius + 1e-3, 0.75, 0.75));
+        assert!(!task.in_region(0.75 - radius - 1e-3, 0.75, 0.75));
+        assert!(!task.in_region(0.0, 0.0, 0.75), "the start lies outside the preferred region");
+        // The area: a disc of that radius clipped by the walls at x = 1 and y = 1.
+        let frac = task.region_area_fraction(0.75, 101);
+        assert!(frac > 0.15 && frac < 0.25, "{frac}");
+        assert!(task.region_area_fraction(0.0, 101) > 0.99);
+    }
+
+    #[test]
+    fn bad_configs_are_named() {
+        for (cfg, needle) in [
+            (Nav2dConfig { goal: [1.5, 0.0], ..Default::default() }, "goal"),
+            (Nav2dConfig { sigma: 0.0, ..Default::default() }, "sigma"),
+            (Nav2dConfig { episode_len: 0, ..Default::default() }, "episode_len"),
+            (Nav2dConfig { step_size: f64::NAN, ..Default::default() }, "step_size"),
+        ] {
+            let err = Nav2d::new(cfg, 1).err().expect("invalid config accepted").to_string();
+            assert!(err.contains(needle), "{err}");
+        }
+    }
+
+    #[test]
+    fn nan_action_is_an_error_and_changes_nothing() {
+        let (mut env, mut out, mut obs) = room(Nav2dConfig::default(), 1);
+        env.reset_all(&mut obs).unwrap();
+        assert!(env.step(&[f32::NAN, 0.0], &mut out).is_err());
+        env.step(&[1.0, 1.0], &mut out).unwrap();
+        assert_eq!(out.next_obs, [0.05, 0.05]);
+    }
+}
