@@ -1,1 +1,4 @@
+//! Integration tests of cdp, one module per capability; one test binary so
+//! libtorch and MuJoCo are linked once.
 
+mod parity;
