@@ -2,3 +2,4 @@
 //! libtorch and MuJoCo are linked once.
 
 mod parity;
+mod binaries;

@@ -42,3 +42,29 @@ pub fn run_python_json(script: &str, input: &serde_json::Value) -> Result<serde_
     }
     serde_json::from_slice(&out.stdout).with_context(|| format!("parsing the output of {}", path.display()))
 }
+
+/// The path of a workspace binary (`cdp`, `cdp-actor`, ...). `cargo test
+/// --workspace` builds them into the same folder as this test binary's parent.
+pub fn bin(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the test binary")?;
+    let dir = exe.parent().and_then(|deps| deps.parent()).context("the test binary has no target folder")?;
+    let path = dir.join(name);
+    if !path.is_file() {
+        bail!("{} is missing: build with `cargo build --release --workspace`", path.display());
+    }
+    Ok(path)
+}
+
+/// Run a workspace binary with `args` and return (success, stdout, stderr).
+pub fn run_bin(name: &str, args: &[&str]) -> Result<(bool, String, String)> {
+    let out = Command::new(bin(name)?)
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .with_context(|| format!("running {name} {}", args.join(" ")))?;
+    Ok((
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    ))
+}

@@ -1,1 +1,87 @@
-fn main() {}
+//! `cdp`: the launcher. It starts the other processes and reports on them.
+//!
+//! `cdp rollouts` is the foundation's main job: one actor process per
+//! environment, stepping it with random actions, and a table of their speed.
+
+mod procs;
+
+use anyhow::{bail, Context, Result};
+use cdp_shared::env::{RolloutStats, ENV_NAMES};
+use clap::builder::PossibleValuesParser;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "cdp", version, about = "Controlled Diversity with Preference: the launcher.")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Random-action rollouts of every environment, one actor process each, in parallel.
+    ///
+    /// Starts `cdp-actor random` for each env named by --env (default: all),
+    /// waits for them and prints a table of steps/s.
+    Rollouts {
+        /// Environments to run (repeat the flag for several); default all.
+        #[arg(long = "env", value_parser = PossibleValuesParser::new(ENV_NAMES))]
+        envs: Vec<String>,
+        /// Environments per actor process.
+        #[arg(long = "envs-per-actor", default_value_t = 16)]
+        envs_per_actor: u64,
+        /// Env steps per actor process.
+        #[arg(long, default_value_t = 200_000)]
+        steps: u64,
+        /// Seed of the actions and reset noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn main() -> Result<()> {
+    cdp_shared::logging::init();
+    match Cli::parse().command {
+        Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
+    }
+}
+
+fn rollouts(mut envs: Vec<String>, envs_per_actor: u64, steps: u64, seed: u64) -> Result<()> {
+    if envs.is_empty() {
+        envs = ENV_NAMES.iter().map(|s| s.to_string()).collect();
+    }
+    let mut children = Vec::new();
+    for env in &envs {
+        let child = procs::command("cdp-actor")?
+            .args(["random", "--json", "--env", env])
+            .args(["--envs", &envs_per_actor.to_string(), "--steps", &steps.to_string(), "--seed", &seed.to_string()])
+            .spawn()
+            .with_context(|| format!("starting the {env} actor"))?;
+        tracing::info!(env = %env, pid = child.id(), "actor started");
+        children.push((env, child));
+    }
+    let mut rows = Vec::new();
+    let mut failed = Vec::new();
+    for (env, child) in children {
+        let out = child.wait_with_output().with_context(|| format!("waiting for the {env} actor"))?;
+        if !out.status.success() {
+            failed.push(format!("{env} actor ({})", out.status));
+            continue;
+        }
+        let text = String::from_utf8_lossy(&out.stdout);
+        let stats: RolloutStats = serde_json::from_str(text.trim())
+            .with_context(|| format!("reading the {env} actor's report {:?}", text.trim()))?;
+        rows.push(stats);
+    }
+    if !failed.is_empty() {
+        bail!("failed: {}", failed.join(", "));
+    }
+    println!("{:<14} {:>6} {:>10} {:>9} {:>8} {:>12} {:>12}", "env", "envs", "steps", "episodes", "seconds", "steps/s", "mean return");
+    for s in &rows {
+        println!(
+            "{:<14} {:>6} {:>10} {:>9} {:>8.2} {:>12.0} {:>12.3}",
+            s.env, s.num_envs, s.steps, s.episodes, s.seconds, s.steps_per_second, s.mean_return
+        );
+    }
+    Ok(())
+}

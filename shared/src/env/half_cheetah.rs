@@ -258,3 +258,66 @@ impl VecEnv for HalfCheetah {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::EnvConfig;
+
+    fn cheetahs(n: usize) -> (HalfCheetah, StepBatch, Vec<f32>) {
+        let env = HalfCheetah::new(HalfCheetahConfig { episode_len: 3, ..Default::default() }, n, 5).unwrap();
+        let out = StepBatch::new(env.spec(), n);
+        (env, out, vec![0.0; n * OBS_DIM])
+    }
+
+    #[test]
+    fn out_of_range_actions_act_as_clipped_ones() {
+        let (mut a, mut out_a, mut obs) = cheetahs(1);
+        let (mut b, mut out_b, _) = cheetahs(1);
+        a.reset_all(&mut obs).unwrap();
+        b.reset_all(&mut obs).unwrap();
+        a.step(&[5.0, -7.0, 1.0, 0.3, -0.2, 100.0], &mut out_a).unwrap();
+        b.step(&[1.0, -1.0, 1.0, 0.3, -0.2, 1.0], &mut out_b).unwrap();
+        assert_eq!(out_a.next_obs, out_b.next_obs);
+        // The control cost sees the clipped action too.
+        assert_eq!(out_a.reward, out_b.reward);
+    }
+
+    #[test]
+    fn nan_action_is_an_error_naming_env_and_dimension() {
+        let (mut env, mut out, mut obs) = cheetahs(2);
+        env.reset_all(&mut obs).unwrap();
+        let mut actions = [0.0f32; 12];
+        actions[9] = f32::NAN;
+        let err = env.step(&actions, &mut out).unwrap_err().to_string();
+        assert!(err.contains("half_cheetah") && err.contains("env 1, dimension 3 is NaN"), "{err}");
+    }
+
+    #[test]
+    fn reset_noise_is_seeded_per_env_and_episodes_truncate() {
+        let (mut env, mut out, mut obs) = cheetahs(2);
+        env.reset_all(&mut obs).unwrap();
+        assert_ne!(obs[..OBS_DIM], obs[OBS_DIM..], "envs draw different noise");
+        let (mut again, _, mut obs2) = cheetahs(2);
+        again.reset_all(&mut obs2).unwrap();
+        assert_eq!(obs, obs2, "same seed, same start");
+        for t in 1..=3 {
+            env.step(&[0.0; 12], &mut out).unwrap();
+            assert_eq!(out.truncated, vec![t == 3; 2]);
+        }
+        assert_ne!(out.obs, out.next_obs, "the episode restarted after truncation");
+        assert_eq!(out.state.len(), 2 * 18);
+    }
+
+    #[test]
+    fn unknown_task_lists_the_valid_ones() {
+        let err =
+            serde_json::from_str::<EnvConfig>(r#"{"name":"half_cheetah","task":"fly"}"#).unwrap_err().to_string();
+        assert!(err.contains("fly") && err.contains("run") && err.contains("run_back"), "{err}");
+        let bad = HalfCheetahConfig { frame_skip: 0, ..Default::default() };
+        assert!(HalfCheetah::new(bad, 1, 0).err().unwrap().to_string().contains("frame_skip"));
+        let missing = HalfCheetahConfig { xml: Some("/nonexistent/cheetah.xml".into()), ..Default::default() };
+        let err = HalfCheetah::new(missing, 1, 0).err().unwrap().to_string();
+        assert!(err.contains("/nonexistent/cheetah.xml") && err.contains("no such file"), "{err}");
+    }
+}

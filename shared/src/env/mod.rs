@@ -18,11 +18,13 @@
 
 pub mod half_cheetah;
 pub mod nav2d;
+pub mod random;
 
 use serde::{Deserialize, Serialize};
 
 pub use half_cheetah::{HalfCheetah, HalfCheetahConfig, HalfCheetahTask};
 pub use nav2d::{Nav2d, Nav2dConfig, Nav2dRewardShape, Nav2dTask};
+pub use random::{random_rollout, RolloutStats};
 
 /// Shapes and timing of an environment: everything the learner may know of it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Every test: set up (idempotent), build, run the whole test suite, then the
+# benchmarks in their quick form (they print figures; they assert nothing on time).
+#
+#   bash deploy/test.sh
+#
+# The first run on a fresh machine downloads about 0.7 GB of wheels and
+# builds libtorch's C++ wrapper (a few minutes on 2 cores); later runs reuse
+# both from ~/.cache/cdp.
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+command -v cargo >/dev/null || { echo "test.sh: cargo is not on PATH (install Rust with rustup)" >&2; exit 1; }
+bash deploy/setup.sh
+cargo build --release --workspace --all-targets
+cargo test --release --workspace
+cargo bench -p cdp-shared --bench envs -- --quick

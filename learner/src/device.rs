@@ -1,0 +1,133 @@
+//! Which libtorch device the learner computes on.
+//!
+//! `auto` picks the first CUDA GPU when libtorch sees one and the CPU
+//! otherwise; `cpu`, `cuda` and `cuda:N` insist, and asking for a GPU that is
+//! not there is an error that says why (CPU-only libtorch, or no GPU visible).
+
+use std::fmt;
+use std::str::FromStr;
+
+use anyhow::{bail, Result};
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+/// The `device` setting of the learner, as written in configs and flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// GPU 0 if CUDA is available, else CPU.
+    Auto,
+    Cpu,
+    Cuda(usize),
+}
+
+impl FromStr for DeviceChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(|| format!("unknown device '{s}'; valid: auto, cpu, cuda, cuda:N")),
+        }
+    }
+}
+
+impl fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Auto => write!(f, "auto"),
+            Self::Cpu => write!(f, "cpu"),
+            Self::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
+/// The libtorch variant this binary was built against (`cpu` or `cuda`), as
+/// recorded by deploy/setup.sh.
+pub const TORCH_VARIANT: &str = match option_env!("CDP_TORCH_VARIANT") {
+    Some(v) => v,
+    None => "unknown",
+};
+
+/// Whether libtorch_cuda.so was linked in (the CUDA libtorch was found at build time).
+pub const LINKED_TORCH_CUDA: bool = cfg!(cdp_torch_cuda);
+
+impl DeviceChoice {
+    /// The device to use, or why it cannot be had.
+    pub fn resolve(self) -> Result<Device> {
+        let gpus = if tch::Cuda::is_available() { tch::Cuda::device_count() as usize } else { 0 };
+        match self {
+            Self::Cpu => Ok(Device::Cpu),
+            Self::Auto if gpus > 0 => Ok(Device::Cuda(0)),
+            Self::Auto => Ok(Device::Cpu),
+            Self::Cuda(n) if n < gpus => Ok(Device::Cuda(n)),
+            Self::Cuda(n) if !LINKED_TORCH_CUDA => bail!(
+                "device cuda:{n} asked for, but this build links the CPU-only libtorch \
+                 (set up with `deploy/setup.sh --cuda` and rebuild)"
+            ),
+            Self::Cuda(n) => bail!("device cuda:{n} asked for, but libtorch sees {gpus} CUDA device(s)"),
+        }
+    }
+}
+
+/// What `cdp-learner device` reports.
+#[derive(Debug, Serialize)]
+pub struct DeviceReport {
+    pub torch_variant: &'static str,
+    pub linked_torch_cuda: bool,
+    pub cuda_available: bool,
+    pub cudnn_available: bool,
+    pub cuda_devices: i64,
+    pub cpu_threads: i32,
+    pub chosen: String,
+    /// A 256x256 matmul on the chosen device matched the CPU result.
+    pub matmul_check: bool,
+}
+
+/// Probe libtorch and run one small computation on `choice`'s device.
+pub fn report(choice: DeviceChoice) -> Result<DeviceReport> {
+    let device = choice.resolve()?;
+    let a = Tensor::randn([256, 256], (Kind::Float, Device::Cpu));
+    let expected = a.matmul(&a);
+    let on_device = a.to_device(device);
+    let got = on_device.matmul(&on_device).to_device(Device::Cpu);
+    let max_err = (got - expected).abs().max().double_value(&[]);
+    Ok(DeviceReport {
+        torch_variant: TORCH_VARIANT,
+        linked_torch_cuda: LINKED_TORCH_CUDA,
+        cuda_available: tch::Cuda::is_available(),
+        cudnn_available: tch::Cuda::cudnn_is_available(),
+        cuda_devices: tch::Cuda::device_count(),
+        cpu_threads: tch::get_num_threads(),
+        chosen: format!("{device:?}"),
+        matmul_check: max_err < 1e-2,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_and_refuses_device_names() {
+        assert_eq!("cuda:1".parse::<DeviceChoice>(), Ok(DeviceChoice::Cuda(1)));
+        assert_eq!("cuda".parse::<DeviceChoice>(), Ok(DeviceChoice::Cuda(0)));
+        let err = "gpu".parse::<DeviceChoice>().unwrap_err();
+        assert!(err.contains("'gpu'") && err.contains("cuda:N"), "{err}");
+        assert_eq!(DeviceChoice::Cpu.resolve().unwrap(), Device::Cpu);
+    }
+
+    #[test]
+    fn a_missing_gpu_is_an_error_not_a_fallback() {
+        if tch::Cuda::is_available() {
+            return; // On a GPU machine cuda:0 exists; the check below is for CPU machines.
+        }
+        let err = DeviceChoice::Cuda(0).resolve().unwrap_err().to_string();
+        assert!(err.contains("cuda:0"), "{err}");
+        assert_eq!(DeviceChoice::Auto.resolve().unwrap(), Device::Cpu);
+    }
+}
