@@ -1,5 +1,13 @@
 //! The cdp learner: everything that trains networks.
 //!
 //! - [`device`]: which libtorch device to compute on.
+//! - [`nn`]: the MLP every model is made of.
+//! - [`adam`]: Adam with saveable state.
+//! - [`checkpoint`]: named-tensor state and checkpoint files.
+//! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
 
+pub mod adam;
+pub mod checkpoint;
 pub mod device;
+pub mod nn;
+pub mod sac;

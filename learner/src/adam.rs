@@ -1,0 +1,164 @@
+//! Adam (Kingma and Ba), as PyTorch's `torch.optim.Adam` with default betas,
+//! with its state in plain tensors so checkpoints hold it exactly.
+//!
+//! tch's optimiser keeps its moments inside libtorch where they cannot be
+//! saved; this one keeps `m`, `v` and the step count itself.
+//!
+//! ```text
+//! m <- b1 m + (1 - b1) g          v <- b2 v + (1 - b2) g^2
+//! p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)
+//! ```
+
+use std::collections::HashMap;
+
+use anyhow::{bail, Result};
+use tch::{nn::VarStore, Tensor};
+
+#[derive(Debug)]
+pub struct Adam {
+    params: Vec<Tensor>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    step: i64,
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl Adam {
+    /// Adam over every trainable variable of `vs` (betas 0.9, 0.999, eps 1e-8).
+    pub fn new(vs: &VarStore, lr: f64) -> Self {
+        Self::over(vs.trainable_variables(), lr)
+    }
+
+    /// Adam over the given parameter tensors (each must require grad).
+    pub fn over(params: Vec<Tensor>, lr: f64) -> Self {
+        let m = params.iter().map(Tensor::zeros_like).collect();
+        let v = params.iter().map(Tensor::zeros_like).collect();
+        Self { params, m, v, step: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+
+    pub fn zero_grad(&mut self) {
+        for p in &mut self.params {
+            p.zero_grad();
+        }
+    }
+
+    /// Zero the gradients, back-propagate `loss`, take one step.
+    pub fn backward_step(&mut self, loss: &Tensor) {
+        self.zero_grad();
+        loss.backward();
+        self.step();
+    }
+
+    /// One update from the gradients currently stored on the parameters.
+    pub fn step(&mut self) {
+        self.step += 1;
+        let t = self.step as i32;
+        let bias1 = 1.0 - self.beta1.powi(t);
+        let bias2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
+        let step_size = self.lr / bias1;
+        tch::no_grad(|| {
+            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let _ = m.lerp_(&g, 1.0 - self.beta1);
+                let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
+                let denom = v.sqrt().g_div_scalar_(bias2_sqrt).g_add_scalar_(self.eps);
+                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+            }
+        });
+    }
+
+    pub fn lr(&self) -> f64 {
+        self.lr
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> i64 {
+        self.step
+    }
+
+    /// The moments and the step count as named tensors, for a checkpoint.
+    pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = vec![(format!("{prefix}.step"), Tensor::from(self.step))];
+        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
+            out.push((format!("{prefix}.m{i}"), m.shallow_clone()));
+            out.push((format!("{prefix}.v{i}"), v.shallow_clone()));
+        }
+        out
+    }
+
+    /// Restore what [`Adam::state`] saved.
+    pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
+        let get = |name: String| match saved.get(&name) {
+            Some(t) => Ok(t),
+            None => bail!("checkpoint has no tensor {name}"),
+        };
+        self.step = get(format!("{prefix}.step"))?.int64_value(&[]);
+        tch::no_grad(|| -> Result<()> {
+            for (i, (m, v)) in self.m.iter_mut().zip(&mut self.v).enumerate() {
+                for (dst, name) in [(m, format!("{prefix}.m{i}")), (v, format!("{prefix}.v{i}"))] {
+                    let src = get(name.clone())?;
+                    if src.size() != dst.size() {
+                        bail!("checkpoint tensor {name} has shape {:?}, expected {:?}", src.size(), dst.size());
+                    }
+                    dst.copy_(src);
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    /// Two steps on f(p) = sum(p^2), worked by hand.
+    #[test]
+    fn matches_hand_computed_steps() {
+        let p = Tensor::from_slice(&[1.0f32, -2.0]).set_requires_grad(true);
+        let mut opt = Adam::over(vec![p.shallow_clone()], 0.1);
+        for _ in 0..2 {
+            opt.backward_step(&p.square().sum(Kind::Float));
+        }
+        // Step 1: g = 2p = (2, -4); m = 0.1g, v = 0.001g^2, m_hat = g, v_hat = g^2,
+        // so p moves by -lr * sign(g) (up to eps): (0.9, -1.9).
+        // Step 2: g = (1.8, -3.8); m = 0.09*2 + 0.1*1.8... computed below in f64.
+        let hand = |p0: f64| {
+            let (b1, b2, lr, eps) = (0.9f64, 0.999f64, 0.1, 1e-8);
+            let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
+            for t in 1..=2 {
+                let g = 2.0 * p;
+                m = b1 * m + (1.0 - b1) * g;
+                v = b2 * v + (1.0 - b2) * g * g;
+                p -= lr / (1.0 - b1.powi(t)) * m / ((v / (1.0 - b2.powi(t))).sqrt() + eps);
+            }
+            p
+        };
+        let got: Vec<f32> = Vec::try_from(&p.detach()).unwrap();
+        assert!((f64::from(got[0]) - hand(1.0)).abs() < 1e-6, "{got:?} vs {}", hand(1.0));
+        assert!((f64::from(got[1]) - hand(-2.0)).abs() < 1e-6, "{got:?} vs {}", hand(-2.0));
+        assert_eq!(opt.steps(), 2);
+    }
+
+    #[test]
+    fn state_round_trips() {
+        let vs = VarStore::new(Device::Cpu);
+        let w = vs.root().randn_standard("w", &[3]);
+        let mut a = Adam::new(&vs, 0.01);
+        a.backward_step(&w.square().sum(Kind::Float));
+        let saved: HashMap<String, Tensor> = a.state("opt").into_iter().map(|(k, t)| (k, t.copy())).collect();
+        let mut b = Adam::new(&vs, 0.01);
+        b.load_state("opt", &saved).unwrap();
+        assert_eq!(b.steps(), 1);
+        assert!(b.v[0].allclose(&a.v[0], 0.0, 0.0, false));
+        let err = b.load_state("other", &saved).unwrap_err().to_string();
+        assert!(err.contains("other.step"), "{err}");
+    }
+}

@@ -1,0 +1,100 @@
+//! Multi-layer perceptrons, the one network shape every model here uses.
+//!
+//! An [`Mlp`] is `Linear -> act -> ... -> Linear -> out_act`. It also exposes
+//! its parts: [`Mlp::features`] is every layer but the last (the preferred
+//! latent representation f_psi of paper eq. 13 when the MLP is the reward
+//! model), [`Mlp::head`] is the last layer (h_psi).
+
+use tch::{nn, Tensor};
+
+/// A non-linearity between (or after) layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Identity,
+    Relu,
+    /// Slope 0.01 for negative inputs (PyTorch's default).
+    LeakyRelu,
+    Tanh,
+}
+
+impl Activation {
+    pub fn apply(self, x: Tensor) -> Tensor {
+        match self {
+            Self::Identity => x,
+            Self::Relu => x.relu(),
+            Self::LeakyRelu => x.leaky_relu(),
+            Self::Tanh => x.tanh(),
+        }
+    }
+}
+
+/// `dims[0] -> dims[1] -> ... -> dims[n]`, `hidden` after every layer but the
+/// last, `out` after the last. Weights are created under `path` as `l0`, `l1`, ...
+#[derive(Debug)]
+pub struct Mlp {
+    layers: Vec<nn::Linear>,
+    hidden: Activation,
+    out: Activation,
+}
+
+impl Mlp {
+    pub fn new(path: &nn::Path, dims: &[i64], hidden: Activation, out: Activation) -> Self {
+        assert!(dims.len() >= 2, "an MLP needs an input and an output size, got {dims:?}");
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| nn::linear(path / format!("l{i}"), w[0], w[1], Default::default()))
+            .collect();
+        Self { layers, hidden, out }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.head(&self.features(x))
+    }
+
+    /// Output of the last hidden layer (after its activation); the input itself
+    /// for a single-layer MLP.
+    pub fn features(&self, x: &Tensor) -> Tensor {
+        let (_, hidden) = self.layers.split_last().expect("at least one layer");
+        hidden.iter().fold(x.shallow_clone(), |h, l| self.hidden.apply(h.linear(&l.ws, l.bs.as_ref())))
+    }
+
+    /// The last layer and the output activation, applied to [`Mlp::features`].
+    pub fn head(&self, h: &Tensor) -> Tensor {
+        let last = self.layers.last().expect("at least one layer");
+        self.out.apply(h.linear(&last.ws, last.bs.as_ref()))
+    }
+
+    /// Size of [`Mlp::features`].
+    pub fn feature_dim(&self) -> i64 {
+        self.layers.last().expect("at least one layer").ws.size()[1]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    #[test]
+    fn features_then_head_is_forward() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(&vs.root(), &[3, 8, 5, 1], Activation::LeakyRelu, Activation::Tanh);
+        let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
+        let f = mlp.features(&x);
+        assert_eq!(f.size(), [4, 5]);
+        assert_eq!(mlp.feature_dim(), 5);
+        assert!(mlp.forward(&x).allclose(&mlp.head(&f), 0.0, 0.0, false));
+        assert!(mlp.forward(&x).abs().max().double_value(&[]) <= 1.0, "tanh output");
+        assert_eq!(vs.trainable_variables().len(), 6);
+    }
+}
+
+/// A `dims`-shaped tensor of standard normal samples drawn from `rng`
+/// (not from libtorch's generator, so checkpoints can hold the RNG state).
+pub fn gaussian(rng: &mut impl rand::Rng, dims: &[i64], device: tch::Device) -> Tensor {
+    let n: i64 = dims.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.sample(rand_distr::StandardNormal)).collect();
+    Tensor::from_slice(&v).reshape(dims).to_device(device)
+}
