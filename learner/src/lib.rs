@@ -4,10 +4,12 @@
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
+//! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
 
 pub mod adam;
 pub mod checkpoint;
 pub mod device;
 pub mod nn;
+pub mod replay;
 pub mod sac;

@@ -341,7 +341,7 @@ mod tests {
     #[test]
     fn tanh_gaussian_log_prob_matches_change_of_variables() {
         let u = Tensor::from_slice(&[-3.0f32, -0.5, 0.0, 0.7, 4.0]);
-        let direct = (1.0 - u.tanh().square()).log();
+        let direct = (u.tanh().square() * -1.0 + 1.0).log();
         assert!(log1m_tanh_sq(&u).allclose(&direct, 1e-4, 1e-4, false));
     }
 
