@@ -5,6 +5,7 @@
 //! - [`adam`]: Adam with saveable state.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
+//! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
 
 pub mod adam;
@@ -12,4 +13,5 @@ pub mod checkpoint;
 pub mod device;
 pub mod nn;
 pub mod replay;
+pub mod reward_model;
 pub mod sac;

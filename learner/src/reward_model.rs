@@ -1,0 +1,341 @@
+//! The preference reward model r_hat_psi: an ensemble fitted by Bradley-Terry
+//! on pairs of state segments (paper section 3.3, eqs. 4-5; the issue calls
+//! them 6-7), its query selection, and the preferred latent representation
+//! f_psi (paper eq. 13).
+//!
+//! ```text
+//! R_m(sigma)            = sum_t r_m(s_t)                         member m's segment return
+//! P_m[sigma0 > sigma1]  = exp R_m(sigma0) / (exp R_m(sigma0) + exp R_m(sigma1))
+//!                       = sigmoid(R_m(sigma0) - R_m(sigma1))                      (eq. 4)
+//! L_m = -E[ y0 log P_m[sigma0 > sigma1] + y1 log P_m[sigma1 > sigma0] ]            (eq. 5)
+//! r_hat(s) = mean_m r_m(s)                  r_m(s) = h_m(f_m(s)) = tanh(last layer)
+//! f_psi(s) = mean_m f_m(s)                  (last hidden layer, eq. 13)
+//! ```
+//!
+//! y = (1, 0) for "left", (0, 1) for "right", (0.5, 0.5) for "equal"; skipped
+//! queries never reach the dataset. Each member sees the data in its own order.
+
+use std::collections::HashMap;
+
+use anyhow::{ensure, Result};
+use rand::seq::SliceRandom;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::checkpoint::{load_vars, save_vars};
+use crate::nn::{Activation, Mlp};
+
+/// How queries are picked from a pool of random segment pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QuerySelection {
+    /// The first pairs of the pool (random; the reference code's choice).
+    Uniform,
+    /// The pairs on which the members disagree most (std over members of P[sigma0 > sigma1]).
+    Disagreement,
+    /// The pairs whose mean P[sigma0 > sigma1] is closest to 0.5 (highest binary entropy).
+    Entropy,
+}
+
+/// The `[reward_model]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardModelConfig {
+    /// Members of the ensemble.
+    pub ensemble: usize,
+    /// Hidden layer sizes (LeakyReLU); the output is tanh.
+    pub hidden: Vec<i64>,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Labelled pairs per gradient step.
+    pub batch_size: usize,
+    /// Most passes over the labels per round.
+    pub max_epochs: usize,
+    /// Stop a round early once the mean training accuracy reaches this.
+    pub stop_accuracy: f64,
+}
+
+impl Default for RewardModelConfig {
+    fn default() -> Self {
+        Self { ensemble: 3, hidden: vec![256, 256, 256], lr: 3e-4, batch_size: 128, max_epochs: 200, stop_accuracy: 0.97 }
+    }
+}
+
+impl RewardModelConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let fail = |m: String| Err(format!("reward_model.{m}"));
+        if self.ensemble == 0 {
+            return fail("ensemble must be at least 1".into());
+        }
+        if self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) {
+            return fail(format!("hidden {:?} must list at least one positive layer size", self.hidden));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return fail(format!("lr {} must be positive", self.lr));
+        }
+        if self.batch_size == 0 || self.max_epochs == 0 {
+            return fail("batch_size and max_epochs must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.stop_accuracy) {
+            return fail(format!("stop_accuracy {} must lie in [0, 1]", self.stop_accuracy));
+        }
+        Ok(())
+    }
+}
+
+/// The Bradley-Terry loss of eq. 5 for segment returns `r0`, `r1` `[..., B]` and
+/// targets `y0` `[B]` (y1 = 1 - y0), averaged over the batch (and members).
+pub fn bt_loss(r0: &Tensor, r1: &Tensor, y0: &Tensor) -> Tensor {
+    let logits = r0 - r1; // log P[0 > 1] = log sigmoid(R0 - R1)           (eq. 4)
+    let log_p0 = logits.log_sigmoid();
+    let log_p1 = (-&logits).log_sigmoid();
+    -(y0 * log_p0 + (-y0 + 1.0) * log_p1).mean(Kind::Float)
+}
+
+/// The labelled pairs: flat segments of `seg_len` observations each.
+#[derive(Debug, Clone, Default)]
+pub struct PreferenceData {
+    pub seg0: Vec<f32>,
+    pub seg1: Vec<f32>,
+    /// y0 per pair: 1 left preferred, 0 right, 0.5 equal.
+    pub y0: Vec<f32>,
+}
+
+impl PreferenceData {
+    pub fn len(&self) -> usize {
+        self.y0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.y0.is_empty()
+    }
+
+    pub fn push(&mut self, seg0: &[f32], seg1: &[f32], y0: f32) {
+        self.seg0.extend_from_slice(seg0);
+        self.seg1.extend_from_slice(seg1);
+        self.y0.push(y0);
+    }
+}
+
+/// What one round of fitting did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct FitReport {
+    pub labels: usize,
+    pub epochs: usize,
+    /// Mean over members of the last epoch's training accuracy (equal labels excluded).
+    pub accuracy: f64,
+    pub loss: f64,
+}
+
+pub struct RewardModel {
+    config: RewardModelConfig,
+    obs_dim: i64,
+    vs: Vec<VarStore>,
+    members: Vec<Mlp>,
+    opts: Vec<Adam>,
+}
+
+impl RewardModel {
+    pub fn new(obs_dim: usize, config: RewardModelConfig, device: Device) -> Self {
+        let dims = [&[obs_dim as i64][..], &config.hidden, &[1]].concat();
+        let vs: Vec<VarStore> = (0..config.ensemble).map(|_| VarStore::new(device)).collect();
+        let members = vs.iter().map(|v| Mlp::new(&(v.root() / "r"), &dims, Activation::LeakyRelu, Activation::Tanh)).collect();
+        let opts = vs.iter().map(|v| Adam::new(v, config.lr)).collect();
+        Self { obs_dim: obs_dim as i64, config, vs, members, opts }
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs[0].device()
+    }
+
+    /// Size of the preferred latent representation f_psi(s).
+    pub fn feature_dim(&self) -> i64 {
+        self.members[0].feature_dim()
+    }
+
+    /// r_hat(s) for states `[N, obs_dim]`: the ensemble mean, `[N]`, no gradients.
+    pub fn reward(&self, states: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let per: Vec<Tensor> = self.members.iter().map(|m| m.forward(states).squeeze_dim(-1)).collect();
+            Tensor::stack(&per, 0).mean_dim(0, false, Kind::Float)
+        })
+    }
+
+    /// f_psi(s) (eq. 13): the ensemble mean of the last hidden layer, `[N, feature_dim]`.
+    pub fn features(&self, states: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let per: Vec<Tensor> = self.members.iter().map(|m| m.features(states)).collect();
+            Tensor::stack(&per, 0).mean_dim(0, false, Kind::Float)
+        })
+    }
+
+    /// r_hat over many states, in chunks (bounded memory).
+    pub fn reward_chunked(&self, states: &Tensor, chunk: i64) -> Tensor {
+        let n = states.size()[0];
+        let parts: Vec<Tensor> = (0..n).step_by(chunk as usize).map(|i| self.reward(&states.narrow(0, i, chunk.min(n - i)))).collect();
+        if parts.is_empty() {
+            Tensor::zeros([0], (Kind::Float, self.device()))
+        } else {
+            Tensor::cat(&parts, 0)
+        }
+    }
+
+    /// Segment returns of member `m` for segments `[B, H, obs_dim]`: `[B]`.
+    fn member_returns(&self, m: usize, segs: &Tensor) -> Tensor {
+        self.members[m].forward(segs).squeeze_dim(-1).sum_dim_intlist(-1, false, Kind::Float)
+    }
+
+    /// P_m[sigma0 > sigma1] for every member: `[M, B]`, no gradients.
+    pub fn preference_probs(&self, seg0: &Tensor, seg1: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let per: Vec<Tensor> =
+                (0..self.members.len()).map(|m| (self.member_returns(m, seg0) - self.member_returns(m, seg1)).sigmoid()).collect();
+            Tensor::stack(&per, 0)
+        })
+    }
+
+    /// Pick `n` of the candidate pairs (`[P, H, obs_dim]` each) by `how`.
+    pub fn select(&self, how: QuerySelection, seg0: &Tensor, seg1: &Tensor, n: usize) -> Vec<usize> {
+        let pool = seg0.size()[0] as usize;
+        let n = n.min(pool);
+        let score: Vec<f32> = match how {
+            QuerySelection::Uniform => return (0..n).collect(),
+            QuerySelection::Disagreement => {
+                Vec::try_from(self.preference_probs(seg0, seg1).std_dim(0, false, false)).expect("scores")
+            }
+            QuerySelection::Entropy => {
+                let p = self.preference_probs(seg0, seg1).mean_dim(0, false, Kind::Float).clamp(1e-6, 1.0 - 1e-6);
+                let h = -(&p * p.log() + (-&p + 1.0) * (-&p + 1.0).log());
+                Vec::try_from(h).expect("scores")
+            }
+        };
+        let mut order: Vec<usize> = (0..pool).collect();
+        order.sort_by(|&a, &b| score[b].total_cmp(&score[a]).then(a.cmp(&b)));
+        order.truncate(n);
+        order
+    }
+
+    /// Fit every member on `data` (segments of `seg_len` states) for up to
+    /// `max_epochs`, stopping once the mean training accuracy reaches `stop_accuracy`.
+    pub fn fit(&mut self, data: &PreferenceData, seg_len: usize, rng: &mut impl Rng) -> Result<FitReport> {
+        let n = data.len();
+        ensure!(n > 0, "no labelled pairs to fit the reward model on");
+        let d = self.obs_dim;
+        let h = seg_len as i64;
+        ensure!(data.seg0.len() == n * seg_len * d as usize, "labelled segments have {} values, expected {n} x {seg_len} x {d}", data.seg0.len());
+        let device = self.device();
+        let seg0 = Tensor::from_slice(&data.seg0).reshape([n as i64, h, d]).to_device(device);
+        let seg1 = Tensor::from_slice(&data.seg1).reshape([n as i64, h, d]).to_device(device);
+        let y0 = Tensor::from_slice(&data.y0).to_device(device);
+        let decided: f64 = data.y0.iter().filter(|&&y| y != 0.5).count() as f64;
+        let mut report = FitReport { labels: n, ..Default::default() };
+        let bs = self.config.batch_size;
+        for epoch in 1..=self.config.max_epochs {
+            let (mut correct, mut loss_sum, mut steps) = (0.0f64, 0.0f64, 0usize);
+            for m in 0..self.members.len() {
+                let mut order: Vec<i64> = (0..n as i64).collect();
+                order.shuffle(rng);
+                for chunk in order.chunks(bs) {
+                    let idx = Tensor::from_slice(chunk).to_device(device);
+                    let (s0, s1, y) = (seg0.index_select(0, &idx), seg1.index_select(0, &idx), y0.index_select(0, &idx));
+                    let (r0, r1) = (self.member_returns(m, &s0), self.member_returns(m, &s1));
+                    let loss = bt_loss(&r0, &r1, &y);
+                    self.opts[m].backward_step(&loss);
+                    loss_sum += loss.double_value(&[]);
+                    steps += 1;
+                    // Accuracy on decided labels: the predicted side matches the label.
+                    let pred_left = r0.gt_tensor(&r1);
+                    let label_left = y.gt(0.5);
+                    let is_decided = y.ne(0.5);
+                    correct += pred_left.eq_tensor(&label_left).logical_and(&is_decided).sum(Kind::Float).double_value(&[]);
+                }
+            }
+            report.epochs = epoch;
+            report.loss = loss_sum / steps as f64;
+            report.accuracy = if decided > 0.0 { correct / (decided * self.members.len() as f64) } else { 1.0 };
+            if report.accuracy >= self.config.stop_accuracy {
+                break;
+            }
+        }
+        Ok(report)
+    }
+
+    pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (m, (vs, opt)) in self.vs.iter().zip(&self.opts).enumerate() {
+            out.extend(save_vars(&format!("{prefix}.m{m}"), vs));
+            out.extend(opt.state(&format!("{prefix}.opt{m}")));
+        }
+        out
+    }
+
+    pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
+        for (m, (vs, opt)) in self.vs.iter().zip(&mut self.opts).enumerate() {
+            load_vars(&format!("{prefix}.m{m}"), vs, saved)?;
+            opt.load_state(&format!("{prefix}.opt{m}"), saved)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn bt_loss_and_gradient_by_hand() {
+        // R0 = 2, R1 = 1, y0 = 1: loss = -log sigmoid(1) = log(1 + e^-1) = 0.313262;
+        // dL/dR0 = sigmoid(1) - 1 = -0.268941, dL/dR1 = +0.268941.
+        let r0 = Tensor::from_slice(&[2.0f32]).set_requires_grad(true);
+        let r1 = Tensor::from_slice(&[1.0f32]).set_requires_grad(true);
+        let loss = bt_loss(&r0, &r1, &Tensor::from_slice(&[1.0f32]));
+        loss.backward();
+        assert!((loss.double_value(&[]) - 0.313262).abs() < 1e-5);
+        assert!((r0.grad().double_value(&[0]) + 0.268941).abs() < 1e-5);
+        assert!((r1.grad().double_value(&[0]) - 0.268941).abs() < 1e-5);
+        // Equal (0.5): loss = -0.5 log s(1) - 0.5 log s(-1) = 0.813262; gradient sigmoid(1) - 0.5 = 0.231059.
+        let r0 = Tensor::from_slice(&[2.0f32]).set_requires_grad(true);
+        let loss = bt_loss(&r0, &Tensor::from_slice(&[1.0f32]), &Tensor::from_slice(&[0.5f32]));
+        loss.backward();
+        assert!((loss.double_value(&[]) - 0.813262).abs() < 1e-5);
+        assert!((r0.grad().double_value(&[0]) - 0.231059).abs() < 1e-5);
+    }
+
+    /// Labels from a true reward r(x) = x on 1-d states: the model learns to rank by x.
+    #[test]
+    fn fits_a_monotone_reward_and_stops_early() {
+        tch::manual_seed(3);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let cfg = RewardModelConfig { hidden: vec![32, 32], lr: 3e-3, max_epochs: 300, stop_accuracy: 0.93, ..Default::default() };
+        let mut model = RewardModel::new(1, cfg, Device::Cpu);
+        let mut data = PreferenceData::default();
+        for _ in 0..200 {
+            let a: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let y = if a.iter().sum::<f32>() > b.iter().sum::<f32>() { 1.0 } else { 0.0 };
+            data.push(&a, &b, y);
+        }
+        let report = model.fit(&data, 5, &mut rng).unwrap();
+        assert!(report.accuracy >= 0.93 && report.epochs < 300, "{report:?}");
+        let r: Vec<f32> = Vec::try_from(model.reward(&Tensor::from_slice(&[-0.9f32, 0.0, 0.9]).reshape([3, 1]))).unwrap();
+        assert!(r[0] < r[1] && r[1] < r[2], "r_hat must increase with x: {r:?}");
+        assert_eq!(model.features(&Tensor::zeros([4, 1], (Kind::Float, Device::Cpu))).size(), [4, 32]);
+    }
+
+    #[test]
+    fn selection_prefers_uncertain_pairs() {
+        tch::manual_seed(4);
+        let model = RewardModel::new(1, RewardModelConfig { hidden: vec![8], ..Default::default() }, Device::Cpu);
+        // Pair 1 compares a segment with itself: P = 0.5 for every member, so the
+        // highest entropy and zero disagreement.
+        let seg0 = Tensor::from_slice(&[-1.0f32, 0.3, 1.0]).reshape([3, 1, 1]);
+        let seg1 = Tensor::from_slice(&[1.0f32, 0.3, -1.0]).reshape([3, 1, 1]);
+        assert_eq!(model.select(QuerySelection::Entropy, &seg0, &seg1, 1), vec![1]);
+        assert!(!model.select(QuerySelection::Disagreement, &seg0, &seg1, 2).contains(&1));
+        assert_eq!(model.select(QuerySelection::Uniform, &seg0, &seg1, 2), vec![0, 1]);
+    }
+}
