@@ -4,14 +4,18 @@
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
+//! - [`region`]: the preferred region S_hat (min-max normalised r_hat above beta).
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
+//! - [`vqvae`]: the VQ-VAE skill discriminator q_phi.
 
 pub mod adam;
 pub mod checkpoint;
 pub mod device;
 pub mod nn;
+pub mod region;
 pub mod replay;
 pub mod reward_model;
 pub mod sac;
+pub mod vqvae;

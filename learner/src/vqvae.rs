@@ -1,0 +1,280 @@
+//! The VQ-VAE skill discriminator q_phi (paper section 3.2, eq. 2; EDL).
+//!
+//! ```text
+//! x_n   = clamp((x - mean) / std, -5, 5)          dataset normalisation (stats of the round's data)
+//! z_e   = enc(x_n)                                 d -> 32 -> 32 -> code_dim
+//! k     = argmin_k || z_e - e_k ||^2               nearest of K codes
+//! z_q   = z_e + sg[e_k - z_e]                      straight-through estimator
+//! L     = || x_n - dec(z_q) ||^2 + || sg[z_e] - e_k ||^2 + beta || z_e - sg[e_k] ||^2     (eq. 2)
+//! log q(x | z) = -|| x_n - dec(e_z) ||^2          fixed-variance Gaussian decoder (SPEC 1.1)
+//! ```
+//!
+//! Codes that no sample picked during a chunk of iterations are restarted at a
+//! random encoded sample of the current batch, so all K skills get a region
+//! (a standard VQ-VAE remedy for codebook collapse; set `restart_dead_codes =
+//! false` for the plain method). Weights persist across discovery rounds.
+
+use std::collections::HashMap;
+
+use anyhow::{ensure, Result};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::checkpoint::{get, load_vars, save_vars};
+use crate::nn::{Activation, Mlp};
+
+/// The `[discriminator]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VqVaeConfig {
+    /// Length of a code vector.
+    pub code_dim: i64,
+    /// Hidden layer sizes of the encoder (the decoder mirrors them).
+    pub hidden: Vec<i64>,
+    /// beta of eq. 2, the commitment weight.
+    pub commitment: f64,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Gradient steps per discovery round.
+    pub iterations: usize,
+    /// Samples per gradient step.
+    pub batch_size: usize,
+    /// Normalised inputs are clamped to +- this.
+    pub clamp: f64,
+    /// Restart codes no sample used during the last 100 iterations.
+    pub restart_dead_codes: bool,
+}
+
+impl Default for VqVaeConfig {
+    fn default() -> Self {
+        Self { code_dim: 10, hidden: vec![32, 32], commitment: 0.3, lr: 1e-3, iterations: 1000, batch_size: 256, clamp: 5.0, restart_dead_codes: true }
+    }
+}
+
+impl VqVaeConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let fail = |m: String| Err(format!("discriminator.{m}"));
+        if self.code_dim < 1 || self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) {
+            return fail(format!("code_dim {} and hidden {:?} must be positive sizes", self.code_dim, self.hidden));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) || !(self.commitment >= 0.0) || !(self.clamp > 0.0) {
+            return fail(format!("lr {}, commitment {}, clamp {} must be positive", self.lr, self.commitment, self.clamp));
+        }
+        if self.batch_size == 0 {
+            return fail("batch_size must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// What one discovery round did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct VqReport {
+    pub samples: usize,
+    pub recon_loss: f64,
+    /// Codes that at least one training sample maps to, after the round.
+    pub codes_used: usize,
+    pub restarts: usize,
+}
+
+const DEAD_CODE_WINDOW: usize = 100;
+
+pub struct VqVae {
+    config: VqVaeConfig,
+    codes: i64,
+    vs: VarStore,
+    enc: Mlp,
+    dec: Mlp,
+    codebook: Tensor,
+    mean: Tensor,
+    std: Tensor,
+    opt: Adam,
+    initialised: bool,
+}
+
+impl VqVae {
+    /// K = `codes` skills over inputs of `input_dim`.
+    pub fn new(input_dim: i64, codes: i64, config: VqVaeConfig, device: Device) -> Self {
+        let vs = VarStore::new(device);
+        let enc_dims = [&[input_dim][..], &config.hidden, &[config.code_dim]].concat();
+        let dec_dims: Vec<i64> = enc_dims.iter().rev().copied().collect();
+        let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity);
+        let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity);
+        let codebook = vs.root().randn("codebook", &[codes, config.code_dim], 0.0, 1.0);
+        let mean = vs.root().zeros_no_train("mean", &[input_dim]);
+        let std = vs.root().ones_no_train("std", &[input_dim]);
+        let opt = Adam::new(&vs, config.lr);
+        Self { config, codes, vs, enc, dec, codebook, mean, std, opt, initialised: false }
+    }
+
+    pub fn codes(&self) -> i64 {
+        self.codes
+    }
+
+    fn normalise(&self, x: &Tensor) -> Tensor {
+        ((x - &self.mean) / &self.std).clamp(-self.config.clamp, self.config.clamp)
+    }
+
+    /// Index of the nearest code for each encoded row `[N, code_dim]`.
+    pub fn nearest(codebook: &Tensor, z_e: &Tensor) -> Tensor {
+        let d = z_e.square().sum_dim_intlist(-1, true, Kind::Float) - z_e.matmul(&codebook.tr()) * 2.0
+            + codebook.square().sum_dim_intlist(-1, false, Kind::Float);
+        d.argmin(-1, false)
+    }
+
+    /// The loss of eq. 2 on normalised inputs, and the codes they chose.
+    fn loss(&self, x_n: &Tensor) -> (Tensor, Tensor, Tensor) {
+        let z_e = self.enc.forward(x_n);
+        let k = tch::no_grad(|| Self::nearest(&self.codebook, &z_e));
+        let e = self.codebook.index_select(0, &k);
+        let z_q = &z_e + (&e - &z_e).detach(); // straight-through
+        let recon = (self.dec.forward(&z_q) - x_n).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+        let codebook_loss = (z_e.detach() - &e).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+        let commit = (&z_e - e.detach()).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+        (&recon + codebook_loss + commit * self.config.commitment, recon, k)
+    }
+
+    /// One discovery round on `data` (`[N, input_dim]`): set the normalisation
+    /// from it, then `iterations` steps on random batches.
+    pub fn fit(&mut self, data: &Tensor, rng: &mut impl Rng) -> Result<VqReport> {
+        let n = data.size()[0];
+        ensure!(n > 0, "no states to train the discriminator on");
+        tch::no_grad(|| {
+            self.mean.copy_(&data.mean_dim(0, false, Kind::Float));
+            self.std.copy_(&(data.std_dim(0, false, false) + 1e-6));
+        });
+        let x_all = self.normalise(data);
+        let device = data.device();
+        let bs = self.config.batch_size as i64;
+        if !self.initialised {
+            // Start the codes at encoded data points (random rows).
+            let rows: Vec<i64> = (0..self.codes).map(|_| rng.random_range(0..n)).collect();
+            let z = tch::no_grad(|| self.enc.forward(&x_all.index_select(0, &Tensor::from_slice(&rows).to_device(device))));
+            tch::no_grad(|| self.codebook.copy_(&z));
+            self.initialised = true;
+        }
+        let mut used = vec![false; self.codes as usize];
+        let (mut recon_sum, mut restarts) = (0.0, 0);
+        for it in 0..self.config.iterations {
+            let rows: Vec<i64> = (0..bs).map(|_| rng.random_range(0..n)).collect();
+            let x = x_all.index_select(0, &Tensor::from_slice(&rows).to_device(device));
+            let (loss, recon, k) = self.loss(&x);
+            self.opt.backward_step(&loss);
+            recon_sum += recon.double_value(&[]);
+            for c in Vec::<i64>::try_from(k)? {
+                used[c as usize] = true;
+            }
+            if self.config.restart_dead_codes && (it + 1) % DEAD_CODE_WINDOW == 0 && it + 1 < self.config.iterations {
+                let z = tch::no_grad(|| self.enc.forward(&x));
+                for (c, u) in used.iter_mut().enumerate() {
+                    if !*u {
+                        let r = rng.random_range(0..bs);
+                        tch::no_grad(|| self.codebook.get(c as i64).copy_(&z.get(r)));
+                        restarts += 1;
+                    }
+                    *u = false;
+                }
+            }
+        }
+        let k_all = tch::no_grad(|| Self::nearest(&self.codebook, &self.enc.forward(&x_all)));
+        let codes_used = Vec::<i64>::try_from(k_all.bincount::<Tensor>(None, self.codes))?.iter().filter(|&&c| c > 0).count();
+        Ok(VqReport { samples: n as usize, recon_loss: recon_sum / self.config.iterations.max(1) as f64, codes_used, restarts })
+    }
+
+    /// log q(x | z) for inputs `[N, d]` and skills `[N]` (int64): `[N]`, no gradients.
+    pub fn log_q(&self, x: &Tensor, z: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let decoded = self.dec.forward(&self.codebook.index_select(0, z));
+            -(self.normalise(x) - decoded).square().sum_dim_intlist(-1, false, Kind::Float)
+        })
+    }
+
+    /// log q(x | z) for every z: `[N, K]`.
+    pub fn log_q_all(&self, x: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let decoded = self.dec.forward(&self.codebook); // [K, d]
+            -(self.normalise(x).unsqueeze(1) - decoded.unsqueeze(0)).square().sum_dim_intlist(-1, false, Kind::Float)
+        })
+    }
+
+    /// argmax_z log q(x | z): which skill each input looks like, `[N]`.
+    pub fn classify(&self, x: &Tensor) -> Tensor {
+        self.log_q_all(x).argmax(-1, false)
+    }
+
+    /// The decoded centre dec(e_z) of every skill, in input units: `[K, d]`.
+    pub fn centres(&self) -> Tensor {
+        tch::no_grad(|| self.dec.forward(&self.codebook) * &self.std + &self.mean)
+    }
+
+    pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = save_vars(&format!("{prefix}.vars"), &self.vs);
+        out.extend(self.opt.state(&format!("{prefix}.opt")));
+        out.push((format!("{prefix}.initialised"), Tensor::from(self.initialised as i64)));
+        out
+    }
+
+    pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
+        load_vars(&format!("{prefix}.vars"), &self.vs, saved)?;
+        self.opt.load_state(&format!("{prefix}.opt"), saved)?;
+        self.initialised = get(saved, &format!("{prefix}.initialised"))?.int64_value(&[]) != 0;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn nearest_code_by_hand() {
+        let codebook = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 1.0, -1.0, 2.0]).reshape([3, 2]);
+        let z = Tensor::from_slice(&[0.1f32, -0.2, 0.9, 1.2, -0.6, 1.9, 0.6, 0.6]).reshape([4, 2]);
+        let k: Vec<i64> = Vec::try_from(VqVae::nearest(&codebook, &z)).unwrap();
+        assert_eq!(k, vec![0, 1, 2, 1]);
+    }
+
+    #[test]
+    fn straight_through_passes_the_decoder_gradient_to_the_encoder() {
+        // z_q = z_e + sg[e - z_e] has value e and d z_q / d z_e = identity.
+        let z_e = Tensor::from_slice(&[0.3f32, -0.2]).set_requires_grad(true);
+        let e = Tensor::from_slice(&[1.0f32, 1.0]);
+        let z_q = &z_e + (&e - &z_e).detach();
+        assert!(z_q.allclose(&e, 0.0, 0.0, false));
+        (&z_q * Tensor::from_slice(&[2.0f32, 3.0])).sum(Kind::Float).backward();
+        let g: Vec<f32> = Vec::try_from(z_e.grad()).unwrap();
+        assert_eq!(g, vec![2.0, 3.0]);
+    }
+
+    /// Four well-separated clusters: four codes, each cluster one skill.
+    #[test]
+    fn discovers_separated_clusters() {
+        tch::manual_seed(5);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let centres = [[-0.8f32, -0.8], [0.8, -0.8], [-0.8, 0.8], [0.8, 0.8]];
+        let pts: Vec<f32> = (0..2000).flat_map(|i| {
+            let c = centres[i % 4];
+            [c[0] + rng.random_range(-0.1..0.1), c[1] + rng.random_range(-0.1..0.1)]
+        }).collect();
+        let data = Tensor::from_slice(&pts).reshape([2000, 2]);
+        let mut vq = VqVae::new(2, 4, VqVaeConfig { iterations: 600, ..Default::default() }, Device::Cpu);
+        let report = vq.fit(&data, &mut rng).unwrap();
+        assert_eq!(report.codes_used, 4, "{report:?}");
+        let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();
+        for c in 0..4 {
+            let of_c: Vec<i64> = (0..2000).filter(|i| i % 4 == c).map(|i| label[i]).collect();
+            assert!(of_c.iter().all(|&l| l == of_c[0]), "cluster {c} split over skills");
+        }
+        let distinct: std::collections::HashSet<i64> = label.iter().copied().collect();
+        assert_eq!(distinct.len(), 4);
+        // log q is highest for the skill the sample is classified as.
+        let z = Tensor::from_slice(&label[..8]);
+        let lq = vq.log_q(&data.narrow(0, 0, 8), &z);
+        let best = vq.log_q_all(&data.narrow(0, 0, 8)).max_dim(-1, false).0;
+        assert!(lq.allclose(&best, 1e-5, 1e-5, false));
+    }
+}
