@@ -1,5 +1,6 @@
 //! The cdp learner: everything that trains networks.
 //!
+//! - [`density`]: the SMM density rho(s | z), a conditional VAE.
 //! - [`device`]: which libtorch device to compute on.
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
@@ -12,6 +13,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod density;
 pub mod device;
 pub mod nn;
 pub mod region;

@@ -1,0 +1,184 @@
+//! The SMM density model rho(s | z): a conditional VAE whose negative ELBO
+//! stands in for -log rho (SMM, Lee et al. 2019; SPEC 1.1).
+//!
+//! ```text
+//! x      = norm(s)                     running mean / std of every state it was stepped on
+//! mu, lv = enc([x, onehot z])          150 -> 150 -> 2 x 128
+//! h      = mu + exp(lv / 2) * eps       eps ~ N(0, I)
+//! -log rho(s|z) ~ NELBO = || x - dec([h, onehot z]) ||^2 + KL(N(mu, e^lv) || N(0, I))
+//! ```
+//!
+//! It is stepped (one Adam step) on each exploration batch before that
+//! batch's reward is computed, as the reference does.
+
+use std::collections::HashMap;
+
+use anyhow::Result;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::checkpoint::{get, load_vars, save_vars};
+use crate::nn::{gaussian, Activation, Mlp};
+
+/// The `[density]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DensityConfig {
+    /// Hidden layer sizes of encoder and decoder.
+    pub hidden: Vec<i64>,
+    /// Size of the latent h.
+    pub latent: i64,
+    /// Adam learning rate.
+    pub lr: f64,
+}
+
+impl Default for DensityConfig {
+    fn default() -> Self {
+        Self { hidden: vec![150, 150], latent: 128, lr: 1e-2 }
+    }
+}
+
+impl DensityConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) || self.latent < 1 {
+            return Err(format!("density.hidden {:?} and latent {} must be positive sizes", self.hidden, self.latent));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("density.lr {} must be positive", self.lr));
+        }
+        Ok(())
+    }
+}
+
+pub struct Density {
+    codes: i64,
+    latent: i64,
+    vs: VarStore,
+    enc: Mlp,
+    dec: Mlp,
+    opt: Adam,
+    /// Running statistics of the states seen (count, mean, M2), for normalisation.
+    count: Tensor,
+    mean: Tensor,
+    m2: Tensor,
+}
+
+impl Density {
+    pub fn new(obs_dim: i64, codes: i64, config: &DensityConfig, device: Device) -> Self {
+        let vs = VarStore::new(device);
+        let enc_dims = [&[obs_dim + codes][..], &config.hidden, &[2 * config.latent]].concat();
+        let dec_dims = [&[config.latent + codes][..], &config.hidden, &[obs_dim]].concat();
+        let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity);
+        let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity);
+        let count = vs.root().zeros_no_train("count", &[1]);
+        let mean = vs.root().zeros_no_train("mean", &[obs_dim]);
+        let m2 = vs.root().zeros_no_train("m2", &[obs_dim]);
+        let opt = Adam::new(&vs, config.lr);
+        Self { codes, latent: config.latent, vs, enc, dec, opt, count, mean, m2 }
+    }
+
+    /// Merge a batch into the running mean and variance (Chan et al.'s parallel update).
+    fn observe(&mut self, s: &Tensor) {
+        tch::no_grad(|| {
+            let nb = s.size()[0] as f64;
+            let bm = s.mean_dim(0, false, Kind::Float);
+            let bm2 = (s - &bm).square().sum_dim_intlist(0, false, Kind::Float);
+            let na = self.count.double_value(&[0]);
+            let n = na + nb;
+            let delta = &bm - &self.mean;
+            let new_mean = &self.mean + &delta * (nb / n);
+            let new_m2 = &self.m2 + bm2 + delta.square() * (na * nb / n);
+            self.mean.copy_(&new_mean);
+            self.m2.copy_(&new_m2);
+            let _ = self.count.fill_(n);
+        })
+    }
+
+    fn normalise(&self, s: &Tensor) -> Tensor {
+        let n = self.count.double_value(&[0]).max(1.0);
+        let std = (&self.m2 / n).sqrt() + 1e-3;
+        ((s - &self.mean) / std).clamp(-10.0, 10.0)
+    }
+
+    /// The negative ELBO per row `[N]` for states `[N, d]` and skills `[N]` (int64).
+    fn nelbo(&self, s: &Tensor, z: &Tensor, noise: &Tensor) -> Tensor {
+        let x = self.normalise(s);
+        let onehot = z.one_hot(self.codes).to_kind(Kind::Float);
+        let out = self.enc.forward(&Tensor::cat(&[&x, &onehot], -1));
+        let parts = out.split(self.latent, -1);
+        let (mu, logvar) = (&parts[0], parts[1].clamp(-10.0, 10.0));
+        let h = mu + (&logvar * 0.5).exp() * noise;
+        let recon = (self.dec.forward(&Tensor::cat(&[&h, &onehot], -1)) - &x).square().sum_dim_intlist(-1, false, Kind::Float);
+        let kl = ((&logvar.exp() + mu.square() - 1.0 - &logvar) * 0.5).sum_dim_intlist(-1, false, Kind::Float);
+        recon + kl
+    }
+
+    /// One Adam step on the batch (after folding it into the normalisation);
+    /// returns the batch's mean negative ELBO before the step.
+    pub fn step(&mut self, s: &Tensor, z: &Tensor, rng: &mut impl Rng) -> f64 {
+        self.observe(s);
+        let noise = gaussian(rng, &[s.size()[0], self.latent], s.device());
+        let loss = self.nelbo(s, z, &noise).mean(Kind::Float);
+        self.opt.backward_step(&loss);
+        loss.double_value(&[])
+    }
+
+    /// -log rho(s | z) ~ NELBO, `[N]`, no gradients (one posterior sample).
+    pub fn neg_log_density(&self, s: &Tensor, z: &Tensor, rng: &mut impl Rng) -> Tensor {
+        let noise = gaussian(rng, &[s.size()[0], self.latent], s.device());
+        tch::no_grad(|| self.nelbo(s, z, &noise))
+    }
+
+    pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = save_vars(&format!("{prefix}.vars"), &self.vs);
+        out.extend(self.opt.state(&format!("{prefix}.opt")));
+        out
+    }
+
+    pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
+        load_vars(&format!("{prefix}.vars"), &self.vs, saved)?;
+        self.opt.load_state(&format!("{prefix}.opt"), saved)?;
+        let _ = get(saved, &format!("{prefix}.vars.count"))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn running_statistics_match_the_whole_data() {
+        let mut d = Density::new(2, 2, &DensityConfig::default(), Device::Cpu);
+        let a = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).reshape([2, 2]);
+        let b = Tensor::from_slice(&[5.0f32, 6.0, 7.0, 8.0, 9.0, 10.0]).reshape([3, 2]);
+        d.observe(&a);
+        d.observe(&b);
+        // Column 0: 1, 3, 5, 7, 9: mean 5, sum of squared deviations 40.
+        let mean: Vec<f32> = Vec::try_from(&d.mean).unwrap();
+        let m2: Vec<f32> = Vec::try_from(&d.m2).unwrap();
+        assert_eq!(mean, vec![5.0, 6.0]);
+        assert!((m2[0] - 40.0).abs() < 1e-4 && (m2[1] - 40.0).abs() < 1e-4, "{m2:?}");
+    }
+
+    /// Trained on skill 0 near (0, 0), the density is higher there than far away.
+    #[test]
+    fn visited_states_have_higher_density() {
+        tch::manual_seed(6);
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut d = Density::new(2, 2, &DensityConfig { lr: 1e-3, ..Default::default() }, Device::Cpu);
+        let z = Tensor::zeros([256], (Kind::Int64, Device::Cpu));
+        for _ in 0..300 {
+            let s: Vec<f32> = (0..512).map(|_| rng.random_range(-0.2..0.2)).collect();
+            d.step(&Tensor::from_slice(&s).reshape([256, 2]), &z, &mut rng);
+        }
+        let near = d.neg_log_density(&Tensor::zeros([64, 2], (Kind::Float, Device::Cpu)), &z.narrow(0, 0, 64), &mut rng);
+        let far = d.neg_log_density(&Tensor::full([64, 2], 0.9, (Kind::Float, Device::Cpu)), &z.narrow(0, 0, 64), &mut rng);
+        let (near, far) = (near.mean(Kind::Float).double_value(&[]), far.mean(Kind::Float).double_value(&[]));
+        assert!(near + 5.0 < far, "-log rho near {near}, far {far}");
+    }
+}
