@@ -4,6 +4,7 @@
 //!   [`env::VecEnv`], driven with flat `f32` buffers, and their configuration
 //!   ([`env::EnvConfig`], the `[env]` table of a run's config file).
 //! - [`assets`]: where run-time files such as `half_cheetah.xml` live.
+//! - [`teacher`]: the simulated teachers (oracle, stochastic, myopic, skip, equal, mistake).
 //! - [`logging`]: the `tracing` set-up every binary calls first.
 //!
 //! ```no_run
@@ -24,3 +25,4 @@
 pub mod assets;
 pub mod env;
 pub mod logging;
+pub mod teacher;
