@@ -5,6 +5,7 @@
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
+//! - [`config`]: the run configuration file.
 //! - [`region`]: the preferred region S_hat (min-max normalised r_hat above beta).
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
@@ -13,6 +14,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod config;
 pub mod density;
 pub mod device;
 pub mod nn;

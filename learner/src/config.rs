@@ -1,0 +1,395 @@
+//! The run configuration: one TOML file, every field documented, defaults as
+//! SPEC 1.1, unknown fields rejected, impossible values refused by
+//! [`RunConfig::validate`] with the field named.
+//!
+//! Ready configs: `configs/nav2d.toml`, `configs/half_cheetah.toml` (and the
+//! CI-sized `configs/nav2d_ci.toml`).
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use cdp_shared::env::EnvConfig;
+use cdp_shared::teacher::TeacherConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::density::DensityConfig;
+use crate::reward_model::{QuerySelection, RewardModelConfig};
+use crate::sac::SacConfig;
+use crate::vqvae::VqVaeConfig;
+
+/// Which method of the paper's section 5 to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Preference-guided exploration and discovery in the preferred region (eq. 12).
+    Cdp,
+    /// EDL: SMM exploration without preferences, VQ-VAE on all states.
+    Edl,
+    /// SMM exploration only (-log rho).
+    Smm,
+    /// SMM with r_hat as the target density, no region filter (r_hat - log rho).
+    SmmPrior,
+}
+
+impl Method {
+    /// Whether the method learns r_hat from preferences during exploration.
+    pub fn uses_preferences(self) -> bool {
+        matches!(self, Self::Cdp | Self::SmmPrior)
+    }
+
+    /// Whether exploration rewards skills for being distinguishable (term c of eq. 12).
+    pub fn uses_diversity(self) -> bool {
+        matches!(self, Self::Cdp | Self::Edl)
+    }
+
+    /// Whether discovery is restricted to the preferred region S_hat.
+    pub fn uses_region(self) -> bool {
+        self == Self::Cdp
+    }
+}
+
+/// What the discriminator sees of a state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DiscriminatorInput {
+    /// The raw observation.
+    State,
+    /// The env's hand-written prior f(s) (HalfCheetah: x velocity).
+    Prior,
+    /// f_psi(s), the reward model's last hidden layer (paper eq. 13).
+    PreferredLatent,
+}
+
+/// `[schedule]`: how long each phase runs and when the rounds happen (env steps).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Schedule {
+    /// Environments stepped together (in-process loop) or per actor.
+    pub num_envs: usize,
+    /// Env steps of the exploration phase.
+    pub explore_steps: u64,
+    /// The first env steps act uniformly at random.
+    pub random_steps: u64,
+    /// Env steps of the skill-learning phase.
+    pub skill_steps: u64,
+    /// Reward-learning round every this many env steps ...
+    pub reward_every: u64,
+    /// ... from this env step on.
+    pub reward_from: u64,
+    /// Discovery round every this many env steps ...
+    pub discovery_every: u64,
+    /// ... from this env step on.
+    pub discovery_from: u64,
+    /// Gradient updates per env step (SAC; the density model steps with each).
+    pub updates_per_step: f64,
+    /// SAC minibatch size.
+    pub batch_size: usize,
+    /// Transitions the replay buffer holds (rounded down to whole episodes).
+    pub replay_capacity: usize,
+    /// Deterministic evaluation episodes per skill.
+    pub eval_episodes: usize,
+}
+
+/// `[preference]`: queries and the preferred region.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreferenceConfig {
+    /// beta of eq. 6: S_hat = states whose normalised r_hat exceeds it.
+    pub beta: f64,
+    /// Steps per query segment.
+    pub segment_len: usize,
+    /// Queries asked per reward round.
+    pub queries_per_round: usize,
+    /// Labels in total (skipped queries count).
+    pub budget: usize,
+    /// uniform, disagreement or entropy.
+    pub selection: QuerySelection,
+    /// Candidate pairs per query for disagreement / entropy selection.
+    pub pool_factor: usize,
+}
+
+/// `[reward]`: the coefficients of eq. 12.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardCoefficients {
+    /// c_pref on r_hat(s') (term a).
+    pub c_pref: f64,
+    /// c_dens on -log rho(s'|z) (term b).
+    pub c_dens: f64,
+    /// c_div on log q(s_hat'|z) (term c).
+    pub c_div: f64,
+}
+
+/// `[discovery]`: what the discriminator is trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiscoveryConfig {
+    /// state, prior or preferred_latent.
+    pub input: DiscriminatorInput,
+    /// The largest number of states one discovery round draws from.
+    pub max_states: usize,
+}
+
+/// A whole run. Every table may be left out to take its defaults; the
+/// method-specific defaults (schedule) come from the env's name.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// cdp, edl, smm or smm_prior.
+    pub method: Method,
+    /// K, the number of skills (VQ-VAE codes).
+    pub skills: usize,
+    /// Seed of every generator (networks, sampling, envs, teacher).
+    pub seed: u64,
+    /// auto, cpu, cuda or cuda:N.
+    pub device: String,
+    /// libtorch intra-op threads; 0 leaves libtorch's default.
+    pub threads: i32,
+    pub env: EnvConfig,
+    pub schedule: Schedule,
+    pub preference: PreferenceConfig,
+    pub reward: RewardCoefficients,
+    pub discovery: DiscoveryConfig,
+    pub reward_model: RewardModelConfig,
+    pub discriminator: VqVaeConfig,
+    pub density: DensityConfig,
+    /// SAC of the exploration phase.
+    pub explore_sac: SacConfig,
+    /// SAC of the skill-learning phase.
+    pub skill_sac: SacConfig,
+    /// The simulated teacher of the in-process loop and the oracle labeler.
+    pub teacher: TeacherConfig,
+}
+
+/// The same structure with every field optional: what a file may say.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunFile {
+    method: Option<Method>,
+    skills: Option<usize>,
+    seed: Option<u64>,
+    device: Option<String>,
+    threads: Option<i32>,
+    env: Option<EnvConfig>,
+    schedule: Option<toml::Table>,
+    preference: Option<toml::Table>,
+    reward: Option<toml::Table>,
+    discovery: Option<toml::Table>,
+    reward_model: Option<RewardModelConfig>,
+    discriminator: Option<VqVaeConfig>,
+    density: Option<DensityConfig>,
+    explore_sac: Option<toml::Table>,
+    skill_sac: Option<toml::Table>,
+    teacher: Option<TeacherConfig>,
+}
+
+/// Overlay the keys of `table` on `base` (unknown keys rejected by T's serde).
+fn overlay<T: Serialize + for<'de> Deserialize<'de>>(base: T, table: Option<toml::Table>, name: &str) -> Result<T> {
+    let Some(table) = table else { return Ok(base) };
+    let mut merged = toml::Table::try_from(&base).with_context(|| format!("defaults of [{name}]"))?;
+    for (k, v) in table {
+        if !merged.contains_key(&k) {
+            bail!("[{name}] has no field '{k}'; valid: {}", merged.keys().cloned().collect::<Vec<_>>().join(", "));
+        }
+        merged.insert(k, v);
+    }
+    merged.try_into().with_context(|| format!("in [{name}]"))
+}
+
+impl Schedule {
+    /// SPEC 1.1's schedule for an env.
+    pub fn for_env(env: &EnvConfig) -> Self {
+        match env {
+            EnvConfig::Nav2d(_) => Self {
+                num_envs: 1,
+                explore_steps: 50_000,
+                random_steps: 2_000,
+                skill_steps: 100_000,
+                reward_every: 5_000,
+                reward_from: 5_000,
+                discovery_every: 5_000,
+                discovery_from: 5_000,
+                updates_per_step: 1.0,
+                batch_size: 256,
+                replay_capacity: 1_000_000,
+                eval_episodes: 10,
+            },
+            EnvConfig::HalfCheetah(_) => Self {
+                explore_steps: 500_000,
+                random_steps: 10_000,
+                skill_steps: 500_000,
+                reward_from: 50_000,
+                discovery_every: 50_000,
+                discovery_from: 50_000,
+                ..Self::for_env(&EnvConfig::Nav2d(Default::default()))
+            },
+        }
+    }
+}
+
+impl Default for PreferenceConfig {
+    fn default() -> Self {
+        Self { beta: 0.75, segment_len: 50, queries_per_round: 128, budget: 1400, selection: QuerySelection::Uniform, pool_factor: 10 }
+    }
+}
+
+impl RunConfig {
+    /// Defaults for `env`, as SPEC 1.1.
+    pub fn defaults(env: EnvConfig) -> Self {
+        Self {
+            method: Method::Cdp,
+            skills: 10,
+            seed: 0,
+            device: "auto".into(),
+            threads: 0,
+            schedule: Schedule::for_env(&env),
+            env,
+            preference: PreferenceConfig::default(),
+            reward: RewardCoefficients { c_pref: 1.0, c_dens: 1.0, c_div: 1.0 },
+            discovery: DiscoveryConfig { input: DiscriminatorInput::State, max_states: 100_000 },
+            reward_model: RewardModelConfig::default(),
+            discriminator: VqVaeConfig::default(),
+            density: DensityConfig::default(),
+            explore_sac: SacConfig::exploration(),
+            skill_sac: SacConfig::skills(),
+            teacher: TeacherConfig::default(),
+        }
+    }
+
+    /// Parse a TOML text (`source` names it in errors) and validate it.
+    pub fn from_toml(text: &str, source: &str) -> Result<Self> {
+        let file: RunFile = toml::from_str(text).with_context(|| format!("parsing the run configuration {source}"))?;
+        let env = file.env.unwrap_or(EnvConfig::Nav2d(Default::default()));
+        let d = Self::defaults(env);
+        let config = Self {
+            method: file.method.unwrap_or(d.method),
+            skills: file.skills.unwrap_or(d.skills),
+            seed: file.seed.unwrap_or(d.seed),
+            device: file.device.unwrap_or(d.device),
+            threads: file.threads.unwrap_or(d.threads),
+            schedule: overlay(d.schedule, file.schedule, "schedule")?,
+            preference: overlay(d.preference, file.preference, "preference")?,
+            reward: overlay(d.reward, file.reward, "reward")?,
+            discovery: overlay(d.discovery, file.discovery, "discovery")?,
+            reward_model: file.reward_model.unwrap_or(d.reward_model),
+            discriminator: file.discriminator.unwrap_or(d.discriminator),
+            density: file.density.unwrap_or(d.density),
+            explore_sac: overlay(d.explore_sac, file.explore_sac, "explore_sac")?,
+            skill_sac: overlay(d.skill_sac, file.skill_sac, "skill_sac")?,
+            teacher: file.teacher.unwrap_or(d.teacher),
+            env: d.env,
+        };
+        config.validate().with_context(|| format!("in the run configuration {source}"))?;
+        Ok(config)
+    }
+
+    /// Read and validate a config file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading the run configuration {}", path.display()))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// The whole configuration as TOML (what a run records).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a RunConfig always serialises")
+    }
+
+    /// Refuse settings that cannot run, naming the field and the value.
+    pub fn validate(&self) -> Result<()> {
+        let s = &self.schedule;
+        let p = &self.preference;
+        let episode_len = match &self.env {
+            EnvConfig::Nav2d(c) => {
+                c.validate()?;
+                c.episode_len
+            }
+            EnvConfig::HalfCheetah(c) => {
+                c.validate()?;
+                c.episode_len
+            }
+        };
+        let checks: [(bool, String); 12] = [
+            (self.skills >= 2, format!("skills {} must be at least 2", self.skills)),
+            (s.num_envs >= 1, "schedule.num_envs must be at least 1".into()),
+            (s.explore_steps > 0, "schedule.explore_steps must be positive".into()),
+            (s.random_steps <= s.explore_steps, format!("schedule.random_steps {} exceeds explore_steps {}", s.random_steps, s.explore_steps)),
+            (s.reward_every > 0 && s.discovery_every > 0, "schedule.reward_every and discovery_every must be positive".into()),
+            (s.updates_per_step > 0.0 && s.updates_per_step.is_finite(), format!("schedule.updates_per_step {} must be positive", s.updates_per_step)),
+            (s.batch_size >= 1, "schedule.batch_size must be at least 1".into()),
+            (s.replay_capacity >= episode_len * s.num_envs * 2, format!("schedule.replay_capacity {} must hold at least two episodes per env ({} steps)", s.replay_capacity, episode_len * s.num_envs * 2)),
+            ((0.0..1.0).contains(&p.beta), format!("preference.beta {} must lie in [0, 1)", p.beta)),
+            (p.segment_len >= 1 && p.segment_len <= episode_len, format!("preference.segment_len {} must lie in 1..={episode_len} (the episode length)", p.segment_len)),
+            (p.queries_per_round >= 1 && p.pool_factor >= 1, "preference.queries_per_round and pool_factor must be at least 1".into()),
+            (s.eval_episodes >= 1, "schedule.eval_episodes must be at least 1".into()),
+        ];
+        for (ok, message) in checks {
+            if !ok {
+                bail!("{message}");
+            }
+        }
+        for (name, v) in [("c_pref", self.reward.c_pref), ("c_dens", self.reward.c_dens), ("c_div", self.reward.c_div)] {
+            if !v.is_finite() {
+                bail!("reward.{name} {v} must be a finite number");
+            }
+        }
+        if self.discovery.input == DiscriminatorInput::PreferredLatent && !self.method.uses_preferences() {
+            bail!("discovery.input = preferred_latent needs a reward model, which method {:?} does not learn", self.method);
+        }
+        if self.discovery.input == DiscriminatorInput::Prior && !matches!(self.env, EnvConfig::HalfCheetah(_)) {
+            bail!("discovery.input = prior needs an env with a prior feature (half_cheetah); {} has none", self.env.name());
+        }
+        self.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg).context("device")?;
+        self.reward_model.validate().map_err(anyhow::Error::msg)?;
+        self.discriminator.validate().map_err(anyhow::Error::msg)?;
+        self.density.validate().map_err(anyhow::Error::msg)?;
+        self.explore_sac.validate("explore_sac").map_err(anyhow::Error::msg)?;
+        self.skill_sac.validate("skill_sac").map_err(anyhow::Error::msg)?;
+        self.teacher.validate().map_err(anyhow::Error::msg)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_gives_spec_defaults() {
+        let c = RunConfig::from_toml("", "test").unwrap();
+        assert_eq!((c.method, c.skills, c.schedule.explore_steps, c.preference.budget), (Method::Cdp, 10, 50_000, 1400));
+        assert_eq!(c.explore_sac.lr, 3e-3);
+        assert_eq!(c.skill_sac.alpha_init, 1.0);
+        let hc = RunConfig::from_toml("[env]\nname = \"half_cheetah\"\n", "test").unwrap();
+        assert_eq!((hc.schedule.explore_steps, hc.schedule.discovery_every), (500_000, 50_000));
+    }
+
+    #[test]
+    fn partial_tables_overlay_defaults_and_round_trip() {
+        let c = RunConfig::from_toml("method = \"edl\"\n[schedule]\nexplore_steps = 1000\nrandom_steps = 100\n[explore_sac]\nlr = 0.01\n", "t").unwrap();
+        assert_eq!((c.method, c.schedule.explore_steps, c.schedule.skill_steps, c.explore_sac.lr, c.explore_sac.tau), (Method::Edl, 1000, 100_000, 0.01, 0.01));
+        assert_eq!(RunConfig::from_toml(&c.to_toml(), "again").unwrap(), c);
+    }
+
+    #[test]
+    fn unknown_and_impossible_values_are_named() {
+        let err = |text: &str| format!("{:#}", RunConfig::from_toml(text, "bad.toml").unwrap_err());
+        let e = err("[schedule]\nexplor_steps = 5\n");
+        assert!(e.contains("explor_steps") && e.contains("explore_steps"), "{e}");
+        let e = err("methd = \"cdp\"\n");
+        assert!(e.contains("methd"), "{e}");
+        let e = err("method = \"diayn\"\n");
+        assert!(e.contains("diayn") && e.contains("smm_prior"), "{e}");
+        let e = err("[preference]\nbeta = 1.5\n");
+        assert!(e.contains("preference.beta 1.5") && e.contains("bad.toml"), "{e}");
+        let e = err("[preference]\nsegment_len = 500\n");
+        assert!(e.contains("segment_len 500"), "{e}");
+        let e = err("[explore_sac]\ngamma = 1.0\n");
+        assert!(e.contains("explore_sac.gamma 1"), "{e}");
+        let e = err("[discovery]\ninput = \"prior\"\n");
+        assert!(e.contains("half_cheetah"), "{e}");
+        let e = err("[env]\nname = \"nav2d\"\ngoal = [2.0, 0.0]\n");
+        assert!(e.contains("goal"), "{e}");
+        let e = err("device = \"tpu\"\n");
+        assert!(e.contains("tpu"), "{e}");
+    }
+}
