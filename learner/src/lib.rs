@@ -2,8 +2,11 @@
 //!
 //! - [`density`]: the SMM density rho(s | z), a conditional VAE.
 //! - [`device`]: which libtorch device to compute on.
+//! - [`eval`]: deterministic skill rollouts and the metrics of SPEC 3.
+//! - [`inproc`]: the in-process loop (env batch, learner, simulated teacher in one thread).
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
+//! - [`cdp`]: the learning core: the EDL phases with preference-guided exploration.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
 //! - [`config`]: the run configuration file.
 //! - [`region`]: the preferred region S_hat (min-max normalised r_hat above beta).
@@ -14,9 +17,12 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod cdp;
 pub mod config;
 pub mod density;
 pub mod device;
+pub mod eval;
+pub mod inproc;
 pub mod nn;
 pub mod region;
 pub mod replay;

@@ -1,10 +1,15 @@
 //! `cdp-learner`: the learner process.
 //!
-//! Today: `cdp-learner device` checks libtorch and the compute device. The
-//! learning core and the multi-process runtime add training.
+//! - `cdp-learner train --config FILE`: the whole method in this one process
+//!   (env batch, learner and simulated teacher in-process), then evaluation.
+//! - `cdp-learner device`: checks libtorch and the compute device.
+
+use std::path::PathBuf;
 
 use anyhow::Result;
+use cdp_learner::config::RunConfig;
 use cdp_learner::device::{self, DeviceChoice};
+use cdp_learner::{eval, inproc};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -16,6 +21,27 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Train in this process (env batch, learner and simulated teacher) and evaluate.
+    ///
+    /// Prints progress to the log and the evaluation table to stdout; with
+    /// --out, writes eval.json (metrics, progress, the learner's events) there.
+    Train {
+        /// The run configuration (TOML; see configs/ for documented examples).
+        #[arg(long)]
+        config: PathBuf,
+        /// Folder for eval.json.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Override the config's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the config's method (cdp, edl, smm, smm_prior).
+        #[arg(long)]
+        method: Option<String>,
+        /// Seconds between progress lines.
+        #[arg(long, default_value_t = 10.0)]
+        progress_every: f64,
+    },
     /// Report the libtorch build, CUDA availability, and check a matmul on the device.
     Device {
         /// auto (GPU if available), cpu, cuda or cuda:N.
@@ -27,6 +53,32 @@ enum Command {
 fn main() -> Result<()> {
     cdp_shared::logging::init();
     match Cli::parse().command {
+        Command::Train { config, out, seed, method, progress_every } => {
+            let mut cfg = RunConfig::load(&config)?;
+            if let Some(seed) = seed {
+                cfg.seed = seed;
+            }
+            if let Some(m) = method {
+                cfg.method = serde_json::from_value(serde_json::Value::String(m.clone()))
+                    .map_err(|_| anyhow::anyhow!("unknown method '{m}'; valid: cdp, edl, smm, smm_prior"))?;
+                cfg.validate()?;
+            }
+            let total = cfg.schedule.explore_steps + cfg.schedule.skill_steps;
+            let summary = inproc::run(cfg, out.as_deref(), progress_every, |p, phase| {
+                let done = p.explore_steps + p.skill_steps;
+                tracing::info!(
+                    "{phase:?}: env steps {done}/{total} ({:.0}%), updates {}, labels {}, explore oracle return {:.2}, alpha {:.3}, q {:.2}",
+                    100.0 * done as f64 / total.max(1) as f64,
+                    p.updates,
+                    p.labels_used,
+                    p.explore_oracle_return,
+                    p.last_sac.alpha,
+                    p.last_sac.q_mean
+                );
+            })?;
+            print!("{}", eval::table(&summary.eval));
+            println!("wall clock {:.1} s", summary.wall_seconds);
+        }
         Command::Device { device } => {
             let report = device::report(device)?;
             tracing::info!(?report, "libtorch device");

@@ -104,7 +104,7 @@ pub struct SacBatch {
 }
 
 /// What one update measured.
-#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct SacStats {
     pub critic_loss: f64,
     pub actor_loss: f64,

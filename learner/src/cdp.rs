@@ -1,0 +1,594 @@
+//! The learning core of CDP and its baselines: the phases of EDL with the
+//! preference-guided exploration of the paper's Algorithm 1.
+//!
+//! [`Learner`] is driven from outside: the caller feeds it transitions
+//! ([`Learner::observe`]), lets it train ([`Learner::train`]), forwards its
+//! preference queries to a teacher ([`Learner::take_queries`]) and hands the
+//! answers back ([`Learner::answer`]). It never waits for an answer: SAC keeps
+//! updating while queries are out, and a reward round is fitted when all of
+//! its answers are in. The in-process loop ([`crate::inproc`]) and the
+//! learner process both drive it this way.
+//!
+//! Exploration phase (Algorithm 1), every `reward_every` / `discovery_every` env steps:
+//! ```text
+//! (a) queries -> labels -> fit r_hat by Bradley-Terry                   (eqs. 4-5)
+//! (b) S_hat = { s' in buffer : norm(r_hat(s')) > beta }                 (eq. 6)
+//! (c) train q_phi on S_hat, or on f_psi(S_hat)                          (eqs. 2, 13)
+//! (d) SAC on r_z(s') = c_pref r_hat(s') - c_dens log rho(s'|z) + c_div log q(s_hat'|z)   (eq. 12)
+//! ```
+//! Skill-learning phase: a fresh SAC on `r(s', z) = log q(s'|z)` (eq. 3), q frozen.
+//! Every reward is computed from the current models when its batch is sampled.
+
+use std::collections::HashMap;
+
+use anyhow::{bail, Context, Result};
+use cdp_shared::env::EnvSpec;
+use cdp_shared::teacher::Answer;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{DiscriminatorInput, RunConfig};
+use crate::density::Density;
+use crate::region::{preferred_region, Normaliser};
+use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef, Transition};
+use crate::reward_model::{FitReport, PreferenceData, RewardModel};
+use crate::sac::{Sac, SacBatch, SacStats};
+use crate::vqvae::{VqReport, VqVae};
+
+/// Where a run is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Exploration,
+    SkillLearning,
+    Evaluation,
+}
+
+/// One preference query: two segments of stored episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Query {
+    pub id: u64,
+    /// Exploration env step at which it was asked.
+    pub asked_at: u64,
+    pub left: Segment,
+    pub right: Segment,
+}
+
+/// A segment as a teacher or a person sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Segment {
+    /// `len * obs_dim` observations s'_t (what the reward model is fitted on).
+    pub obs: Vec<f32>,
+    /// `len * state_dim` full env states (for drawing).
+    pub states: Vec<f32>,
+    /// The env's true reward of each step (for simulated teachers only).
+    pub true_rewards: Vec<f32>,
+}
+
+/// Something the learner did, for logs, progress and the recorder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    QueriesAsked { round: usize, count: usize, at_step: u64 },
+    RewardFitted { round: usize, report: FitReport, labels_used: usize, region_states: usize, region_fraction: f64 },
+    Discovered { report: VqReport, at_step: u64, on: String },
+    PhaseChanged { phase: Phase, at_step: u64 },
+}
+
+/// Counters a progress line shows.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub explore_steps: u64,
+    pub skill_steps: u64,
+    pub updates: u64,
+    pub labels_used: usize,
+    pub pending_queries: usize,
+    pub reward_rounds: usize,
+    pub discovery_rounds: usize,
+    /// Mean true return of the exploration episodes finished so far.
+    pub explore_oracle_return: f64,
+    pub last_sac: SacStats,
+}
+
+/// A query out with a teacher.
+struct Pending {
+    query: Query,
+    sent: bool,
+}
+
+pub struct Learner {
+    config: RunConfig,
+    spec: EnvSpec,
+    device: Device,
+    k: i64,
+    rng: ChaCha8Rng,
+    phase: Phase,
+    replay: Replay,
+    skill_replay: Replay,
+    explore_sac: Sac,
+    skill_sac: Sac,
+    reward_model: RewardModel,
+    density: Density,
+    disc: VqVae,
+    prefs: PreferenceData,
+    labels_used: usize,
+    pending: Vec<Pending>,
+    answered_unfitted: usize,
+    next_query_id: u64,
+    reward_fitted: bool,
+    disc_fitted: bool,
+    normaliser: Option<Normaliser>,
+    explore_steps: u64,
+    skill_steps: u64,
+    update_debt: f64,
+    next_reward_round: u64,
+    next_discovery_round: u64,
+    discovery_due: bool,
+    reward_rounds: usize,
+    discovery_rounds: usize,
+    /// True return so far of each open exploration episode.
+    open_returns: HashMap<u64, f64>,
+    /// (exploration env step, true return) of each finished exploration episode.
+    explore_returns: Vec<(u64, f64)>,
+    fit_history: Vec<FitReport>,
+    last_sac: SacStats,
+    events: Vec<Event>,
+}
+
+/// Slots of a buffer holding `capacity` transitions of `spec`'s episodes.
+fn replay_shape(spec: &EnvSpec, capacity: usize) -> ReplayShape {
+    ReplayShape {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        state_dim: spec.state_dim,
+        episode_len: spec.episode_len,
+        slots: (capacity / spec.episode_len).max(2),
+    }
+}
+
+impl Learner {
+    /// Fresh models for `spec`'s shapes on `device`, seeded by `config.seed`.
+    pub fn new(config: RunConfig, spec: EnvSpec, device: Device) -> Result<Self> {
+        config.validate()?;
+        if config.discovery.input == DiscriminatorInput::Prior && spec.prior_index.is_none() {
+            bail!("discovery.input = prior, but env {} has no prior feature", spec.name);
+        }
+        tch::manual_seed(config.seed as i64);
+        let k = config.skills as i64;
+        let (obs, act) = (spec.obs_dim as i64, spec.act_dim as i64);
+        let s = &config.schedule;
+        let explore_capacity = s.replay_capacity.min((s.explore_steps as usize).max(1) + spec.episode_len * s.num_envs);
+        let skill_capacity = s.replay_capacity.min((s.skill_steps as usize).max(1) + spec.episode_len * s.num_envs);
+        let reward_model = RewardModel::new(spec.obs_dim, config.reward_model.clone(), device);
+        let disc_dim = match config.discovery.input {
+            DiscriminatorInput::State => obs,
+            DiscriminatorInput::Prior => 1,
+            DiscriminatorInput::PreferredLatent => reward_model.feature_dim(),
+        };
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(config.seed),
+            phase: Phase::Exploration,
+            replay: Replay::new(replay_shape(&spec, explore_capacity)),
+            skill_replay: Replay::new(replay_shape(&spec, skill_capacity)),
+            explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device),
+            skill_sac: Sac::new(obs + k, act, config.skill_sac.clone(), device),
+            density: Density::new(obs, k, &config.density, device),
+            disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device),
+            reward_model,
+            prefs: PreferenceData::default(),
+            labels_used: 0,
+            pending: Vec::new(),
+            answered_unfitted: 0,
+            next_query_id: 0,
+            reward_fitted: false,
+            disc_fitted: false,
+            normaliser: None,
+            explore_steps: 0,
+            skill_steps: 0,
+            update_debt: 0.0,
+            next_reward_round: s.reward_from.max(1),
+            next_discovery_round: s.discovery_from.max(1),
+            discovery_due: false,
+            reward_rounds: 0,
+            discovery_rounds: 0,
+            open_returns: HashMap::new(),
+            explore_returns: Vec::new(),
+            fit_history: Vec::new(),
+            last_sac: SacStats::default(),
+            events: Vec::new(),
+            k,
+            device,
+            spec,
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &RunConfig {
+        &self.config
+    }
+
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// A skill drawn uniformly (p(z) uniform), from the learner's generator.
+    pub fn sample_skill(&mut self) -> usize {
+        self.rng.random_range(0..self.config.skills)
+    }
+
+    /// `s ++ onehot(z)` for observations `[N, obs_dim]` and skills `[N]`.
+    pub fn policy_input(&self, obs: &Tensor, z: &Tensor) -> Tensor {
+        Tensor::cat(&[obs, &z.one_hot(self.k).to_kind(Kind::Float)], -1)
+    }
+
+    fn input_tensors(&self, obs: &[f32], z: &[usize]) -> Tensor {
+        let n = z.len() as i64;
+        let o = Tensor::from_slice(obs).reshape([n, self.spec.obs_dim as i64]).to_device(self.device);
+        let zt = Tensor::from_slice(&z.iter().map(|&z| z as i64).collect::<Vec<_>>()).to_device(self.device);
+        self.policy_input(&o, &zt)
+    }
+
+    /// Actions for a batch of envs (`obs` flat `N * obs_dim`, one skill each):
+    /// random during the first `random_steps` of exploration, else a sample
+    /// of the current phase's policy; deterministic in evaluation.
+    pub fn act(&mut self, obs: &[f32], z: &[usize]) -> Vec<f32> {
+        let n = z.len();
+        let act_dim = self.spec.act_dim;
+        if self.phase == Phase::Exploration && self.explore_steps < self.config.schedule.random_steps {
+            return (0..n * act_dim).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect();
+        }
+        let x = self.input_tensors(obs, z);
+        let a = match self.phase {
+            Phase::Exploration => self.explore_sac.act(&x, Some(&mut self.rng)),
+            Phase::SkillLearning => self.skill_sac.act(&x, Some(&mut self.rng)),
+            Phase::Evaluation => self.skill_sac.act(&x, None),
+        };
+        Vec::try_from(a.to_device(Device::Cpu).flatten(0, -1)).expect("actions")
+    }
+
+    /// The skill policy's deterministic actions (evaluation).
+    pub fn act_deterministic(&self, obs: &[f32], z: &[usize]) -> Vec<f32> {
+        let x = self.input_tensors(obs, z);
+        Vec::try_from(self.skill_sac.act(&x, None).to_device(Device::Cpu).flatten(0, -1)).expect("actions")
+    }
+
+    /// Store transitions of the current phase.
+    pub fn observe(&mut self, transitions: &[Transition]) -> Result<()> {
+        let l = self.spec.episode_len;
+        for tr in transitions {
+            match self.phase {
+                Phase::Exploration => {
+                    self.replay.push(tr).with_context(|| format!("exploration transition of episode {}", tr.episode))?;
+                    self.explore_steps += 1;
+                    let ret = self.open_returns.entry(tr.episode).or_insert(0.0);
+                    *ret += f64::from(tr.true_reward);
+                    if tr.t + 1 == l {
+                        let r = self.open_returns.remove(&tr.episode).unwrap_or_default();
+                        self.explore_returns.push((self.explore_steps, r));
+                    }
+                }
+                Phase::SkillLearning => {
+                    self.skill_replay.push(tr).with_context(|| format!("skill transition of episode {}", tr.episode))?;
+                    self.skill_steps += 1;
+                }
+                Phase::Evaluation => {}
+            }
+            self.update_debt += self.config.schedule.updates_per_step;
+        }
+        Ok(())
+    }
+
+    /// What the discriminator sees of states `[N, obs_dim]`.
+    fn disc_input(&self, states: &Tensor) -> Tensor {
+        match self.config.discovery.input {
+            DiscriminatorInput::State => states.shallow_clone(),
+            DiscriminatorInput::Prior => {
+                states.select(1, self.spec.prior_index.expect("checked in new") as i64).unsqueeze(1)
+            }
+            DiscriminatorInput::PreferredLatent => self.reward_model.features(states),
+        }
+    }
+
+    /// The exploration reward of eq. 12 for a sampled batch, from the current
+    /// models. Steps the density model on the batch first.
+    pub fn exploration_reward(&mut self, batch: &ReplayBatch) -> Tensor {
+        let c = self.config.reward.clone();
+        let method = self.config.method;
+        let mut r = Tensor::zeros([batch.z.size()[0]], (Kind::Float, self.device));
+        if c.c_dens != 0.0 {
+            self.density.step(&batch.next_obs, &batch.z, &mut self.rng);
+            // -log rho(s'|z) ~ the negative ELBO                                       (eq. 12, b)
+            r += self.density.neg_log_density(&batch.next_obs, &batch.z, &mut self.rng) * c.c_dens;
+        }
+        if method.uses_preferences() && self.reward_fitted && c.c_pref != 0.0 {
+            r += self.reward_model.reward(&batch.next_obs) * c.c_pref; //                (eq. 12, a)
+        }
+        if method.uses_diversity() && self.disc_fitted && c.c_div != 0.0 {
+            let x = self.disc_input(&batch.next_obs);
+            r += self.disc.log_q(&x, &batch.z) * c.c_div; //                              (eq. 12, c)
+        }
+        r
+    }
+
+    /// The skill-learning reward `log q(s'|z)` (eq. 3) for a batch.
+    pub fn skill_reward(&self, batch: &ReplayBatch) -> Tensor {
+        self.disc.log_q(&self.disc_input(&batch.next_obs), &batch.z)
+    }
+
+    /// Run the updates and rounds that are due; returns what happened.
+    pub fn train(&mut self) -> Result<Vec<Event>> {
+        let bs = self.config.schedule.batch_size;
+        match self.phase {
+            Phase::Exploration => {
+                let warm = self.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
+                while self.update_debt >= 1.0 {
+                    self.update_debt -= 1.0;
+                    if warm {
+                        let batch = self.replay.sample(&mut self.rng, bs, self.device)?;
+                        let reward = self.exploration_reward(&batch);
+                        self.last_sac = self.sac_step(false, &batch, reward);
+                    }
+                }
+                self.rounds()?;
+                if self.explore_steps >= self.config.schedule.explore_steps && self.pending.is_empty() {
+                    self.finish_exploration()?;
+                }
+            }
+            Phase::SkillLearning => {
+                let warm = self.skill_replay.len() >= bs;
+                while self.update_debt >= 1.0 {
+                    self.update_debt -= 1.0;
+                    if warm {
+                        let batch = self.skill_replay.sample(&mut self.rng, bs, self.device)?;
+                        let reward = self.skill_reward(&batch);
+                        self.last_sac = self.sac_step(true, &batch, reward);
+                    }
+                }
+                if self.skill_steps >= self.config.schedule.skill_steps {
+                    self.set_phase(Phase::Evaluation);
+                }
+            }
+            Phase::Evaluation => self.update_debt = 0.0,
+        }
+        Ok(std::mem::take(&mut self.events))
+    }
+
+    fn sac_step(&mut self, skill: bool, batch: &ReplayBatch, reward: Tensor) -> SacStats {
+        let sac_batch = SacBatch {
+            x: self.policy_input(&batch.obs, &batch.z),
+            action: batch.action.shallow_clone(),
+            reward,
+            next_x: self.policy_input(&batch.next_obs, &batch.z),
+        };
+        let sac = if skill { &mut self.skill_sac } else { &mut self.explore_sac };
+        sac.update(&sac_batch, &mut self.rng)
+    }
+
+    fn set_phase(&mut self, phase: Phase) {
+        self.phase = phase;
+        self.update_debt = 0.0;
+        let at_step = self.explore_steps + self.skill_steps;
+        tracing::info!(?phase, at_step, "phase");
+        self.events.push(Event::PhaseChanged { phase, at_step });
+    }
+
+    /// Exploration rounds: ask queries, fit r_hat when a round's answers are in, discover.
+    fn rounds(&mut self) -> Result<()> {
+        let s = self.config.schedule.clone();
+        let p = self.config.preference.clone();
+        while self.explore_steps >= self.next_reward_round && self.next_reward_round <= s.explore_steps {
+            self.next_reward_round += s.reward_every;
+            if self.config.method.uses_preferences() && self.labels_used + self.pending.len() < p.budget {
+                self.ask_queries()?;
+            }
+        }
+        if self.pending.is_empty() && self.answered_unfitted > 0 {
+            self.fit_reward()?;
+        }
+        while self.explore_steps >= self.next_discovery_round && self.next_discovery_round <= s.explore_steps {
+            self.next_discovery_round += s.discovery_every;
+            self.discovery_due = true;
+        }
+        if self.discovery_due && self.pending.is_empty() && self.config.method.uses_diversity() {
+            if !self.config.method.uses_region() || self.reward_fitted {
+                self.discover()?;
+            }
+            self.discovery_due = false;
+        }
+        Ok(())
+    }
+
+    fn ask_queries(&mut self) -> Result<()> {
+        let p = self.config.preference.clone();
+        let n = p.queries_per_round.min(p.budget - self.labels_used - self.pending.len());
+        let h = p.segment_len;
+        let pool = match p.selection {
+            crate::reward_model::QuerySelection::Uniform => n,
+            _ => n * p.pool_factor,
+        };
+        let mut pairs = Vec::with_capacity(pool);
+        for _ in 0..pool {
+            match (self.replay.sample_segment(&mut self.rng, h), self.replay.sample_segment(&mut self.rng, h)) {
+                (Some(a), Some(b)) => pairs.push((a, b)),
+                _ => {
+                    tracing::warn!(segment_len = h, "no stored episode is long enough for a query yet");
+                    return Ok(());
+                }
+            }
+        }
+        let chosen = if pool > n {
+            let stack = |pick: fn(&(SegmentRef, SegmentRef)) -> SegmentRef| {
+                let v: Vec<f32> = pairs.iter().flat_map(|pr| self.replay.segment_obs(pick(pr)).to_vec()).collect();
+                Tensor::from_slice(&v).reshape([pool as i64, h as i64, self.spec.obs_dim as i64]).to_device(self.device)
+            };
+            let (s0, s1) = (stack(|p| p.0), stack(|p| p.1));
+            self.reward_model.select(p.selection, &s0, &s1, n)
+        } else {
+            (0..n).collect()
+        };
+        let segment = |r: &Replay, s: SegmentRef| Segment {
+            obs: r.segment_obs(s).to_vec(),
+            states: r.segment_states(s).to_vec(),
+            true_rewards: r.segment_true_rewards(s).to_vec(),
+        };
+        for i in chosen {
+            let (a, b) = pairs[i];
+            let q = Query { id: self.next_query_id, asked_at: self.explore_steps, left: segment(&self.replay, a), right: segment(&self.replay, b) };
+            self.next_query_id += 1;
+            self.pending.push(Pending { query: q, sent: false });
+        }
+        self.reward_rounds += 1;
+        self.events.push(Event::QueriesAsked { round: self.reward_rounds, count: n, at_step: self.explore_steps });
+        Ok(())
+    }
+
+    /// The queries not yet handed out (each once); they stay pending until answered.
+    pub fn take_queries(&mut self) -> Vec<Query> {
+        self.pending.iter_mut().filter(|p| !p.sent).map(|p| {
+            p.sent = true;
+            p.query.clone()
+        }).collect()
+    }
+
+    /// Hand every pending query out again (a labeler restarted and lost them).
+    pub fn resend_pending(&mut self) {
+        self.pending.iter_mut().for_each(|p| p.sent = false);
+    }
+
+    /// Queries waiting for an answer.
+    pub fn pending_queries(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Record a teacher's answer. Unknown or already answered ids are an error.
+    pub fn answer(&mut self, id: u64, answer: Answer) -> Result<()> {
+        let pos = self.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
+        let q = self.pending.remove(pos).query;
+        self.labels_used += 1; // skipped answers count against the budget too
+        if let Some(y0) = answer.target() {
+            self.prefs.push(&q.left.obs, &q.right.obs, y0);
+            self.answered_unfitted += 1;
+        }
+        Ok(())
+    }
+
+    /// (a) + (b): fit r_hat on every label so far, then re-estimate S_hat.
+    fn fit_reward(&mut self) -> Result<()> {
+        let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.rng)?;
+        self.answered_unfitted = 0;
+        self.reward_fitted = true;
+        self.fit_history.push(report);
+        let (states, _) = self.replay.all_next_obs(self.device);
+        let r = self.reward_model.reward_chunked(&states, 65_536);
+        let (region, norm) = preferred_region(&r, self.config.preference.beta);
+        self.normaliser = Some(norm);
+        let fraction = region.len() as f64 / states.size()[0].max(1) as f64;
+        tracing::info!(round = self.reward_rounds, labels = self.labels_used, accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
+        self.events.push(Event::RewardFitted {
+            round: self.reward_rounds,
+            report,
+            labels_used: self.labels_used,
+            region_states: region.len(),
+            region_fraction: fraction,
+        });
+        Ok(())
+    }
+
+    /// (c): train the discriminator on S_hat (cdp) or on every stored state.
+    fn discover(&mut self) -> Result<()> {
+        let (states, _) = self.replay.all_next_obs(self.device);
+        let (data, on) = if self.config.method.uses_region() && self.reward_fitted {
+            let r = self.reward_model.reward_chunked(&states, 65_536);
+            let (idx, norm) = preferred_region(&r, self.config.preference.beta);
+            self.normaliser = Some(norm);
+            if idx.is_empty() {
+                tracing::warn!("the preferred region is empty; discovery skipped");
+                return Ok(());
+            }
+            let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(self.device);
+            (states.index_select(0, &idx), "preferred region")
+        } else {
+            (states, "all states")
+        };
+        let n = data.size()[0];
+        let max = self.config.discovery.max_states as i64;
+        let data = if n > max {
+            let rows: Vec<i64> = (0..max).map(|_| self.rng.random_range(0..n)).collect();
+            data.index_select(0, &Tensor::from_slice(&rows).to_device(self.device))
+        } else {
+            data
+        };
+        let x = self.disc_input(&data);
+        let report = self.disc.fit(&x, &mut self.rng)?;
+        self.disc_fitted = true;
+        self.discovery_rounds += 1;
+        tracing::info!(round = self.discovery_rounds, samples = report.samples, codes_used = report.codes_used, on, "discriminator trained");
+        self.events.push(Event::Discovered { report, at_step: self.explore_steps, on: on.into() });
+        Ok(())
+    }
+
+    /// End of exploration: a last reward fit and discovery (on S_hat for cdp,
+    /// all states otherwise), then skill learning with q frozen.
+    fn finish_exploration(&mut self) -> Result<()> {
+        if self.answered_unfitted > 0 {
+            self.fit_reward()?;
+        }
+        self.discover()?;
+        self.set_phase(Phase::SkillLearning);
+        if self.config.schedule.skill_steps == 0 {
+            self.set_phase(Phase::Evaluation);
+        }
+        Ok(())
+    }
+
+    /// Which skill each state `[N, obs_dim]` looks like to the discriminator.
+    pub fn classify(&self, states: &Tensor) -> Tensor {
+        self.disc.classify(&self.disc_input(states))
+    }
+
+    /// r_hat normalised as the last region estimate did, for states `[N, obs_dim]`.
+    pub fn normalised_reward(&self, states: &Tensor) -> Option<Tensor> {
+        let norm = self.normaliser?;
+        Some(norm.apply(&self.reward_model.reward(states)))
+    }
+
+    /// The discriminator's skill centres in its input space `[K, d]`.
+    pub fn skill_centres(&self) -> Tensor {
+        self.disc.centres()
+    }
+
+    pub fn progress(&self) -> Progress {
+        let n = self.explore_returns.len();
+        Progress {
+            explore_steps: self.explore_steps,
+            skill_steps: self.skill_steps,
+            updates: self.explore_sac.updates() + self.skill_sac.updates(),
+            labels_used: self.labels_used,
+            pending_queries: self.pending.len(),
+            reward_rounds: self.reward_rounds,
+            discovery_rounds: self.discovery_rounds,
+            explore_oracle_return: if n > 0 { self.explore_returns.iter().map(|r| r.1).sum::<f64>() / n as f64 } else { f64::NAN },
+            last_sac: self.last_sac,
+        }
+    }
+
+    /// (env step, true return) of every finished exploration episode.
+    pub fn explore_returns(&self) -> &[(u64, f64)] {
+        &self.explore_returns
+    }
+
+    /// The reward model's report of every round.
+    pub fn fit_history(&self) -> &[FitReport] {
+        &self.fit_history
+    }
+}

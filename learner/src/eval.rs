@@ -1,0 +1,248 @@
+//! Evaluation: deterministic rollouts of every skill and SPEC section 3's metrics.
+//!
+//! Each skill z runs `eval_episodes` episodes with `a = tanh(mu(s, z))`, all
+//! in one batch of `K * eval_episodes` envs. Then, from those rollouts:
+//!
+//! - Nav2D: `in_region` (fraction of final states in the true preferred region
+//!   at beta), `skill_spread` (mean pairwise distance of the skills' final-state
+//!   centroids), `distinct_skills` (the most skills whose centroids are pairwise
+//!   more than 0.1 apart), region precision / recall / F1 of S_hat against the
+//!   true region on a 101 x 101 grid, and the true region's area fraction.
+//! - HalfCheetah: per-skill mean x-velocity, `velocity_var` (variance across
+//!   skills of the per-step x-velocity, averaged over steps), and the fraction
+//!   of skills moving backwards.
+//! - Both: `discrim_acc`, the accuracy of argmax_z q(s|z) on the skills' final
+//!   states (and on every visited state, `discrim_acc_all_steps`).
+
+use anyhow::{Context, Result};
+use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::cdp::Learner;
+
+/// Index of the root x velocity (qvel[0]) in HalfCheetah's reported state.
+const CHEETAH_VX: usize = 9;
+/// Centroids at least this far apart count as distinct skills.
+const DISTINCT: f64 = 0.1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SkillEval {
+    pub skill: usize,
+    /// Mean final observation over the skill's episodes (Nav2D: x, y).
+    pub final_centroid: Vec<f64>,
+    /// Fraction of the skill's final states the discriminator assigns to it.
+    pub discrim_acc: f64,
+    /// Nav2D: fraction of the skill's final states in the true region.
+    pub in_region: Option<f64>,
+    /// HalfCheetah: mean x-velocity over the skill's steps.
+    pub mean_x_velocity: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Nav2dMetrics {
+    pub in_region: f64,
+    pub skill_spread: f64,
+    pub distinct_skills: usize,
+    pub true_region_fraction: f64,
+    /// Precision, recall and F1 of S_hat on the grid (None without a reward model).
+    pub region_precision: Option<f64>,
+    pub region_recall: Option<f64>,
+    pub region_f1: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheetahMetrics {
+    pub velocity_var: f64,
+    pub backwards_fraction: f64,
+    pub skills_backwards: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub method: String,
+    pub env: String,
+    pub skills: usize,
+    pub episodes_per_skill: usize,
+    pub discrim_acc: f64,
+    pub discrim_acc_all_steps: f64,
+    /// Mean true return of the exploration episodes.
+    pub explore_oracle_return: f64,
+    pub per_skill: Vec<SkillEval>,
+    pub nav2d: Option<Nav2dMetrics>,
+    pub half_cheetah: Option<CheetahMetrics>,
+}
+
+/// The most points of `c` that are pairwise more than `d` apart (exact for K <= 16).
+pub fn max_separated(c: &[Vec<f64>], d: f64) -> usize {
+    let k = c.len();
+    let dist = |i: usize, j: usize| c[i].iter().zip(&c[j]).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+    if k > 16 {
+        // Greedy for large K.
+        let mut kept: Vec<usize> = Vec::new();
+        for i in 0..k {
+            if kept.iter().all(|&j| dist(i, j) > d) {
+                kept.push(i);
+            }
+        }
+        return kept.len();
+    }
+    (0u32..1 << k)
+        .filter(|m| (0..k).all(|i| m & (1 << i) == 0 || (i + 1..k).all(|j| m & (1 << j) == 0 || dist(i, j) > d)))
+        .map(|m| m.count_ones() as usize)
+        .max()
+        .unwrap_or(0)
+}
+
+/// Roll out every skill deterministically and compute the metrics.
+pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
+    let config = learner.config();
+    let (k, e) = (config.skills, config.schedule.eval_episodes);
+    let n = k * e;
+    let mut env = config.env.build(n, seed).context("building the evaluation envs")?;
+    let spec = env.spec().clone();
+    let z: Vec<usize> = (0..n).map(|i| i / e).collect();
+    let mut obs = vec![0.0; n * spec.obs_dim];
+    let mut out = StepBatch::new(&spec, n);
+    env.reset_all(&mut obs)?;
+    // visited[t][i]: observation after step t of env i; states likewise.
+    let mut visited: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.obs_dim);
+    let mut states: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.state_dim);
+    for _ in 0..spec.episode_len {
+        let actions = learner.act_deterministic(&obs, &z);
+        env.step(&actions, &mut out).context("evaluation step")?;
+        visited.extend_from_slice(&out.next_obs);
+        states.extend_from_slice(&out.state);
+        obs.copy_from_slice(&out.obs);
+    }
+    let l = spec.episode_len;
+    let d = spec.obs_dim;
+    let last = &visited[(l - 1) * n * d..];
+    let final_t = Tensor::from_slice(last).reshape([n as i64, d as i64]).to_device(learner.device());
+    let z_t = Tensor::from_slice(&z.iter().map(|&z| z as i64).collect::<Vec<_>>()).to_device(learner.device());
+    let pred: Vec<i64> = Vec::try_from(learner.classify(&final_t).to_device(Device::Cpu))?;
+    let all_t = Tensor::from_slice(&visited).reshape([(l * n) as i64, d as i64]).to_device(learner.device());
+    let all_z = z_t.repeat([l as i64]);
+    let all_acc = learner.classify(&all_t).eq_tensor(&all_z).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+
+    let mut per_skill = Vec::with_capacity(k);
+    for s in 0..k {
+        let rows: Vec<usize> = (s * e..(s + 1) * e).collect();
+        let centroid: Vec<f64> = (0..d).map(|j| rows.iter().map(|&i| f64::from(last[i * d + j])).sum::<f64>() / e as f64).collect();
+        let acc = rows.iter().filter(|&&i| pred[i] == s as i64).count() as f64 / e as f64;
+        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None });
+    }
+    let discrim_acc = pred.iter().zip(&z).filter(|(p, z)| **p == **z as i64).count() as f64 / n as f64;
+
+    let (mut nav2d, mut half_cheetah) = (None, None);
+    match &config.env {
+        EnvConfig::Nav2d(c) => {
+            let task = c.task();
+            let beta = config.preference.beta;
+            for s in per_skill.iter_mut() {
+                let inside = (s.skill * e..(s.skill + 1) * e).filter(|&i| task.in_region(f64::from(last[i * d]), f64::from(last[i * d + 1]), beta)).count();
+                s.in_region = Some(inside as f64 / e as f64);
+            }
+            let in_region = per_skill.iter().filter_map(|s| s.in_region).sum::<f64>() / k as f64;
+            let cents: Vec<Vec<f64>> = per_skill.iter().map(|s| s.final_centroid.clone()).collect();
+            let mut pair_sum = 0.0;
+            for i in 0..k {
+                for j in i + 1..k {
+                    pair_sum += cents[i].iter().zip(&cents[j]).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+                }
+            }
+            let (p, r, f1) = region_scores(learner, &task, beta);
+            nav2d = Some(Nav2dMetrics {
+                in_region,
+                skill_spread: pair_sum / (k * (k - 1) / 2) as f64,
+                distinct_skills: max_separated(&cents, DISTINCT),
+                true_region_fraction: task.region_area_fraction(beta, 101),
+                region_precision: p,
+                region_recall: r,
+                region_f1: f1,
+            });
+        }
+        EnvConfig::HalfCheetah(_) => {
+            let sd = spec.state_dim;
+            let vx = |t: usize, i: usize| f64::from(states[(t * n + i) * sd + CHEETAH_VX]);
+            for s in per_skill.iter_mut() {
+                let v: f64 = (0..l).flat_map(|t| (s.skill * e..(s.skill + 1) * e).map(move |i| (t, i))).map(|(t, i)| vx(t, i)).sum();
+                s.mean_x_velocity = Some(v / (l * e) as f64);
+            }
+            let mut var_sum = 0.0;
+            for t in 0..l {
+                let means: Vec<f64> = (0..k).map(|s| (s * e..(s + 1) * e).map(|i| vx(t, i)).sum::<f64>() / e as f64).collect();
+                let mu = means.iter().sum::<f64>() / k as f64;
+                var_sum += means.iter().map(|m| (m - mu) * (m - mu)).sum::<f64>() / k as f64;
+            }
+            let back = per_skill.iter().filter(|s| s.mean_x_velocity.unwrap_or(0.0) < 0.0).count();
+            half_cheetah = Some(CheetahMetrics { velocity_var: var_sum / l as f64, backwards_fraction: back as f64 / k as f64, skills_backwards: back });
+        }
+    }
+    Ok(EvalReport {
+        method: format!("{:?}", config.method).to_lowercase(),
+        env: spec.name.clone(),
+        skills: k,
+        episodes_per_skill: e,
+        discrim_acc,
+        discrim_acc_all_steps: all_acc,
+        explore_oracle_return: learner.progress().explore_oracle_return,
+        per_skill,
+        nav2d,
+        half_cheetah,
+    })
+}
+
+/// Precision, recall and F1 of the estimated region against the true one on a 101 x 101 grid.
+fn region_scores(learner: &Learner, task: &Nav2dTask, beta: f64) -> (Option<f64>, Option<f64>, Option<f64>) {
+    let grid: Vec<(f64, f64)> = Nav2dTask::grid(101).collect();
+    let flat: Vec<f32> = grid.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect();
+    let pts = Tensor::from_slice(&flat).reshape([grid.len() as i64, 2]).to_device(learner.device());
+    let Some(norm) = learner.normalised_reward(&pts) else { return (None, None, None) };
+    let predicted: Vec<bool> = Vec::try_from(norm.gt(beta).to_device(Device::Cpu)).expect("mask");
+    let truth: Vec<bool> = grid.iter().map(|&(x, y)| task.in_region(x, y, beta)).collect();
+    let tp = predicted.iter().zip(&truth).filter(|(p, t)| **p && **t).count() as f64;
+    let pp = predicted.iter().filter(|p| **p).count() as f64;
+    let tt = truth.iter().filter(|t| **t).count() as f64;
+    let precision = if pp > 0.0 { tp / pp } else { 0.0 };
+    let recall = if tt > 0.0 { tp / tt } else { 0.0 };
+    let f1 = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+    (Some(precision), Some(recall), Some(f1))
+}
+
+/// The report as a human-readable table.
+pub fn table(r: &EvalReport) -> String {
+    let mut s = format!("evaluation: {} on {}, {} skills x {} episodes\n", r.method, r.env, r.skills, r.episodes_per_skill);
+    s += &format!("{:>5} {:>22} {:>12} {:>10} {:>10}\n", "skill", "final centroid", "discrim acc", "in region", "mean v_x");
+    let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    for k in &r.per_skill {
+        let c: Vec<String> = k.final_centroid.iter().take(2).map(|v| format!("{v:+.3}")).collect();
+        s += &format!("{:>5} {:>22} {:>12.3} {:>10} {:>10}\n", k.skill, c.join(", "), k.discrim_acc, opt(k.in_region), opt(k.mean_x_velocity));
+    }
+    s += &format!("discrim_acc {:.3} (final states), {:.3} (all steps); exploration oracle return {:.3}\n", r.discrim_acc, r.discrim_acc_all_steps, r.explore_oracle_return);
+    if let Some(n) = &r.nav2d {
+        s += &format!(
+            "in_region {:.3} (true region covers {:.3} of the room); skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}\n",
+            n.in_region, n.true_region_fraction, n.skill_spread, n.distinct_skills
+        );
+        s += &format!("region precision {} recall {} F1 {}\n", opt(n.region_precision), opt(n.region_recall), opt(n.region_f1));
+    }
+    if let Some(c) = &r.half_cheetah {
+        s += &format!("velocity_var {:.3}; skills moving backwards {} of {} ({:.2})\n", c.velocity_var, c.skills_backwards, r.skills, c.backwards_fraction);
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn separated_subsets_by_hand() {
+        // Three points on a line 0.06 apart and one far away: at most 0, 0.12 and the far one.
+        let c = vec![vec![0.0, 0.0], vec![0.06, 0.0], vec![0.12, 0.0], vec![1.0, 1.0]];
+        assert_eq!(max_separated(&c, 0.1), 3);
+        assert_eq!(max_separated(&c, 2.0), 1);
+        assert_eq!(max_separated(&c, 0.01), 4);
+    }
+}
