@@ -20,6 +20,7 @@
 //! Every reward is computed from the current models when its batch is sampled.
 
 use std::collections::HashMap;
+use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::env::EnvSpec;
@@ -29,6 +30,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
+use crate::checkpoint;
 use crate::config::{DiscriminatorInput, RunConfig};
 use crate::density::Density;
 use crate::region::{preferred_region, Normaliser};
@@ -93,6 +95,7 @@ pub struct Progress {
 }
 
 /// A query out with a teacher.
+#[derive(Serialize, Deserialize)]
 struct Pending {
     query: Query,
     sent: bool,
@@ -590,5 +593,230 @@ impl Learner {
     /// The reward model's report of every round.
     pub fn fit_history(&self) -> &[FitReport] {
         &self.fit_history
+    }
+}
+
+/// The counters and small state of a [`Learner`], as a checkpoint's JSON.
+#[derive(Serialize, Deserialize)]
+struct LearnerMeta {
+    config: String,
+    phase: Phase,
+    rng: ChaCha8Rng,
+    labels_used: usize,
+    pending: Vec<Pending>,
+    answered_unfitted: usize,
+    next_query_id: u64,
+    reward_fitted: bool,
+    disc_fitted: bool,
+    normaliser: Option<Normaliser>,
+    explore_steps: u64,
+    skill_steps: u64,
+    update_debt: f64,
+    next_reward_round: u64,
+    next_discovery_round: u64,
+    discovery_due: bool,
+    reward_rounds: usize,
+    discovery_rounds: usize,
+    open_returns: Vec<(u64, f64)>,
+    explore_returns: Vec<(u64, f64)>,
+    fit_history: Vec<FitReport>,
+    last_sac: SacStats,
+    /// What the caller (the training loop) keeps with the learner.
+    extra: serde_json::Value,
+}
+
+impl Learner {
+    /// Write every network, optimiser state, both replay buffers, the labels,
+    /// the counters and the RNG state to `dir`; `extra` is the caller's own state.
+    pub fn save(&self, dir: &Path, extra: serde_json::Value) -> Result<()> {
+        let mut t = Vec::new();
+        t.extend(self.explore_sac.state("explore_sac"));
+        t.extend(self.skill_sac.state("skill_sac"));
+        t.extend(self.reward_model.state("reward_model"));
+        t.extend(self.density.state("density"));
+        t.extend(self.disc.state("disc"));
+        t.extend(self.replay.state_tensors("replay"));
+        t.extend(self.skill_replay.state_tensors("skill_replay"));
+        t.push(("prefs.seg0".into(), Tensor::from_slice(&self.prefs.seg0)));
+        t.push(("prefs.seg1".into(), Tensor::from_slice(&self.prefs.seg1)));
+        t.push(("prefs.y0".into(), Tensor::from_slice(&self.prefs.y0)));
+        let mut open: Vec<(u64, f64)> = self.open_returns.iter().map(|(k, v)| (*k, *v)).collect();
+        open.sort_by_key(|e| e.0);
+        let meta = LearnerMeta {
+            config: self.config.to_toml(),
+            phase: self.phase,
+            rng: self.rng.clone(),
+            labels_used: self.labels_used,
+            pending: self.pending.iter().map(|p| Pending { query: p.query.clone(), sent: p.sent }).collect(),
+            answered_unfitted: self.answered_unfitted,
+            next_query_id: self.next_query_id,
+            reward_fitted: self.reward_fitted,
+            disc_fitted: self.disc_fitted,
+            normaliser: self.normaliser,
+            explore_steps: self.explore_steps,
+            skill_steps: self.skill_steps,
+            update_debt: self.update_debt,
+            next_reward_round: self.next_reward_round,
+            next_discovery_round: self.next_discovery_round,
+            discovery_due: self.discovery_due,
+            reward_rounds: self.reward_rounds,
+            discovery_rounds: self.discovery_rounds,
+            open_returns: open,
+            explore_returns: self.explore_returns.clone(),
+            fit_history: self.fit_history.clone(),
+            last_sac: self.last_sac,
+            extra,
+        };
+        checkpoint::write(dir, &t, &serde_json::to_value(&meta)?)
+    }
+
+    /// Load what [`Learner::save`] wrote into this learner (built from the
+    /// same configuration); returns the caller's `extra`.
+    pub fn restore(&mut self, dir: &Path) -> Result<serde_json::Value> {
+        let (t, meta) = checkpoint::read(dir, self.device)?;
+        let meta: LearnerMeta = serde_json::from_value(meta).with_context(|| format!("reading the learner state in {}", dir.display()))?;
+        let saved = RunConfig::from_toml(&meta.config, "the checkpoint's configuration")?;
+        if saved != self.config {
+            bail!(
+                "checkpoint {} was written by a run with another configuration:\n{}",
+                dir.display(),
+                crate::config::diff(&saved, &self.config)
+            );
+        }
+        let ctx = || format!("restoring the checkpoint {}", dir.display());
+        self.explore_sac.load_state("explore_sac", &t).with_context(ctx)?;
+        self.skill_sac.load_state("skill_sac", &t).with_context(ctx)?;
+        self.reward_model.load_state("reward_model", &t).with_context(ctx)?;
+        self.density.load_state("density", &t).with_context(ctx)?;
+        self.disc.load_state("disc", &t).with_context(ctx)?;
+        self.replay.load_state("replay", &t).with_context(ctx)?;
+        self.skill_replay.load_state("skill_replay", &t).with_context(ctx)?;
+        let floats = |name: &str| -> Result<Vec<f32>> { Ok(Vec::try_from(checkpoint::get(&t, name)?)?) };
+        self.prefs = PreferenceData { seg0: floats("prefs.seg0")?, seg1: floats("prefs.seg1")?, y0: floats("prefs.y0")? };
+        self.phase = meta.phase;
+        self.rng = meta.rng;
+        self.labels_used = meta.labels_used;
+        self.pending = meta.pending;
+        self.answered_unfitted = meta.answered_unfitted;
+        self.next_query_id = meta.next_query_id;
+        self.reward_fitted = meta.reward_fitted;
+        self.disc_fitted = meta.disc_fitted;
+        self.normaliser = meta.normaliser;
+        self.explore_steps = meta.explore_steps;
+        self.skill_steps = meta.skill_steps;
+        self.update_debt = meta.update_debt;
+        self.next_reward_round = meta.next_reward_round;
+        self.next_discovery_round = meta.next_discovery_round;
+        self.discovery_due = meta.discovery_due;
+        self.reward_rounds = meta.reward_rounds;
+        self.discovery_rounds = meta.discovery_rounds;
+        self.open_returns = meta.open_returns.into_iter().collect();
+        self.explore_returns = meta.explore_returns;
+        self.fit_history = meta.fit_history;
+        self.last_sac = meta.last_sac;
+        Ok(meta.extra)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cdp_shared::env::{EnvConfig, Nav2dConfig, VecEnv};
+
+    /// A small learner with 4 Nav2D episodes of random walk stored and both
+    /// r_hat and q fitted.
+    fn fitted_learner(method: crate::config::Method) -> Learner {
+        let mut c = RunConfig::defaults(EnvConfig::Nav2d(Nav2dConfig::default()));
+        c.method = method;
+        c.reward_model.hidden = vec![16];
+        c.reward_model.max_epochs = 5;
+        c.discriminator.iterations = 20;
+        c.preference.segment_len = 10;
+        c.reward = crate::config::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0 };
+        let env = cdp_shared::env::Nav2d::new(Nav2dConfig::default(), 1).unwrap();
+        let mut l = Learner::new(c, env.spec().clone(), Device::Cpu).unwrap();
+        for e in 0..4u64 {
+            let mut s = [0.0f32, 0.0];
+            for t in 0..100 {
+                let a = [(e as f32 - 1.5) / 2.0, ((t % 7) as f32 - 3.0) / 3.0];
+                let n = [(s[0] + 0.05 * a[0]).clamp(-1.0, 1.0), (s[1] + 0.05 * a[1]).clamp(-1.0, 1.0)];
+                let tr = Transition { episode: e, t, z: e as usize, obs: &s, action: &a, next_obs: &n, state: &n, true_reward: -n[0] };
+                l.observe(&[tr]).unwrap();
+                s = n;
+            }
+        }
+        let seg = |x: f32| vec![x; 20];
+        l.prefs.push(&seg(0.8), &seg(-0.8), 1.0);
+        l.prefs.push(&seg(-0.5), &seg(0.4), 0.0);
+        l.answered_unfitted = 2;
+        l.fit_reward().unwrap();
+        l.discover().unwrap();
+        l
+    }
+
+    /// Every sampled row's reward is eq. 12 of that row's own s' and z, from the
+    /// models as they are when the batch is drawn, and follows them when they change.
+    #[test]
+    fn rewards_are_computed_per_row_from_the_current_models() {
+        let mut l = fitted_learner(crate::config::Method::Cdp);
+        for round in 0..2 {
+            let batch = l.replay.sample(&mut l.rng, 64, Device::Cpu).unwrap();
+            let r: Vec<f32> = Vec::try_from(l.exploration_reward(&batch)).unwrap();
+            let zs: Vec<i64> = Vec::try_from(&batch.z).unwrap();
+            for i in 0..64 {
+                let s = batch.next_obs.narrow(0, i as i64, 1);
+                let z = Tensor::from_slice(&[zs[i]]);
+                let alone = 2.0 * l.reward_model.reward(&s).double_value(&[0]) + 3.0 * l.disc.log_q(&s, &z).double_value(&[0]);
+                assert!((f64::from(r[i]) - alone).abs() < 1e-4 * alone.abs().max(1.0), "round {round}, row {i}: {} vs {alone}", r[i]);
+            }
+            // Change both models; the next batch must follow them.
+            l.prefs.push(&[0.1; 20], &[0.9; 20], 1.0);
+            l.answered_unfitted = 1;
+            l.fit_reward().unwrap();
+            l.discover().unwrap();
+        }
+    }
+
+    #[test]
+    fn methods_compose_the_terms_of_eq_12() {
+        use crate::config::Method;
+        for (method, pref, div) in [(Method::Cdp, true, true), (Method::Edl, false, true), (Method::SmmPrior, true, false), (Method::Smm, false, false)] {
+            let mut l = fitted_learner(method);
+            let batch = l.replay.sample(&mut l.rng, 32, Device::Cpu).unwrap();
+            let r = l.exploration_reward(&batch);
+            let mut expect = Tensor::zeros([32], (Kind::Float, Device::Cpu));
+            if pref {
+                expect += l.reward_model.reward(&batch.next_obs) * 2.0;
+            }
+            if div && l.disc_fitted {
+                expect += l.disc.log_q(&batch.next_obs, &batch.z) * 3.0;
+            }
+            assert!(r.allclose(&expect, 1e-5, 1e-5, false), "{method:?}");
+        }
+        // Skill learning: r = log q(s'|z) alone.
+        let l = fitted_learner(Method::Cdp);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let batch = l.replay.sample(&mut rng, 16, Device::Cpu).unwrap();
+        assert!(l.skill_reward(&batch).allclose(&l.disc.log_q(&batch.next_obs, &batch.z), 0.0, 0.0, false));
+    }
+
+    #[test]
+    fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
+        let mut l = fitted_learner(crate::config::Method::Cdp);
+        l.ask_queries().unwrap();
+        let qs = l.take_queries();
+        assert_eq!(qs.len(), 128);
+        assert!(l.take_queries().is_empty(), "each query is handed out once");
+        let before = l.prefs.len();
+        l.answer(qs[0].id, Answer::Skip).unwrap();
+        l.answer(qs[1].id, Answer::Equal).unwrap();
+        assert_eq!((l.labels_used, l.prefs.len()), (2, before + 1));
+        assert_eq!(l.prefs.y0.last(), Some(&0.5));
+        let err = l.answer(qs[0].id, Answer::Left).unwrap_err().to_string();
+        assert!(err.contains("already answered"), "{err}");
+        // Segments stay inside one episode and carry their true rewards.
+        let q = &qs[2];
+        assert_eq!((q.left.obs.len(), q.left.true_rewards.len()), (20, 10));
+        assert_eq!(q.left.true_rewards[0], -q.left.obs[0]);
     }
 }

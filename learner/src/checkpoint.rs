@@ -37,16 +37,26 @@ pub fn get<'a>(saved: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Ten
     saved.get(name).with_context(|| format!("checkpoint has no tensor {name}"))
 }
 
-/// Write the tensors to `dir/tensors.pt` (on the CPU) and `meta` to `dir/meta.json`.
+/// Write the tensors to `dir/tensors.pt` (on the CPU) and `meta` to
+/// `dir/meta.json`. The pair is written to `dir.tmp` first and swapped in,
+/// so a crash leaves either the old checkpoint or the new one, never a mix.
 pub fn write(dir: &Path, tensors: &[(String, Tensor)], meta: &serde_json::Value) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating the checkpoint folder {}", dir.display()))?;
+    let tmp = dir.with_extension("tmp");
+    let old = dir.with_extension("old");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating the checkpoint folder {}", tmp.display()))?;
     let cpu: Vec<(String, Tensor)> = tensors.iter().map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu))).collect();
-    let path = dir.join("tensors.pt");
-    let tmp = dir.join("tensors.pt.tmp");
-    Tensor::save_multi(&cpu, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    let meta_path = dir.join("meta.json");
-    std::fs::write(&meta_path, serde_json::to_vec_pretty(meta)?).with_context(|| format!("writing {}", meta_path.display()))
+    let path = tmp.join("tensors.pt");
+    Tensor::save_multi(&cpu, &path).with_context(|| format!("writing {}", path.display()))?;
+    let meta_path = tmp.join("meta.json");
+    std::fs::write(&meta_path, serde_json::to_vec_pretty(meta)?).with_context(|| format!("writing {}", meta_path.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    if dir.exists() {
+        std::fs::rename(dir, &old).with_context(|| format!("moving the previous checkpoint {} aside", dir.display()))?;
+    }
+    std::fs::rename(&tmp, dir).with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
 }
 
 /// Read what [`write`] wrote, tensors moved to `device`.

@@ -88,6 +88,9 @@ pub struct Schedule {
     pub replay_capacity: usize,
     /// Deterministic evaluation episodes per skill.
     pub eval_episodes: usize,
+    /// Write a checkpoint about every this many env steps (at the next point
+    /// where every env starts a new episode); 0 never.
+    pub checkpoint_every: u64,
 }
 
 /// `[preference]`: queries and the preferred region.
@@ -213,6 +216,7 @@ impl Schedule {
                 batch_size: 256,
                 replay_capacity: 1_000_000,
                 eval_episodes: 10,
+                checkpoint_every: 0,
             },
             EnvConfig::HalfCheetah(_) => Self {
                 explore_steps: 500_000,
@@ -349,9 +353,44 @@ impl RunConfig {
     }
 }
 
+/// The fields in which two configurations differ, one `field: a -> b` per line.
+pub fn diff(a: &RunConfig, b: &RunConfig) -> String {
+    fn walk(path: &str, a: &toml::Value, b: &toml::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (toml::Value::Table(x), toml::Value::Table(y)) => {
+                let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                for k in keys {
+                    let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    match (x.get(k), y.get(k)) {
+                        (Some(u), Some(v)) => walk(&p, u, v, out),
+                        (u, v) => out.push(format!("  {p}: {} -> {}", u.map_or("(none)".into(), |u| u.to_string()), v.map_or("(none)".into(), |v| v.to_string()))),
+                    }
+                }
+            }
+            _ if a != b => out.push(format!("  {path}: {a} -> {b}")),
+            _ => {}
+        }
+    }
+    let (x, y) = (toml::Value::try_from(a).expect("config"), toml::Value::try_from(b).expect("config"));
+    let mut out = Vec::new();
+    walk("", &x, &y, &mut out);
+    out.join("\n")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn diff_names_the_changed_fields() {
+        let a = RunConfig::from_toml("", "a").unwrap();
+        let b = RunConfig::from_toml("seed = 3\n[preference]\nbeta = 0.5\n", "b").unwrap();
+        let d = diff(&a, &b);
+        assert!(d.contains("seed: 0 -> 3") && d.contains("preference.beta: 0.75 -> 0.5"), "{d}");
+        assert_eq!(d.lines().count(), 2, "{d}");
+    }
 
     #[test]
     fn empty_file_gives_spec_defaults() {

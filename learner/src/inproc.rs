@@ -7,8 +7,12 @@
 //!        learner.train()        ->  queries -> teacher.answer -> learner.answer
 //! until the learner reaches the evaluation phase; then eval::evaluate.
 //! ```
+//!
+//! Checkpoints are taken where every env starts a new episode: there the envs
+//! are reseeded from (seed, boundary number) and reset, so a run resumed from
+//! a checkpoint continues exactly as the uninterrupted run does.
 
-use std::path::Path;
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -30,15 +34,37 @@ pub struct RunSummary {
     pub wall_seconds: f64,
 }
 
+/// How to run, besides the configuration.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Where eval.json and the checkpoint folder go.
+    pub out_dir: Option<PathBuf>,
+    /// Seconds between progress callbacks.
+    pub progress_every: f64,
+    /// Resume from this checkpoint folder.
+    pub resume: Option<PathBuf>,
+    /// Stop (returning None) right after the first checkpoint at or past this env step.
+    pub stop_after_checkpoint_at: Option<u64>,
+}
+
 /// The env batch and the per-env episode bookkeeping of the loop.
 pub struct Rollout {
     env: Box<dyn VecEnv>,
+    seed: u64,
     obs: Vec<f32>,
     out: StepBatch,
+    state: RolloutState,
+}
+
+/// What of the loop a checkpoint keeps.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RolloutState {
     z: Vec<usize>,
     episode: Vec<u64>,
     t: Vec<usize>,
     next_episode: u64,
+    boundaries: u64,
+    last_checkpoint_step: u64,
 }
 
 impl Rollout {
@@ -49,10 +75,8 @@ impl Rollout {
         Ok(Self {
             out: StepBatch::new(&spec, n),
             obs: vec![0.0; n * spec.obs_dim],
-            z: vec![0; n],
-            episode: vec![0; n],
-            t: vec![0; n],
-            next_episode: 0,
+            seed: config.seed,
+            state: RolloutState { z: vec![0; n], episode: vec![0; n], t: vec![0; n], next_episode: 0, boundaries: 0, last_checkpoint_step: 0 },
             env,
         })
     }
@@ -60,26 +84,42 @@ impl Rollout {
     /// Start a fresh episode in every env with a new skill each.
     pub fn restart(&mut self, learner: &mut Learner) -> Result<()> {
         self.env.reset_all(&mut self.obs)?;
-        for i in 0..self.z.len() {
-            self.z[i] = learner.sample_skill();
-            self.episode[i] = self.next_episode;
-            self.next_episode += 1;
-            self.t[i] = 0;
+        let st = &mut self.state;
+        for i in 0..st.z.len() {
+            st.z[i] = learner.sample_skill();
+            st.episode[i] = st.next_episode;
+            st.next_episode += 1;
+            st.t[i] = 0;
         }
+        Ok(())
+    }
+
+    /// Every env has just started an episode.
+    fn at_boundary(&self) -> bool {
+        self.state.t.iter().all(|&t| t == 0)
+    }
+
+    /// Reseed from (seed, boundary number) and reset every env; the skills and
+    /// episode ids already drawn for the new episodes stay.
+    fn reseed_and_reset(&mut self) -> Result<()> {
+        let seed = self.seed ^ self.state.boundaries.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self.env.reseed(seed);
+        self.env.reset_all(&mut self.obs)?;
         Ok(())
     }
 
     /// One env step of every env, fed to the learner.
     pub fn step(&mut self, learner: &mut Learner) -> Result<()> {
         let spec = self.env.spec().clone();
-        let actions = learner.act(&self.obs, &self.z);
+        let actions = learner.act(&self.obs, &self.state.z);
         self.env.step(&actions, &mut self.out)?;
         let (d, a, sd) = (spec.obs_dim, spec.act_dim, spec.state_dim);
-        let transitions: Vec<Transition> = (0..self.z.len())
+        let st = &mut self.state;
+        let transitions: Vec<Transition> = (0..st.z.len())
             .map(|i| Transition {
-                episode: self.episode[i],
-                t: self.t[i],
-                z: self.z[i],
+                episode: st.episode[i],
+                t: st.t[i],
+                z: st.z[i],
                 obs: &self.obs[i * d..(i + 1) * d],
                 action: &actions[i * a..(i + 1) * a],
                 next_obs: &self.out.next_obs[i * d..(i + 1) * d],
@@ -88,13 +128,13 @@ impl Rollout {
             })
             .collect();
         learner.observe(&transitions)?;
-        for i in 0..self.z.len() {
-            self.t[i] += 1;
+        for i in 0..st.z.len() {
+            st.t[i] += 1;
             if self.out.truncated[i] {
-                self.z[i] = learner.sample_skill();
-                self.episode[i] = self.next_episode;
-                self.next_episode += 1;
-                self.t[i] = 0;
+                st.z[i] = learner.sample_skill();
+                st.episode[i] = st.next_episode;
+                st.next_episode += 1;
+                st.t[i] = 0;
             }
         }
         self.obs.copy_from_slice(&self.out.obs);
@@ -102,9 +142,10 @@ impl Rollout {
     }
 }
 
-/// Run `config` to the end in this thread. `progress` is called about every
-/// `every_s` seconds; `out_dir`, if given, receives `eval.json`.
-pub fn run(config: RunConfig, out_dir: Option<&Path>, every_s: f64, mut progress: impl FnMut(&Progress, Phase)) -> Result<RunSummary> {
+/// Run `config` to the end in this thread (None if stopped by
+/// `stop_after_checkpoint_at`). `progress` is called about every
+/// `progress_every` seconds.
+pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Progress, Phase)) -> Result<Option<RunSummary>> {
     let start = Instant::now();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
     if config.threads > 0 {
@@ -114,10 +155,22 @@ pub fn run(config: RunConfig, out_dir: Option<&Path>, every_s: f64, mut progress
     let spec = rollout.env.spec().clone();
     let mut teacher = Teacher::new(config.teacher.clone());
     let mut learner = Learner::new(config.clone(), spec, device)?;
-    rollout.restart(&mut learner)?;
+    let checkpoint_dir = options.out_dir.as_ref().map(|d| d.join("checkpoint"));
+    if let Some(dir) = &options.resume {
+        let extra = learner.restore(dir)?;
+        let (state, saved_teacher): (RolloutState, Teacher) =
+            serde_json::from_value(extra).with_context(|| format!("reading the loop state in {}", dir.display()))?;
+        rollout.state = state;
+        rollout.reseed_and_reset()?;
+        teacher = saved_teacher;
+        tracing::info!(checkpoint = %dir.display(), step = learner.progress().explore_steps + learner.progress().skill_steps, "resumed");
+    } else {
+        rollout.restart(&mut learner)?;
+    }
     let mut phase = learner.phase();
     let mut events = Vec::new();
     let mut last = Instant::now();
+    let every = config.schedule.checkpoint_every;
     while learner.phase() != Phase::Evaluation {
         rollout.step(&mut learner)?;
         events.extend(learner.train()?);
@@ -131,17 +184,31 @@ pub fn run(config: RunConfig, out_dir: Option<&Path>, every_s: f64, mut progress
                 rollout.restart(&mut learner)?;
             }
         }
-        if last.elapsed().as_secs_f64() >= every_s {
+        let p = learner.progress();
+        let step = p.explore_steps + p.skill_steps;
+        if every > 0 && phase != Phase::Evaluation && rollout.at_boundary() && step >= rollout.state.last_checkpoint_step + every {
+            rollout.state.boundaries += 1;
+            rollout.state.last_checkpoint_step = step;
+            rollout.reseed_and_reset()?;
+            if let Some(dir) = &checkpoint_dir {
+                learner.save(dir, serde_json::to_value((&rollout.state, &teacher))?)?;
+                tracing::info!(step, dir = %dir.display(), "checkpoint written");
+            }
+            if options.stop_after_checkpoint_at.is_some_and(|s| step >= s) {
+                return Ok(None);
+            }
+        }
+        if last.elapsed().as_secs_f64() >= options.progress_every {
             last = Instant::now();
-            progress(&learner.progress(), phase);
+            progress(&p, phase);
         }
     }
     let eval = evaluate(&learner, config.seed.wrapping_add(1_000_003))?;
     let summary = RunSummary { eval, progress: learner.progress(), events, wall_seconds: start.elapsed().as_secs_f64() };
-    if let Some(dir) = out_dir {
+    if let Some(dir) = &options.out_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("eval.json");
         std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
     }
-    Ok(summary)
+    Ok(Some(summary))
 }

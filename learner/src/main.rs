@@ -41,6 +41,9 @@ enum Command {
         /// Seconds between progress lines.
         #[arg(long, default_value_t = 10.0)]
         progress_every: f64,
+        /// Resume from a checkpoint folder (OUT/checkpoint of an earlier run with the same config).
+        #[arg(long)]
+        resume: Option<PathBuf>,
     },
     /// Report the libtorch build, CUDA availability, and check a matmul on the device.
     Device {
@@ -53,7 +56,7 @@ enum Command {
 fn main() -> Result<()> {
     cdp_shared::logging::init();
     match Cli::parse().command {
-        Command::Train { config, out, seed, method, progress_every } => {
+        Command::Train { config, out, seed, method, progress_every, resume } => {
             let mut cfg = RunConfig::load(&config)?;
             if let Some(seed) = seed {
                 cfg.seed = seed;
@@ -64,7 +67,8 @@ fn main() -> Result<()> {
                 cfg.validate()?;
             }
             let total = cfg.schedule.explore_steps + cfg.schedule.skill_steps;
-            let summary = inproc::run(cfg, out.as_deref(), progress_every, |p, phase| {
+            let options = inproc::RunOptions { out_dir: out, progress_every, resume, stop_after_checkpoint_at: None };
+            let summary = inproc::run(cfg, &options, |p, phase| {
                 let done = p.explore_steps + p.skill_steps;
                 tracing::info!(
                     "{phase:?}: env steps {done}/{total} ({:.0}%), updates {}, labels {}, explore oracle return {:.2}, alpha {:.3}, q {:.2}",
@@ -75,7 +79,8 @@ fn main() -> Result<()> {
                     p.last_sac.alpha,
                     p.last_sac.q_mean
                 );
-            })?;
+            })?
+            .expect("runs without a stop step always finish");
             print!("{}", eval::table(&summary.eval));
             println!("wall clock {:.1} s", summary.wall_seconds);
         }

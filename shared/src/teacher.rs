@@ -107,7 +107,9 @@ impl TeacherConfig {
     }
 }
 
-/// A scripted teacher with its own seeded generator.
+/// A scripted teacher with its own seeded generator. It serialises whole
+/// (generator state included), so a checkpointed run resumes it exactly.
+#[derive(Clone, Serialize, Deserialize)]
 pub struct Teacher {
     config: TeacherConfig,
     rng: ChaCha8Rng,

@@ -216,6 +216,12 @@ impl VecEnv for HalfCheetah {
         Ok(())
     }
 
+    fn reseed(&mut self, seed: u64) {
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            env.rng = StdRng::seed_from_u64(seed.wrapping_add(i as u64));
+        }
+    }
+
     fn step(&mut self, actions: &[f32], out: &mut StepBatch) -> Result<(), EnvError> {
         let n = self.envs.len();
         check_step_batch(&self.spec, n, out)?;

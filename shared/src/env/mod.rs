@@ -105,6 +105,10 @@ pub trait VecEnv: Send {
     /// Apply `E * act_dim` actions (see the module docs for clipping), advance
     /// every env one step, reset those whose episode ended, fill `out`.
     fn step(&mut self, actions: &[f32], out: &mut StepBatch) -> Result<(), EnvError>;
+    /// Restart every env's random generator from `seed` (env i from `seed + i`).
+    /// Deterministic envs have nothing to reseed. A training loop reseeds at
+    /// each checkpoint boundary, so a run resumed there continues exactly.
+    fn reseed(&mut self, _seed: u64) {}
 }
 
 /// Which environment, with its settings: the `[env]` table of a run's config.
