@@ -158,13 +158,13 @@ impl Learner {
         if config.discovery.input == DiscriminatorInput::Prior && spec.prior_index.is_none() {
             bail!("discovery.input = prior, but env {} has no prior feature", spec.name);
         }
-        tch::manual_seed(config.seed as i64);
+        let mut init = ChaCha8Rng::seed_from_u64(config.seed ^ 0x1217_0F1E);
         let k = config.skills as i64;
         let (obs, act) = (spec.obs_dim as i64, spec.act_dim as i64);
         let s = &config.schedule;
         let explore_capacity = s.replay_capacity.min((s.explore_steps as usize).max(1) + spec.episode_len * s.num_envs);
         let skill_capacity = s.replay_capacity.min((s.skill_steps as usize).max(1) + spec.episode_len * s.num_envs);
-        let reward_model = RewardModel::new(spec.obs_dim, config.reward_model.clone(), device);
+        let reward_model = RewardModel::new(spec.obs_dim, config.reward_model.clone(), device, &mut init);
         let disc_dim = match config.discovery.input {
             DiscriminatorInput::State => obs,
             DiscriminatorInput::Prior => 1,
@@ -175,10 +175,10 @@ impl Learner {
             phase: Phase::Exploration,
             replay: Replay::new(replay_shape(&spec, explore_capacity)),
             skill_replay: Replay::new(replay_shape(&spec, skill_capacity)),
-            explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device),
-            skill_sac: Sac::new(obs + k, act, config.skill_sac.clone(), device),
-            density: Density::new(obs, k, &config.density, device),
-            disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device),
+            explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device, &mut init),
+            skill_sac: Sac::new(obs + k, act, config.skill_sac.clone(), device, &mut init),
+            density: Density::new(obs, k, &config.density, device, &mut init),
+            disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device, &mut init),
             reward_model,
             prefs: PreferenceData::default(),
             labels_used: 0,

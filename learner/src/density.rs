@@ -66,12 +66,12 @@ pub struct Density {
 }
 
 impl Density {
-    pub fn new(obs_dim: i64, codes: i64, config: &DensityConfig, device: Device) -> Self {
+    pub fn new(obs_dim: i64, codes: i64, config: &DensityConfig, device: Device, rng: &mut impl Rng) -> Self {
         let vs = VarStore::new(device);
         let enc_dims = [&[obs_dim + codes][..], &config.hidden, &[2 * config.latent]].concat();
         let dec_dims = [&[config.latent + codes][..], &config.hidden, &[obs_dim]].concat();
-        let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity);
-        let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity);
+        let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity, rng);
+        let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity, rng);
         let count = vs.root().zeros_no_train("count", &[1]);
         let mean = vs.root().zeros_no_train("mean", &[obs_dim]);
         let m2 = vs.root().zeros_no_train("m2", &[obs_dim]);
@@ -153,7 +153,7 @@ mod tests {
 
     #[test]
     fn running_statistics_match_the_whole_data() {
-        let mut d = Density::new(2, 2, &DensityConfig::default(), Device::Cpu);
+        let mut d = Density::new(2, 2, &DensityConfig::default(), Device::Cpu, &mut ChaCha8Rng::seed_from_u64(0));
         let a = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).reshape([2, 2]);
         let b = Tensor::from_slice(&[5.0f32, 6.0, 7.0, 8.0, 9.0, 10.0]).reshape([3, 2]);
         d.observe(&a);
@@ -168,9 +168,8 @@ mod tests {
     /// Trained on skill 0 near (0, 0), the density is higher there than far away.
     #[test]
     fn visited_states_have_higher_density() {
-        tch::manual_seed(6);
         let mut rng = ChaCha8Rng::seed_from_u64(6);
-        let mut d = Density::new(2, 2, &DensityConfig { lr: 1e-3, ..Default::default() }, Device::Cpu);
+        let mut d = Density::new(2, 2, &DensityConfig { lr: 1e-3, ..Default::default() }, Device::Cpu, &mut rng);
         let z = Tensor::zeros([256], (Kind::Int64, Device::Cpu));
         for _ in 0..300 {
             let s: Vec<f32> = (0..512).map(|_| rng.random_range(-0.2..0.2)).collect();

@@ -30,6 +30,11 @@ impl Activation {
 
 /// `dims[0] -> dims[1] -> ... -> dims[n]`, `hidden` after every layer but the
 /// last, `out` after the last. Weights are created under `path` as `l0`, `l1`, ...
+///
+/// Initialisation is PyTorch's default for `nn.Linear` (weight and bias
+/// uniform in +-1/sqrt(fan_in)), drawn from the caller's generator rather than
+/// libtorch's global one, so models built on different threads at once stay
+/// reproducible.
 #[derive(Debug)]
 pub struct Mlp {
     layers: Vec<nn::Linear>,
@@ -38,12 +43,18 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(path: &nn::Path, dims: &[i64], hidden: Activation, out: Activation) -> Self {
+    pub fn new(path: &nn::Path, dims: &[i64], hidden: Activation, out: Activation, rng: &mut impl rand::Rng) -> Self {
         assert!(dims.len() >= 2, "an MLP needs an input and an output size, got {dims:?}");
         let layers = dims
             .windows(2)
             .enumerate()
-            .map(|(i, w)| nn::linear(path / format!("l{i}"), w[0], w[1], Default::default()))
+            .map(|(i, w)| {
+                let p = path / format!("l{i}");
+                let bound = 1.0 / (w[0] as f64).sqrt();
+                let ws = p.var_copy("weight", &uniform(rng, &[w[1], w[0]], bound, path.device()));
+                let bs = p.var_copy("bias", &uniform(rng, &[w[1]], bound, path.device()));
+                nn::Linear { ws, bs: Some(bs) }
+            })
             .collect();
         Self { layers, hidden, out }
     }
@@ -78,9 +89,11 @@ mod tests {
 
     #[test]
     fn features_then_head_is_forward() {
-        tch::manual_seed(0);
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let mlp = Mlp::new(&vs.root(), &[3, 8, 5, 1], Activation::LeakyRelu, Activation::Tanh);
+        let mlp = Mlp::new(&vs.root(), &[3, 8, 5, 1], Activation::LeakyRelu, Activation::Tanh, &mut rng);
+        let w: Vec<f32> = Vec::try_from(mlp.layers[0].ws.flatten(0, -1)).unwrap();
+        assert!(w.iter().all(|v| v.abs() <= 1.0 / 3f32.sqrt()), "PyTorch's fan-in bound");
         let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
         let f = mlp.features(&x);
         assert_eq!(f.size(), [4, 5]);
@@ -89,6 +102,14 @@ mod tests {
         assert!(mlp.forward(&x).abs().max().double_value(&[]) <= 1.0, "tanh output");
         assert_eq!(vs.trainable_variables().len(), 6);
     }
+}
+
+/// A `dims`-shaped tensor uniform in `[-bound, bound]`, drawn from `rng`.
+pub fn uniform(rng: &mut impl rand::Rng, dims: &[i64], bound: f64, device: tch::Device) -> Tensor {
+    let n: i64 = dims.iter().product();
+    let b = bound as f32;
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-b..=b)).collect();
+    Tensor::from_slice(&v).reshape(dims).to_device(device)
 }
 
 /// A `dims`-shaped tensor of standard normal samples drawn from `rng`

@@ -138,10 +138,10 @@ pub struct RewardModel {
 }
 
 impl RewardModel {
-    pub fn new(obs_dim: usize, config: RewardModelConfig, device: Device) -> Self {
+    pub fn new(obs_dim: usize, config: RewardModelConfig, device: Device, rng: &mut impl Rng) -> Self {
         let dims = [&[obs_dim as i64][..], &config.hidden, &[1]].concat();
         let vs: Vec<VarStore> = (0..config.ensemble).map(|_| VarStore::new(device)).collect();
-        let members = vs.iter().map(|v| Mlp::new(&(v.root() / "r"), &dims, Activation::LeakyRelu, Activation::Tanh)).collect();
+        let members = vs.iter().map(|v| Mlp::new(&(v.root() / "r"), &dims, Activation::LeakyRelu, Activation::Tanh, rng)).collect();
         let opts = vs.iter().map(|v| Adam::new(v, config.lr)).collect();
         Self { obs_dim: obs_dim as i64, config, vs, members, opts }
     }
@@ -308,10 +308,9 @@ mod tests {
     /// Labels from a true reward r(x) = x on 1-d states: the model learns to rank by x.
     #[test]
     fn fits_a_monotone_reward_and_stops_early() {
-        tch::manual_seed(3);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let cfg = RewardModelConfig { hidden: vec![32, 32], lr: 3e-3, max_epochs: 300, stop_accuracy: 0.93, ..Default::default() };
-        let mut model = RewardModel::new(1, cfg, Device::Cpu);
+        let mut model = RewardModel::new(1, cfg, Device::Cpu, &mut rng);
         let mut data = PreferenceData::default();
         for _ in 0..200 {
             let a: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -328,8 +327,7 @@ mod tests {
 
     #[test]
     fn selection_prefers_uncertain_pairs() {
-        tch::manual_seed(4);
-        let model = RewardModel::new(1, RewardModelConfig { hidden: vec![8], ..Default::default() }, Device::Cpu);
+        let model = RewardModel::new(1, RewardModelConfig { hidden: vec![8], ..Default::default() }, Device::Cpu, &mut ChaCha8Rng::seed_from_u64(4));
         // Pair 1 compares a segment with itself: P = 0.5 for every member, so the
         // highest entropy and zero disagreement.
         let seg0 = Tensor::from_slice(&[-1.0f32, 0.3, 1.0]).reshape([3, 1, 1]);

@@ -144,14 +144,14 @@ pub struct Sac {
 
 impl Sac {
     /// Fresh networks for inputs of `in_dim` (= obs_dim + K) and `act_dim` actions.
-    pub fn new(in_dim: i64, act_dim: i64, config: SacConfig, device: Device) -> Self {
+    pub fn new(in_dim: i64, act_dim: i64, config: SacConfig, device: Device, rng: &mut impl Rng) -> Self {
         let (actor_vs, critic_vs, mut target_vs, alpha_vs) =
             (VarStore::new(device), VarStore::new(device), VarStore::new(device), VarStore::new(device));
         let dims = |i: i64, o: i64| [&[i][..], &config.hidden, &[o]].concat();
-        let actor = Mlp::new(&(actor_vs.root() / "pi"), &dims(in_dim, 2 * act_dim), Activation::Relu, Activation::Identity);
+        let actor = Mlp::new(&(actor_vs.root() / "pi"), &dims(in_dim, 2 * act_dim), Activation::Relu, Activation::Identity, rng);
         let q_dims = dims(in_dim + act_dim, 1);
-        let mk = |vs: &VarStore| {
-            [0, 1].map(|k| Mlp::new(&(vs.root() / format!("q{k}")), &q_dims, Activation::Relu, Activation::Identity))
+        let mut mk = |vs: &VarStore| {
+            [0, 1].map(|k| Mlp::new(&(vs.root() / format!("q{k}")), &q_dims, Activation::Relu, Activation::Identity, &mut *rng))
         };
         let q = mk(&critic_vs);
         let q_target = mk(&target_vs);
@@ -349,10 +349,9 @@ mod tests {
     /// action moves to 0.5.
     #[test]
     fn learns_a_bandit() {
-        tch::manual_seed(0);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let cfg = SacConfig { hidden: vec![32, 32], gamma: 0.0, lr: 3e-3, alpha_init: 0.01, learn_alpha: false, ..SacConfig::skills() };
-        let mut sac = Sac::new(1, 1, cfg, Device::Cpu);
+        let mut sac = Sac::new(1, 1, cfg, Device::Cpu, &mut rng);
         let x = Tensor::ones([64, 1], (Kind::Float, Device::Cpu));
         for _ in 0..600 {
             let a = sac.act(&x, Some(&mut rng));

@@ -96,13 +96,13 @@ pub struct VqVae {
 
 impl VqVae {
     /// K = `codes` skills over inputs of `input_dim`.
-    pub fn new(input_dim: i64, codes: i64, config: VqVaeConfig, device: Device) -> Self {
+    pub fn new(input_dim: i64, codes: i64, config: VqVaeConfig, device: Device, rng: &mut impl Rng) -> Self {
         let vs = VarStore::new(device);
         let enc_dims = [&[input_dim][..], &config.hidden, &[config.code_dim]].concat();
         let dec_dims: Vec<i64> = enc_dims.iter().rev().copied().collect();
-        let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity);
-        let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity);
-        let codebook = vs.root().randn("codebook", &[codes, config.code_dim], 0.0, 1.0);
+        let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity, rng);
+        let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity, rng);
+        let codebook = vs.root().var_copy("codebook", &crate::nn::gaussian(rng, &[codes, config.code_dim], device));
         let mean = vs.root().zeros_no_train("mean", &[input_dim]);
         let std = vs.root().ones_no_train("std", &[input_dim]);
         let opt = Adam::new(&vs, config.lr);
@@ -253,7 +253,6 @@ mod tests {
     /// Four well-separated clusters: four codes, each cluster one skill.
     #[test]
     fn discovers_separated_clusters() {
-        tch::manual_seed(5);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let centres = [[-0.8f32, -0.8], [0.8, -0.8], [-0.8, 0.8], [0.8, 0.8]];
         let pts: Vec<f32> = (0..2000).flat_map(|i| {
@@ -261,7 +260,7 @@ mod tests {
             [c[0] + rng.random_range(-0.1..0.1), c[1] + rng.random_range(-0.1..0.1)]
         }).collect();
         let data = Tensor::from_slice(&pts).reshape([2000, 2]);
-        let mut vq = VqVae::new(2, 4, VqVaeConfig { iterations: 600, ..Default::default() }, Device::Cpu);
+        let mut vq = VqVae::new(2, 4, VqVaeConfig { iterations: 600, ..Default::default() }, Device::Cpu, &mut rng);
         let report = vq.fit(&data, &mut rng).unwrap();
         assert_eq!(report.codes_used, 4, "{report:?}");
         let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();

@@ -1,0 +1,82 @@
+//! The learning core end to end, in-process, on the CI-sized Nav2D config:
+//! CDP concentrates skills in the preferred region and EDL does not; the same
+//! seed gives the same run; a resumed run equals the uninterrupted one.
+
+use std::path::PathBuf;
+
+use cdp_learner::config::{Method, RunConfig};
+use cdp_learner::inproc::{run, RunOptions, RunSummary};
+use cdp_tests::tests_file;
+
+fn ci_config() -> RunConfig {
+    RunConfig::load(&tests_file("../configs/nav2d_ci.toml")).expect("configs/nav2d_ci.toml")
+}
+
+fn train(config: RunConfig, options: &RunOptions) -> Option<RunSummary> {
+    run(config, options, |_, _| {}).expect("in-process run")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cdp-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn cdp_concentrates_skills_in_the_preferred_region_and_edl_does_not() {
+    let cdp = train(ci_config(), &RunOptions::default()).unwrap().eval;
+    let mut edl_config = ci_config();
+    edl_config.method = Method::Edl;
+    let edl = train(edl_config, &RunOptions::default()).unwrap().eval;
+    let (c, e) = (cdp.nav2d.as_ref().unwrap(), edl.nav2d.as_ref().unwrap());
+    println!("cdp: in_region {:.3}, F1 {:?}; edl: in_region {:.3}; true region {:.3}", c.in_region, c.region_f1, e.in_region, c.true_region_fraction);
+    assert!(c.in_region >= 0.5, "CDP skills should end in the preferred region: {:.3}", c.in_region);
+    assert!(e.in_region <= 0.3, "EDL skills should spread over the room: {:.3}", e.in_region);
+    assert!(c.in_region >= e.in_region + 0.3);
+    assert!(c.region_f1.unwrap() >= 0.5, "S_hat should overlap the true region: {:?}", c.region_f1);
+    assert!(c.distinct_skills >= 5, "skills should not collapse: {}", c.distinct_skills);
+    assert!(cdp.explore_oracle_return > edl.explore_oracle_return, "guided exploration earns more oracle return");
+}
+
+/// A shorter schedule for the exactness tests.
+fn short_config() -> RunConfig {
+    let mut c = ci_config();
+    c.schedule.explore_steps = 2400;
+    c.schedule.skill_steps = 1600;
+    c.schedule.checkpoint_every = 800;
+    c.validate().unwrap();
+    c
+}
+
+#[test]
+fn the_same_seed_gives_the_same_run() {
+    let a = train(short_config(), &RunOptions::default()).unwrap();
+    let b = train(short_config(), &RunOptions::default()).unwrap();
+    assert_eq!(serde_json::to_value(&a.eval).unwrap(), serde_json::to_value(&b.eval).unwrap());
+    assert_eq!(a.progress, b.progress);
+    let mut other = short_config();
+    other.seed += 1;
+    let c = train(other, &RunOptions::default()).unwrap();
+    assert_ne!(serde_json::to_value(&a.eval).unwrap(), serde_json::to_value(&c.eval).unwrap());
+}
+
+#[test]
+fn a_resumed_run_continues_exactly() {
+    let whole_dir = scratch("whole");
+    let whole = train(short_config(), &RunOptions { out_dir: Some(whole_dir.clone()), ..Default::default() }).unwrap();
+    let dir = scratch("resume");
+    let stopped = train(short_config(), &RunOptions { out_dir: Some(dir.clone()), stop_after_checkpoint_at: Some(2000), ..Default::default() });
+    assert!(stopped.is_none(), "the first leg stops at its checkpoint");
+    let meta = std::fs::read_to_string(dir.join("checkpoint/meta.json")).unwrap();
+    assert!(meta.contains("\"explore_steps\": 2400"), "checkpoint at the 2400-step boundary");
+    let resumed = train(short_config(), &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }).unwrap();
+    assert_eq!(serde_json::to_value(&whole.eval).unwrap(), serde_json::to_value(&resumed.eval).unwrap());
+    assert_eq!(whole.progress, resumed.progress);
+    // A checkpoint of another configuration is refused, naming the difference.
+    let mut other = short_config();
+    other.preference.beta = 0.5;
+    let err = run(other, &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }, |_, _| {}).unwrap_err();
+    assert!(format!("{err:#}").contains("preference.beta: 0.75 -> 0.5"), "{err:#}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&whole_dir);
+}
