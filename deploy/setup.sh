@@ -4,6 +4,9 @@
 #   deploy/setup.sh           CPU libtorch (about 0.5 GB) + MuJoCo + the Python reference env
 #   deploy/setup.sh --cuda    additionally the full CUDA 13 build of PyTorch (about 4.9 GB);
 #                             the learner then links libtorch_cuda
+#   deploy/setup.sh --torch-python
+#                             also install that full PyTorch as a Python package (for the
+#                             SAC benchmark's PyTorch-eager baseline); the build stays CPU
 #
 # Idempotent: every step leaves a stamp keyed by the hash of its inputs and is
 # skipped when the stamp matches, so a second run takes a second or two.
@@ -25,9 +28,11 @@ EOF
 }
 
 cuda=0
+torch_python=0
 for arg in "$@"; do
     case "$arg" in
         --cuda) cuda=1 ;;
+        --torch-python) torch_python=1 ;;
         -h|--help) usage; exit 0 ;;
         *) echo "setup.sh: unknown argument '$arg' (try --help)" >&2; exit 2 ;;
     esac
@@ -90,9 +95,10 @@ if ! stamp_ok assets "$key"; then
 fi
 
 # 4. libtorch 2.13.0 (what tch 0.26 expects).
-if [ "$cuda" = 1 ]; then
-    # The whole CUDA build, as pip installs it; libtorch is the torch package folder.
-    tvenv="$cache/venv-torch-cuda"
+# The whole CUDA build of torch, as pip installs it (for --cuda and --torch-python).
+tvenv="$cache/venv-torch-cuda"
+install_full_torch() {
+    local key
     key=$(key_of "$req/torch-cuda.txt")
     if ! stamp_ok torch-cuda "$key"; then
         say "installing the full CUDA build of torch 2.13.0 into $tvenv (about 4.9 GB)"
@@ -102,6 +108,14 @@ if [ "$cuda" = 1 ]; then
             --require-hashes --no-deps -r "$req/torch-cuda.txt"
         stamp_set torch-cuda "$key"
     fi
+}
+if [ "$torch_python" = 1 ]; then
+    install_full_torch
+    say "PyTorch for Python: $tvenv/bin/python"
+fi
+if [ "$cuda" = 1 ]; then
+    # libtorch is the torch package folder of the full install.
+    install_full_torch
     libtorch=$("$tvenv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/torch
 else
     # Only the CPU libraries of the wheel, plus the two CUDA runtime libraries
@@ -162,5 +176,7 @@ MUJOCO_DYNAMIC_LINK_DIR = { value = "$mujoco", force = true }
 CDP_ASSETS_DIR = { value = "$assets", force = true }
 CDP_PYTHON = { value = "$venv/bin/python", force = true }
 CDP_TORCH_VARIANT = { value = "$variant", force = true }
+# The full PyTorch for Python (exists after --cuda or --torch-python), for the SAC benchmark.
+CDP_TORCH_PYTHON = { value = "$tvenv/bin/python", force = true }
 EOF
 say "ready ($variant): libtorch $libtorch, MuJoCo $mujoco, assets $assets"

@@ -45,30 +45,41 @@ impl Adam {
         }
     }
 
-    /// Zero the gradients, back-propagate `loss`, take one step.
+    /// One step down the gradient of `loss` with respect to these parameters
+    /// only. The gradients are returned by autograd, not accumulated into
+    /// `.grad`, so nothing needs zeroing and no other network's gradients
+    /// are computed (the actor's loss never pays for the critics' weight gradients).
+    pub fn minimise(&mut self, loss: &Tensor) {
+        let grads = Tensor::run_backward(&[loss], &self.params, false, false);
+        self.step_with(&grads);
+    }
+
+    /// Zero the stored gradients, back-propagate `loss` into them, take one step.
     pub fn backward_step(&mut self, loss: &Tensor) {
         self.zero_grad();
         loss.backward();
-        self.step();
+        let grads: Vec<Tensor> = self.params.iter().map(Tensor::grad).collect();
+        self.step_with(&grads);
     }
 
-    /// One update from the gradients currently stored on the parameters.
-    pub fn step(&mut self) {
+    /// One update from `grads` (one per parameter; undefined ones are skipped).
+    pub fn step_with(&mut self, grads: &[Tensor]) {
         self.step += 1;
         let t = self.step as i32;
         let bias1 = 1.0 - self.beta1.powi(t);
         let bias2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
         let step_size = self.lr / bias1;
+        // p += m / d with d = -(sqrt(v) / sqrt(1 - b2^t) + eps) / step_size: 7 kernels per tensor.
+        let (scale, shift) = (-1.0 / (bias2_sqrt * step_size), -self.eps / step_size);
         tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
+            for (((p, m), v), g) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v).zip(grads) {
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.lerp_(&g, 1.0 - self.beta1);
+                let _ = m.lerp_(g, 1.0 - self.beta1);
                 let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
-                let denom = v.sqrt().g_div_scalar_(bias2_sqrt).g_add_scalar_(self.eps);
-                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                let denom = v.sqrt().g_mul_scalar_(scale).g_add_scalar_(shift);
+                let _ = p.addcdiv_(m, &denom);
             }
         });
     }
@@ -124,8 +135,13 @@ mod tests {
     fn matches_hand_computed_steps() {
         let p = Tensor::from_slice(&[1.0f32, -2.0]).set_requires_grad(true);
         let mut opt = Adam::over(vec![p.shallow_clone()], 0.1);
-        for _ in 0..2 {
-            opt.backward_step(&p.square().sum(Kind::Float));
+        for k in 0..2 {
+            // Both ways of getting the gradient take the same step.
+            if k == 0 {
+                opt.minimise(&p.square().sum(Kind::Float));
+            } else {
+                opt.backward_step(&p.square().sum(Kind::Float));
+            }
         }
         // Step 1: g = 2p = (2, -4); m = 0.1g, v = 0.001g^2, m_hat = g, v_hat = g^2,
         // so p moves by -lr * sign(g) (up to eps): (0.9, -1.9).

@@ -121,7 +121,7 @@ impl Density {
         self.observe(s);
         let noise = gaussian(rng, &[s.size()[0], self.latent], s.device());
         let loss = self.nelbo(s, z, &noise).mean(Kind::Float);
-        self.opt.backward_step(&loss);
+        self.opt.minimise(&loss);
         loss.double_value(&[])
     }
 

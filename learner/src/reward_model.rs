@@ -242,7 +242,7 @@ impl RewardModel {
                     let (s0, s1, y) = (seg0.index_select(0, &idx), seg1.index_select(0, &idx), y0.index_select(0, &idx));
                     let (r0, r1) = (self.member_returns(m, &s0), self.member_returns(m, &s1));
                     let loss = bt_loss(&r0, &r1, &y);
-                    self.opts[m].backward_step(&loss);
+                    self.opts[m].minimise(&loss);
                     loss_sum += loss.double_value(&[]);
                     steps += 1;
                     // Accuracy on decided labels: the predicted side matches the label.

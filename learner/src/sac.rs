@@ -139,6 +139,8 @@ pub struct Sac {
     actor_opt: Adam,
     critic_opt: Adam,
     alpha_opt: Adam,
+    /// (target variable, critic variable), matched by name once.
+    target_pairs: Vec<(Tensor, Tensor)>,
     updates: u64,
 }
 
@@ -161,7 +163,13 @@ impl Sac {
         let actor_opt = Adam::new(&actor_vs, config.lr);
         let critic_opt = Adam::new(&critic_vs, config.lr);
         let alpha_opt = Adam::new(&alpha_vs, config.lr);
+        let critic_vars = critic_vs.variables();
+        let mut target_pairs: Vec<(String, Tensor, Tensor)> =
+            target_vs.variables().into_iter().map(|(n, t)| (n.clone(), t, critic_vars[&n].shallow_clone())).collect();
+        target_pairs.sort_by(|a, b| a.0.cmp(&b.0));
+        let target_pairs = target_pairs.into_iter().map(|(_, t, s)| (t, s)).collect();
         Self {
+            target_pairs,
             target_entropy: -(act_dim as f64),
             act_dim,
             config,
@@ -246,23 +254,20 @@ impl Sac {
         });
         let (q1, q2) = Self::q_min(&self.q, &batch.x, &batch.action);
         let critic_loss = (&q1 - &target).square().mean(Kind::Float) + (&q2 - &target).square().mean(Kind::Float);
-        self.critic_opt.backward_step(&critic_loss);
+        self.critic_opt.minimise(&critic_loss);
 
         let noise = gaussian(rng, &[b, self.act_dim], device);
         let (a, logp) = self.sample(&batch.x, &noise);
         let (pq1, pq2) = Self::q_min(&self.q, &batch.x, &a);
         let actor_loss = (&logp * alpha - pq1.minimum(&pq2)).mean(Kind::Float);
-        self.actor_opt.backward_step(&actor_loss);
-        // The actor step left gradients on the critics; the next critic step zeroes them.
+        self.actor_opt.minimise(&actor_loss);
         if self.config.learn_alpha {
             let alpha_loss = -(&self.log_alpha * (logp.detach() + self.target_entropy)).mean(Kind::Float);
-            self.alpha_opt.backward_step(&alpha_loss);
+            self.alpha_opt.minimise(&alpha_loss);
         }
         tch::no_grad(|| {
-            let tau = self.config.tau;
-            let src = self.critic_vs.variables();
-            for (name, mut t) in self.target_vs.variables() {
-                let _ = t.lerp_(&src[&name], tau);
+            for (t, s) in self.target_pairs.iter_mut() {
+                let _ = t.lerp_(s, self.config.tau);
             }
         });
         self.updates += 1;

@@ -161,7 +161,7 @@ impl VqVae {
             let rows: Vec<i64> = (0..bs).map(|_| rng.random_range(0..n)).collect();
             let x = x_all.index_select(0, &Tensor::from_slice(&rows).to_device(device));
             let (loss, recon, k) = self.loss(&x);
-            self.opt.backward_step(&loss);
+            self.opt.minimise(&loss);
             recon_sum += recon.double_value(&[]);
             for c in Vec::<i64>::try_from(k)? {
                 used[c as usize] = true;

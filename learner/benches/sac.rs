@@ -1,0 +1,158 @@
+//! SAC update benchmark: our tch update against the same update in PyTorch
+//! eager from Python, and against this machine's matmul throughput.
+//!
+//! `cargo bench -p cdp-learner --bench sac [-- --quick]` prints, for batch 256
+//! and 2 x 300 networks, at Nav2D's shapes (s ++ onehot(z): 2 + 10 inputs, 2
+//! actions) and HalfCheetah's (17 + 10, 6):
+//! 1. updates/s of `Sac::update` and of `benches/sac_reference.py` (PyTorch
+//!    eager, the same thread count), and their ratio (target > 1);
+//! 2. the update's matmul FLOPs divided by its time, against the time the same
+//!    matmuls take alone (target >= 60%).
+//! The PyTorch side needs `deploy/setup.sh --torch-python`; without it that
+//! column is skipped with a note.
+
+use std::io::Write;
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use cdp_learner::sac::{Sac, SacBatch, SacConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+const BATCH: i64 = 256;
+const HIDDEN: [i64; 2] = [300, 300];
+
+fn layers(i: i64, o: i64) -> Vec<(i64, i64)> {
+    let dims = [&[i][..], &HIDDEN, &[o]].concat();
+    dims.windows(2).map(|w| (w[0], w[1])).collect()
+}
+
+/// The matmuls one update runs, as (m, k, n) with a count each.
+fn update_matmuls(in_dim: i64, act: i64) -> Vec<((i64, i64, i64), usize)> {
+    let (a, q) = (layers(in_dim, 2 * act), layers(in_dim + act, 1));
+    let b = BATCH;
+    let mut v = Vec::new();
+    let fwd = |v: &mut Vec<_>, net: &[(i64, i64)], n: usize| net.iter().for_each(|&(i, o)| v.push(((b, i, o), n)));
+    // Backward: grads of the weights being trained (o x b x i), grads of the inputs
+    // (b x o x i) of every layer whose input needs one. These are the matmuls the
+    // update needs; the actor's loss needs no critic weight gradients.
+    let bwd = |v: &mut Vec<_>, net: &[(i64, i64)], n: usize, weights: bool, first_input: bool| {
+        for (k, &(i, o)) in net.iter().enumerate() {
+            if weights {
+                v.push(((o, b, i), n));
+            }
+            if k > 0 || first_input {
+                v.push(((b, o, i), n));
+            }
+        }
+    };
+    fwd(&mut v, &a, 1); // target: a' ~ pi(x')
+    fwd(&mut v, &q, 2); // target: Q'_1, Q'_2
+    fwd(&mut v, &q, 2); // critic loss
+    bwd(&mut v, &q, 2, true, false);
+    fwd(&mut v, &a, 1); // actor loss: a~ ~ pi(x)
+    fwd(&mut v, &q, 2);
+    bwd(&mut v, &q, 2, false, true); // through Q to a~
+    bwd(&mut v, &a, 1, true, false);
+    v
+}
+
+fn flops(mm: &[((i64, i64, i64), usize)]) -> f64 {
+    mm.iter().map(|&((m, k, n), c)| 2.0 * (m * k * n) as f64 * c as f64).sum()
+}
+
+/// Seconds the matmuls of one update take alone (each shape timed on its own).
+fn matmul_seconds(mm: &[((i64, i64, i64), usize)], reps: usize) -> f64 {
+    mm.iter()
+        .map(|&((m, k, n), c)| {
+            let x = Tensor::randn([m, k], (Kind::Float, Device::Cpu));
+            let w = Tensor::randn([k, n], (Kind::Float, Device::Cpu));
+            for _ in 0..10 {
+                let _ = x.mm(&w);
+            }
+            let start = Instant::now();
+            for _ in 0..reps {
+                let _ = x.mm(&w);
+            }
+            start.elapsed().as_secs_f64() / reps as f64 * c as f64
+        })
+        .sum()
+}
+
+fn rust_seconds_per_update(in_dim: i64, act: i64, updates: usize) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let config = SacConfig { hidden: HIDDEN.to_vec(), ..SacConfig::exploration() };
+    let mut sac = Sac::new(in_dim, act, config, Device::Cpu, &mut rng);
+    let batch = SacBatch {
+        x: Tensor::randn([BATCH, in_dim], (Kind::Float, Device::Cpu)),
+        action: Tensor::rand([BATCH, act], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+        reward: Tensor::randn([BATCH], (Kind::Float, Device::Cpu)),
+        next_x: Tensor::randn([BATCH, in_dim], (Kind::Float, Device::Cpu)),
+    };
+    for _ in 0..20 {
+        sac.update(&batch, &mut rng);
+    }
+    let start = Instant::now();
+    for _ in 0..updates {
+        sac.update(&batch, &mut rng);
+    }
+    start.elapsed().as_secs_f64() / updates as f64
+}
+
+fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32) -> Result<f64, String> {
+    let python = std::env::var("CDP_TORCH_PYTHON")
+        .ok()
+        .or_else(|| option_env!("CDP_TORCH_PYTHON").map(String::from))
+        .filter(|p| std::path::Path::new(p).exists())
+        .ok_or("no PyTorch for Python (run deploy/setup.sh --torch-python)")?;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/sac_reference.py");
+    let mut child = Command::new(&python)
+        .arg(script)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .map_err(|e| format!("starting {python}: {e}"))?;
+    let input = serde_json::json!({"in_dim": in_dim, "act_dim": act, "hidden": HIDDEN, "batch": BATCH, "updates": updates, "warmup": 20, "threads": threads});
+    child.stdin.take().unwrap().write_all(input.to_string().as_bytes()).map_err(|e| e.to_string())?;
+    let out = child.wait_with_output().map_err(|e| e.to_string())?;
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).map_err(|e| format!("reading the Python result: {e}"))?;
+    Ok(v["seconds"].as_f64().ok_or("no seconds")? / updates as f64)
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let (updates, reps) = if quick { (30, 5) } else { (300, 50) };
+    let threads = tch::get_num_threads();
+    println!("SAC update benchmark: batch {BATCH}, hidden {HIDDEN:?}, {threads} threads, {updates} updates per side");
+    for (name, obs, act) in [("nav2d", 2i64, 2i64), ("half_cheetah", 17, 6)] {
+        let in_dim = obs + 10;
+        // Interleave the two sides twice and keep the better of each, so a slow
+        // phase of the machine does not favour either.
+        let mut ours = f64::INFINITY;
+        let mut theirs: Result<f64, String> = Err("not run".into());
+        for _ in 0..2 {
+            ours = ours.min(rust_seconds_per_update(in_dim, act, updates));
+            theirs = match (python_seconds_per_update(in_dim, act, updates, threads), theirs) {
+                (Ok(t), Ok(best)) => Ok(t.min(best)),
+                (r, _) => r,
+            };
+        }
+        let mm = update_matmuls(in_dim, act);
+        let (f, limit) = (flops(&mm), matmul_seconds(&mm, reps));
+        println!("  {name:<13} ours {:>7.1} updates/s ({:.2} ms)", 1.0 / ours, ours * 1e3);
+        match &theirs {
+            Ok(t) => println!("  {:<13} PyTorch eager {:>7.1} updates/s ({:.2} ms): ours is {:.2}x (target > 1)", "", 1.0 / t, t * 1e3, t / ours),
+            Err(why) => println!("  {:<13} PyTorch eager skipped: {why}", ""),
+        }
+        println!(
+            "  {:<13} {:.1} MFLOP per update: {:.1} GFLOP/s achieved, matmuls alone {:.1} GFLOP/s: {:.0}% of the matmul limit (target >= 60%)",
+            "",
+            f / 1e6,
+            f / ours / 1e9,
+            f / limit / 1e9,
+            100.0 * limit / ours
+        );
+    }
+}
