@@ -28,22 +28,34 @@ fn layers(i: i64, o: i64) -> Vec<(i64, i64)> {
     dims.windows(2).map(|w| (w[0], w[1])).collect()
 }
 
-/// The matmuls one update runs, as (m, k, n) with a count each.
-fn update_matmuls(in_dim: i64, act: i64) -> Vec<((i64, i64, i64), usize)> {
+/// One matmul shape: `batch` independent (m x k) . (k x n) products, run `count` times per update.
+#[derive(Clone, Copy)]
+struct Mm {
+    batch: i64,
+    m: i64,
+    k: i64,
+    n: i64,
+    count: usize,
+}
+
+/// The matmuls one update needs. The actor's layers are plain matmuls; the twin
+/// critics run as one batched matmul of 2 per layer (as `Sac` runs them; the
+/// PyTorch baseline runs two networks, the same arithmetic).
+fn update_matmuls(in_dim: i64, act: i64) -> Vec<Mm> {
     let (a, q) = (layers(in_dim, 2 * act), layers(in_dim + act, 1));
     let b = BATCH;
     let mut v = Vec::new();
-    let fwd = |v: &mut Vec<_>, net: &[(i64, i64)], n: usize| net.iter().for_each(|&(i, o)| v.push(((b, i, o), n)));
+    let fwd = |v: &mut Vec<Mm>, net: &[(i64, i64)], batch: i64| net.iter().for_each(|&(i, o)| v.push(Mm { batch, m: b, k: i, n: o, count: 1 }));
     // Backward: grads of the weights being trained (o x b x i), grads of the inputs
-    // (b x o x i) of every layer whose input needs one. These are the matmuls the
-    // update needs; the actor's loss needs no critic weight gradients.
-    let bwd = |v: &mut Vec<_>, net: &[(i64, i64)], n: usize, weights: bool, first_input: bool| {
+    // (b x o x i) of every layer whose input needs one. The actor's loss needs no
+    // critic weight gradients.
+    let bwd = |v: &mut Vec<Mm>, net: &[(i64, i64)], batch: i64, weights: bool, first_input: bool| {
         for (k, &(i, o)) in net.iter().enumerate() {
             if weights {
-                v.push(((o, b, i), n));
+                v.push(Mm { batch, m: o, k: b, n: i, count: 1 });
             }
             if k > 0 || first_input {
-                v.push(((b, o, i), n));
+                v.push(Mm { batch, m: b, k: o, n: i, count: 1 });
             }
         }
     };
@@ -58,24 +70,30 @@ fn update_matmuls(in_dim: i64, act: i64) -> Vec<((i64, i64, i64), usize)> {
     v
 }
 
-fn flops(mm: &[((i64, i64, i64), usize)]) -> f64 {
-    mm.iter().map(|&((m, k, n), c)| 2.0 * (m * k * n) as f64 * c as f64).sum()
+fn flops(mm: &[Mm]) -> f64 {
+    mm.iter().map(|x| 2.0 * (x.batch * x.m * x.k * x.n) as f64 * x.count as f64).sum()
 }
 
-/// Seconds the matmuls of one update take alone (each shape timed on its own).
-fn matmul_seconds(mm: &[((i64, i64, i64), usize)], reps: usize) -> f64 {
+/// Seconds the matmuls of one update take alone (each shape timed on its own, best of 3).
+fn matmul_seconds(mm: &[Mm], reps: usize) -> f64 {
     mm.iter()
-        .map(|&((m, k, n), c)| {
-            let x = Tensor::randn([m, k], (Kind::Float, Device::Cpu));
-            let w = Tensor::randn([k, n], (Kind::Float, Device::Cpu));
+        .map(|x| {
+            let a = Tensor::randn([x.batch, x.m, x.k], (Kind::Float, Device::Cpu));
+            let w = Tensor::randn([x.batch, x.k, x.n], (Kind::Float, Device::Cpu));
+            let run = || if x.batch == 1 { a.get(0).mm(&w.get(0)) } else { a.bmm(&w) };
             for _ in 0..10 {
-                let _ = x.mm(&w);
+                let _ = run();
             }
-            let start = Instant::now();
-            for _ in 0..reps {
-                let _ = x.mm(&w);
-            }
-            start.elapsed().as_secs_f64() / reps as f64 * c as f64
+            let best = (0..3)
+                .map(|_| {
+                    let start = Instant::now();
+                    for _ in 0..reps {
+                        let _ = run();
+                    }
+                    start.elapsed().as_secs_f64() / reps as f64
+                })
+                .fold(f64::INFINITY, f64::min);
+            best * x.count as f64
         })
         .sum()
 }

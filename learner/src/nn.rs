@@ -102,6 +102,95 @@ mod tests {
         assert!(mlp.forward(&x).abs().max().double_value(&[]) <= 1.0, "tanh output");
         assert_eq!(vs.trainable_variables().len(), 6);
     }
+
+    /// An ensemble computes what its members would compute one by one.
+    #[test]
+    fn ensemble_members_are_independent_mlps() {
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let e = EnsembleMlp::new(&vs.root(), 3, &[4, 6, 2], Activation::Relu, Activation::Tanh, &mut rng);
+        let x = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
+        let out = e.forward_shared(&x);
+        assert_eq!(out.size(), [3, 5, 2]);
+        for m in 0..3 {
+            let h = (x.matmul(&e.w[0].get(m)) + e.b[0].get(m)).relu();
+            let y = (h.matmul(&e.w[1].get(m)) + e.b[1].get(m)).tanh();
+            assert!(out.get(m).allclose(&y, 1e-5, 1e-6, false), "member {m}");
+        }
+        // Different inputs per member.
+        let xs = Tensor::randn([3, 5, 4], (Kind::Float, Device::Cpu));
+        let per = e.forward(&xs);
+        assert!(per.get(1).allclose(&e.forward_shared(&xs.get(1)).get(1), 1e-5, 1e-6, false));
+    }
+}
+
+/// M MLPs of the same shape evaluated together with batched matmuls: the twin
+/// critics of SAC and the reward model's ensemble. Member m's layer l has
+/// weight `w[l][m]` (`in x out`) and bias `b[l][m]`, initialised as [`Mlp`]
+/// would initialise it. Mathematically M independent networks; one kernel
+/// per layer instead of M.
+#[derive(Debug)]
+pub struct EnsembleMlp {
+    members: i64,
+    w: Vec<Tensor>,
+    b: Vec<Tensor>,
+    hidden: Activation,
+    out: Activation,
+}
+
+impl EnsembleMlp {
+    pub fn new(path: &nn::Path, members: i64, dims: &[i64], hidden: Activation, out: Activation, rng: &mut impl rand::Rng) -> Self {
+        assert!(dims.len() >= 2 && members >= 1, "an ensemble needs members and layer sizes, got {members} x {dims:?}");
+        let (mut w, mut b) = (Vec::new(), Vec::new());
+        for (i, d) in dims.windows(2).enumerate() {
+            let bound = 1.0 / (d[0] as f64).sqrt();
+            let p = path / format!("l{i}");
+            w.push(p.var_copy("weight", &uniform(rng, &[members, d[0], d[1]], bound, path.device())));
+            b.push(p.var_copy("bias", &uniform(rng, &[members, 1, d[1]], bound, path.device())));
+        }
+        Self { members, w, b, hidden, out }
+    }
+
+    pub fn members(&self) -> i64 {
+        self.members
+    }
+
+    /// Each member on its own inputs: `[M, N, in]` -> `[M, N, out]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.head(&self.features(x))
+    }
+
+    /// Every member on the same inputs: `[N, in]` -> `[M, N, out]`.
+    pub fn forward_shared(&self, x: &Tensor) -> Tensor {
+        self.forward(&self.expand(x))
+    }
+
+    fn expand(&self, x: &Tensor) -> Tensor {
+        let s = x.size();
+        x.unsqueeze(0).expand([self.members, s[0], s[1]], false)
+    }
+
+    /// Outputs of the last hidden layer: `[M, N, in]` -> `[M, N, hidden_last]`.
+    pub fn features(&self, x: &Tensor) -> Tensor {
+        let n = self.w.len() - 1;
+        (0..n).fold(x.shallow_clone(), |h, l| self.hidden.apply(self.b[l].baddbmm(&h, &self.w[l], 1.0, 1.0)))
+    }
+
+    /// [`EnsembleMlp::features`] with shared inputs `[N, in]`.
+    pub fn features_shared(&self, x: &Tensor) -> Tensor {
+        self.features(&self.expand(x))
+    }
+
+    /// The last layer and output activation on features `[M, N, h]`.
+    pub fn head(&self, h: &Tensor) -> Tensor {
+        let l = self.w.len() - 1;
+        self.out.apply(self.b[l].baddbmm(h, &self.w[l], 1.0, 1.0))
+    }
+
+    /// Size of [`EnsembleMlp::features`].
+    pub fn feature_dim(&self) -> i64 {
+        self.w.last().expect("at least one layer").size()[1]
+    }
 }
 
 /// A `dims`-shaped tensor uniform in `[-bound, bound]`, drawn from `rng`.

@@ -26,7 +26,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{load_vars, save_vars};
-use crate::nn::{gaussian, Activation, Mlp};
+use crate::nn::{gaussian, Activation, EnsembleMlp, Mlp};
 
 /// SAC settings (one `[sac]`-style table; two of them in a run: exploration and skills).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -133,8 +133,9 @@ pub struct Sac {
     target_vs: VarStore,
     alpha_vs: VarStore,
     actor: Mlp,
-    q: [Mlp; 2],
-    q_target: [Mlp; 2],
+    /// The twin critics Q_1, Q_2, evaluated together.
+    q: EnsembleMlp,
+    q_target: EnsembleMlp,
     log_alpha: Tensor,
     actor_opt: Adam,
     critic_opt: Adam,
@@ -152,11 +153,8 @@ impl Sac {
         let dims = |i: i64, o: i64| [&[i][..], &config.hidden, &[o]].concat();
         let actor = Mlp::new(&(actor_vs.root() / "pi"), &dims(in_dim, 2 * act_dim), Activation::Relu, Activation::Identity, rng);
         let q_dims = dims(in_dim + act_dim, 1);
-        let mut mk = |vs: &VarStore| {
-            [0, 1].map(|k| Mlp::new(&(vs.root() / format!("q{k}")), &q_dims, Activation::Relu, Activation::Identity, &mut *rng))
-        };
-        let q = mk(&critic_vs);
-        let q_target = mk(&target_vs);
+        let q = EnsembleMlp::new(&(critic_vs.root() / "q"), 2, &q_dims, Activation::Relu, Activation::Identity, rng);
+        let q_target = EnsembleMlp::new(&(target_vs.root() / "q"), 2, &q_dims, Activation::Relu, Activation::Identity, rng);
         target_vs.copy(&critic_vs).expect("target and critic have the same variables");
         target_vs.freeze();
         let log_alpha = alpha_vs.root().var_copy("log_alpha", &Tensor::from(config.alpha_init.ln() as f32));
@@ -236,9 +234,10 @@ impl Sac {
         })
     }
 
-    fn q_min(nets: &[Mlp; 2], x: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
-        let xa = Tensor::cat(&[x, a], -1);
-        (nets[0].forward(&xa).squeeze_dim(-1), nets[1].forward(&xa).squeeze_dim(-1))
+    /// Q_1(x, a) and Q_2(x, a), each `[B]`.
+    fn q_min(nets: &EnsembleMlp, x: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
+        let q = nets.forward_shared(&Tensor::cat(&[x, a], -1)).squeeze_dim(-1);
+        (q.get(0), q.get(1))
     }
 
     /// One SAC update on `batch` (critics, then actor and alpha, then targets).
@@ -350,8 +349,8 @@ mod tests {
         assert!(log1m_tanh_sq(&u).allclose(&direct, 1e-4, 1e-4, false));
     }
 
-    /// On a one-step bandit with reward -(a - 0.5)^2 (gamma ~ 0), the deterministic
-    /// action moves to 0.5.
+    /// On a one-step bandit with reward -(a - 0.5)^2 (gamma 0) and random actions in
+    /// the batches, the critics learn the reward and the deterministic action moves to 0.5.
     #[test]
     fn learns_a_bandit() {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -359,7 +358,8 @@ mod tests {
         let mut sac = Sac::new(1, 1, cfg, Device::Cpu, &mut rng);
         let x = Tensor::ones([64, 1], (Kind::Float, Device::Cpu));
         for _ in 0..600 {
-            let a = sac.act(&x, Some(&mut rng));
+            // Off-policy data: uniformly random actions, as a replay buffer would hold early on.
+            let a = crate::nn::uniform(&mut rng, &[64, 1], 1.0, Device::Cpu);
             let reward = -(&a - 0.5).square().squeeze_dim(-1);
             sac.update(&SacBatch { x: x.shallow_clone(), action: a, reward, next_x: x.shallow_clone() }, &mut rng);
         }
