@@ -15,3 +15,5 @@ bash deploy/setup.sh
 cargo build --release --workspace --all-targets
 cargo test --release --workspace
 cargo bench -p cdp-shared --bench envs -- --quick
+# The PyTorch-eager column of the SAC benchmark appears after `deploy/setup.sh --torch-python`.
+cargo bench -p cdp-learner --bench sac -- --quick

@@ -293,6 +293,33 @@ impl RunConfig {
         Self::from_toml(&text, &path.display().to_string())
     }
 
+    /// This configuration with `key=value` overrides (`seed=3`,
+    /// `schedule.explore_steps=20000`, `discovery.input="prior"`), validated.
+    /// Values are TOML; a bare word is taken as a string.
+    pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
+        let mut root = toml::Table::try_from(self).context("serialising the configuration")?;
+        for set in sets {
+            let (key, value) = set.split_once('=').with_context(|| format!("override '{set}' is not key=value"))?;
+            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .map(|mut t| t.remove("v").expect("parsed"))
+                .unwrap_or_else(|_| toml::Value::String(value.to_string()));
+            let mut parts: Vec<&str> = key.trim().split('.').collect();
+            let last = parts.pop().expect("split yields one part");
+            let mut table = &mut root;
+            for (depth, part) in parts.iter().enumerate() {
+                table = match table.get_mut(*part) {
+                    Some(toml::Value::Table(t)) => t,
+                    _ => bail!("override '{set}': no table '{}'", parts[..=depth].join(".")),
+                };
+            }
+            if !table.contains_key(last) && !(last == "typical_return" || last == "xml") {
+                bail!("override '{set}': no field '{key}'; valid here: {}", table.keys().cloned().collect::<Vec<_>>().join(", "));
+            }
+            table.insert(last.to_string(), value);
+        }
+        Self::from_toml(&toml::to_string(&root)?, "the overridden configuration")
+    }
+
     /// The whole configuration as TOML (what a run records).
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("a RunConfig always serialises")
@@ -382,6 +409,17 @@ pub fn diff(a: &RunConfig, b: &RunConfig) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn overrides_set_fields_and_refuse_unknown_ones() {
+        let c = RunConfig::from_toml("", "t").unwrap();
+        let o = c.with_overrides(&["seed=5".into(), "schedule.explore_steps=2000".into(), "schedule.random_steps=100".into(), "method=edl".into()]).unwrap();
+        assert_eq!((o.seed, o.schedule.explore_steps, o.method), (5, 2000, Method::Edl));
+        let e = format!("{:#}", c.with_overrides(&["schedule.explor=1".into()]).unwrap_err());
+        assert!(e.contains("no field 'schedule.explor'") && e.contains("explore_steps"), "{e}");
+        let e = format!("{:#}", c.with_overrides(&["preference.beta=2".into()]).unwrap_err());
+        assert!(e.contains("beta 2"), "{e}");
+    }
 
     #[test]
     fn diff_names_the_changed_fields() {

@@ -32,12 +32,10 @@ enum Command {
         /// Folder for eval.json.
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Override the config's seed.
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Override the config's method (cdp, edl, smm, smm_prior).
-        #[arg(long)]
-        method: Option<String>,
+        /// Override a config field, TOML value: --set seed=3 --set discovery.input=prior
+        /// --set schedule.explore_steps=20000 (repeatable; checked like the file).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         /// Seconds between progress lines.
         #[arg(long, default_value_t = 10.0)]
         progress_every: f64,
@@ -56,16 +54,8 @@ enum Command {
 fn main() -> Result<()> {
     cdp_shared::logging::init();
     match Cli::parse().command {
-        Command::Train { config, out, seed, method, progress_every, resume } => {
-            let mut cfg = RunConfig::load(&config)?;
-            if let Some(seed) = seed {
-                cfg.seed = seed;
-            }
-            if let Some(m) = method {
-                cfg.method = serde_json::from_value(serde_json::Value::String(m.clone()))
-                    .map_err(|_| anyhow::anyhow!("unknown method '{m}'; valid: cdp, edl, smm, smm_prior"))?;
-                cfg.validate()?;
-            }
+        Command::Train { config, out, sets, progress_every, resume } => {
+            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
             let total = cfg.schedule.explore_steps + cfg.schedule.skill_steps;
             let options = inproc::RunOptions { out_dir: out, progress_every, resume, stop_after_checkpoint_at: None };
             let summary = inproc::run(cfg, &options, |p, phase| {
