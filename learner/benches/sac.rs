@@ -143,7 +143,7 @@ fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let (updates, reps) = if quick { (30, 5) } else { (300, 50) };
     let threads = tch::get_num_threads();
-    println!("SAC update benchmark: batch {BATCH}, hidden {HIDDEN:?}, {threads} threads, {updates} updates per side");
+    println!("SAC update benchmark: batch {BATCH}, hidden {HIDDEN:?}, {threads} threads, {updates} updates per side{}", if quick { " (--quick: a smoke run, figures indicative only)" } else { "" });
     for (name, obs, act) in [("nav2d", 2i64, 2i64), ("half_cheetah", 17, 6)] {
         let in_dim = obs + 10;
         // Interleave the two sides twice and keep the better of each, so a slow

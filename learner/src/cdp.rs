@@ -101,21 +101,11 @@ struct Pending {
     sent: bool,
 }
 
-pub struct Learner {
-    config: RunConfig,
-    spec: EnvSpec,
-    device: Device,
-    k: i64,
+/// The small state of a [`Learner`]: serialised whole into a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct LearnerState {
     rng: ChaCha8Rng,
     phase: Phase,
-    replay: Replay,
-    skill_replay: Replay,
-    explore_sac: Sac,
-    skill_sac: Sac,
-    reward_model: RewardModel,
-    density: Density,
-    disc: VqVae,
-    prefs: PreferenceData,
     labels_used: usize,
     pending: Vec<Pending>,
     answered_unfitted: usize,
@@ -137,6 +127,23 @@ pub struct Learner {
     explore_returns: Vec<(u64, f64)>,
     fit_history: Vec<FitReport>,
     last_sac: SacStats,
+}
+
+pub struct Learner {
+    config: RunConfig,
+    spec: EnvSpec,
+    device: Device,
+    k: i64,
+    replay: Replay,
+    skill_replay: Replay,
+    explore_sac: Sac,
+    skill_sac: Sac,
+    reward_model: RewardModel,
+    density: Density,
+    disc: VqVae,
+    prefs: PreferenceData,
+    /// Counters, flags and the generator: what a checkpoint keeps besides tensors.
+    st: LearnerState,
     events: Vec<Event>,
 }
 
@@ -171,8 +178,29 @@ impl Learner {
             DiscriminatorInput::PreferredLatent => reward_model.feature_dim(),
         };
         Ok(Self {
-            rng: ChaCha8Rng::seed_from_u64(config.seed),
-            phase: Phase::Exploration,
+            st: LearnerState {
+                rng: ChaCha8Rng::seed_from_u64(config.seed),
+                phase: Phase::Exploration,
+                labels_used: 0,
+                pending: Vec::new(),
+                answered_unfitted: 0,
+                next_query_id: 0,
+                reward_fitted: false,
+                disc_fitted: false,
+                normaliser: None,
+                explore_steps: 0,
+                skill_steps: 0,
+                update_debt: 0.0,
+                next_reward_round: s.reward_from.max(1),
+                next_discovery_round: s.discovery_from.max(1),
+                discovery_due: false,
+                reward_rounds: 0,
+                discovery_rounds: 0,
+                open_returns: HashMap::new(),
+                explore_returns: Vec::new(),
+                fit_history: Vec::new(),
+                last_sac: SacStats::default(),
+            },
             replay: Replay::new(replay_shape(&spec, explore_capacity)),
             skill_replay: Replay::new(replay_shape(&spec, skill_capacity)),
             explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device, &mut init),
@@ -181,25 +209,6 @@ impl Learner {
             disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device, &mut init),
             reward_model,
             prefs: PreferenceData::default(),
-            labels_used: 0,
-            pending: Vec::new(),
-            answered_unfitted: 0,
-            next_query_id: 0,
-            reward_fitted: false,
-            disc_fitted: false,
-            normaliser: None,
-            explore_steps: 0,
-            skill_steps: 0,
-            update_debt: 0.0,
-            next_reward_round: s.reward_from.max(1),
-            next_discovery_round: s.discovery_from.max(1),
-            discovery_due: false,
-            reward_rounds: 0,
-            discovery_rounds: 0,
-            open_returns: HashMap::new(),
-            explore_returns: Vec::new(),
-            fit_history: Vec::new(),
-            last_sac: SacStats::default(),
             events: Vec::new(),
             k,
             device,
@@ -217,7 +226,7 @@ impl Learner {
     }
 
     pub fn phase(&self) -> Phase {
-        self.phase
+        self.st.phase
     }
 
     pub fn device(&self) -> Device {
@@ -226,7 +235,7 @@ impl Learner {
 
     /// A skill drawn uniformly (p(z) uniform), from the learner's generator.
     pub fn sample_skill(&mut self) -> usize {
-        self.rng.random_range(0..self.config.skills)
+        self.st.rng.random_range(0..self.config.skills)
     }
 
     /// `s ++ onehot(z)` for observations `[N, obs_dim]` and skills `[N]`.
@@ -247,13 +256,13 @@ impl Learner {
     pub fn act(&mut self, obs: &[f32], z: &[usize]) -> Vec<f32> {
         let n = z.len();
         let act_dim = self.spec.act_dim;
-        if self.phase == Phase::Exploration && self.explore_steps < self.config.schedule.random_steps {
-            return (0..n * act_dim).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect();
+        if self.st.phase == Phase::Exploration && self.st.explore_steps < self.config.schedule.random_steps {
+            return (0..n * act_dim).map(|_| self.st.rng.random_range(-1.0f32..=1.0)).collect();
         }
         let x = self.input_tensors(obs, z);
-        let a = match self.phase {
-            Phase::Exploration => self.explore_sac.act(&x, Some(&mut self.rng)),
-            Phase::SkillLearning => self.skill_sac.act(&x, Some(&mut self.rng)),
+        let a = match self.st.phase {
+            Phase::Exploration => self.explore_sac.act(&x, Some(&mut self.st.rng)),
+            Phase::SkillLearning => self.skill_sac.act(&x, Some(&mut self.st.rng)),
             Phase::Evaluation => self.skill_sac.act(&x, None),
         };
         Vec::try_from(a.to_device(Device::Cpu).flatten(0, -1)).expect("actions")
@@ -269,24 +278,24 @@ impl Learner {
     pub fn observe(&mut self, transitions: &[Transition]) -> Result<()> {
         let l = self.spec.episode_len;
         for tr in transitions {
-            match self.phase {
+            match self.st.phase {
                 Phase::Exploration => {
                     self.replay.push(tr).with_context(|| format!("exploration transition of episode {}", tr.episode))?;
-                    self.explore_steps += 1;
-                    let ret = self.open_returns.entry(tr.episode).or_insert(0.0);
+                    self.st.explore_steps += 1;
+                    let ret = self.st.open_returns.entry(tr.episode).or_insert(0.0);
                     *ret += f64::from(tr.true_reward);
                     if tr.t + 1 == l {
-                        let r = self.open_returns.remove(&tr.episode).unwrap_or_default();
-                        self.explore_returns.push((self.explore_steps, r));
+                        let r = self.st.open_returns.remove(&tr.episode).unwrap_or_default();
+                        self.st.explore_returns.push((self.st.explore_steps, r));
                     }
                 }
                 Phase::SkillLearning => {
                     self.skill_replay.push(tr).with_context(|| format!("skill transition of episode {}", tr.episode))?;
-                    self.skill_steps += 1;
+                    self.st.skill_steps += 1;
                 }
                 Phase::Evaluation => {}
             }
-            self.update_debt += self.config.schedule.updates_per_step;
+            self.st.update_debt += self.config.schedule.updates_per_step;
         }
         Ok(())
     }
@@ -309,14 +318,14 @@ impl Learner {
         let method = self.config.method;
         let mut r = Tensor::zeros([batch.z.size()[0]], (Kind::Float, self.device));
         if c.c_dens != 0.0 {
-            self.density.step(&batch.next_obs, &batch.z, &mut self.rng);
+            self.density.step(&batch.next_obs, &batch.z, &mut self.st.rng);
             // -log rho(s'|z) ~ the negative ELBO                                       (eq. 12, b)
-            r += self.density.neg_log_density(&batch.next_obs, &batch.z, &mut self.rng) * c.c_dens;
+            r += self.density.neg_log_density(&batch.next_obs, &batch.z, &mut self.st.rng) * c.c_dens;
         }
-        if method.uses_preferences() && self.reward_fitted && c.c_pref != 0.0 {
+        if method.uses_preferences() && self.st.reward_fitted && c.c_pref != 0.0 {
             r += self.reward_model.reward(&batch.next_obs) * c.c_pref; //                (eq. 12, a)
         }
-        if method.uses_diversity() && self.disc_fitted && c.c_div != 0.0 {
+        if method.uses_diversity() && self.st.disc_fitted && c.c_div != 0.0 {
             let x = self.disc_input(&batch.next_obs);
             r += self.disc.log_q(&x, &batch.z) * c.c_div; //                              (eq. 12, c)
         }
@@ -331,37 +340,37 @@ impl Learner {
     /// Run the updates and rounds that are due; returns what happened.
     pub fn train(&mut self) -> Result<Vec<Event>> {
         let bs = self.config.schedule.batch_size;
-        match self.phase {
+        match self.st.phase {
             Phase::Exploration => {
-                let warm = self.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
-                while self.update_debt >= 1.0 {
-                    self.update_debt -= 1.0;
+                let warm = self.st.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
+                while self.st.update_debt >= 1.0 {
+                    self.st.update_debt -= 1.0;
                     if warm {
-                        let batch = self.replay.sample(&mut self.rng, bs, self.device)?;
+                        let batch = self.replay.sample(&mut self.st.rng, bs, self.device)?;
                         let reward = self.exploration_reward(&batch);
-                        self.last_sac = self.sac_step(false, &batch, reward);
+                        self.st.last_sac = self.sac_step(false, &batch, reward);
                     }
                 }
                 self.rounds()?;
-                if self.explore_steps >= self.config.schedule.explore_steps && self.pending.is_empty() {
+                if self.st.explore_steps >= self.config.schedule.explore_steps && self.st.pending.is_empty() {
                     self.finish_exploration()?;
                 }
             }
             Phase::SkillLearning => {
                 let warm = self.skill_replay.len() >= bs;
-                while self.update_debt >= 1.0 {
-                    self.update_debt -= 1.0;
+                while self.st.update_debt >= 1.0 {
+                    self.st.update_debt -= 1.0;
                     if warm {
-                        let batch = self.skill_replay.sample(&mut self.rng, bs, self.device)?;
+                        let batch = self.skill_replay.sample(&mut self.st.rng, bs, self.device)?;
                         let reward = self.skill_reward(&batch);
-                        self.last_sac = self.sac_step(true, &batch, reward);
+                        self.st.last_sac = self.sac_step(true, &batch, reward);
                     }
                 }
-                if self.skill_steps >= self.config.schedule.skill_steps {
+                if self.st.skill_steps >= self.config.schedule.skill_steps {
                     self.set_phase(Phase::Evaluation);
                 }
             }
-            Phase::Evaluation => self.update_debt = 0.0,
+            Phase::Evaluation => self.st.update_debt = 0.0,
         }
         Ok(std::mem::take(&mut self.events))
     }
@@ -374,13 +383,13 @@ impl Learner {
             next_x: self.policy_input(&batch.next_obs, &batch.z),
         };
         let sac = if skill { &mut self.skill_sac } else { &mut self.explore_sac };
-        sac.update(&sac_batch, &mut self.rng)
+        sac.update(&sac_batch, &mut self.st.rng)
     }
 
     fn set_phase(&mut self, phase: Phase) {
-        self.phase = phase;
-        self.update_debt = 0.0;
-        let at_step = self.explore_steps + self.skill_steps;
+        self.st.phase = phase;
+        self.st.update_debt = 0.0;
+        let at_step = self.st.explore_steps + self.st.skill_steps;
         tracing::info!(?phase, at_step, "phase");
         self.events.push(Event::PhaseChanged { phase, at_step });
     }
@@ -389,31 +398,31 @@ impl Learner {
     fn rounds(&mut self) -> Result<()> {
         let s = self.config.schedule.clone();
         let p = self.config.preference.clone();
-        while self.explore_steps >= self.next_reward_round && self.next_reward_round <= s.explore_steps {
-            self.next_reward_round += s.reward_every;
-            if self.config.method.uses_preferences() && self.labels_used + self.pending.len() < p.budget {
+        while self.st.explore_steps >= self.st.next_reward_round && self.st.next_reward_round <= s.explore_steps {
+            self.st.next_reward_round += s.reward_every;
+            if self.config.method.uses_preferences() && self.st.labels_used + self.st.pending.len() < p.budget {
                 self.ask_queries()?;
             }
         }
-        if self.pending.is_empty() && self.answered_unfitted > 0 {
+        if self.st.pending.is_empty() && self.st.answered_unfitted > 0 {
             self.fit_reward()?;
         }
-        while self.explore_steps >= self.next_discovery_round && self.next_discovery_round <= s.explore_steps {
-            self.next_discovery_round += s.discovery_every;
-            self.discovery_due = true;
+        while self.st.explore_steps >= self.st.next_discovery_round && self.st.next_discovery_round <= s.explore_steps {
+            self.st.next_discovery_round += s.discovery_every;
+            self.st.discovery_due = true;
         }
-        if self.discovery_due && self.pending.is_empty() && self.config.method.uses_diversity() {
-            if !self.config.method.uses_region() || self.reward_fitted {
+        if self.st.discovery_due && self.st.pending.is_empty() && self.config.method.uses_diversity() {
+            if !self.config.method.uses_region() || self.st.reward_fitted {
                 self.discover()?;
             }
-            self.discovery_due = false;
+            self.st.discovery_due = false;
         }
         Ok(())
     }
 
     fn ask_queries(&mut self) -> Result<()> {
         let p = self.config.preference.clone();
-        let n = p.queries_per_round.min(p.budget - self.labels_used - self.pending.len());
+        let n = p.queries_per_round.min(p.budget - self.st.labels_used - self.st.pending.len());
         let h = p.segment_len;
         let pool = match p.selection {
             crate::reward_model::QuerySelection::Uniform => n,
@@ -421,7 +430,7 @@ impl Learner {
         };
         let mut pairs = Vec::with_capacity(pool);
         for _ in 0..pool {
-            match (self.replay.sample_segment(&mut self.rng, h), self.replay.sample_segment(&mut self.rng, h)) {
+            match (self.replay.sample_segment(&mut self.st.rng, h), self.replay.sample_segment(&mut self.st.rng, h)) {
                 (Some(a), Some(b)) => pairs.push((a, b)),
                 _ => {
                     tracing::warn!(segment_len = h, "no stored episode is long enough for a query yet");
@@ -446,18 +455,18 @@ impl Learner {
         };
         for i in chosen {
             let (a, b) = pairs[i];
-            let q = Query { id: self.next_query_id, asked_at: self.explore_steps, left: segment(&self.replay, a), right: segment(&self.replay, b) };
-            self.next_query_id += 1;
-            self.pending.push(Pending { query: q, sent: false });
+            let q = Query { id: self.st.next_query_id, asked_at: self.st.explore_steps, left: segment(&self.replay, a), right: segment(&self.replay, b) };
+            self.st.next_query_id += 1;
+            self.st.pending.push(Pending { query: q, sent: false });
         }
-        self.reward_rounds += 1;
-        self.events.push(Event::QueriesAsked { round: self.reward_rounds, count: n, at_step: self.explore_steps });
+        self.st.reward_rounds += 1;
+        self.events.push(Event::QueriesAsked { round: self.st.reward_rounds, count: n, at_step: self.st.explore_steps });
         Ok(())
     }
 
     /// The queries not yet handed out (each once); they stay pending until answered.
     pub fn take_queries(&mut self) -> Vec<Query> {
-        self.pending.iter_mut().filter(|p| !p.sent).map(|p| {
+        self.st.pending.iter_mut().filter(|p| !p.sent).map(|p| {
             p.sent = true;
             p.query.clone()
         }).collect()
@@ -465,42 +474,42 @@ impl Learner {
 
     /// Hand every pending query out again (a labeler restarted and lost them).
     pub fn resend_pending(&mut self) {
-        self.pending.iter_mut().for_each(|p| p.sent = false);
+        self.st.pending.iter_mut().for_each(|p| p.sent = false);
     }
 
     /// Queries waiting for an answer.
     pub fn pending_queries(&self) -> usize {
-        self.pending.len()
+        self.st.pending.len()
     }
 
     /// Record a teacher's answer. Unknown or already answered ids are an error.
     pub fn answer(&mut self, id: u64, answer: Answer) -> Result<()> {
-        let pos = self.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
-        let q = self.pending.remove(pos).query;
-        self.labels_used += 1; // skipped answers count against the budget too
+        let pos = self.st.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
+        let q = self.st.pending.remove(pos).query;
+        self.st.labels_used += 1; // skipped answers count against the budget too
         if let Some(y0) = answer.target() {
             self.prefs.push(&q.left.obs, &q.right.obs, y0);
-            self.answered_unfitted += 1;
+            self.st.answered_unfitted += 1;
         }
         Ok(())
     }
 
     /// (a) + (b): fit r_hat on every label so far, then re-estimate S_hat.
     fn fit_reward(&mut self) -> Result<()> {
-        let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.rng)?;
-        self.answered_unfitted = 0;
-        self.reward_fitted = true;
-        self.fit_history.push(report);
+        let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.st.rng)?;
+        self.st.answered_unfitted = 0;
+        self.st.reward_fitted = true;
+        self.st.fit_history.push(report);
         let (states, _) = self.replay.all_next_obs(self.device);
         let r = self.reward_model.reward_chunked(&states, 65_536);
         let (region, norm) = preferred_region(&r, self.config.preference.beta);
-        self.normaliser = Some(norm);
+        self.st.normaliser = Some(norm);
         let fraction = region.len() as f64 / states.size()[0].max(1) as f64;
-        tracing::info!(round = self.reward_rounds, labels = self.labels_used, accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
+        tracing::info!(round = self.st.reward_rounds, labels = self.st.labels_used, accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
         self.events.push(Event::RewardFitted {
-            round: self.reward_rounds,
+            round: self.st.reward_rounds,
             report,
-            labels_used: self.labels_used,
+            labels_used: self.st.labels_used,
             region_states: region.len(),
             region_fraction: fraction,
         });
@@ -510,10 +519,10 @@ impl Learner {
     /// (c): train the discriminator on S_hat (cdp) or on every stored state.
     fn discover(&mut self) -> Result<()> {
         let (states, _) = self.replay.all_next_obs(self.device);
-        let (data, on) = if self.config.method.uses_region() && self.reward_fitted {
+        let (data, on) = if self.config.method.uses_region() && self.st.reward_fitted {
             let r = self.reward_model.reward_chunked(&states, 65_536);
             let (idx, norm) = preferred_region(&r, self.config.preference.beta);
-            self.normaliser = Some(norm);
+            self.st.normaliser = Some(norm);
             if idx.is_empty() {
                 tracing::warn!("the preferred region is empty; discovery skipped");
                 return Ok(());
@@ -526,24 +535,24 @@ impl Learner {
         let n = data.size()[0];
         let max = self.config.discovery.max_states as i64;
         let data = if n > max {
-            let rows: Vec<i64> = (0..max).map(|_| self.rng.random_range(0..n)).collect();
+            let rows: Vec<i64> = (0..max).map(|_| self.st.rng.random_range(0..n)).collect();
             data.index_select(0, &Tensor::from_slice(&rows).to_device(self.device))
         } else {
             data
         };
         let x = self.disc_input(&data);
-        let report = self.disc.fit(&x, &mut self.rng)?;
-        self.disc_fitted = true;
-        self.discovery_rounds += 1;
-        tracing::info!(round = self.discovery_rounds, samples = report.samples, codes_used = report.codes_used, on, "discriminator trained");
-        self.events.push(Event::Discovered { report, at_step: self.explore_steps, on: on.into() });
+        let report = self.disc.fit(&x, &mut self.st.rng)?;
+        self.st.disc_fitted = true;
+        self.st.discovery_rounds += 1;
+        tracing::info!(round = self.st.discovery_rounds, samples = report.samples, codes_used = report.codes_used, on, "discriminator trained");
+        self.events.push(Event::Discovered { report, at_step: self.st.explore_steps, on: on.into() });
         Ok(())
     }
 
     /// End of exploration: a last reward fit and discovery (on S_hat for cdp,
     /// all states otherwise), then skill learning with q frozen.
     fn finish_exploration(&mut self) -> Result<()> {
-        if self.answered_unfitted > 0 {
+        if self.st.answered_unfitted > 0 {
             self.fit_reward()?;
         }
         self.discover()?;
@@ -561,7 +570,7 @@ impl Learner {
 
     /// r_hat normalised as the last region estimate did, for states `[N, obs_dim]`.
     pub fn normalised_reward(&self, states: &Tensor) -> Option<Tensor> {
-        let norm = self.normaliser?;
+        let norm = self.st.normaliser?;
         Some(norm.apply(&self.reward_model.reward(states)))
     }
 
@@ -571,58 +580,29 @@ impl Learner {
     }
 
     pub fn progress(&self) -> Progress {
-        let n = self.explore_returns.len();
+        let n = self.st.explore_returns.len();
         Progress {
-            explore_steps: self.explore_steps,
-            skill_steps: self.skill_steps,
+            explore_steps: self.st.explore_steps,
+            skill_steps: self.st.skill_steps,
             updates: self.explore_sac.updates() + self.skill_sac.updates(),
-            labels_used: self.labels_used,
-            pending_queries: self.pending.len(),
-            reward_rounds: self.reward_rounds,
-            discovery_rounds: self.discovery_rounds,
-            explore_oracle_return: if n > 0 { self.explore_returns.iter().map(|r| r.1).sum::<f64>() / n as f64 } else { f64::NAN },
-            last_sac: self.last_sac,
+            labels_used: self.st.labels_used,
+            pending_queries: self.st.pending.len(),
+            reward_rounds: self.st.reward_rounds,
+            discovery_rounds: self.st.discovery_rounds,
+            explore_oracle_return: if n > 0 { self.st.explore_returns.iter().map(|r| r.1).sum::<f64>() / n as f64 } else { f64::NAN },
+            last_sac: self.st.last_sac,
         }
     }
 
     /// (env step, true return) of every finished exploration episode.
     pub fn explore_returns(&self) -> &[(u64, f64)] {
-        &self.explore_returns
+        &self.st.explore_returns
     }
 
     /// The reward model's report of every round.
     pub fn fit_history(&self) -> &[FitReport] {
-        &self.fit_history
+        &self.st.fit_history
     }
-}
-
-/// The counters and small state of a [`Learner`], as a checkpoint's JSON.
-#[derive(Serialize, Deserialize)]
-struct LearnerMeta {
-    config: String,
-    phase: Phase,
-    rng: ChaCha8Rng,
-    labels_used: usize,
-    pending: Vec<Pending>,
-    answered_unfitted: usize,
-    next_query_id: u64,
-    reward_fitted: bool,
-    disc_fitted: bool,
-    normaliser: Option<Normaliser>,
-    explore_steps: u64,
-    skill_steps: u64,
-    update_debt: f64,
-    next_reward_round: u64,
-    next_discovery_round: u64,
-    discovery_due: bool,
-    reward_rounds: usize,
-    discovery_rounds: usize,
-    open_returns: Vec<(u64, f64)>,
-    explore_returns: Vec<(u64, f64)>,
-    fit_history: Vec<FitReport>,
-    last_sac: SacStats,
-    /// What the caller (the training loop) keeps with the learner.
-    extra: serde_json::Value,
 }
 
 impl Learner {
@@ -640,42 +620,16 @@ impl Learner {
         t.push(("prefs.seg0".into(), Tensor::from_slice(&self.prefs.seg0)));
         t.push(("prefs.seg1".into(), Tensor::from_slice(&self.prefs.seg1)));
         t.push(("prefs.y0".into(), Tensor::from_slice(&self.prefs.y0)));
-        let mut open: Vec<(u64, f64)> = self.open_returns.iter().map(|(k, v)| (*k, *v)).collect();
-        open.sort_by_key(|e| e.0);
-        let meta = LearnerMeta {
-            config: self.config.to_toml(),
-            phase: self.phase,
-            rng: self.rng.clone(),
-            labels_used: self.labels_used,
-            pending: self.pending.iter().map(|p| Pending { query: p.query.clone(), sent: p.sent }).collect(),
-            answered_unfitted: self.answered_unfitted,
-            next_query_id: self.next_query_id,
-            reward_fitted: self.reward_fitted,
-            disc_fitted: self.disc_fitted,
-            normaliser: self.normaliser,
-            explore_steps: self.explore_steps,
-            skill_steps: self.skill_steps,
-            update_debt: self.update_debt,
-            next_reward_round: self.next_reward_round,
-            next_discovery_round: self.next_discovery_round,
-            discovery_due: self.discovery_due,
-            reward_rounds: self.reward_rounds,
-            discovery_rounds: self.discovery_rounds,
-            open_returns: open,
-            explore_returns: self.explore_returns.clone(),
-            fit_history: self.fit_history.clone(),
-            last_sac: self.last_sac,
-            extra,
-        };
-        checkpoint::write(dir, &t, &serde_json::to_value(&meta)?)
+        let meta = serde_json::json!({ "config": self.config.to_toml(), "state": &self.st, "extra": extra });
+        checkpoint::write(dir, &t, &meta)
     }
 
     /// Load what [`Learner::save`] wrote into this learner (built from the
     /// same configuration); returns the caller's `extra`.
     pub fn restore(&mut self, dir: &Path) -> Result<serde_json::Value> {
-        let (t, meta) = checkpoint::read(dir, self.device)?;
-        let meta: LearnerMeta = serde_json::from_value(meta).with_context(|| format!("reading the learner state in {}", dir.display()))?;
-        let saved = RunConfig::from_toml(&meta.config, "the checkpoint's configuration")?;
+        let (t, mut meta) = checkpoint::read(dir, self.device)?;
+        let saved = meta["config"].as_str().with_context(|| format!("checkpoint {} has no configuration", dir.display()))?;
+        let saved = RunConfig::from_toml(saved, "the checkpoint's configuration")?;
         if saved != self.config {
             bail!(
                 "checkpoint {} was written by a run with another configuration:\n{}",
@@ -693,28 +647,8 @@ impl Learner {
         self.skill_replay.load_state("skill_replay", &t).with_context(ctx)?;
         let floats = |name: &str| -> Result<Vec<f32>> { Ok(Vec::try_from(checkpoint::get(&t, name)?)?) };
         self.prefs = PreferenceData { seg0: floats("prefs.seg0")?, seg1: floats("prefs.seg1")?, y0: floats("prefs.y0")? };
-        self.phase = meta.phase;
-        self.rng = meta.rng;
-        self.labels_used = meta.labels_used;
-        self.pending = meta.pending;
-        self.answered_unfitted = meta.answered_unfitted;
-        self.next_query_id = meta.next_query_id;
-        self.reward_fitted = meta.reward_fitted;
-        self.disc_fitted = meta.disc_fitted;
-        self.normaliser = meta.normaliser;
-        self.explore_steps = meta.explore_steps;
-        self.skill_steps = meta.skill_steps;
-        self.update_debt = meta.update_debt;
-        self.next_reward_round = meta.next_reward_round;
-        self.next_discovery_round = meta.next_discovery_round;
-        self.discovery_due = meta.discovery_due;
-        self.reward_rounds = meta.reward_rounds;
-        self.discovery_rounds = meta.discovery_rounds;
-        self.open_returns = meta.open_returns.into_iter().collect();
-        self.explore_returns = meta.explore_returns;
-        self.fit_history = meta.fit_history;
-        self.last_sac = meta.last_sac;
-        Ok(meta.extra)
+        self.st = serde_json::from_value(meta["state"].take()).with_context(|| format!("reading the learner state in {}", dir.display()))?;
+        Ok(meta["extra"].take())
     }
 }
 
@@ -748,7 +682,7 @@ mod tests {
         let seg = |x: f32| vec![x; 20];
         l.prefs.push(&seg(0.8), &seg(-0.8), 1.0);
         l.prefs.push(&seg(-0.5), &seg(0.4), 0.0);
-        l.answered_unfitted = 2;
+        l.st.answered_unfitted = 2;
         l.fit_reward().unwrap();
         l.discover().unwrap();
         l
@@ -760,7 +694,7 @@ mod tests {
     fn rewards_are_computed_per_row_from_the_current_models() {
         let mut l = fitted_learner(crate::config::Method::Cdp);
         for round in 0..2 {
-            let batch = l.replay.sample(&mut l.rng, 64, Device::Cpu).unwrap();
+            let batch = l.replay.sample(&mut l.st.rng, 64, Device::Cpu).unwrap();
             let r: Vec<f32> = Vec::try_from(l.exploration_reward(&batch)).unwrap();
             let zs: Vec<i64> = Vec::try_from(&batch.z).unwrap();
             for i in 0..64 {
@@ -771,7 +705,7 @@ mod tests {
             }
             // Change both models; the next batch must follow them.
             l.prefs.push(&[0.1; 20], &[0.9; 20], 1.0);
-            l.answered_unfitted = 1;
+            l.st.answered_unfitted = 1;
             l.fit_reward().unwrap();
             l.discover().unwrap();
         }
@@ -782,13 +716,13 @@ mod tests {
         use crate::config::Method;
         for (method, pref, div) in [(Method::Cdp, true, true), (Method::Edl, false, true), (Method::SmmPrior, true, false), (Method::Smm, false, false)] {
             let mut l = fitted_learner(method);
-            let batch = l.replay.sample(&mut l.rng, 32, Device::Cpu).unwrap();
+            let batch = l.replay.sample(&mut l.st.rng, 32, Device::Cpu).unwrap();
             let r = l.exploration_reward(&batch);
             let mut expect = Tensor::zeros([32], (Kind::Float, Device::Cpu));
             if pref {
                 expect += l.reward_model.reward(&batch.next_obs) * 2.0;
             }
-            if div && l.disc_fitted {
+            if div && l.st.disc_fitted {
                 expect += l.disc.log_q(&batch.next_obs, &batch.z) * 3.0;
             }
             assert!(r.allclose(&expect, 1e-5, 1e-5, false), "{method:?}");
@@ -810,7 +744,7 @@ mod tests {
         let before = l.prefs.len();
         l.answer(qs[0].id, Answer::Skip).unwrap();
         l.answer(qs[1].id, Answer::Equal).unwrap();
-        assert_eq!((l.labels_used, l.prefs.len()), (2, before + 1));
+        assert_eq!((l.st.labels_used, l.prefs.len()), (2, before + 1));
         assert_eq!(l.prefs.y0.last(), Some(&0.5));
         let err = l.answer(qs[0].id, Answer::Left).unwrap_err().to_string();
         assert!(err.contains("already answered"), "{err}");
