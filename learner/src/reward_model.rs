@@ -25,7 +25,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{load_vars, save_vars};
-use crate::nn::{Activation, Mlp};
+use crate::nn::{Activation, EnsembleMlp};
 
 /// How queries are picked from a pool of random segment pairs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -132,43 +132,39 @@ pub struct FitReport {
 pub struct RewardModel {
     config: RewardModelConfig,
     obs_dim: i64,
-    vs: Vec<VarStore>,
-    members: Vec<Mlp>,
-    opts: Vec<Adam>,
+    vs: VarStore,
+    /// The members, evaluated together (one batched matmul per layer).
+    members: EnsembleMlp,
+    /// One Adam over all members: Adam is elementwise, so this is each member's own Adam.
+    opt: Adam,
 }
 
 impl RewardModel {
     pub fn new(obs_dim: usize, config: RewardModelConfig, device: Device, rng: &mut impl Rng) -> Self {
         let dims = [&[obs_dim as i64][..], &config.hidden, &[1]].concat();
-        let vs: Vec<VarStore> = (0..config.ensemble).map(|_| VarStore::new(device)).collect();
-        let members = vs.iter().map(|v| Mlp::new(&(v.root() / "r"), &dims, Activation::LeakyRelu, Activation::Tanh, rng)).collect();
-        let opts = vs.iter().map(|v| Adam::new(v, config.lr)).collect();
-        Self { obs_dim: obs_dim as i64, config, vs, members, opts }
+        let vs = VarStore::new(device);
+        let members = EnsembleMlp::new(&(vs.root() / "r"), config.ensemble as i64, &dims, Activation::LeakyRelu, Activation::Tanh, rng);
+        let opt = Adam::new(&vs, config.lr);
+        Self { obs_dim: obs_dim as i64, config, vs, members, opt }
     }
 
     pub fn device(&self) -> Device {
-        self.vs[0].device()
+        self.vs.device()
     }
 
     /// Size of the preferred latent representation f_psi(s).
     pub fn feature_dim(&self) -> i64 {
-        self.members[0].feature_dim()
+        self.members.feature_dim()
     }
 
     /// r_hat(s) for states `[N, obs_dim]`: the ensemble mean, `[N]`, no gradients.
     pub fn reward(&self, states: &Tensor) -> Tensor {
-        tch::no_grad(|| {
-            let per: Vec<Tensor> = self.members.iter().map(|m| m.forward(states).squeeze_dim(-1)).collect();
-            Tensor::stack(&per, 0).mean_dim(0, false, Kind::Float)
-        })
+        tch::no_grad(|| self.members.forward_shared(states).squeeze_dim(-1).mean_dim(0, false, Kind::Float))
     }
 
     /// f_psi(s) (eq. 13): the ensemble mean of the last hidden layer, `[N, feature_dim]`.
     pub fn features(&self, states: &Tensor) -> Tensor {
-        tch::no_grad(|| {
-            let per: Vec<Tensor> = self.members.iter().map(|m| m.features(states)).collect();
-            Tensor::stack(&per, 0).mean_dim(0, false, Kind::Float)
-        })
+        tch::no_grad(|| self.members.features_shared(states).mean_dim(0, false, Kind::Float))
     }
 
     /// r_hat over many states, in chunks (bounded memory).
@@ -182,18 +178,21 @@ impl RewardModel {
         }
     }
 
-    /// Segment returns of member `m` for segments `[B, H, obs_dim]`: `[B]`.
-    fn member_returns(&self, m: usize, segs: &Tensor) -> Tensor {
-        self.members[m].forward(segs).squeeze_dim(-1).sum_dim_intlist(-1, false, Kind::Float)
+    /// Every member's return of the same segments `[B, H, obs_dim]`: `[M, B]`.
+    fn shared_returns(&self, segs: &Tensor) -> Tensor {
+        let s = segs.size();
+        self.members.forward_shared(&segs.reshape([s[0] * s[1], s[2]])).reshape([-1, s[0], s[1]]).sum_dim_intlist(-1, false, Kind::Float)
+    }
+
+    /// Member m's return of its own segments: `[M, B, H, obs_dim]` -> `[M, B]`.
+    fn own_returns(&self, segs: &Tensor) -> Tensor {
+        let s = segs.size();
+        self.members.forward(&segs.reshape([s[0], s[1] * s[2], s[3]])).reshape([s[0], s[1], s[2]]).sum_dim_intlist(-1, false, Kind::Float)
     }
 
     /// P_m[sigma0 > sigma1] for every member: `[M, B]`, no gradients.
     pub fn preference_probs(&self, seg0: &Tensor, seg1: &Tensor) -> Tensor {
-        tch::no_grad(|| {
-            let per: Vec<Tensor> =
-                (0..self.members.len()).map(|m| (self.member_returns(m, seg0) - self.member_returns(m, seg1)).sigmoid()).collect();
-            Tensor::stack(&per, 0)
-        })
+        tch::no_grad(|| (self.shared_returns(seg0) - self.shared_returns(seg1)).sigmoid())
     }
 
     /// Pick `n` of the candidate pairs (`[P, H, obs_dim]` each) by `how`.
@@ -218,7 +217,9 @@ impl RewardModel {
     }
 
     /// Fit every member on `data` (segments of `seg_len` states) for up to
-    /// `max_epochs`, stopping once the mean training accuracy reaches `stop_accuracy`.
+    /// `max_epochs`, stopping once the mean training accuracy reaches
+    /// `stop_accuracy`. Each epoch every member sees all labels once, in its
+    /// own order; the members step together.
     pub fn fit(&mut self, data: &PreferenceData, seg_len: usize, rng: &mut impl Rng) -> Result<FitReport> {
         let n = data.len();
         ensure!(n > 0, "no labelled pairs to fit the reward model on");
@@ -226,6 +227,7 @@ impl RewardModel {
         let h = seg_len as i64;
         ensure!(data.seg0.len() == n * seg_len * d as usize, "labelled segments have {} values, expected {n} x {seg_len} x {d}", data.seg0.len());
         let device = self.device();
+        let m = self.members.members();
         let seg0 = Tensor::from_slice(&data.seg0).reshape([n as i64, h, d]).to_device(device);
         let seg1 = Tensor::from_slice(&data.seg1).reshape([n as i64, h, d]).to_device(device);
         let y0 = Tensor::from_slice(&data.y0).to_device(device);
@@ -233,28 +235,33 @@ impl RewardModel {
         let mut report = FitReport { labels: n, ..Default::default() };
         let bs = self.config.batch_size;
         for epoch in 1..=self.config.max_epochs {
+            let orders: Vec<Vec<i64>> = (0..m)
+                .map(|_| {
+                    let mut o: Vec<i64> = (0..n as i64).collect();
+                    o.shuffle(rng);
+                    o
+                })
+                .collect();
             let (mut correct, mut loss_sum, mut steps) = (0.0f64, 0.0f64, 0usize);
-            for m in 0..self.members.len() {
-                let mut order: Vec<i64> = (0..n as i64).collect();
-                order.shuffle(rng);
-                for chunk in order.chunks(bs) {
-                    let idx = Tensor::from_slice(chunk).to_device(device);
-                    let (s0, s1, y) = (seg0.index_select(0, &idx), seg1.index_select(0, &idx), y0.index_select(0, &idx));
-                    let (r0, r1) = (self.member_returns(m, &s0), self.member_returns(m, &s1));
-                    let loss = bt_loss(&r0, &r1, &y);
-                    self.opts[m].minimise(&loss);
-                    loss_sum += loss.double_value(&[]);
-                    steps += 1;
-                    // Accuracy on decided labels: the predicted side matches the label.
-                    let pred_left = r0.gt_tensor(&r1);
-                    let label_left = y.gt(0.5);
-                    let is_decided = y.ne(0.5);
-                    correct += pred_left.eq_tensor(&label_left).logical_and(&is_decided).sum(Kind::Float).double_value(&[]);
-                }
+            for start in (0..n).step_by(bs) {
+                let len = bs.min(n - start);
+                let rows: Vec<i64> = orders.iter().flat_map(|o| o[start..start + len].iter().copied()).collect();
+                let idx = Tensor::from_slice(&rows).to_device(device);
+                let pick = |t: &Tensor| t.index_select(0, &idx).reshape([m, len as i64, h, d]);
+                let y = y0.index_select(0, &idx).reshape([m, len as i64]);
+                let (r0, r1) = (self.own_returns(&pick(&seg0)), self.own_returns(&pick(&seg1)));
+                // The sum over members of each member's mean loss (eq. 5).
+                let loss = bt_loss(&r0, &r1, &y) * m as f64;
+                self.opt.minimise(&loss);
+                loss_sum += loss.double_value(&[]) / m as f64;
+                steps += 1;
+                // Accuracy on decided labels: the predicted side matches the label.
+                let hit = r0.gt_tensor(&r1).eq_tensor(&y.gt(0.5)).logical_and(&y.ne(0.5));
+                correct += hit.sum(Kind::Float).double_value(&[]);
             }
             report.epochs = epoch;
             report.loss = loss_sum / steps as f64;
-            report.accuracy = if decided > 0.0 { correct / (decided * self.members.len() as f64) } else { 1.0 };
+            report.accuracy = if decided > 0.0 { correct / (decided * m as f64) } else { 1.0 };
             if report.accuracy >= self.config.stop_accuracy {
                 break;
             }
@@ -263,20 +270,14 @@ impl RewardModel {
     }
 
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = Vec::new();
-        for (m, (vs, opt)) in self.vs.iter().zip(&self.opts).enumerate() {
-            out.extend(save_vars(&format!("{prefix}.m{m}"), vs));
-            out.extend(opt.state(&format!("{prefix}.opt{m}")));
-        }
+        let mut out = save_vars(&format!("{prefix}.vars"), &self.vs);
+        out.extend(self.opt.state(&format!("{prefix}.opt")));
         out
     }
 
     pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
-        for (m, (vs, opt)) in self.vs.iter().zip(&mut self.opts).enumerate() {
-            load_vars(&format!("{prefix}.m{m}"), vs, saved)?;
-            opt.load_state(&format!("{prefix}.opt{m}"), saved)?;
-        }
-        Ok(())
+        load_vars(&format!("{prefix}.vars"), &self.vs, saved)?;
+        self.opt.load_state(&format!("{prefix}.opt"), saved)
     }
 }
 
