@@ -41,8 +41,11 @@ enum Command {
     },
 }
 
-fn main() -> Result<()> {
-    cdp_shared::logging::init();
+fn main() -> std::process::ExitCode {
+    cdp_shared::logging::run_main(run)
+}
+
+fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Random { env, envs, steps, seed, json } => {
             let config = EnvConfig::by_name(&env)?;

@@ -39,8 +39,11 @@ enum Command {
     },
 }
 
-fn main() -> Result<()> {
-    cdp_shared::logging::init();
+fn main() -> std::process::ExitCode {
+    cdp_shared::logging::run_main(run)
+}
+
+fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
     }

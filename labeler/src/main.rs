@@ -17,8 +17,11 @@ use clap::Parser;
 )]
 struct Cli {}
 
-fn main() -> Result<()> {
-    cdp_shared::logging::init();
+fn main() -> std::process::ExitCode {
+    cdp_shared::logging::run_main(run)
+}
+
+fn run() -> Result<()> {
     let _cli = Cli::parse();
     tracing::warn!("the labeler has nothing to connect to yet");
     Ok(())

@@ -246,3 +246,39 @@ mod tests {
         assert_eq!(max_separated(&c, 0.01), 4);
     }
 }
+
+/// One line per run, then the exploration return of each method averaged
+/// over its runs: what `cdp-learner report` prints.
+pub fn comparison(runs: &[(String, crate::inproc::RunSummary)]) -> String {
+    let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    let mut s = format!(
+        "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}\n",
+        "run", "method", "env", "seed?", "in_region", "discrim", "distinct", "F1", "backwards", "explore R"
+    );
+    for (name, r) in runs {
+        let e = &r.eval;
+        let seed = name.rsplit_once("_s").and_then(|(_, s)| s.parse::<u64>().ok()).map_or("-".into(), |s| s.to_string());
+        s += &format!(
+            "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9.3} {:>9} {:>9} {:>10} {:>9.2}\n",
+            name,
+            e.method,
+            e.env,
+            seed,
+            opt(e.nav2d.as_ref().map(|n| n.in_region)),
+            e.discrim_acc,
+            e.nav2d.as_ref().map_or("-".into(), |n| n.distinct_skills.to_string()),
+            opt(e.nav2d.as_ref().and_then(|n| n.region_f1)),
+            e.half_cheetah.as_ref().map_or("-".into(), |c| format!("{}/{}", c.skills_backwards, e.skills)),
+            e.explore_oracle_return,
+        );
+    }
+    let mut methods: Vec<&str> = runs.iter().map(|(_, r)| r.eval.method.as_str()).collect();
+    methods.sort();
+    methods.dedup();
+    s += "mean exploration oracle return by method:";
+    for m in methods {
+        let v: Vec<f64> = runs.iter().filter(|(_, r)| r.eval.method == m).map(|(_, r)| r.eval.explore_oracle_return).collect();
+        s += &format!("  {m} {:.2} (n={})", v.iter().sum::<f64>() / v.len() as f64, v.len());
+    }
+    s + "\n"
+}

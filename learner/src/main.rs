@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use cdp_learner::config::RunConfig;
 use cdp_learner::device::{self, DeviceChoice};
 use cdp_learner::{eval, inproc};
@@ -43,6 +43,12 @@ enum Command {
         #[arg(long)]
         resume: Option<PathBuf>,
     },
+    /// Compare finished runs: one line per eval.json, and the exploration return by method.
+    Report {
+        /// eval.json files written by `train --out`.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
     /// Report the libtorch build, CUDA availability, and check a matmul on the device.
     Device {
         /// auto (GPU if available), cpu, cuda or cuda:N.
@@ -51,8 +57,11 @@ enum Command {
     },
 }
 
-fn main() -> Result<()> {
-    cdp_shared::logging::init();
+fn main() -> std::process::ExitCode {
+    cdp_shared::logging::run_main(run)
+}
+
+fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Train { config, out, sets, progress_every, resume } => {
             let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
@@ -73,6 +82,16 @@ fn main() -> Result<()> {
             .expect("runs without a stop step always finish");
             print!("{}", eval::table(&summary.eval));
             println!("wall clock {:.1} s", summary.wall_seconds);
+        }
+        Command::Report { files } => {
+            let mut runs = Vec::new();
+            for f in &files {
+                let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+                let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an eval.json of cdp-learner train", f.display()))?;
+                let name = f.parent().and_then(|p| p.file_name()).map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned());
+                runs.push((name, summary));
+            }
+            print!("{}", eval::comparison(&runs));
         }
         Command::Device { device } => {
             let report = device::report(device)?;

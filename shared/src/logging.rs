@@ -12,3 +12,18 @@ pub fn init() {
     // A second call (tests that start several mains) keeps the first subscriber.
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(true).try_init();
 }
+
+/// The body of every binary's `main`: install logging, run `body`, and on
+/// failure print the whole error chain on one line (`error: what: why`) and
+/// exit with status 1. No backtrace, whatever `RUST_BACKTRACE` says: the
+/// context chain names what failed, where and with which value.
+pub fn run_main(body: impl FnOnce() -> anyhow::Result<()>) -> std::process::ExitCode {
+    init();
+    match body() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

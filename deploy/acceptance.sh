@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# The learning core's acceptance experiments (oracle teacher, K = 10), then a summary table.
+#
+#   bash deploy/acceptance.sh [nav2d|exploration|half_cheetah|all] [JOBS]
+#
+#   nav2d         cdp and edl on Nav2D, goal top right, beta 0.75, SPEC 1.1 schedule
+#   exploration   cdp, smm_prior, smm exploration phases on Nav2D, seeds 0 1 2
+#   half_cheetah  cdp on run_back, beta 0.5, discriminator on the velocity prior,
+#                 the preferred latent f_psi, and the raw state (configs/half_cheetah.toml)
+#
+# JOBS runs go side by side (default 2), one libtorch thread each. Every run
+# writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
+# skipped and an interrupted one resumes from its checkpoint, so the script
+# can be stopped and started again. The summary is `cdp-learner report`.
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+which=${1:-all}
+jobs=${2:-2}
+bash deploy/setup.sh
+cargo build --release --workspace --bins
+bin="$(bash deploy/bin-dir.sh)"
+out=runs/acceptance
+mkdir -p "$out"
+
+# One line per run: NAME CONFIG [--set KEY=VALUE ...]
+list() {
+    local c=configs/nav2d.toml h=configs/half_cheetah.toml
+    local every="--set schedule.checkpoint_every=10000 --set threads=1"
+    if [ "$which" = nav2d ] || [ "$which" = all ]; then
+        echo "nav2d_cdp $c $every --set method=cdp"
+        echo "nav2d_edl $c $every --set method=edl"
+    fi
+    if [ "$which" = exploration ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for m in cdp smm_prior smm; do
+                echo "explore_${m}_s$seed $c $every --set method=$m --set seed=$seed --set schedule.skill_steps=0"
+            done
+        done
+    fi
+    if [ "$which" = half_cheetah ] || [ "$which" = all ]; then
+        for input in prior preferred_latent state; do
+            echo "cheetah_$input $h $every --set discovery.input=$input"
+        done
+    fi
+}
+
+run_one() {
+    local name=$1; shift
+    local config=$1; shift
+    local dir="$out/$name"
+    if [ -f "$dir/eval.json" ]; then
+        echo "[acceptance] $name: done already" >&2
+        return 0
+    fi
+    local resume=()
+    [ -d "$dir/checkpoint" ] && resume=(--resume "$dir/checkpoint")
+    echo "[acceptance] $name: starting ${resume[*]}" >&2
+    mkdir -p "$dir"
+    if "$bin/cdp-learner" train --config "$config" "$@" --out "$dir" "${resume[@]}" --progress-every 60 >"$dir/table.txt" 2>"$dir/log.txt"; then
+        echo "[acceptance] $name: finished" >&2
+    else
+        echo "[acceptance] $name: FAILED (see $dir/log.txt)" >&2
+        return 1
+    fi
+}
+export -f run_one
+export out bin
+
+list | xargs -P "$jobs" -L 1 bash -c 'run_one "$@"' _
+"$bin/cdp-learner" report "$out"/*/eval.json
