@@ -130,6 +130,7 @@ fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
+        .envs(cdp_learner::alloc::env_vars())
         .spawn()
         .map_err(|e| format!("starting {python}: {e}"))?;
     let input = serde_json::json!({"in_dim": in_dim, "act_dim": act, "hidden": HIDDEN, "batch": BATCH, "updates": updates, "warmup": 20, "threads": threads});
@@ -141,9 +142,12 @@ fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
+    // Both sides run with the same malloc settings (ours by mallopt, Python's by environment).
+    let tuned = cdp_learner::alloc::tune_for_tensors();
     let (updates, reps) = if quick { (30, 5) } else { (300, 50) };
     let threads = tch::get_num_threads();
     println!("SAC update benchmark: batch {BATCH}, hidden {HIDDEN:?}, {threads} threads, {updates} updates per side{}", if quick { " (--quick: a smoke run, figures indicative only)" } else { "" });
+    println!("  glibc malloc tuned for tensors on both sides: {tuned} (learner/src/alloc.rs)");
     for (name, obs, act) in [("nav2d", 2i64, 2i64), ("half_cheetah", 17, 6)] {
         let in_dim = obs + 10;
         // Interleave the two sides twice and keep the better of each, so a slow

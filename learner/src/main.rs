@@ -62,6 +62,9 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run() -> Result<()> {
+    if !cdp_learner::alloc::tune_for_tensors() {
+        tracing::warn!("glibc refused the malloc settings; training will be slower");
+    }
     match Cli::parse().command {
         Command::Train { config, out, sets, progress_every, resume } => {
             let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;

@@ -37,7 +37,8 @@ impl Activation {
 /// reproducible.
 #[derive(Debug)]
 pub struct Mlp {
-    layers: Vec<nn::Linear>,
+    /// (weight `in x out`, bias `out`) per layer: `y = b + x w` in one addmm.
+    layers: Vec<(Tensor, Tensor)>,
     hidden: Activation,
     out: Activation,
 }
@@ -51,9 +52,9 @@ impl Mlp {
             .map(|(i, w)| {
                 let p = path / format!("l{i}");
                 let bound = 1.0 / (w[0] as f64).sqrt();
-                let ws = p.var_copy("weight", &uniform(rng, &[w[1], w[0]], bound, path.device()));
+                let ws = p.var_copy("weight", &uniform(rng, &[w[0], w[1]], bound, path.device()));
                 let bs = p.var_copy("bias", &uniform(rng, &[w[1]], bound, path.device()));
-                nn::Linear { ws, bs: Some(bs) }
+                (ws, bs)
             })
             .collect();
         Self { layers, hidden, out }
@@ -67,18 +68,27 @@ impl Mlp {
     /// for a single-layer MLP.
     pub fn features(&self, x: &Tensor) -> Tensor {
         let (_, hidden) = self.layers.split_last().expect("at least one layer");
-        hidden.iter().fold(x.shallow_clone(), |h, l| self.hidden.apply(h.linear(&l.ws, l.bs.as_ref())))
+        hidden.iter().fold(x.shallow_clone(), |h, (w, b)| self.hidden.apply(affine(&h, w, b)))
     }
 
     /// The last layer and the output activation, applied to [`Mlp::features`].
     pub fn head(&self, h: &Tensor) -> Tensor {
-        let last = self.layers.last().expect("at least one layer");
-        self.out.apply(h.linear(&last.ws, last.bs.as_ref()))
+        let (w, b) = self.layers.last().expect("at least one layer");
+        self.out.apply(affine(h, w, b))
     }
 
     /// Size of [`Mlp::features`].
     pub fn feature_dim(&self) -> i64 {
-        self.layers.last().expect("at least one layer").ws.size()[1]
+        self.layers.last().expect("at least one layer").0.size()[0]
+    }
+}
+
+/// `b + x w` for inputs of any leading shape (`[.., in]`), as one addmm when 2-d.
+fn affine(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+    if x.dim() == 2 {
+        b.addmm(x, w)
+    } else {
+        x.matmul(w) + b
     }
 }
 
@@ -92,7 +102,7 @@ mod tests {
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let mlp = Mlp::new(&vs.root(), &[3, 8, 5, 1], Activation::LeakyRelu, Activation::Tanh, &mut rng);
-        let w: Vec<f32> = Vec::try_from(mlp.layers[0].ws.flatten(0, -1)).unwrap();
+        let w: Vec<f32> = Vec::try_from(mlp.layers[0].0.flatten(0, -1)).unwrap();
         assert!(w.iter().all(|v| v.abs() <= 1.0 / 3f32.sqrt()), "PyTorch's fan-in bound");
         let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
         let f = mlp.features(&x);
