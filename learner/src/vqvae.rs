@@ -250,30 +250,43 @@ mod tests {
         assert_eq!(g, vec![2.0, 3.0]);
     }
 
-    /// Four well-separated clusters: four codes, each cluster one skill.
+    /// Four well-separated clusters and eight codes: every cluster gets a
+    /// skill, no skill straddles two clusters, every decoded centre sits in a
+    /// cluster, and log q is highest for the skill a sample is classified as.
     #[test]
     fn discovers_separated_clusters() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let centres = [[-0.8f32, -0.8], [0.8, -0.8], [-0.8, 0.8], [0.8, 0.8]];
-        let pts: Vec<f32> = (0..2000).flat_map(|i| {
-            let c = centres[i % 4];
-            [c[0] + rng.random_range(-0.1..0.1), c[1] + rng.random_range(-0.1..0.1)]
-        }).collect();
-        let data = Tensor::from_slice(&pts).reshape([2000, 2]);
-        let mut vq = VqVae::new(2, 4, VqVaeConfig { iterations: 600, ..Default::default() }, Device::Cpu, &mut rng);
-        let report = vq.fit(&data, &mut rng).unwrap();
-        assert_eq!(report.codes_used, 4, "{report:?}");
-        let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();
-        for c in 0..4 {
-            let of_c: Vec<i64> = (0..2000).filter(|i| i % 4 == c).map(|i| label[i]).collect();
-            assert!(of_c.iter().all(|&l| l == of_c[0]), "cluster {c} split over skills");
+        for seed in [5u64, 6, 7] {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let centres = [[-0.8f32, -0.8], [0.8, -0.8], [-0.8, 0.8], [0.8, 0.8]];
+            let pts: Vec<f32> = (0..2000)
+                .flat_map(|i| {
+                    let c = centres[i % 4];
+                    [c[0] + rng.random_range(-0.1..0.1), c[1] + rng.random_range(-0.1..0.1)]
+                })
+                .collect();
+            let data = Tensor::from_slice(&pts).reshape([2000, 2]);
+            let mut vq = VqVae::new(2, 8, VqVaeConfig::default(), Device::Cpu, &mut rng);
+            let report = vq.fit(&data, &mut rng).unwrap();
+            assert!(report.codes_used >= 4, "seed {seed}: {report:?}");
+            let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();
+            let mut cluster_of_skill = [None; 8];
+            for (i, &l) in label.iter().enumerate() {
+                let c = i % 4;
+                let seen = cluster_of_skill[l as usize].get_or_insert(c);
+                assert_eq!(*seen, c, "seed {seed}: skill {l} straddles clusters {seen} and {c}");
+            }
+            for c in 0..4 {
+                assert!(cluster_of_skill.contains(&Some(c)), "seed {seed}: cluster {c} has no skill");
+            }
+            let decoded: Vec<Vec<f32>> = Vec::try_from(vq.centres()).unwrap();
+            for (k, d) in decoded.iter().enumerate().filter(|(k, _)| cluster_of_skill[*k].is_some()) {
+                let near = centres.iter().map(|c| ((c[0] - d[0]).powi(2) + (c[1] - d[1]).powi(2)).sqrt()).fold(f32::INFINITY, f32::min);
+                assert!(near < 0.3, "seed {seed}: decoded centre of skill {k} at {d:?} is between clusters");
+            }
+            let z = Tensor::from_slice(&label[..8]);
+            let lq = vq.log_q(&data.narrow(0, 0, 8), &z);
+            let best = vq.log_q_all(&data.narrow(0, 0, 8)).max_dim(-1, false).0;
+            assert!(lq.allclose(&best, 1e-5, 1e-5, false));
         }
-        let distinct: std::collections::HashSet<i64> = label.iter().copied().collect();
-        assert_eq!(distinct.len(), 4);
-        // log q is highest for the skill the sample is classified as.
-        let z = Tensor::from_slice(&label[..8]);
-        let lq = vq.log_q(&data.narrow(0, 0, 8), &z);
-        let best = vq.log_q_all(&data.narrow(0, 0, 8)).max_dim(-1, false).0;
-        assert!(lq.allclose(&best, 1e-5, 1e-5, false));
     }
 }
