@@ -499,6 +499,11 @@ impl Learner {
         let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.st.rng)?;
         self.st.answered_unfitted = 0;
         self.st.reward_fitted = true;
+        // f_psi just changed: a discriminator trained on the old features would
+        // score the new ones, so discovery reruns on the recomputed f_psi(S_hat).
+        if self.config.discovery.input == DiscriminatorInput::PreferredLatent && self.st.disc_fitted {
+            self.st.discovery_due = true;
+        }
         self.st.fit_history.push(report);
         let (states, _) = self.replay.all_next_obs(self.device);
         let r = self.reward_model.reward_chunked(&states, 65_536);
