@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Every test: set up (idempotent), build, run the whole test suite, then the
-# benchmarks in their quick form (they print figures; they assert nothing on time).
+# benchmarks in their quick form (they print figures; they assert nothing on time),
+# built with the release profile so nothing is compiled twice.
 #
 #   bash deploy/test.sh
 #
@@ -14,6 +15,6 @@ command -v cargo >/dev/null || { echo "test.sh: cargo is not on PATH (install Ru
 bash deploy/setup.sh
 cargo build --release --workspace --all-targets
 cargo test --release --workspace
-cargo bench -p cdp-shared --bench envs -- --quick
+cargo bench --profile release -p cdp-shared --bench envs -- --quick
 # The PyTorch-eager column of the SAC benchmark appears after `deploy/setup.sh --torch-python`.
-cargo bench -p cdp-learner --bench sac -- --quick
+cargo bench --profile release -p cdp-learner --bench sac -- --quick
