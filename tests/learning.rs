@@ -72,6 +72,7 @@ fn a_resumed_run_continues_exactly() {
     let resumed = train(short_config(), &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }).unwrap();
     assert_eq!(serde_json::to_value(&whole.eval).unwrap(), serde_json::to_value(&resumed.eval).unwrap());
     assert_eq!(whole.progress, resumed.progress);
+    assert_eq!(serde_json::to_value(&whole.events).unwrap(), serde_json::to_value(&resumed.events).unwrap(), "events survive the checkpoint");
     // A checkpoint of another configuration is refused, naming the difference.
     let mut other = short_config();
     other.preference.beta = 0.5;
@@ -79,4 +80,17 @@ fn a_resumed_run_continues_exactly() {
     assert!(format!("{err:#}").contains("preference.beta: 0.75 -> 0.5"), "{err:#}");
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&whole_dir);
+}
+
+/// A teacher that skips every query (negative Nav2D returns are all below its
+/// threshold) leaves CDP without a reward model: the run stops and says why
+/// instead of quietly running another method.
+#[test]
+fn cdp_without_usable_labels_fails_loudly() {
+    let mut c = short_config();
+    c.teacher.kind = cdp_shared::teacher::TeacherKind::Skip;
+    c.schedule.checkpoint_every = 0;
+    let err = run(c, &RunOptions::default(), |_, _| {}).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(msg.contains("without a reward model") && msg.contains("skip"), "{msg}");
 }

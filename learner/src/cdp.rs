@@ -127,6 +127,10 @@ struct LearnerState {
     explore_returns: Vec<(u64, f64)>,
     fit_history: Vec<FitReport>,
     last_sac: SacStats,
+    /// The discriminator is up to date: trained on the current buffer step and r_hat.
+    disc_current_at: Option<u64>,
+    /// Every event so far (survives checkpoints).
+    history: Vec<Event>,
 }
 
 pub struct Learner {
@@ -200,6 +204,8 @@ impl Learner {
                 explore_returns: Vec::new(),
                 fit_history: Vec::new(),
                 last_sac: SacStats::default(),
+                disc_current_at: None,
+                history: Vec::new(),
             },
             replay: Replay::new(replay_shape(&spec, explore_capacity)),
             skill_replay: Replay::new(replay_shape(&spec, skill_capacity)),
@@ -372,7 +378,9 @@ impl Learner {
             }
             Phase::Evaluation => self.st.update_debt = 0.0,
         }
-        Ok(std::mem::take(&mut self.events))
+        let events = std::mem::take(&mut self.events);
+        self.st.history.extend(events.iter().cloned());
+        Ok(events)
     }
 
     fn sac_step(&mut self, skill: bool, batch: &ReplayBatch, reward: Tensor) -> SacStats {
@@ -497,8 +505,12 @@ impl Learner {
     /// (a) + (b): fit r_hat on every label so far, then re-estimate S_hat.
     fn fit_reward(&mut self) -> Result<()> {
         let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.st.rng)?;
+        if !report.loss.is_finite() {
+            bail!("the reward model diverged in round {} (loss {}) on {} labels", self.st.reward_rounds, report.loss, report.labels);
+        }
         self.st.answered_unfitted = 0;
         self.st.reward_fitted = true;
+        self.st.disc_current_at = None;
         // f_psi just changed: a discriminator trained on the old features would
         // score the new ones, so discovery reruns on the recomputed f_psi(S_hat).
         if self.config.discovery.input == DiscriminatorInput::PreferredLatent && self.st.disc_fitted {
@@ -508,6 +520,9 @@ impl Learner {
         let (states, _) = self.replay.all_next_obs(self.device);
         let r = self.reward_model.reward_chunked(&states, 65_536);
         let (region, norm) = preferred_region(&r, self.config.preference.beta);
+        if !(norm.min.is_finite() && norm.max.is_finite()) {
+            bail!("r_hat is not finite on the buffer's states after round {} (range {} .. {})", self.st.reward_rounds, norm.min, norm.max);
+        }
         self.st.normaliser = Some(norm);
         let fraction = region.len() as f64 / states.size()[0].max(1) as f64;
         tracing::info!(round = self.st.reward_rounds, labels = self.st.labels_used, accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
@@ -528,8 +543,8 @@ impl Learner {
             let r = self.reward_model.reward_chunked(&states, 65_536);
             let (idx, norm) = preferred_region(&r, self.config.preference.beta);
             self.st.normaliser = Some(norm);
-            if idx.is_empty() {
-                tracing::warn!("the preferred region is empty; discovery skipped");
+            if idx.len() < self.config.skills.max(2) {
+                tracing::warn!(states = idx.len(), beta = self.config.preference.beta, "the preferred region holds fewer states than skills; discovery skipped");
                 return Ok(());
             }
             let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(self.device);
@@ -548,6 +563,7 @@ impl Learner {
         let x = self.disc_input(&data);
         let report = self.disc.fit(&x, &mut self.st.rng)?;
         self.st.disc_fitted = true;
+        self.st.disc_current_at = Some(self.st.explore_steps);
         self.st.discovery_rounds += 1;
         tracing::info!(round = self.st.discovery_rounds, samples = report.samples, codes_used = report.codes_used, on, "discriminator trained");
         self.events.push(Event::Discovered { report, at_step: self.st.explore_steps, on: on.into() });
@@ -560,7 +576,21 @@ impl Learner {
         if self.st.answered_unfitted > 0 {
             self.fit_reward()?;
         }
-        self.discover()?;
+        if self.config.method.uses_preferences() && !self.st.reward_fitted {
+            bail!(
+                "{:?} explored without a reward model: none of the {} answers was usable (all skipped?); \
+                 a `skip` teacher needs non-negative rewards (Nav2D's gaussian reward, HalfCheetah run)",
+                self.config.method,
+                self.st.labels_used
+            );
+        }
+        // Unless a discovery round just ran on this very buffer and r_hat.
+        if self.st.disc_current_at != Some(self.st.explore_steps) {
+            self.discover()?;
+        }
+        if !self.st.disc_fitted {
+            bail!("no discriminator could be trained at the end of exploration (preferred region too small at beta {})", self.config.preference.beta);
+        }
         self.set_phase(Phase::SkillLearning);
         if self.config.schedule.skill_steps == 0 {
             self.set_phase(Phase::Evaluation);
@@ -602,6 +632,11 @@ impl Learner {
     /// (env step, true return) of every finished exploration episode.
     pub fn explore_returns(&self) -> &[(u64, f64)] {
         &self.st.explore_returns
+    }
+
+    /// Every event of the run so far, in order (kept across checkpoints).
+    pub fn history(&self) -> &[Event] {
+        &self.st.history
     }
 
     /// The reward model's report of every round.

@@ -64,6 +64,9 @@ pub struct EvalReport {
     pub env: String,
     pub skills: usize,
     pub episodes_per_skill: usize,
+    /// Env steps of skill learning behind the evaluated policy (0: an untrained
+    /// policy, as in exploration-only runs).
+    pub skill_steps: u64,
     pub discrim_acc: f64,
     pub discrim_acc_all_steps: f64,
     /// Mean true return of the exploration episodes.
@@ -184,6 +187,7 @@ pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
         env: spec.name.clone(),
         skills: k,
         episodes_per_skill: e,
+        skill_steps: learner.progress().skill_steps,
         discrim_acc,
         discrim_acc_all_steps: all_acc,
         explore_oracle_return: learner.progress().explore_oracle_return,
@@ -212,7 +216,15 @@ fn region_scores(learner: &Learner, task: &Nav2dTask, beta: f64) -> (Option<f64>
 
 /// The report as a human-readable table.
 pub fn table(r: &EvalReport) -> String {
-    let mut s = format!("evaluation: {} on {}, {} skills x {} episodes\n", r.method, r.env, r.skills, r.episodes_per_skill);
+    let mut s = format!(
+        "evaluation: {} on {}, {} skills x {} episodes, after {} skill-learning steps{}\n",
+        r.method,
+        r.env,
+        r.skills,
+        r.episodes_per_skill,
+        r.skill_steps,
+        if r.skill_steps == 0 { " (untrained skill policy: exploration-only run)" } else { "" }
+    );
     s += &format!("{:>5} {:>22} {:>12} {:>10} {:>10}\n", "skill", "final centroid", "discrim acc", "in region", "mean v_x");
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     for k in &r.per_skill {

@@ -169,12 +169,11 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         rollout.restart(&mut learner)?;
     }
     let mut phase = learner.phase();
-    let mut events = Vec::new();
     let mut last = Instant::now();
     let every = config.schedule.checkpoint_every;
     while learner.phase() != Phase::Evaluation {
         rollout.step(&mut learner)?;
-        events.extend(learner.train()?);
+        learner.train()?;
         for q in learner.take_queries() {
             let answer = teacher.answer(&q.left.true_rewards, &q.right.true_rewards);
             learner.answer(q.id, answer)?;
@@ -205,7 +204,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
     }
     let eval = evaluate(&learner, config.seed.wrapping_add(1_000_003))?;
-    let summary = RunSummary { eval, progress: learner.progress(), events, wall_seconds: start.elapsed().as_secs_f64() };
+    let summary = RunSummary { eval, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64() };
     if let Some(dir) = &options.out_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("eval.json");

@@ -163,6 +163,9 @@ impl RewardModel {
     }
 
     /// f_psi(s) (eq. 13): the ensemble mean of the last hidden layer, `[N, feature_dim]`.
+    /// The mean, as the issue specifies; the members' units are not aligned,
+    /// so it is a fixed mixing of their features, still a function of s that
+    /// every member's r_m is built on.
     pub fn features(&self, states: &Tensor) -> Tensor {
         tch::no_grad(|| self.members.features_shared(states).mean_dim(0, false, Kind::Float))
     }
