@@ -65,7 +65,8 @@ pub struct EvalReport {
     pub skills: usize,
     pub episodes_per_skill: usize,
     /// Env steps of skill learning behind the evaluated policy (0: an untrained
-    /// policy, as in exploration-only runs).
+    /// policy, as in exploration-only runs). Absent in reports of older versions.
+    #[serde(default)]
     pub skill_steps: u64,
     pub discrim_acc: f64,
     pub discrim_acc_all_steps: f64,
