@@ -289,8 +289,8 @@ impl Learner {
                     self.replay.push(tr).with_context(|| format!("exploration transition of episode {}", tr.episode))?;
                     self.st.explore_steps += 1;
                     let ret = self.st.open_returns.entry(tr.episode).or_insert(0.0);
-                    *ret += f64::from(tr.true_reward);
-                    if tr.t + 1 == l {
+                    *ret += f64::from(tr.reward);
+                    if tr.t as usize + 1 == l {
                         let r = self.st.open_returns.remove(&tr.episode).unwrap_or_default();
                         self.st.explore_returns.push((self.st.explore_steps, r));
                     }
@@ -714,7 +714,7 @@ mod tests {
             for t in 0..100 {
                 let a = [(e as f32 - 1.5) / 2.0, ((t % 7) as f32 - 3.0) / 3.0];
                 let n = [(s[0] + 0.05 * a[0]).clamp(-1.0, 1.0), (s[1] + 0.05 * a[1]).clamp(-1.0, 1.0)];
-                let tr = Transition { episode: e, t, z: e as usize, obs: &s, action: &a, next_obs: &n, state: &n, true_reward: -n[0] };
+                let tr = Transition { episode: e, t: t as u32, z: e as u32, obs: &s, action: &a, next_obs: &n, state: &n, reward: -n[0] };
                 l.observe(&[tr]).unwrap();
                 s = n;
             }

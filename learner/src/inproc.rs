@@ -118,13 +118,13 @@ impl Rollout {
         let transitions: Vec<Transition> = (0..st.z.len())
             .map(|i| Transition {
                 episode: st.episode[i],
-                t: st.t[i],
-                z: st.z[i],
+                t: st.t[i] as u32,
+                z: st.z[i] as u32,
                 obs: &self.obs[i * d..(i + 1) * d],
                 action: &actions[i * a..(i + 1) * a],
                 next_obs: &self.out.next_obs[i * d..(i + 1) * d],
                 state: &self.out.state[i * sd..(i + 1) * sd],
-                true_reward: self.out.reward[i],
+                reward: self.out.reward[i],
             })
             .collect();
         learner.observe(&transitions)?;

@@ -28,22 +28,9 @@ pub struct ReplayShape {
     pub slots: usize,
 }
 
-/// One transition as an actor reports it.
-#[derive(Debug, Clone, Copy)]
-pub struct Transition<'a> {
-    /// Globally unique id of the episode (actor id and counter, combined by the caller).
-    pub episode: u64,
-    /// Step index within the episode, from 0.
-    pub t: usize,
-    pub z: usize,
-    pub obs: &'a [f32],
-    pub action: &'a [f32],
-    pub next_obs: &'a [f32],
-    /// The env's full state after the step (teachers and drawings only).
-    pub state: &'a [f32],
-    /// The env's true reward of the step (teachers and metrics only).
-    pub true_reward: f32,
-}
+/// One transition as an actor reports it: the wire type itself, so a batch
+/// read in place from shared memory goes into the buffer without a copy in between.
+pub use cdp_shared::wire::TransitionRef as Transition;
 
 /// A sampled minibatch, on the learner's device. `z` is `[B]` int64.
 pub struct ReplayBatch {
@@ -127,35 +114,36 @@ impl Replay {
     /// oldest); every later step must follow the previous one of its episode.
     pub fn push(&mut self, tr: &Transition) -> Result<()> {
         let sh = self.shape;
+        let (t, z) = (tr.t as usize, tr.z as usize);
         ensure!(tr.obs.len() == sh.obs_dim && tr.next_obs.len() == sh.obs_dim, "transition observation has {} / {} values, expected {}", tr.obs.len(), tr.next_obs.len(), sh.obs_dim);
         ensure!(tr.action.len() == sh.act_dim, "transition action has {} values, expected {}", tr.action.len(), sh.act_dim);
         ensure!(tr.state.len() == sh.state_dim, "transition state has {} values, expected {}", tr.state.len(), sh.state_dim);
-        ensure!(tr.t < sh.episode_len, "step {} of episode {} is past the episode length {}", tr.t, tr.episode, sh.episode_len);
-        let slot = if tr.t == 0 {
+        ensure!(t < sh.episode_len, "step {} of episode {} is past the episode length {}", t, tr.episode, sh.episode_len);
+        let slot = if t == 0 {
             let s = self.next_slot;
             self.next_slot = (s + 1) % sh.slots;
             self.episode[s] = Some(tr.episode);
             self.len[s] = 0;
-            self.z[s] = tr.z;
+            self.z[s] = z;
             self.obs0[s * sh.obs_dim..(s + 1) * sh.obs_dim].copy_from_slice(tr.obs);
             s
         } else {
             match self.slot_of(tr.episode) {
-                Some(s) if self.len[s] == tr.t && self.z[s] == tr.z => s,
+                Some(s) if self.len[s] == t && self.z[s] == z => s,
                 Some(s) => bail!(
                     "episode {} step {} (skill {}) does not follow its stored {} steps (skill {})",
-                    tr.episode, tr.t, tr.z, self.len[s], self.z[s]
+                    tr.episode, t, z, self.len[s], self.z[s]
                 ),
                 // Its start was overwritten (buffer smaller than the envs in flight) or never seen: drop it.
                 None => return Ok(()),
             }
         };
-        let row = slot * sh.episode_len + tr.t;
+        let row = slot * sh.episode_len + t;
         self.next_obs[row * sh.obs_dim..(row + 1) * sh.obs_dim].copy_from_slice(tr.next_obs);
         self.action[row * sh.act_dim..(row + 1) * sh.act_dim].copy_from_slice(tr.action);
         self.state[row * sh.state_dim..(row + 1) * sh.state_dim].copy_from_slice(tr.state);
-        self.true_reward[row] = tr.true_reward;
-        self.len[slot] = tr.t + 1;
+        self.true_reward[row] = tr.reward;
+        self.len[slot] = t + 1;
         self.transitions += 1;
         Ok(())
     }
@@ -339,7 +327,7 @@ mod tests {
     fn push_episode(r: &mut Replay, e: u64, steps: usize) {
         for t in 0..steps {
             let (o, n) = ([e as f32, t as f32], [e as f32, (t + 1) as f32]);
-            r.push(&Transition { episode: e, t, z: e as usize % 2, obs: &o, action: &[t as f32], next_obs: &n, state: &n, true_reward: (10 * e as usize + t) as f32 }).unwrap();
+            r.push(&Transition { episode: e, t: t as u32, z: e as u32 % 2, obs: &o, action: &[t as f32], next_obs: &n, state: &n, reward: (10 * e as usize + t) as f32 }).unwrap();
         }
     }
 
@@ -391,12 +379,12 @@ mod tests {
         push_episode(&mut r, 1, 2);
         let o = [0.0, 0.0];
         let err = r
-            .push(&Transition { episode: 1, t: 3, z: 1, obs: &o, action: &[0.0], next_obs: &o, state: &o, true_reward: 0.0 })
+            .push(&Transition { episode: 1, t: 3, z: 1, obs: &o, action: &[0.0], next_obs: &o, state: &o, reward: 0.0 })
             .unwrap_err()
             .to_string();
         assert!(err.contains("episode 1 step 3") && err.contains("stored 2 steps"), "{err}");
         let err = r
-            .push(&Transition { episode: 9, t: 0, z: 0, obs: &[0.0], action: &[0.0], next_obs: &o, state: &o, true_reward: 0.0 })
+            .push(&Transition { episode: 9, t: 0, z: 0, obs: &[0.0], action: &[0.0], next_obs: &o, state: &o, reward: 0.0 })
             .unwrap_err()
             .to_string();
         assert!(err.contains("1 / 2 values"), "{err}");

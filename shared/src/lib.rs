@@ -5,6 +5,7 @@
 //!   ([`env::EnvConfig`], the `[env]` table of a run's config file).
 //! - [`assets`]: where run-time files such as `half_cheetah.xml` live.
 //! - [`teacher`]: the simulated teachers (oracle, stochastic, myopic, skip, equal, mistake).
+//! - [`wire`]: the protocol version and binary layout of transition batches.
 //! - [`logging`]: the `tracing` set-up every binary calls first.
 //!
 //! ```no_run
@@ -26,3 +27,4 @@ pub mod assets;
 pub mod env;
 pub mod logging;
 pub mod teacher;
+pub mod wire;
