@@ -184,7 +184,7 @@ pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
         }
     }
     Ok(EvalReport {
-        method: format!("{:?}", config.method).to_lowercase(),
+        method: serde_json::to_value(config.method)?.as_str().unwrap_or("?").to_string(),
         env: spec.name.clone(),
         skills: k,
         episodes_per_skill: e,
