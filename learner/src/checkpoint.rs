@@ -32,6 +32,19 @@ pub fn load_vars(prefix: &str, vs: &VarStore, saved: &HashMap<String, Tensor>) -
     })
 }
 
+/// A trained network's state: its variables under `prefix.vars`, its Adam under `prefix.opt`.
+pub fn save_trained(prefix: &str, vs: &VarStore, opt: &crate::adam::Adam) -> Vec<(String, Tensor)> {
+    let mut out = save_vars(&format!("{prefix}.vars"), vs);
+    out.extend(opt.state(&format!("{prefix}.opt")));
+    out
+}
+
+/// Restore what [`save_trained`] saved.
+pub fn load_trained(prefix: &str, vs: &VarStore, opt: &mut crate::adam::Adam, saved: &HashMap<String, Tensor>) -> Result<()> {
+    load_vars(&format!("{prefix}.vars"), vs, saved)?;
+    opt.load_state(&format!("{prefix}.opt"), saved)
+}
+
 /// The saved tensor `name`, or an error naming it.
 pub fn get<'a>(saved: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tensor> {
     saved.get(name).with_context(|| format!("checkpoint has no tensor {name}"))

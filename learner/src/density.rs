@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::checkpoint::{get, load_vars, save_vars};
+use crate::checkpoint::{load_trained, save_trained};
 use crate::nn::{gaussian, Activation, Mlp};
 
 /// The `[density]` table.
@@ -131,17 +131,13 @@ impl Density {
         tch::no_grad(|| self.nelbo(s, z, &noise))
     }
 
+    /// Networks, Adam and the running statistics (non-trainable variables).
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = save_vars(&format!("{prefix}.vars"), &self.vs);
-        out.extend(self.opt.state(&format!("{prefix}.opt")));
-        out
+        save_trained(prefix, &self.vs, &self.opt)
     }
 
     pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
-        load_vars(&format!("{prefix}.vars"), &self.vs, saved)?;
-        self.opt.load_state(&format!("{prefix}.opt"), saved)?;
-        let _ = get(saved, &format!("{prefix}.vars.count"))?;
-        Ok(())
+        load_trained(prefix, &self.vs, &mut self.opt, saved)
     }
 }
 

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::checkpoint::{load_vars, save_vars};
+use crate::checkpoint::{load_trained, save_trained};
 use crate::nn::{Activation, EnsembleMlp};
 
 /// How queries are picked from a pool of random segment pairs.
@@ -273,14 +273,11 @@ impl RewardModel {
     }
 
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = save_vars(&format!("{prefix}.vars"), &self.vs);
-        out.extend(self.opt.state(&format!("{prefix}.opt")));
-        out
+        save_trained(prefix, &self.vs, &self.opt)
     }
 
     pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
-        load_vars(&format!("{prefix}.vars"), &self.vs, saved)?;
-        self.opt.load_state(&format!("{prefix}.opt"), saved)
+        load_trained(prefix, &self.vs, &mut self.opt, saved)
     }
 }
 

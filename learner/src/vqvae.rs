@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
-use crate::checkpoint::{get, load_vars, save_vars};
+use crate::checkpoint::{get, load_trained, save_trained};
 use crate::nn::{Activation, Mlp};
 
 /// The `[discriminator]` table.
@@ -210,15 +210,13 @@ impl VqVae {
     }
 
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = save_vars(&format!("{prefix}.vars"), &self.vs);
-        out.extend(self.opt.state(&format!("{prefix}.opt")));
+        let mut out = save_trained(prefix, &self.vs, &self.opt);
         out.push((format!("{prefix}.initialised"), Tensor::from(self.initialised as i64)));
         out
     }
 
     pub fn load_state(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> Result<()> {
-        load_vars(&format!("{prefix}.vars"), &self.vs, saved)?;
-        self.opt.load_state(&format!("{prefix}.opt"), saved)?;
+        load_trained(prefix, &self.vs, &mut self.opt, saved)?;
         self.initialised = get(saved, &format!("{prefix}.initialised"))?.int64_value(&[]) != 0;
         Ok(())
     }
