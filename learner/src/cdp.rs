@@ -349,14 +349,7 @@ impl Learner {
         match self.st.phase {
             Phase::Exploration => {
                 let warm = self.st.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
-                while self.st.update_debt >= 1.0 {
-                    self.st.update_debt -= 1.0;
-                    if warm {
-                        let batch = self.replay.sample(&mut self.st.rng, bs, self.device)?;
-                        let reward = self.exploration_reward(&batch);
-                        self.st.last_sac = self.sac_step(false, &batch, reward);
-                    }
-                }
+                self.due_updates(false, warm)?;
                 self.rounds()?;
                 if self.st.explore_steps >= self.config.schedule.explore_steps && self.st.pending.is_empty() {
                     self.finish_exploration()?;
@@ -364,14 +357,7 @@ impl Learner {
             }
             Phase::SkillLearning => {
                 let warm = self.skill_replay.len() >= bs;
-                while self.st.update_debt >= 1.0 {
-                    self.st.update_debt -= 1.0;
-                    if warm {
-                        let batch = self.skill_replay.sample(&mut self.st.rng, bs, self.device)?;
-                        let reward = self.skill_reward(&batch);
-                        self.st.last_sac = self.sac_step(true, &batch, reward);
-                    }
-                }
+                self.due_updates(true, warm)?;
                 if self.st.skill_steps >= self.config.schedule.skill_steps {
                     self.set_phase(Phase::Evaluation);
                 }
@@ -381,6 +367,22 @@ impl Learner {
         let events = std::mem::take(&mut self.events);
         self.st.history.extend(events.iter().cloned());
         Ok(events)
+    }
+
+    /// Pay the update debt: one SAC update per unit (once `warm`) on a batch of
+    /// the phase's buffer, its reward computed now (eq. 3 for skills, eq. 12 otherwise).
+    fn due_updates(&mut self, skill: bool, warm: bool) -> Result<()> {
+        let bs = self.config.schedule.batch_size;
+        while self.st.update_debt >= 1.0 {
+            self.st.update_debt -= 1.0;
+            if warm {
+                let buffer = if skill { &self.skill_replay } else { &self.replay };
+                let batch = buffer.sample(&mut self.st.rng, bs, self.device)?;
+                let reward = if skill { self.skill_reward(&batch) } else { self.exploration_reward(&batch) };
+                self.st.last_sac = self.sac_step(skill, &batch, reward);
+            }
+        }
+        Ok(())
     }
 
     fn sac_step(&mut self, skill: bool, batch: &ReplayBatch, reward: Tensor) -> SacStats {
