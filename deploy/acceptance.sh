@@ -19,7 +19,9 @@ which=${1:-all}
 jobs=${2:-2}
 bash deploy/setup.sh
 cargo build --release --workspace --bins
-bin="$(bash deploy/bin-dir.sh)"
+# A private copy of the binary, so a rebuild while the runs go on cannot change them.
+bin=$(mktemp -d "${TMPDIR:-/tmp}/cdp-acceptance.XXXXXX")
+cp "$(bash deploy/bin-dir.sh)/cdp-learner" "$bin/"
 out=runs/acceptance
 mkdir -p "$out"
 

@@ -35,6 +35,7 @@ use crate::config::{DiscriminatorInput, RunConfig};
 use crate::density::Density;
 use crate::region::{preferred_region, Normaliser};
 use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef, Transition};
+use crate::reward_scale::RunningScale;
 use crate::reward_model::{FitReport, PreferenceData, RewardModel};
 use crate::sac::{Sac, SacBatch, SacStats};
 use crate::vqvae::{VqReport, VqVae};
@@ -131,6 +132,8 @@ struct LearnerState {
     disc_current_at: Option<u64>,
     /// Every event so far (survives checkpoints).
     history: Vec<Event>,
+    /// Running scales of the eq. 12 terms b, a, c (used when `reward.normalise`).
+    term_scales: [RunningScale; 3],
 }
 
 pub struct Learner {
@@ -206,6 +209,7 @@ impl Learner {
                 last_sac: SacStats::default(),
                 disc_current_at: None,
                 history: Vec::new(),
+                term_scales: Default::default(),
             },
             replay: Replay::new(replay_shape(&spec, explore_capacity)),
             skill_replay: Replay::new(replay_shape(&spec, skill_capacity)),
@@ -322,18 +326,26 @@ impl Learner {
     pub fn exploration_reward(&mut self, batch: &ReplayBatch) -> Tensor {
         let c = self.config.reward.clone();
         let method = self.config.method;
-        let mut r = Tensor::zeros([batch.z.size()[0]], (Kind::Float, self.device));
+        // Terms in the order b, a, c (the order they are summed in).
+        let mut terms: [Option<Tensor>; 3] = [None, None, None];
         if c.c_dens != 0.0 {
             self.density.step(&batch.next_obs, &batch.z, &mut self.st.rng);
             // -log rho(s'|z) ~ the negative ELBO                                       (eq. 12, b)
-            r += self.density.neg_log_density(&batch.next_obs, &batch.z, &mut self.st.rng) * c.c_dens;
+            terms[0] = Some(self.density.neg_log_density(&batch.next_obs, &batch.z, &mut self.st.rng));
         }
         if method.uses_preferences() && self.st.reward_fitted && c.c_pref != 0.0 {
-            r += self.reward_model.reward(&batch.next_obs) * c.c_pref; //                (eq. 12, a)
+            terms[1] = Some(self.reward_model.reward(&batch.next_obs)); //                  (eq. 12, a)
         }
         if method.uses_diversity() && self.st.disc_fitted && c.c_div != 0.0 {
             let x = self.disc_input(&batch.next_obs);
-            r += self.disc.log_q(&x, &batch.z) * c.c_div; //                              (eq. 12, c)
+            terms[2] = Some(self.disc.log_q(&x, &batch.z)); //                              (eq. 12, c)
+        }
+        let mut r = Tensor::zeros([batch.z.size()[0]], (Kind::Float, self.device));
+        for ((term, coefficient), scale) in terms.iter().zip([c.c_dens, c.c_pref, c.c_div]).zip(&mut self.st.term_scales) {
+            if let Some(term) = term {
+                let term = if c.normalise { scale.normalise(term) } else { term.shallow_clone() };
+                r += term * coefficient;
+            }
         }
         r
     }
@@ -708,7 +720,7 @@ mod tests {
         c.reward_model.max_epochs = 5;
         c.discriminator.iterations = 20;
         c.preference.segment_len = 10;
-        c.reward = crate::config::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0 };
+        c.reward = crate::config::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0, normalise: false };
         let env = cdp_shared::env::Nav2d::new(Nav2dConfig::default(), 1).unwrap();
         let mut l = Learner::new(c, env.spec().clone(), Device::Cpu).unwrap();
         for e in 0..4u64 {
@@ -750,6 +762,25 @@ mod tests {
             l.st.answered_unfitted = 1;
             l.fit_reward().unwrap();
             l.discover().unwrap();
+        }
+    }
+
+    /// With `reward.normalise`, each term is divided by its running std before its coefficient.
+    #[test]
+    fn normalised_terms_are_divided_by_their_running_std() {
+        let mut l = fitted_learner(crate::config::Method::Cdp);
+        l.config.reward.normalise = true;
+        for _ in 0..3 {
+            let batch = l.replay.sample(&mut l.st.rng, 64, Device::Cpu).unwrap();
+            let r: Vec<f32> = Vec::try_from(l.exploration_reward(&batch)).unwrap();
+            let (std_a, std_c) = (l.st.term_scales[1].std(), l.st.term_scales[2].std());
+            assert!(std_a > 0.0 && std_c > 0.0 && l.st.term_scales[0] == RunningScale::default(), "c_dens = 0: no density scale");
+            let a: Vec<f32> = Vec::try_from(l.reward_model.reward(&batch.next_obs)).unwrap();
+            let c: Vec<f32> = Vec::try_from(l.disc.log_q(&batch.next_obs, &batch.z)).unwrap();
+            for i in 0..64 {
+                let want = 2.0 * f64::from(a[i]) / std_a + 3.0 * f64::from(c[i]) / std_c;
+                assert!((f64::from(r[i]) - want).abs() < 1e-4 * want.abs().max(1.0), "row {i}: {} vs {want}", r[i]);
+            }
         }
     }
 

@@ -121,6 +121,9 @@ pub struct RewardCoefficients {
     pub c_dens: f64,
     /// c_div on log q(s_hat'|z) (term c).
     pub c_div: f64,
+    /// Divide each term by a running estimate of its standard deviation
+    /// before weighting it (`reward_scale.rs`), so the c's weigh terms of unit spread.
+    pub normalise: bool,
 }
 
 /// `[discovery]`: what the discriminator is trained on.
@@ -249,7 +252,7 @@ impl RunConfig {
             schedule: Schedule::for_env(&env),
             env,
             preference: PreferenceConfig::default(),
-            reward: RewardCoefficients { c_pref: 1.0, c_dens: 1.0, c_div: 1.0 },
+            reward: RewardCoefficients { c_pref: 1.0, c_dens: 1.0, c_div: 1.0, normalise: false },
             discovery: DiscoveryConfig { input: DiscriminatorInput::State, max_states: 100_000 },
             reward_model: RewardModelConfig::default(),
             discriminator: VqVaeConfig::default(),

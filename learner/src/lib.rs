@@ -29,5 +29,6 @@ pub mod nn;
 pub mod region;
 pub mod replay;
 pub mod reward_model;
+pub mod reward_scale;
 pub mod sac;
 pub mod vqvae;
