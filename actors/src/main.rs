@@ -1,8 +1,11 @@
 //! `cdp-actor`: one actor process. It steps a batch of environments.
 //!
-//! Today it runs random-action rollouts (`cdp-actor random`) and prints
-//! their speed; the multi-process runtime adds the policy-driven actor that
-//! publishes transitions over iceoryx2.
+//! `cdp-actor run` is the actor of a multi-process run (`actor.rs`);
+//! `cdp-actor random` steps envs with random actions and prints their speed.
+
+mod actor;
+
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use cdp_shared::env::{random_rollout, EnvConfig, ENV_NAMES};
@@ -18,6 +21,27 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Be actor N of a run: step `runtime.envs_per_actor` envs with the newest
+    /// policy the learner published, and publish the transitions over iceoryx2.
+    ///
+    /// Started by `cdp run`; to spread a run over terminals, start each
+    /// process with the same --config and --run-id. It waits for the
+    /// learner, follows its phases and exits when the learner says stop,
+    /// or on SIGINT / SIGTERM.
+    Run {
+        /// The run's configuration file (reads [env], skills, seed, [runtime]).
+        #[arg(long)]
+        config: PathBuf,
+        /// The run id the learner was started with.
+        #[arg(long)]
+        run_id: String,
+        /// This actor's number, 0 .. runtime.actors - 1.
+        #[arg(long)]
+        actor: u32,
+        /// How many times this actor number was started before (set by the launcher).
+        #[arg(long, default_value_t = 0)]
+        incarnation: u32,
+    },
     /// Step environments with uniform random actions and report steps/s.
     ///
     /// Prints one human-readable line to stderr (through the log) and, with
@@ -47,6 +71,18 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<()> {
     match Cli::parse().command {
+        Command::Run { config, run_id, actor, incarnation } => {
+            cdp_shared::runtime::install_stop_signals();
+            let settings = cdp_shared::runtime::ProcessSettings::from_file(&config)?;
+            if actor as usize >= settings.runtime.actors {
+                anyhow::bail!("--actor {actor} is not below runtime.actors = {} (in {})", settings.runtime.actors, config.display());
+            }
+            tch::set_num_threads(1);
+            let ipc = cdp_shared::ipc::RunIpc::new(&run_id)?;
+            actor::Actor::new(actor::Identity { actor, incarnation }, settings)?
+                .run(&ipc)
+                .with_context(|| format!("actor {actor} of run {run_id}"))?;
+        }
         Command::Random { env, envs, steps, seed, json } => {
             let config = EnvConfig::by_name(&env)?;
             let mut vec_env =

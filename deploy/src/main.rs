@@ -1,9 +1,14 @@
 //! `cdp`: the launcher. It starts the other processes and reports on them.
 //!
-//! `cdp rollouts` is the foundation's main job: one actor process per
-//! environment, stepping it with random actions, and a table of their speed.
+//! - `cdp run --config FILE`: a whole multi-process run (learner, labeler,
+//!   actors), with live progress (`launch.rs`).
+//! - `cdp rollouts`: one actor process per environment stepping it with
+//!   random actions, and a table of their speed.
 
+mod launch;
 mod procs;
+
+use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::env::{RolloutStats, ENV_NAMES};
@@ -19,6 +24,35 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Run CDP with every process: the learner, the labeler and N actors.
+    ///
+    /// Checks the configuration, writes it whole to OUT/config.toml, starts
+    /// `cdp-learner serve`, `cdp-labeler run` and `cdp-actor run` for each
+    /// actor (their logs in OUT/logs/), prints a progress line every few
+    /// seconds, restarts an actor or the labeler that dies, and stops
+    /// everything at the end or on Ctrl-C. The learner writes OUT/eval.json
+    /// and OUT/runtime.json; OUT/processes.json records every process.
+    /// Exits non-zero naming the part that failed.
+    Run {
+        /// The run configuration (TOML; see configs/, every field documented in configs/nav2d.toml).
+        #[arg(long)]
+        config: PathBuf,
+        /// Actor processes (overrides runtime.actors).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=64))]
+        actors: Option<u64>,
+        /// Output folder.
+        #[arg(long, default_value = "runs/latest")]
+        out: PathBuf,
+        /// The run's id (its iceoryx2 services are private to it); default run-<time>-<pid>.
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Override a config field, TOML value (repeatable): --set seed=3.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Seconds between progress lines.
+        #[arg(long, default_value_t = 5.0)]
+        progress_every: f64,
+    },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
     /// Starts `cdp-actor random` for each env named by --env (default: all),
@@ -45,6 +79,9 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<()> {
     match Cli::parse().command {
+        Command::Run { config, actors, out, run_id, sets, progress_every } => {
+            launch::run(launch::RunArgs { config, actors: actors.map(|a| a as usize), out, run_id, sets, progress_every })
+        }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
     }
 }

@@ -40,35 +40,7 @@ use crate::reward_model::{FitReport, PreferenceData, RewardModel};
 use crate::sac::{Sac, SacBatch, SacStats};
 use crate::vqvae::{VqReport, VqVae};
 
-/// Where a run is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Phase {
-    Exploration,
-    SkillLearning,
-    Evaluation,
-}
-
-/// One preference query: two segments of stored episodes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Query {
-    pub id: u64,
-    /// Exploration env step at which it was asked.
-    pub asked_at: u64,
-    pub left: Segment,
-    pub right: Segment,
-}
-
-/// A segment as a teacher or a person sees it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Segment {
-    /// `len * obs_dim` observations s'_t (what the reward model is fitted on).
-    pub obs: Vec<f32>,
-    /// `len * state_dim` full env states (for drawing).
-    pub states: Vec<f32>,
-    /// The env's true reward of each step (for simulated teachers only).
-    pub true_rewards: Vec<f32>,
-}
+pub use cdp_shared::wire::{Phase, Query, Segment};
 
 /// Something the learner did, for logs, progress and the recorder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -308,6 +280,40 @@ impl Learner {
             self.st.update_debt += self.config.schedule.updates_per_step;
         }
         Ok(())
+    }
+
+    /// Store transitions from a stream that can lose batches (or an actor that
+    /// restarted mid-episode): a transition that does not follow its episode's
+    /// stored steps is dropped, never stored out of order. Returns how many were dropped.
+    pub fn observe_lossy(&mut self, transitions: &[Transition]) -> Result<usize> {
+        let mut dropped = 0;
+        for tr in transitions {
+            let follows = match self.st.phase {
+                Phase::Exploration => self.replay.follows(tr),
+                Phase::SkillLearning => self.skill_replay.follows(tr),
+                Phase::Evaluation => return Ok(0),
+            };
+            if follows {
+                self.observe(std::slice::from_ref(tr))?;
+            } else {
+                dropped += 1;
+            }
+        }
+        Ok(dropped)
+    }
+
+    /// Sampled actions come from the uniform distribution, not a policy, until
+    /// `schedule.random_steps` exploration steps are stored.
+    pub fn acting_randomly(&self) -> bool {
+        self.st.phase == Phase::Exploration && self.st.explore_steps < self.config.schedule.random_steps
+    }
+
+    /// The actor network of `phase`'s policy (the skill policy in evaluation), flat for actors.
+    pub fn policy_weights(&self, phase: Phase) -> (cdp_shared::wire::PolicyShape, Vec<f32>) {
+        match phase {
+            Phase::Exploration => self.explore_sac.actor_weights(),
+            Phase::SkillLearning | Phase::Evaluation => self.skill_sac.actor_weights(),
+        }
     }
 
     /// What the discriminator sees of states `[N, obs_dim]`.

@@ -9,6 +9,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::env::EnvConfig;
+use cdp_shared::runtime::RuntimeConfig;
 use cdp_shared::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
@@ -165,6 +166,8 @@ pub struct RunConfig {
     pub skill_sac: SacConfig,
     /// The simulated teacher of the in-process loop and the oracle labeler.
     pub teacher: TeacherConfig,
+    /// Processes and queues of a multi-process run (`cdp run`); unused in process.
+    pub runtime: RuntimeConfig,
 }
 
 /// The same structure with every field optional: what a file may say.
@@ -187,6 +190,7 @@ struct RunFile {
     explore_sac: Option<toml::Table>,
     skill_sac: Option<toml::Table>,
     teacher: Option<TeacherConfig>,
+    runtime: Option<toml::Table>,
 }
 
 /// Overlay the keys of `table` on `base` (unknown keys rejected by T's serde).
@@ -260,6 +264,7 @@ impl RunConfig {
             explore_sac: SacConfig::exploration(),
             skill_sac: SacConfig::skills(),
             teacher: TeacherConfig::default(),
+            runtime: RuntimeConfig::default(),
         }
     }
 
@@ -284,6 +289,7 @@ impl RunConfig {
             explore_sac: overlay(d.explore_sac, file.explore_sac, "explore_sac")?,
             skill_sac: overlay(d.skill_sac, file.skill_sac, "skill_sac")?,
             teacher: file.teacher.unwrap_or(d.teacher),
+            runtime: overlay(d.runtime, file.runtime, "runtime")?,
             env: d.env,
         };
         config.validate().with_context(|| format!("in the run configuration {source}"))?;
@@ -379,6 +385,7 @@ impl RunConfig {
         self.explore_sac.validate("explore_sac").map_err(anyhow::Error::msg)?;
         self.skill_sac.validate("skill_sac").map_err(anyhow::Error::msg)?;
         self.teacher.validate().map_err(anyhow::Error::msg)?;
+        self.runtime.validate()?;
         Ok(())
     }
 }

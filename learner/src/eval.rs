@@ -14,7 +14,7 @@
 //! - Both: `discrim_acc`, the accuracy of argmax_z q(s|z) on the skills' final
 //!   states (and on every visited state, `discrim_acc_all_steps`).
 
-use anyhow::{Context, Result};
+use anyhow::{ensure, Context, Result};
 use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -98,8 +98,25 @@ pub fn max_separated(c: &[Vec<f64>], d: f64) -> usize {
         .unwrap_or(0)
 }
 
-/// Roll out every skill deterministically and compute the metrics.
+/// Deterministic skill rollouts, `episodes_per_skill` of each skill in order:
+/// episode `i` has skill `i / episodes_per_skill`. Flat `[t][i][..]` layouts.
+#[derive(Debug, Clone)]
+pub struct EvalRollouts {
+    pub episodes_per_skill: usize,
+    pub episode_len: usize,
+    /// Observation after each step, `[episode_len][n][obs_dim]`.
+    pub next_obs: Vec<f32>,
+    /// Full env state after each step, `[episode_len][n][state_dim]`.
+    pub states: Vec<f32>,
+}
+
+/// Roll out every skill deterministically in this process and compute the metrics.
 pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
+    score(learner, &rollouts_in_process(learner, seed)?)
+}
+
+/// The evaluation episodes, stepped here with the learner's skill policy.
+pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts> {
     let config = learner.config();
     let (k, e) = (config.skills, config.schedule.eval_episodes);
     let n = k * e;
@@ -109,7 +126,6 @@ pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
     let mut obs = vec![0.0; n * spec.obs_dim];
     let mut out = StepBatch::new(&spec, n);
     env.reset_all(&mut obs)?;
-    // visited[t][i]: observation after step t of env i; states likewise.
     let mut visited: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.obs_dim);
     let mut states: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.state_dim);
     for _ in 0..spec.episode_len {
@@ -119,6 +135,22 @@ pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
         states.extend_from_slice(&out.state);
         obs.copy_from_slice(&out.obs);
     }
+    Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, next_obs: visited, states })
+}
+
+/// SPEC section 3's metrics of `rollouts` under the learner's models.
+pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
+    let config = learner.config();
+    let spec = learner.spec().clone();
+    let (k, e) = (config.skills, rollouts.episodes_per_skill);
+    let n = k * e;
+    ensure!(
+        rollouts.episode_len == spec.episode_len && rollouts.next_obs.len() == n * spec.episode_len * spec.obs_dim && rollouts.states.len() == n * spec.episode_len * spec.state_dim,
+        "evaluation rollouts of {} steps with {} / {} values do not fit {k} skills x {e} episodes of {} steps",
+        rollouts.episode_len, rollouts.next_obs.len(), rollouts.states.len(), spec.episode_len
+    );
+    let z: Vec<usize> = (0..n).map(|i| i / e).collect();
+    let (visited, states) = (&rollouts.next_obs, &rollouts.states);
     let l = spec.episode_len;
     let d = spec.obs_dim;
     let last = &visited[(l - 1) * n * d..];

@@ -31,4 +31,5 @@ pub mod replay;
 pub mod reward_model;
 pub mod reward_scale;
 pub mod sac;
+pub mod serve;
 pub mod vqvae;

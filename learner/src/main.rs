@@ -2,6 +2,8 @@
 //!
 //! - `cdp-learner train --config FILE`: the whole method in this one process
 //!   (env batch, learner and simulated teacher in-process), then evaluation.
+//! - `cdp-learner serve --config FILE --run-id ID`: the learner of a
+//!   multi-process run, fed by `cdp-actor run` and `cdp-labeler run` processes.
 //! - `cdp-learner device`: checks libtorch and the compute device.
 
 use std::path::PathBuf;
@@ -42,6 +44,38 @@ enum Command {
         /// Resume from a checkpoint folder (OUT/checkpoint of an earlier run with the same config).
         #[arg(long)]
         resume: Option<PathBuf>,
+    },
+    /// Be the learner of a multi-process run (started by `cdp run`).
+    ///
+    /// Trains on the transitions of the run's actor processes, asks the
+    /// run's labeler, drives the phases and the evaluation, writes eval.json
+    /// and runtime.json to --out, then tells every process to stop. To spread
+    /// a run over terminals, start the learner, the labeler and
+    /// runtime.actors actors with the same --config and --run-id.
+    Serve {
+        /// The run configuration (TOML; see configs/).
+        #[arg(long)]
+        config: PathBuf,
+        /// The run's id: letters, digits, '-', '_' (its iceoryx2 services are private to it).
+        #[arg(long)]
+        run_id: String,
+        /// Folder for eval.json and runtime.json.
+        #[arg(long, default_value = "runs/serve")]
+        out: PathBuf,
+        /// Override a config field (as for train).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+    },
+    /// Check a configuration (with overrides) and write it whole: every field
+    /// explicit, the file every process of a `cdp run` reads.
+    Resolve {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Where to write it (TOML); stdout if not given.
+        #[arg(long)]
+        write: Option<PathBuf>,
     },
     /// Compare finished runs: one line per eval.json, and the exploration return by method.
     Report {
@@ -85,6 +119,22 @@ fn run() -> Result<()> {
             .expect("runs without a stop step always finish");
             print!("{}", eval::table(&summary.eval));
             println!("wall clock {:.1} s", summary.wall_seconds);
+        }
+        Command::Serve { config, run_id, out, sets } => {
+            cdp_shared::runtime::install_stop_signals();
+            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let summary = cdp_learner::serve::serve(cfg, &cdp_learner::serve::ServeOptions { run_id: run_id.clone(), out_dir: out })
+                .with_context(|| format!("learner of run {run_id}"))?;
+            print!("{}", eval::table(&summary.eval));
+            println!("wall clock {:.1} s", summary.wall_seconds);
+        }
+        Command::Resolve { config, sets, write } => {
+            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let text = format!("# The whole configuration, resolved from {} by cdp-learner resolve.\n{}", config.display(), cfg.to_toml());
+            match write {
+                Some(path) => std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?,
+                None => print!("{text}"),
+            }
         }
         Command::Report { files } => {
             let mut runs = Vec::new();

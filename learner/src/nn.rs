@@ -77,6 +77,19 @@ impl Mlp {
         self.out.apply(affine(h, w, b))
     }
 
+    /// Layer sizes `in, hidden.., out`.
+    pub fn dims(&self) -> Vec<i64> {
+        let mut d = vec![self.layers[0].0.size()[0]];
+        d.extend(self.layers.iter().map(|(w, _)| w.size()[1]));
+        d
+    }
+
+    /// Every weight flat: per layer the weight `[in, out]` row-major, then the bias.
+    pub fn flat_weights(&self) -> Vec<f32> {
+        let parts: Vec<Tensor> = self.layers.iter().flat_map(|(w, b)| [w.flatten(0, -1), b.shallow_clone()]).collect();
+        Vec::try_from(Tensor::cat(&parts, 0).to_device(tch::Device::Cpu).to_kind(tch::Kind::Float)).expect("f32 weights")
+    }
+
     /// Size of [`Mlp::features`].
     pub fn feature_dim(&self) -> i64 {
         self.layers.last().expect("at least one layer").0.size()[0]

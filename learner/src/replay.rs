@@ -110,6 +110,12 @@ impl Replay {
             .find(|&s| self.episode[s] == Some(episode))
     }
 
+    /// Whether `tr` would be stored: it starts an episode, or follows its
+    /// episode's stored steps with the same skill.
+    pub fn follows(&self, tr: &Transition) -> bool {
+        tr.t == 0 || self.slot_of(tr.episode).is_some_and(|s| self.len[s] == tr.t as usize && self.z[s] == tr.z as usize)
+    }
+
     /// Store one transition. Step 0 of an episode takes a fresh slot (the
     /// oldest); every later step must follow the previous one of its episode.
     pub fn push(&mut self, tr: &Transition) -> Result<()> {

@@ -21,6 +21,7 @@ use std::collections::HashMap;
 
 use anyhow::Result;
 use rand::Rng;
+use cdp_shared::wire::PolicyShape;
 use serde::{Deserialize, Serialize};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
@@ -205,11 +206,7 @@ impl Sac {
     /// Mean and log standard deviation of u given x.
     fn gaussian_params(&self, x: &Tensor) -> (Tensor, Tensor) {
         let out = self.actor.forward(x);
-        let parts = out.split(self.act_dim, -1);
-        let (lo, hi) = (self.config.log_std_min, self.config.log_std_max);
-        // Smoothly squash into [lo, hi] (as pytorch_sac), so gradients never vanish at a clamp.
-        let log_std = (parts[1].tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
-        (parts[0].shallow_clone(), log_std)
+        cdp_shared::policy::mean_and_log_std(&out, self.act_dim, self.config.log_std_min, self.config.log_std_max)
     }
 
     /// A reparameterised sample `a = tanh(mu + sigma * noise)` and its log-probability `[B]`.
@@ -277,6 +274,18 @@ impl Sac {
             q_mean: q1.mean(Kind::Float).double_value(&[]),
             entropy: -logp.mean(Kind::Float).double_value(&[]),
         }
+    }
+
+    /// The actor's shape and flat weights, as actors rebuild it
+    /// (`cdp_shared::policy::Policy::from_flat`).
+    pub fn actor_weights(&self) -> (PolicyShape, Vec<f32>) {
+        let shape = PolicyShape {
+            dims: self.actor.dims().iter().map(|&d| d as usize).collect(),
+            act_dim: self.act_dim as usize,
+            log_std_min: self.config.log_std_min as f32,
+            log_std_max: self.config.log_std_max as f32,
+        };
+        (shape, self.actor.flat_weights())
     }
 
     /// The actor's weights alone: what actors need to act (`pi.l0.weight`, ...).

@@ -5,7 +5,11 @@
 //!   ([`env::EnvConfig`], the `[env]` table of a run's config file).
 //! - [`assets`]: where run-time files such as `half_cheetah.xml` live.
 //! - [`teacher`]: the simulated teachers (oracle, stochastic, myopic, skip, equal, mistake).
-//! - [`wire`]: the protocol version and binary layout of transition batches.
+//! - [`wire`]: the protocol version, the binary layout of transition batches
+//!   and policy weights, and the small messages (control, queries, labels, status).
+//! - [`ipc`]: the run's iceoryx2 services, named, sized and opened in one place.
+//! - [`runtime`]: the `[runtime]` table, the config tables every process reads,
+//!   status messages and the stop signal of a multi-process run.
 //! - [`logging`]: the `tracing` set-up every binary calls first.
 //!
 //! ```no_run
@@ -20,11 +24,15 @@
 //! # Ok::<(), cdp_shared::env::EnvError>(())
 //! ```
 //!
-//! This crate knows nothing of IPC or neural networks: those belong to the
-//! processes that use it.
+//! This crate knows no learning: the neural networks belong to the learner;
+//! the `policy` feature adds only the actor's forward pass ([`policy`]).
 
 pub mod assets;
 pub mod env;
+pub mod ipc;
 pub mod logging;
+#[cfg(feature = "policy")]
+pub mod policy;
+pub mod runtime;
 pub mod teacher;
 pub mod wire;

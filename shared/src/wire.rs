@@ -20,11 +20,58 @@
 //! Integers travel as bit patterns (`f32::from_bits`), never as numbers, so
 //! they are exact. A batch whose header names another protocol version or
 //! other shapes is refused with an error that says which ([`BatchHeader::check`]).
+//!
+//! Policy weights travel the same way: a [`PolicyHeader`] and the flat weights
+//! in the order of [`PolicyShape`]. The small messages (control, queries,
+//! answers, status) are `serde` types encoded with bincode ([`encode`], [`decode`]),
+//! each inside an [`Envelope`] carrying the protocol version.
 
 use std::fmt;
 
+use iceoryx2::prelude::ZeroCopySend;
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+
 /// Version of every message layout in this module; bump on any change.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// Where a run is; the learner decides, the actors follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Exploration,
+    SkillLearning,
+    Evaluation,
+}
+
+impl Phase {
+    /// The phase's number in a binary header.
+    pub fn code(self) -> u32 {
+        match self {
+            Self::Exploration => 0,
+            Self::SkillLearning => 1,
+            Self::Evaluation => 2,
+        }
+    }
+
+    pub fn from_code(code: u32) -> Result<Self, WireError> {
+        match code {
+            0 => Ok(Self::Exploration),
+            1 => Ok(Self::SkillLearning),
+            2 => Ok(Self::Evaluation),
+            _ => Err(WireError::Shape { what: "phase code", got: code, expected: 2 }),
+        }
+    }
+}
+
+impl fmt::Display for Phase {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Exploration => "exploration",
+            Self::SkillLearning => "skill learning",
+            Self::Evaluation => "evaluation",
+        })
+    }
+}
 
 /// Shapes of one kind of transition, from the env's spec.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,19 +83,24 @@ pub struct BatchShape {
 
 /// The fixed part of a transition batch (the iceoryx2 user header).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("cdp::BatchHeader")]
 pub struct BatchHeader {
     pub protocol: u32,
     pub actor: u32,
     /// Per-actor batch counter from 0: a gap is a lost batch.
     pub seq: u64,
-    /// Version of the policy weights that chose these actions.
+    /// Version of the policy weights that chose these actions (0: random actions).
     pub policy_version: u64,
     /// Transitions in the batch.
     pub count: u32,
     pub obs_dim: u32,
     pub act_dim: u32,
     pub state_dim: u32,
+    /// [`Phase::code`] of the phase the actor collected the batch in.
+    pub phase: u32,
+    /// Restarts of this actor id before this process (its episodes are new).
+    pub incarnation: u32,
 }
 
 /// Why a message was refused.
@@ -57,6 +109,8 @@ pub enum WireError {
     Protocol { got: u32, expected: u32 },
     Shape { what: &'static str, got: u32, expected: u32 },
     Length { got: usize, expected: usize },
+    Checksum { got: u64, expected: u64 },
+    Decode(String),
 }
 
 impl fmt::Display for WireError {
@@ -65,6 +119,8 @@ impl fmt::Display for WireError {
             Self::Protocol { got, expected } => write!(f, "message of protocol version {got}, this build speaks {expected}"),
             Self::Shape { what, got, expected } => write!(f, "message with {what} {got}, expected {expected}"),
             Self::Length { got, expected } => write!(f, "payload of {got} words, the header implies {expected}"),
+            Self::Checksum { got, expected } => write!(f, "weights with checksum {got:#018x}, the header says {expected:#018x}"),
+            Self::Decode(why) => write!(f, "undecodable message: {why}"),
         }
     }
 }
@@ -72,8 +128,19 @@ impl fmt::Display for WireError {
 impl std::error::Error for WireError {}
 
 impl BatchHeader {
-    pub fn new(actor: u32, seq: u64, policy_version: u64, count: u32, shape: BatchShape) -> Self {
-        Self { protocol: PROTOCOL_VERSION, actor, seq, policy_version, count, obs_dim: shape.obs_dim, act_dim: shape.act_dim, state_dim: shape.state_dim }
+    pub fn new(actor: u32, seq: u64, policy_version: u64, count: u32, shape: BatchShape, phase: Phase) -> Self {
+        Self {
+            protocol: PROTOCOL_VERSION,
+            actor,
+            seq,
+            policy_version,
+            count,
+            obs_dim: shape.obs_dim,
+            act_dim: shape.act_dim,
+            state_dim: shape.state_dim,
+            phase: phase.code(),
+            incarnation: 0,
+        }
     }
 
     /// Refuse another protocol version or other shapes, naming which.
@@ -137,29 +204,38 @@ impl BatchLayout {
     /// Write `transitions` (exactly `count` of them, each of the layout's
     /// shapes) into `out` (exactly [`BatchLayout::words`] long).
     pub fn write<'a>(&self, out: &mut [f32], transitions: impl ExactSizeIterator<Item = TransitionRef<'a>>) -> Result<(), WireError> {
-        if out.len() != self.words() {
-            return Err(WireError::Length { got: out.len(), expected: self.words() });
-        }
         if transitions.len() != self.count {
             return Err(WireError::Shape { what: "transition count", got: transitions.len() as u32, expected: self.count as u32 });
         }
-        let [_, t0, z0, o0, a0, n0, s0, r0] = self.offsets();
         for (i, tr) in transitions.enumerate() {
-            for (what, got, expected) in [("obs length", tr.obs.len(), self.obs), ("action length", tr.action.len(), self.act), ("next_obs length", tr.next_obs.len(), self.obs), ("state length", tr.state.len(), self.state)] {
-                if got != expected {
-                    return Err(WireError::Shape { what, got: got as u32, expected: expected as u32 });
-                }
-            }
-            out[2 * i] = f32::from_bits(tr.episode as u32);
-            out[2 * i + 1] = f32::from_bits((tr.episode >> 32) as u32);
-            out[t0 + i] = f32::from_bits(tr.t);
-            out[z0 + i] = f32::from_bits(tr.z);
-            out[o0 + i * self.obs..o0 + (i + 1) * self.obs].copy_from_slice(tr.obs);
-            out[a0 + i * self.act..a0 + (i + 1) * self.act].copy_from_slice(tr.action);
-            out[n0 + i * self.obs..n0 + (i + 1) * self.obs].copy_from_slice(tr.next_obs);
-            out[s0 + i * self.state..s0 + (i + 1) * self.state].copy_from_slice(tr.state);
-            out[r0 + i] = tr.reward;
+            self.write_row(out, i, &tr)?;
         }
+        Ok(())
+    }
+
+    /// Write transition `i` in place into `out` (exactly [`BatchLayout::words`] long).
+    pub fn write_row(&self, out: &mut [f32], i: usize, tr: &TransitionRef) -> Result<(), WireError> {
+        if out.len() != self.words() {
+            return Err(WireError::Length { got: out.len(), expected: self.words() });
+        }
+        if i >= self.count {
+            return Err(WireError::Shape { what: "transition index", got: i as u32, expected: self.count as u32 });
+        }
+        for (what, got, expected) in [("obs length", tr.obs.len(), self.obs), ("action length", tr.action.len(), self.act), ("next_obs length", tr.next_obs.len(), self.obs), ("state length", tr.state.len(), self.state)] {
+            if got != expected {
+                return Err(WireError::Shape { what, got: got as u32, expected: expected as u32 });
+            }
+        }
+        let [_, t0, z0, o0, a0, n0, s0, r0] = self.offsets();
+        out[2 * i] = f32::from_bits(tr.episode as u32);
+        out[2 * i + 1] = f32::from_bits((tr.episode >> 32) as u32);
+        out[t0 + i] = f32::from_bits(tr.t);
+        out[z0 + i] = f32::from_bits(tr.z);
+        out[o0 + i * self.obs..o0 + (i + 1) * self.obs].copy_from_slice(tr.obs);
+        out[a0 + i * self.act..a0 + (i + 1) * self.act].copy_from_slice(tr.action);
+        out[n0 + i * self.obs..n0 + (i + 1) * self.obs].copy_from_slice(tr.next_obs);
+        out[s0 + i * self.state..s0 + (i + 1) * self.state].copy_from_slice(tr.state);
+        out[r0 + i] = tr.reward;
         Ok(())
     }
 
@@ -187,6 +263,183 @@ impl BatchLayout {
     }
 }
 
+/// The most layers (sizes) a policy header can describe.
+pub const MAX_POLICY_DIMS: usize = 8;
+
+/// The fixed part of a policy-weights message (the iceoryx2 user header).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("cdp::PolicyHeader")]
+pub struct PolicyHeader {
+    pub protocol: u32,
+    /// [`Phase::code`] of the phase these weights act in.
+    pub phase: u32,
+    /// Increases by one with every publish, over both phases; 0 is never sent.
+    pub version: u64,
+    /// [`checksum`] of the weights.
+    pub checksum: u64,
+    /// Layer sizes `in, hidden.., 2 * act_dim`; the first `dims_len` count.
+    pub dims: [u32; MAX_POLICY_DIMS],
+    pub dims_len: u32,
+    pub act_dim: u32,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+/// The actor network's shape: an MLP `dims[0] -> .. -> dims[n]` (ReLU between
+/// layers) whose output is the mean and the raw log std of a tanh-Gaussian.
+/// Its weights travel flat: for each layer the weight `[in, out]` row-major,
+/// then the bias `[out]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyShape {
+    pub dims: Vec<usize>,
+    pub act_dim: usize,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+impl PolicyShape {
+    /// Number of f32 weights.
+    pub fn words(&self) -> usize {
+        self.dims.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+    }
+
+    pub fn header(&self, phase: Phase, version: u64, weights: &[f32]) -> Result<PolicyHeader, WireError> {
+        if self.dims.len() < 2 || self.dims.len() > MAX_POLICY_DIMS {
+            return Err(WireError::Shape { what: "policy layer count", got: self.dims.len() as u32, expected: MAX_POLICY_DIMS as u32 });
+        }
+        if weights.len() != self.words() {
+            return Err(WireError::Length { got: weights.len(), expected: self.words() });
+        }
+        let mut dims = [0u32; MAX_POLICY_DIMS];
+        for (d, &v) in dims.iter_mut().zip(&self.dims) {
+            *d = v as u32;
+        }
+        Ok(PolicyHeader {
+            protocol: PROTOCOL_VERSION,
+            phase: phase.code(),
+            version,
+            checksum: checksum(weights),
+            dims,
+            dims_len: self.dims.len() as u32,
+            act_dim: self.act_dim as u32,
+            log_std_min: self.log_std_min,
+            log_std_max: self.log_std_max,
+        })
+    }
+}
+
+impl PolicyHeader {
+    /// The shape it announces, after checking the protocol, that it fits
+    /// `expected_in` inputs (obs_dim + K) and `act_dim` actions, and that
+    /// `weights` are intact.
+    pub fn check(&self, expected_in: usize, act_dim: usize, weights: &[f32]) -> Result<PolicyShape, WireError> {
+        if self.protocol != PROTOCOL_VERSION {
+            return Err(WireError::Protocol { got: self.protocol, expected: PROTOCOL_VERSION });
+        }
+        let n = self.dims_len as usize;
+        if !(2..=MAX_POLICY_DIMS).contains(&n) {
+            return Err(WireError::Shape { what: "policy layer count", got: self.dims_len, expected: MAX_POLICY_DIMS as u32 });
+        }
+        let shape = PolicyShape {
+            dims: self.dims[..n].iter().map(|&d| d as usize).collect(),
+            act_dim: self.act_dim as usize,
+            log_std_min: self.log_std_min,
+            log_std_max: self.log_std_max,
+        };
+        for (what, got, expected) in [("policy input size", shape.dims[0], expected_in), ("policy act_dim", shape.act_dim, act_dim), ("policy output size", shape.dims[n - 1], 2 * act_dim)] {
+            if got != expected {
+                return Err(WireError::Shape { what, got: got as u32, expected: expected as u32 });
+            }
+        }
+        if weights.len() != shape.words() {
+            return Err(WireError::Length { got: weights.len(), expected: shape.words() });
+        }
+        let sum = checksum(weights);
+        if sum != self.checksum {
+            return Err(WireError::Checksum { got: sum, expected: self.checksum });
+        }
+        Ok(shape)
+    }
+}
+
+/// FNV-1a over the bit patterns of `words`.
+pub fn checksum(words: &[f32]) -> u64 {
+    words.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, w| {
+        w.to_bits().to_le_bytes().iter().fold(h, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+    })
+}
+
+/// What the learner tells every actor (latest value kept for late joiners).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Control {
+    pub phase: Phase,
+    /// The run is over: actors finish and exit.
+    pub stop: bool,
+    /// Seed of the evaluation episodes' resets (phase Evaluation).
+    pub eval_seed: u64,
+}
+
+/// One preference query: two segments of stored episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Query {
+    pub id: u64,
+    /// Exploration env step at which it was asked.
+    pub asked_at: u64,
+    pub left: Segment,
+    pub right: Segment,
+}
+
+/// A segment as a teacher or a person sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Segment {
+    /// `len * obs_dim` observations s'_t (what the reward model is fitted on).
+    pub obs: Vec<f32>,
+    /// `len * state_dim` full env states (for drawing).
+    pub states: Vec<f32>,
+    /// The env's true reward of each step (for simulated teachers only).
+    pub true_rewards: Vec<f32>,
+}
+
+/// What a labeler sends the learner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LabelerMsg {
+    /// A labeler (re)started knowing no queries: send the pending ones again.
+    Hello { labeler: String },
+    Answer { query: u64, answer: crate::teacher::Answer },
+}
+
+/// A small message with the protocol version it was written in.
+#[derive(Debug, Serialize, Deserialize)]
+struct Envelope<T> {
+    protocol: u32,
+    body: T,
+}
+
+/// Encode a small message (control, query, answer, status) with its protocol version.
+pub fn encode<T: Serialize>(body: &T) -> Vec<u8> {
+    bincode::serde::encode_to_vec(Envelope { protocol: PROTOCOL_VERSION, body }, bincode::config::standard())
+        .expect("encoding a message into memory cannot fail")
+}
+
+/// Decode a message written by [`encode`]; another protocol version or bytes
+/// that are not a `T` are an error saying so.
+pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, WireError> {
+    // The version is the first field: read it alone first, so a message of
+    // another version is named as such rather than as garbage.
+    let (protocol, _): (u32, usize) =
+        bincode::serde::decode_from_slice(bytes, bincode::config::standard()).map_err(|e| WireError::Decode(e.to_string()))?;
+    if protocol != PROTOCOL_VERSION {
+        return Err(WireError::Protocol { got: protocol, expected: PROTOCOL_VERSION });
+    }
+    let (env, used): (Envelope<T>, usize) =
+        bincode::serde::decode_from_slice(bytes, bincode::config::standard()).map_err(|e| WireError::Decode(e.to_string()))?;
+    if used != bytes.len() {
+        return Err(WireError::Decode(format!("{} trailing bytes after the message", bytes.len() - used)));
+    }
+    Ok(env.body)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -194,7 +447,7 @@ mod tests {
     #[test]
     fn batches_round_trip_exactly_and_bad_headers_are_named() {
         let shape = BatchShape { obs_dim: 2, act_dim: 1, state_dim: 3 };
-        let header = BatchHeader::new(3, 7, 11, 2, shape);
+        let header = BatchHeader::new(3, 7, 11, 2, shape, Phase::SkillLearning);
         let layout = header.layout();
         assert_eq!(layout.words(), 2 * 4 + 2 * (2 + 1 + 2 + 3 + 1));
         let ep = [u64::MAX - 5, 1 << 40];
@@ -213,11 +466,40 @@ mod tests {
         assert!(layout.read(&payload, 1).unwrap().obs[0].is_nan());
         assert!(header.check(shape).is_ok());
         let old = BatchHeader { protocol: 0, ..header };
-        assert_eq!(old.check(shape).unwrap_err().to_string(), "message of protocol version 0, this build speaks 1");
+        assert_eq!(old.check(shape).unwrap_err().to_string(), "message of protocol version 0, this build speaks 2");
         let other = BatchShape { obs_dim: 17, ..shape };
         assert_eq!(header.check(other).unwrap_err().to_string(), "message with obs_dim 2, expected 17");
         assert!(layout.read(&payload[1..], 0).unwrap_err().to_string().contains("payload of"));
         let short = TransitionRef { obs: &[0.0], ..trs[0] };
         assert!(layout.write(&mut payload, [short, trs[1]].into_iter()).unwrap_err().to_string().contains("obs length 1"));
+    }
+
+    #[test]
+    fn small_messages_round_trip_and_other_versions_are_named() {
+        let c = Control { phase: Phase::Evaluation, stop: false, eval_seed: 9 };
+        assert_eq!(decode::<Control>(&encode(&c)).unwrap(), c);
+        let m = LabelerMsg::Answer { query: 4, answer: crate::teacher::Answer::Equal };
+        assert_eq!(decode::<LabelerMsg>(&encode(&m)).unwrap(), m);
+        let old = bincode::serde::encode_to_vec(Envelope { protocol: 1, body: &c }, bincode::config::standard()).unwrap();
+        assert_eq!(decode::<Control>(&old).unwrap_err().to_string(), "message of protocol version 1, this build speaks 2");
+        assert!(decode::<Query>(&encode(&c)).unwrap_err().to_string().starts_with("undecodable message"));
+        let mut long = encode(&c);
+        long.push(0);
+        assert!(decode::<Control>(&long).unwrap_err().to_string().contains("1 trailing bytes"));
+    }
+
+    #[test]
+    fn policy_headers_describe_and_guard_the_weights() {
+        let shape = PolicyShape { dims: vec![3, 4, 2], act_dim: 1, log_std_min: -5.0, log_std_max: 2.0 };
+        assert_eq!(shape.words(), 3 * 4 + 4 + 4 * 2 + 2);
+        let w: Vec<f32> = (0..shape.words()).map(|i| i as f32 * 0.5).collect();
+        let h = shape.header(Phase::Exploration, 3, &w).unwrap();
+        assert_eq!(h.check(3, 1, &w).unwrap(), shape);
+        let mut bad = w.clone();
+        bad[7] = 1e9;
+        assert!(h.check(3, 1, &bad).unwrap_err().to_string().starts_with("weights with checksum"));
+        assert_eq!(h.check(5, 1, &w).unwrap_err().to_string(), "message with policy input size 3, expected 5");
+        assert!(shape.header(Phase::Exploration, 1, &w[1..]).is_err());
+        assert_ne!(checksum(&[0.0]), checksum(&[-0.0]), "bit patterns, not values");
     }
 }

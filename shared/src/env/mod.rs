@@ -146,6 +146,11 @@ impl EnvConfig {
         }
     }
 
+    /// The shapes of this env (builds one to read them).
+    pub fn spec(&self) -> Result<EnvSpec, EnvError> {
+        Ok(self.build(1, 0)?.spec().clone())
+    }
+
     /// Build a batch of `num_envs` environments; env i draws its reset noise
     /// from a generator seeded with `seed + i`.
     pub fn build(&self, num_envs: usize, seed: u64) -> Result<Box<dyn VecEnv>, EnvError> {

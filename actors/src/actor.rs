@@ -1,0 +1,265 @@
+//! One actor process: steps its envs with the newest policy it has and
+//! publishes the transitions, written in place into loaned shared memory.
+//!
+//! ```text
+//! loop:  control  -> phase changed?  reset every env, new episodes (new z each)
+//!        policy   -> newest weights of this phase? rebuild the network
+//!        act      -> uniform random until the phase has weights; sampled from
+//!                    the policy in exploration / skill learning; tanh(mu) in evaluation
+//!        step     -> write each env's transition into the loaned batch slice;
+//!                    send when it holds batch_steps steps of every env
+//! until the learner says stop (or SIGINT / SIGTERM).
+//! ```
+//!
+//! The actor knows envs and a policy: no learning. Its episode ids are
+//! `actor << 48 | incarnation << 40 | counter`, so a restarted actor never
+//! continues an episode of its predecessor.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
+use cdp_shared::ipc::{self, BatchPublisher, MsgPublisher, MsgSubscriber, PolicySubscriber, RunIpc};
+use cdp_shared::policy::Policy;
+use cdp_shared::runtime::{stop_requested, ActorStatus, ProcessSettings, Status};
+use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, Phase, TransitionRef};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Tensor};
+
+/// Who this actor is.
+#[derive(Debug, Clone, Copy)]
+pub struct Identity {
+    pub actor: u32,
+    pub incarnation: u32,
+}
+
+/// The ports of one actor.
+struct Ports {
+    batches: BatchPublisher,
+    policy: PolicySubscriber,
+    control: MsgSubscriber,
+    status: MsgPublisher,
+}
+
+/// The envs and the per-env episode bookkeeping.
+struct Envs {
+    env: Box<dyn VecEnv>,
+    obs: Vec<f32>,
+    out: StepBatch,
+    z: Vec<usize>,
+    episode: Vec<u64>,
+    t: Vec<u32>,
+    counter: u64,
+    /// Episodes started in evaluation (their skills go round-robin).
+    eval_counter: u64,
+}
+
+pub struct Actor {
+    id: Identity,
+    settings: ProcessSettings,
+    shape: BatchShape,
+    layout: BatchLayout,
+    rng: ChaCha8Rng,
+    envs: Envs,
+    phase: Option<Phase>,
+    policy: Option<(Policy, u64)>,
+    /// The newest weights received (of any phase), until a phase uses them.
+    latest: Option<(wire::PolicyHeader, Vec<f32>)>,
+    seq: u64,
+    stats: ActorStatus,
+    blocked: f64,
+}
+
+impl Envs {
+    fn new(env: &EnvConfig, n: usize, seed: u64) -> Result<Self> {
+        let env = env.build(n, seed).with_context(|| format!("building {n} {} envs", env.name()))?;
+        let spec = env.spec().clone();
+        Ok(Self { out: StepBatch::new(&spec, n), obs: vec![0.0; n * spec.obs_dim], z: vec![0; n], episode: vec![0; n], t: vec![0; n], counter: 0, eval_counter: 0, env })
+    }
+}
+
+impl Actor {
+    pub fn new(id: Identity, settings: ProcessSettings) -> Result<Self> {
+        let n = settings.runtime.envs_per_actor;
+        // Distinct reset noise per actor and incarnation.
+        let seed = settings.seed ^ (u64::from(id.actor) << 32 | u64::from(id.incarnation)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let envs = Envs::new(&settings.env, n, seed)?;
+        let spec = envs.env.spec();
+        let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
+        let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+        let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
+        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, seq: 0, stats, blocked: 0.0, settings })
+    }
+
+    /// Start a fresh episode in env `i`, with a skill for `phase`.
+    fn start_episode(&mut self, i: usize, phase: Phase) {
+        let k = self.settings.skills;
+        let e = &mut self.envs;
+        e.z[i] = match phase {
+            Phase::Evaluation => {
+                e.eval_counter += 1;
+                ((e.eval_counter - 1 + u64::from(self.id.actor)) % k as u64) as usize
+            }
+            _ => self.rng.random_range(0..k),
+        };
+        e.episode[i] = u64::from(self.id.actor) << 48 | u64::from(self.id.incarnation) << 40 | e.counter;
+        e.counter += 1;
+        e.t[i] = 0;
+    }
+
+    /// A new phase: every env starts over (reseeded for evaluation).
+    fn enter(&mut self, control: &Control) -> Result<()> {
+        if control.phase == Phase::Evaluation {
+            self.envs.env.reseed(control.eval_seed ^ u64::from(self.id.actor).wrapping_mul(0x2545_F491_4F6C_DD1D));
+        }
+        self.envs.env.reset_all(&mut self.envs.obs).context("resetting the envs")?;
+        for i in 0..self.envs.z.len() {
+            self.start_episode(i, control.phase);
+        }
+        self.phase = Some(control.phase);
+        self.policy = None; // the weights of another phase never act here
+        tracing::info!(actor = self.id.actor, phase = %control.phase, "phase");
+        Ok(())
+    }
+
+    /// Actions for every env: random, sampled or deterministic.
+    fn actions(&mut self, phase: Phase) -> Vec<f32> {
+        let spec = self.envs.env.spec();
+        let (n, d, a, k) = (self.envs.z.len(), spec.obs_dim, spec.act_dim, self.settings.skills);
+        let Some((policy, _)) = &self.policy else {
+            return (0..n * a).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect();
+        };
+        let mut x = vec![0.0f32; n * (d + k)];
+        for i in 0..n {
+            x[i * (d + k)..i * (d + k) + d].copy_from_slice(&self.envs.obs[i * d..(i + 1) * d]);
+            x[i * (d + k) + d + self.envs.z[i]] = 1.0;
+        }
+        let x = Tensor::from_slice(&x).reshape([n as i64, (d + k) as i64]);
+        let noise = (phase != Phase::Evaluation).then(|| {
+            let v: Vec<f32> = (0..n * a).map(|_| self.rng.sample(rand_distr::StandardNormal)).collect();
+            Tensor::from_slice(&v).reshape([n as i64, a as i64])
+        });
+        Vec::try_from(policy.act(&x, noise.as_ref()).flatten(0, -1)).expect("f32 actions")
+    }
+
+    /// Keep the newest weights received; act with them once they are newer
+    /// than the current ones and for `phase`.
+    fn take_policy(&mut self, sub: &PolicySubscriber, phase: Phase) -> Result<()> {
+        while let Some(sample) = sub.receive().map_err(|e| anyhow::anyhow!("{e:?}")).context("receiving policy weights")? {
+            self.latest = Some((*sample.user_header(), sample.payload().to_vec()));
+        }
+        let Some((h, weights)) = &self.latest else { return Ok(()) };
+        if Phase::from_code(h.phase)? != phase || self.policy.as_ref().is_some_and(|(_, v)| *v >= h.version) {
+            return Ok(());
+        }
+        let spec = self.envs.env.spec();
+        let shape = h.check(spec.obs_dim + self.settings.skills, spec.act_dim, weights).with_context(|| format!("policy weights version {}", h.version))?;
+        self.policy = Some((Policy::from_flat(shape, weights, Device::Cpu)?, h.version));
+        self.stats.policy_version = h.version;
+        Ok(())
+    }
+
+    fn newest_control(sub: &MsgSubscriber) -> Result<Option<Control>> {
+        let mut newest = None;
+        while let Some(sample) = sub.receive().map_err(|e| anyhow::anyhow!("{e:?}")).context("receiving control")? {
+            newest = Some(wire::decode::<Control>(sample.payload()).context("a control message")?);
+        }
+        Ok(newest)
+    }
+
+    /// Fill one batch of `batch_steps` steps of every env and send it.
+    fn one_batch(&mut self, ports: &Ports, phase: Phase) -> Result<()> {
+        let (n, steps) = (self.envs.z.len(), self.settings.runtime.batch_steps);
+        let spec = self.envs.env.spec().clone();
+        let (d, a, sd) = (spec.obs_dim, spec.act_dim, spec.state_dim);
+        let loan = ports.batches.loan_slice_uninit(self.layout.words()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a transition batch")?;
+        let mut sample = loan.write_from_fn(|_| 0.0);
+        let version = self.policy.as_ref().map_or(0, |(_, v)| *v);
+        for step in 0..steps {
+            let actions = self.actions(phase);
+            self.envs.env.step(&actions, &mut self.envs.out).context("stepping the envs")?;
+            let e = &self.envs;
+            for i in 0..n {
+                let tr = TransitionRef {
+                    episode: e.episode[i],
+                    t: e.t[i],
+                    z: e.z[i] as u32,
+                    obs: &e.obs[i * d..(i + 1) * d],
+                    action: &actions[i * a..(i + 1) * a],
+                    next_obs: &e.out.next_obs[i * d..(i + 1) * d],
+                    state: &e.out.state[i * sd..(i + 1) * sd],
+                    reward: e.out.reward[i],
+                };
+                self.layout.write_row(sample.payload_mut(), step * n + i, &tr)?;
+            }
+            for i in 0..n {
+                self.envs.t[i] += 1;
+                if self.envs.out.truncated[i] {
+                    self.stats.episodes += 1;
+                    self.start_episode(i, phase);
+                }
+            }
+            self.envs.obs.copy_from_slice(&self.envs.out.obs);
+        }
+        let mut header = BatchHeader::new(self.id.actor, self.seq, version, self.layout.count as u32, self.shape, phase);
+        header.incarnation = self.id.incarnation;
+        *sample.user_header_mut() = header;
+        let t0 = Instant::now();
+        sample.send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a transition batch")?;
+        self.blocked += t0.elapsed().as_secs_f64();
+        self.seq += 1;
+        self.stats.batches_sent += 1;
+        self.stats.env_steps += (n * steps) as u64;
+        Ok(())
+    }
+
+    /// Run until the learner says stop or a stop signal arrives.
+    pub fn run(mut self, ipc: &RunIpc) -> Result<()> {
+        let node = ipc.node(&format!("actor-{}", self.id.actor))?;
+        let spec = self.envs.env.spec().clone();
+        let qos = self.settings.runtime.qos(self.layout.words(), 0);
+        let ports = Ports {
+            batches: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
+            policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}")).context("subscribing to the policy")?,
+            control: ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}")).context("subscribing to control")?,
+            status: ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?,
+        };
+        tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");
+        let mut last_status = (Instant::now(), 0u64);
+        loop {
+            if stop_requested() {
+                tracing::info!(actor = self.id.actor, "stop signal: leaving");
+                return Ok(());
+            }
+            if let Some(c) = Self::newest_control(&ports.control)? {
+                if c.stop {
+                    tracing::info!(actor = self.id.actor, steps = self.stats.env_steps, "the learner says stop");
+                    return Ok(());
+                }
+                if self.phase != Some(c.phase) {
+                    self.enter(&c)?;
+                }
+            }
+            let Some(phase) = self.phase else {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+                continue;
+            };
+            self.take_policy(&ports.policy, phase)?;
+            // Evaluation only makes sense with the skill policy.
+            if phase == Phase::Evaluation && self.policy.is_none() {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+                continue;
+            }
+            self.one_batch(&ports, phase)?;
+            let now = Instant::now();
+            let dt = now.duration_since(last_status.0).as_secs_f64();
+            if dt >= self.settings.runtime.status_every {
+                self.stats.env_steps_per_s = (self.stats.env_steps - last_status.1) as f64 / dt;
+                self.stats.blocked_s = std::mem::take(&mut self.blocked);
+                ipc::send_bytes(&ports.status, &wire::encode(&Status::Actor(self.stats.clone())))?;
+                last_status = (now, self.stats.env_steps);
+            }
+        }
+    }
+}

@@ -1,0 +1,331 @@
+//! `cdp run`: start every process of a multi-process run, show its progress,
+//! restart what fails and can be restarted, and stop everything at the end.
+//!
+//! ```text
+//! cdp-learner resolve  -> OUT/config.toml (the whole configuration, checked)
+//! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
+//! loop:  status stream -> one progress line every few seconds
+//!        an actor or the labeler fails -> restart it (runtime.max_restarts)
+//!        the learner exits 0 -> the others stop on its word; print its table
+//!        the learner fails   -> stop the others; the error names it
+//!        Ctrl-C              -> SIGTERM to all, SIGKILL after a grace period
+//! OUT/processes.json: every process started, its restarts and how it ended.
+//! ```
+//!
+//! Children run in their own process group, so a Ctrl-C in the terminal
+//! reaches only the launcher, which then stops them in order.
+
+use std::fs::File;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use cdp_shared::ipc::RunIpc;
+use cdp_shared::runtime::{stop_requested, ActorStatus, LabelerStatus, LearnerStatus, ProcessSettings, Status};
+use cdp_shared::wire;
+use serde::Serialize;
+
+use crate::procs;
+
+/// What `cdp run` was asked.
+#[derive(Debug, Clone)]
+pub struct RunArgs {
+    pub config: PathBuf,
+    pub actors: Option<usize>,
+    pub out: PathBuf,
+    pub run_id: Option<String>,
+    pub sets: Vec<String>,
+    /// Seconds between progress lines.
+    pub progress_every: f64,
+}
+
+/// One child process and its history.
+#[derive(Debug, Serialize)]
+struct Proc {
+    name: String,
+    #[serde(skip)]
+    child: Option<Child>,
+    pids: Vec<u32>,
+    restarts: usize,
+    /// How each incarnation ended.
+    exits: Vec<String>,
+    #[serde(skip)]
+    args: Vec<String>,
+    #[serde(skip)]
+    binary: &'static str,
+    #[serde(skip)]
+    restartable: bool,
+    /// What the last incarnation printed on stdout (the learner's table).
+    #[serde(skip)]
+    stdout: String,
+}
+
+fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => "unknown".into(),
+    }
+}
+
+impl Proc {
+    fn log_path(&self, out: &Path) -> PathBuf {
+        out.join("logs").join(format!("{}.log", self.name))
+    }
+
+    fn start(&mut self, out: &Path) -> Result<()> {
+        let log = File::options().create(true).append(true).open(self.log_path(out)).with_context(|| format!("opening {}", self.log_path(out).display()))?;
+        let mut args = self.args.clone();
+        if self.binary == "cdp-actor" {
+            args.extend(["--incarnation".into(), self.restarts.to_string()]);
+        }
+        let child = Command::new(procs::binary(self.binary)?)
+            .args(&args)
+            .stdin(Stdio::null())
+            .stdout(if self.binary == "cdp-learner" { Stdio::piped() } else { Stdio::null() })
+            .stderr(log)
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("starting {}", self.name))?;
+        tracing::debug!(name = %self.name, pid = child.id(), "started");
+        self.pids.push(child.id());
+        self.child = Some(child);
+        Ok(())
+    }
+
+    fn signal(&self, sig: libc::c_int) {
+        if let Some(c) = &self.child {
+            // SAFETY: kill(2) on a pid we started and have not reaped.
+            unsafe {
+                libc::kill(c.id() as libc::pid_t, sig);
+            }
+        }
+    }
+
+    /// Reap the child if it ended (then it is no longer running).
+    fn poll(&mut self) -> Result<Option<ExitStatus>> {
+        let Some(c) = self.child.as_mut() else { return Ok(None) };
+        let status = c.try_wait().with_context(|| format!("waiting for {}", self.name))?;
+        if let Some(s) = status {
+            self.exits.push(describe(s));
+            if let Some(mut o) = c.stdout.take() {
+                use std::io::Read;
+                self.stdout.clear();
+                let _ = o.read_to_string(&mut self.stdout);
+            }
+            self.child = None;
+        }
+        Ok(status)
+    }
+
+    fn running(&self) -> bool {
+        self.child.is_some()
+    }
+
+    /// The last lines of its log, for an error message.
+    fn log_tail(&self, out: &Path, lines: usize) -> String {
+        let text = std::fs::read_to_string(self.log_path(out)).unwrap_or_default();
+        let all: Vec<&str> = text.lines().collect();
+        all[all.len().saturating_sub(lines)..].join("\n")
+    }
+}
+
+/// The newest status of each process, for the progress line.
+#[derive(Default)]
+struct Board {
+    learner: Option<LearnerStatus>,
+    actors: std::collections::BTreeMap<u32, ActorStatus>,
+    labeler: Option<LabelerStatus>,
+}
+
+impl Board {
+    fn line(&self, started: Instant, expected_actors: usize) -> String {
+        let t = started.elapsed().as_secs_f64();
+        let Some(l) = &self.learner else { return format!("[{t:>6.0}s] waiting for the learner") };
+        let phase = l.phase.map_or("starting".to_string(), |p| p.to_string());
+        let done = l.explore_steps + l.skill_steps;
+        let actor_rate: f64 = self.actors.values().map(|a| a.env_steps_per_s).sum();
+        let mut s = format!(
+            "[{t:>6.0}s] {phase}: env steps {done}/{} ({:.0}%, {:.0}/s) | updates {} ({:.0}/s) | labels {}/{} ({} pending) | policy v{} lag {:.1} | actors {}/{expected_actors} {:.0} steps/s",
+            l.total_steps,
+            100.0 * done as f64 / l.total_steps.max(1) as f64,
+            l.env_steps_per_s,
+            l.updates,
+            l.updates_per_s,
+            l.labels_used,
+            l.budget,
+            l.pending_queries,
+            l.policy_version,
+            l.policy_lag_mean,
+            self.actors.len(),
+            actor_rate
+        );
+        if l.batches_lost + l.batches_refused + l.transitions_dropped > 0 {
+            s += &format!(" | lost {} refused {} dropped {}", l.batches_lost, l.batches_refused, l.transitions_dropped);
+        }
+        if l.eval_needed > 0 && l.eval_episodes > 0 {
+            s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);
+        }
+        s
+    }
+}
+
+fn default_run_id() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    format!("run-{secs}-{}", std::process::id())
+}
+
+/// Write the checked, whole configuration to `out/config.toml` (through the learner, which owns its schema).
+fn resolve_config(args: &RunArgs, out: &Path) -> Result<PathBuf> {
+    let path = out.join("config.toml");
+    let mut cmd = procs::command("cdp-learner")?;
+    cmd.args(["resolve", "--config"]).arg(&args.config).arg("--write").arg(&path).stderr(Stdio::piped());
+    for s in &args.sets {
+        cmd.args(["--set", s]);
+    }
+    if let Some(n) = args.actors {
+        cmd.args(["--set", &format!("runtime.actors={n}")]);
+    }
+    let output = cmd.output().context("running cdp-learner resolve")?;
+    if !output.status.success() {
+        bail!("the configuration was refused: {}", String::from_utf8_lossy(&output.stderr).trim());
+    }
+    Ok(path)
+}
+
+/// Stop every child still running: SIGTERM, then SIGKILL after `grace`.
+fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
+    for p in procs.iter() {
+        p.signal(libc::SIGTERM);
+    }
+    let start = Instant::now();
+    loop {
+        for p in procs.iter_mut() {
+            p.poll()?;
+        }
+        if !procs.iter().any(Proc::running) {
+            return Ok(());
+        }
+        if start.elapsed() > grace {
+            for p in procs.iter_mut() {
+                if p.running() {
+                    tracing::warn!(name = %p.name, "did not stop in time; killing it");
+                    p.signal(libc::SIGKILL);
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Run every process of the run to its end.
+pub fn run(args: RunArgs) -> Result<()> {
+    cdp_shared::runtime::install_stop_signals();
+    let started = Instant::now();
+    let out = args.out.clone();
+    std::fs::create_dir_all(out.join("logs")).with_context(|| format!("creating {}", out.join("logs").display()))?;
+    let config = resolve_config(&args, &out)?;
+    let settings = ProcessSettings::from_file(&config)?;
+    let run_id = args.run_id.clone().unwrap_or_else(default_run_id);
+    cdp_shared::ipc::check_run_id(&run_id)?;
+    let ipc = RunIpc::new(&run_id)?;
+    let node = ipc.node("launcher")?;
+    let qos = settings.runtime.qos(0, 0);
+    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}")).context("subscribing to status")?;
+
+    let common = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
+        v
+    };
+    let proc = |name: String, binary: &'static str, args: Vec<String>, restartable: bool| Proc { name, child: None, pids: vec![], restarts: 0, exits: vec![], args, binary, restartable, stdout: String::new() };
+    let mut procs = vec![proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), false)];
+    procs.push(proc("labeler".into(), "cdp-labeler", common(&["run"]), true));
+    for a in 0..settings.runtime.actors {
+        procs.push(proc(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true));
+    }
+    for p in procs.iter_mut() {
+        p.start(&out)?;
+    }
+    tracing::info!(run = %run_id, actors = settings.runtime.actors, out = %out.display(), "run started; logs in {}", out.join("logs").display());
+
+    let mut board = Board::default();
+    let mut last_line = Instant::now();
+    let result = loop {
+        if stop_requested() {
+            tracing::warn!("interrupted: stopping every process");
+            break Err(anyhow::anyhow!("interrupted"));
+        }
+        while let Some(sample) = status.receive().map_err(|e| anyhow::anyhow!("{e:?}")).context("receiving status")? {
+            match wire::decode::<Status>(sample.payload()) {
+                Ok(Status::Learner(l)) => board.learner = Some(l),
+                Ok(Status::Actor(a)) => {
+                    board.actors.insert(a.actor, a);
+                }
+                Ok(Status::Labeler(l)) => board.labeler = Some(l),
+                Err(e) => tracing::warn!("unreadable status message: {e}"),
+            }
+        }
+        if last_line.elapsed().as_secs_f64() >= args.progress_every {
+            eprintln!("{}", board.line(started, settings.runtime.actors));
+            last_line = Instant::now();
+        }
+        let mut outcome = None;
+        for i in 0..procs.len() {
+            let Some(exit) = procs[i].poll()? else { continue };
+            let p = &mut procs[i];
+            if p.name == "learner" {
+                outcome = Some(if exit.success() {
+                    Ok(p.stdout.clone())
+                } else {
+                    Err(anyhow::anyhow!("the learner failed ({}); the end of {}:\n{}", describe(exit), p.log_path(&out).display(), p.log_tail(&out, 15)))
+                });
+                break;
+            }
+            if exit.success() {
+                // It was told to stop (the learner's last word is on its way to us too).
+                tracing::info!(name = %p.name, "finished");
+                continue;
+            }
+            if p.restartable && p.restarts < settings.runtime.max_restarts {
+                p.restarts += 1;
+                tracing::warn!(name = %p.name, how = %describe(exit), restart = p.restarts, "a process ended early; restarting it");
+                p.start(&out)?;
+            } else {
+                outcome = Some(Err(anyhow::anyhow!(
+                    "{} ended ({}) and was restarted {} times already; the end of {}:\n{}",
+                    p.name,
+                    describe(exit),
+                    p.restarts,
+                    p.log_path(&out).display(),
+                    p.log_tail(&out, 15)
+                )));
+                break;
+            }
+        }
+        if let Some(o) = outcome {
+            break o;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // The others stop on the learner's word; give them a moment, then make sure.
+    let grace = if result.is_ok() { Duration::from_secs(10) } else { Duration::from_secs(3) };
+    let wait_start = Instant::now();
+    while result.is_ok() && wait_start.elapsed() < grace && procs.iter().any(Proc::running) {
+        for p in procs.iter_mut() {
+            p.poll()?;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    stop_all(&mut procs, Duration::from_secs(3))?;
+    let record = out.join("processes.json");
+    std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
+    let table = result?;
+    eprintln!("{}", board.line(started, settings.runtime.actors));
+    print!("{table}");
+    tracing::info!(out = %out.display(), seconds = started.elapsed().as_secs_f64(), "run finished");
+    Ok(())
+}

@@ -1,0 +1,117 @@
+//! The labeler process: takes the learner's preference queries and sends
+//! back answers, from whichever [`Answerer`] it runs.
+//!
+//! ```text
+//! start:  Hello  (the learner sends its pending queries again)
+//! loop:   queries -> offer each unseen one to the answerer
+//!         answers -> to the learner at once
+//!         status  -> every runtime.status_every seconds
+//! until the learner says stop (or SIGINT / SIGTERM).
+//! ```
+//!
+//! The labeler knows queries and answers. The simulated teachers of SPEC 1.3
+//! are one [`Answerer`]; the human web page is another.
+
+use std::collections::{HashSet, VecDeque};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use cdp_shared::ipc::{self, RunIpc};
+use cdp_shared::runtime::{stop_requested, LabelerStatus, ProcessSettings, Status};
+use cdp_shared::teacher::{Answer, Teacher};
+use cdp_shared::wire::{self, Control, LabelerMsg, Query};
+
+/// Where answers come from.
+pub trait Answerer {
+    /// What it is, for logs and status (`oracle`, `human`, ...).
+    fn kind(&self) -> String;
+    /// A query not seen before.
+    fn offer(&mut self, query: Query);
+    /// The answers ready now, each (query id, answer).
+    fn answers(&mut self) -> Vec<(u64, Answer)>;
+    /// Queries offered and not answered yet.
+    fn waiting(&self) -> usize;
+}
+
+/// A simulated teacher: answers every query at once from the segments' true rewards.
+pub struct Simulated {
+    teacher: Teacher,
+    queue: VecDeque<Query>,
+}
+
+impl Simulated {
+    pub fn new(teacher: Teacher) -> Self {
+        Self { teacher, queue: VecDeque::new() }
+    }
+}
+
+impl Answerer for Simulated {
+    fn kind(&self) -> String {
+        serde_json::to_value(self.teacher.config().kind).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_else(|| "simulated".into())
+    }
+
+    fn offer(&mut self, query: Query) {
+        self.queue.push_back(query);
+    }
+
+    fn answers(&mut self) -> Vec<(u64, Answer)> {
+        self.queue.drain(..).map(|q| (q.id, self.teacher.answer(&q.left.true_rewards, &q.right.true_rewards))).collect()
+    }
+
+    fn waiting(&self) -> usize {
+        self.queue.len()
+    }
+}
+
+fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+/// Answer the run's queries with `answerer` until the learner says stop.
+pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answerer) -> Result<LabelerStatus> {
+    let node = ipc.node("labeler")?;
+    let qos = settings.runtime.qos(0, 0);
+    let queries = ipc.messages(&node, "queries", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to queries")?;
+    let control = ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to control")?;
+    let labels = ipc.message_publisher(&ipc.messages(&node, "labels", &qos)?)?;
+    let status_pub = ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?;
+    let kind = answerer.kind();
+    let mut status = LabelerStatus { kind: kind.clone(), pid: std::process::id(), ..Default::default() };
+    ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) }))?;
+    tracing::info!(%kind, "labeler ready");
+    let mut seen: HashSet<u64> = HashSet::new();
+    let mut last_status = Instant::now();
+    loop {
+        if stop_requested() {
+            tracing::info!("stop signal: leaving");
+            return Ok(status);
+        }
+        while let Some(sample) = control.receive().map_err(iox).context("receiving control")? {
+            if wire::decode::<Control>(sample.payload()).context("a control message")?.stop {
+                tracing::info!(answered = status.answered, "the learner says stop");
+                return Ok(status);
+            }
+        }
+        let mut idle = true;
+        while let Some(sample) = queries.receive().map_err(iox).context("receiving queries")? {
+            idle = false;
+            match wire::decode::<Query>(sample.payload()) {
+                Ok(q) if seen.insert(q.id) => answerer.offer(q),
+                Ok(_) => {} // sent again after a Hello; already answered or waiting
+                Err(e) => tracing::error!("refused a query: {e}"),
+            }
+        }
+        for (query, answer) in answerer.answers() {
+            ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Answer { query, answer })).with_context(|| format!("sending the answer to query {query}"))?;
+            status.answered += 1;
+        }
+        if last_status.elapsed().as_secs_f64() >= settings.runtime.status_every {
+            status.waiting = answerer.waiting();
+            ipc::send_bytes(&status_pub, &wire::encode(&Status::Labeler(status.clone())))?;
+            last_status = Instant::now();
+        }
+        if idle {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}

@@ -1,0 +1,304 @@
+//! The learner process of a multi-process run: the learning core fed by
+//! actor processes and a labeler process over iceoryx2.
+//!
+//! ```text
+//! publish control(exploration)
+//! loop:  transitions  -> check each batch (protocol, shapes, phase, sequence), store it
+//!        labels       -> answers to the learner (Hello: a labeler restarted, send pending again)
+//!        train        -> the updates the received transitions paid for, rounds when due
+//!        queries      -> new ones to the labeler (training never waits for answers)
+//!        policy       -> weights when the phase changes and every runtime.policy_every updates
+//!        status       -> every runtime.status_every seconds
+//! in evaluation: collect K x eval_episodes deterministic episodes from the
+//! actors, score them (eval::score), write eval.json, publish stop.
+//! ```
+//!
+//! The learner knows shapes, not env internals: the spec comes from the
+//! config, everything else from the batches.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use cdp_shared::ipc::{self, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc};
+use cdp_shared::runtime::{stop_requested, LearnerStatus, Status};
+use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase};
+
+use crate::cdp::Learner;
+use crate::config::RunConfig;
+use crate::eval::{self, EvalRollouts};
+use crate::inproc::RunSummary;
+use crate::replay::Transition;
+
+/// How to serve, besides the configuration.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub run_id: String,
+    /// Where eval.json and runtime.json go.
+    pub out_dir: PathBuf,
+}
+
+struct Ports {
+    batches: BatchSubscriber,
+    labels: MsgSubscriber,
+    policy: PolicyPublisher,
+    control: MsgPublisher,
+    queries: MsgPublisher,
+    status: MsgPublisher,
+}
+
+/// The evaluation episodes gathered so far.
+struct EvalCollector {
+    per_skill: usize,
+    episode_len: usize,
+    /// Open episodes: (skill, next_obs, states), by episode id.
+    open: HashMap<u64, (usize, Vec<f32>, Vec<f32>)>,
+    /// Finished episodes per skill (at most `per_skill` each).
+    done: Vec<Vec<(Vec<f32>, Vec<f32>)>>,
+}
+
+impl EvalCollector {
+    fn new(skills: usize, per_skill: usize, episode_len: usize) -> Self {
+        Self { per_skill, episode_len, open: HashMap::new(), done: vec![Vec::new(); skills] }
+    }
+
+    fn add(&mut self, tr: &Transition) {
+        let z = tr.z as usize;
+        if z >= self.done.len() || (tr.t == 0) == self.open.contains_key(&tr.episode) {
+            return; // a skill we do not know, or an episode we did not see start
+        }
+        let e = self.open.entry(tr.episode).or_insert_with(|| (z, Vec::new(), Vec::new()));
+        if e.1.len() != tr.t as usize * tr.next_obs.len() {
+            self.open.remove(&tr.episode); // a gap: this episode cannot count
+            return;
+        }
+        e.1.extend_from_slice(tr.next_obs);
+        e.2.extend_from_slice(tr.state);
+        if tr.t as usize + 1 == self.episode_len {
+            let (z, obs, states) = self.open.remove(&tr.episode).expect("just inserted");
+            if self.done[z].len() < self.per_skill {
+                self.done[z].push((obs, states));
+            }
+        }
+    }
+
+    fn collected(&self) -> usize {
+        self.done.iter().map(Vec::len).sum()
+    }
+
+    fn complete(&self) -> bool {
+        self.done.iter().all(|d| d.len() == self.per_skill)
+    }
+
+    /// The episodes in [`EvalRollouts`]' `[t][i]` layout, skill-major.
+    fn rollouts(&self, obs_dim: usize, state_dim: usize) -> EvalRollouts {
+        let l = self.episode_len;
+        let mut next_obs = Vec::new();
+        let mut states = Vec::new();
+        for t in 0..l {
+            for eps in &self.done {
+                for (o, s) in eps {
+                    next_obs.extend_from_slice(&o[t * obs_dim..(t + 1) * obs_dim]);
+                    states.extend_from_slice(&s[t * state_dim..(t + 1) * state_dim]);
+                }
+            }
+        }
+        EvalRollouts { episodes_per_skill: self.per_skill, episode_len: l, next_obs, states }
+    }
+}
+
+/// Counters of the batches received.
+#[derive(Default)]
+struct Intake {
+    /// Next expected sequence number per (actor, incarnation).
+    next_seq: HashMap<(u32, u32), u64>,
+    lag_sum: f64,
+    lag_n: u64,
+    status: LearnerStatus,
+}
+
+fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+/// Serve `config` until the evaluation is written; returns the summary.
+pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary> {
+    let start = Instant::now();
+    crate::alloc::tune_for_tensors();
+    let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
+    if config.threads > 0 {
+        tch::set_num_threads(config.threads);
+    }
+    let rt = config.runtime.clone();
+    config.schedule.num_envs = rt.actors * rt.envs_per_actor;
+    let spec = config.env.spec().context("reading the env's shapes")?;
+    let mut learner = Learner::new(config.clone(), spec.clone(), device)?;
+    let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
+    let layout = wire::BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let policy_words = learner.policy_weights(Phase::Exploration).1.len().max(learner.policy_weights(Phase::SkillLearning).1.len());
+    let qos = rt.qos(layout.words(), policy_words);
+
+    let ipc = RunIpc::new(&options.run_id)?;
+    let node = ipc.node("learner")?;
+    let ports = Ports {
+        batches: ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?,
+        labels: ipc.messages(&node, "labels", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to labels")?,
+        policy: ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?,
+        control: ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?,
+        queries: ipc.message_publisher(&ipc.messages(&node, "queries", &qos)?)?,
+        status: ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?,
+    };
+    let eval_seed = config.seed.wrapping_add(1_000_003);
+    let mut phase = learner.phase();
+    let send_control = |phase: Phase, stop: bool| ipc::send_bytes(&ports.control, &wire::encode(&Control { phase, stop, eval_seed }));
+    send_control(phase, false)?;
+    tracing::info!(run = %options.run_id, actors = rt.actors, envs = config.schedule.num_envs, "learner ready");
+
+    let total_steps = config.schedule.explore_steps + config.schedule.skill_steps;
+    let mut version = 0u64;
+    let mut published = (None::<Phase>, 0u64); // (phase, updates at publish)
+    let mut intake = Intake::default();
+    intake.status.total_steps = total_steps;
+    intake.status.budget = config.preference.budget;
+    let mut collector = EvalCollector::new(config.skills, config.schedule.eval_episodes, spec.episode_len);
+    let mut last_status = (Instant::now(), 0u64, 0u64); // (time, env steps, updates)
+    let publish = |phase: Phase, learner: &Learner, version: &mut u64| -> Result<()> {
+        let (shape, weights) = learner.policy_weights(phase);
+        *version += 1;
+        let header = shape.header(phase, *version, &weights)?;
+        let mut sample = ports.policy.loan_slice_uninit(weights.len()).map_err(iox).context("loaning policy weights")?.write_from_slice(&weights);
+        *sample.user_header_mut() = header;
+        sample.send().map_err(iox).context("publishing policy weights")?;
+        Ok(())
+    };
+
+    loop {
+        if stop_requested() {
+            send_control(phase, true)?;
+            bail!("stopped by a signal in {phase} at env step {}", learner.progress().explore_steps + learner.progress().skill_steps);
+        }
+        // Transitions.
+        let mut received = 0u64;
+        while let Some(sample) = ports.batches.receive().map_err(iox).context("receiving transitions")? {
+            received += 1;
+            let h = *sample.user_header();
+            if let Err(e) = h.check(shape) {
+                intake.status.batches_refused += 1;
+                tracing::error!(actor = h.actor, "refused a transition batch: {e}");
+                continue;
+            }
+            let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(h.seq);
+            intake.status.batches_lost += h.seq.saturating_sub(*expected);
+            *expected = h.seq + 1;
+            if Phase::from_code(h.phase).ok() != Some(phase) {
+                intake.status.batches_stale += 1;
+                continue;
+            }
+            let l = h.layout();
+            let mut trs = Vec::with_capacity(l.count);
+            for i in 0..l.count {
+                trs.push(l.read(sample.payload(), i).with_context(|| format!("batch {} of actor {}", h.seq, h.actor))?);
+            }
+            if h.policy_version > 0 {
+                let lag = version.saturating_sub(h.policy_version);
+                intake.lag_sum += lag as f64;
+                intake.lag_n += 1;
+                intake.status.policy_lag_max = intake.status.policy_lag_max.max(lag);
+            }
+            if phase == Phase::Evaluation {
+                trs.iter().for_each(|tr| collector.add(tr));
+            } else {
+                intake.status.transitions_dropped += learner.observe_lossy(&trs)? as u64;
+            }
+            if received as usize >= 4 * rt.actors {
+                break; // let training and the labeler's answers in
+            }
+        }
+        intake.status.batches_received += received;
+        intake.status.queue_depth_max = intake.status.queue_depth_max.max(received);
+
+        // Answers.
+        while let Some(sample) = ports.labels.receive().map_err(iox).context("receiving labels")? {
+            match wire::decode::<LabelerMsg>(sample.payload()) {
+                Ok(LabelerMsg::Hello { labeler }) => {
+                    tracing::info!(%labeler, pending = learner.pending_queries(), "a labeler started; sending the pending queries again");
+                    learner.resend_pending();
+                }
+                Ok(LabelerMsg::Answer { query, answer }) => {
+                    if let Err(e) = learner.answer(query, answer) {
+                        tracing::warn!("ignored an answer: {e:#}");
+                    }
+                }
+                Err(e) => tracing::error!("refused a labeler message: {e}"),
+            }
+        }
+
+        // Learning.
+        for event in learner.train()? {
+            tracing::info!(?event, "learner");
+        }
+        for q in learner.take_queries() {
+            ipc::send_bytes(&ports.queries, &wire::encode(&q)).with_context(|| format!("sending query {}", q.id))?;
+        }
+        if learner.phase() != phase {
+            phase = learner.phase();
+            tracing::info!(%phase, "phase");
+            publish(phase, &learner, &mut version)?;
+            published = (Some(phase), learner.progress().updates);
+            send_control(phase, false)?;
+        } else if !learner.acting_randomly() && phase != Phase::Evaluation {
+            let updates = learner.progress().updates;
+            if published.0 != Some(phase) || updates >= published.1 + rt.policy_every {
+                publish(phase, &learner, &mut version)?;
+                published = (Some(phase), updates);
+            }
+        }
+
+        // Status.
+        let now = Instant::now();
+        let dt = now.duration_since(last_status.0).as_secs_f64();
+        let p = learner.progress();
+        let steps = p.explore_steps + p.skill_steps;
+        let done = phase == Phase::Evaluation && collector.complete();
+        if dt >= rt.status_every || done {
+            let s = &mut intake.status;
+            s.phase = Some(phase);
+            s.explore_steps = p.explore_steps;
+            s.skill_steps = p.skill_steps;
+            s.updates = p.updates;
+            s.updates_per_s = (p.updates - last_status.2) as f64 / dt.max(1e-9);
+            s.env_steps_per_s = (steps - last_status.1) as f64 / dt.max(1e-9);
+            s.labels_used = p.labels_used;
+            s.pending_queries = p.pending_queries;
+            s.policy_version = version;
+            s.policy_lag_mean = if intake.lag_n > 0 { intake.lag_sum / intake.lag_n as f64 } else { 0.0 };
+            s.eval_episodes = collector.collected();
+            s.eval_needed = config.skills * config.schedule.eval_episodes;
+            s.explore_oracle_return = p.explore_oracle_return;
+            s.done = false;
+            ipc::send_bytes(&ports.status, &wire::encode(&Status::Learner(s.clone())))?;
+            (intake.lag_sum, intake.lag_n) = (0.0, 0);
+            last_status = (now, steps, p.updates);
+        }
+        if done {
+            let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);
+            let report = eval::score(&learner, &rollouts)?;
+            let summary = RunSummary { eval: report, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64() };
+            std::fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
+            let path = options.out_dir.join("eval.json");
+            std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+            intake.status.done = true;
+            let path = options.out_dir.join("runtime.json");
+            std::fs::write(&path, serde_json::to_vec_pretty(&intake.status)?).with_context(|| format!("writing {}", path.display()))?;
+            ipc::send_bytes(&ports.status, &wire::encode(&Status::Learner(intake.status.clone())))?;
+            send_control(phase, true)?;
+            // Give subscribers a moment to take the last messages before the node goes.
+            std::thread::sleep(Duration::from_millis(200));
+            return Ok(summary);
+        }
+        if received == 0 {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+}

@@ -1,0 +1,291 @@
+//! The run's iceoryx2 services: one place that names them, sizes them and
+//! opens them, so every process of a run sees the same streams.
+//!
+//! ```text
+//! service        pattern   payload                 publishers       subscribers
+//! transitions    pub-sub   [f32] + BatchHeader     actors           learner, recorder
+//! policy         pub-sub   [f32] + PolicyHeader    learner          actors, recorder
+//! control        pub-sub   [u8]  Control           learner          actors, labeler, recorder
+//! queries        pub-sub   [u8]  Query             learner          labeler, recorder
+//! labels         pub-sub   [u8]  LabelerMsg        labeler          learner, recorder
+//! status         pub-sub   [u8]  Status            every process    launcher, recorder
+//! ```
+//!
+//! Isolation: every run has its own iceoryx2 prefix and root directory
+//! (`/tmp/cdp_iox2/<run>/`), so runs side by side never see each other and
+//! the leftovers of a crashed run never block a new one. Each service carries
+//! the attribute `cdp.protocol = PROTOCOL_VERSION`; a process of another
+//! version is refused when it opens the service, and each message carries the
+//! version again. Sizes (publishers, subscribers, nodes, buffers) follow the
+//! configured number of actors ([`Qos`]).
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use iceoryx2::node::NodeView;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSub;
+use serde::{Deserialize, Serialize};
+
+use crate::wire::{BatchHeader, PolicyHeader, PROTOCOL_VERSION};
+
+pub type Service = ipc::Service;
+pub type BatchPublisher = Publisher<Service, [f32], BatchHeader>;
+pub type BatchSubscriber = Subscriber<Service, [f32], BatchHeader>;
+pub type PolicyPublisher = Publisher<Service, [f32], PolicyHeader>;
+pub type PolicySubscriber = Subscriber<Service, [f32], PolicyHeader>;
+pub type MsgPublisher = Publisher<Service, [u8], ()>;
+pub type MsgSubscriber = Subscriber<Service, [u8], ()>;
+
+/// The attribute every service carries.
+const PROTOCOL_KEY: &str = "cdp.protocol";
+
+/// What happens when the learner falls behind the actors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backpressure {
+    /// An actor waits until the learner frees a slot: nothing is lost.
+    Block,
+    /// The oldest queued batch is replaced: actors never wait; the learner
+    /// counts each lost batch from the gap in the actor's sequence numbers.
+    DropOldest,
+}
+
+/// The sizes of a run's services.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Actor processes of the run.
+    pub actors: usize,
+    /// Batches queued per actor at the learner.
+    pub queue_batches: usize,
+    pub backpressure: Backpressure,
+    /// Transitions in one batch (its slice length follows from the shapes).
+    pub batch_words: usize,
+    /// f32 words of the largest policy.
+    pub policy_words: usize,
+}
+
+impl Qos {
+    /// Actor ports alive at once: a restarted actor's dead ports linger until cleaned up.
+    fn actor_ports(&self) -> usize {
+        2 * self.actors + 1
+    }
+
+    /// Subscribers of any stream: its consumer, the recorder, a replayer, a launcher and spare.
+    const READERS: usize = 4;
+}
+
+/// The iceoryx2 configuration and names of one run.
+#[derive(Debug, Clone)]
+pub struct RunIpc {
+    run: String,
+    config: Config,
+}
+
+/// A run id: letters, digits, '-' and '_', at most 40 characters.
+pub fn check_run_id(run: &str) -> Result<()> {
+    if run.is_empty() || run.len() > 40 || !run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
+        bail!("run id {run:?} must be 1-40 letters, digits, '-' or '_'");
+    }
+    Ok(())
+}
+
+impl RunIpc {
+    /// The configuration of run `run`; its files live under `/tmp/cdp_iox2/<run>/`.
+    pub fn new(run: &str) -> Result<Self> {
+        check_run_id(run)?;
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(format!("cdp_{run}_").as_bytes()).with_context(|| format!("iceoryx2 prefix for run {run}"))?;
+        let root = format!("/tmp/cdp_iox2/{run}/");
+        std::fs::create_dir_all(&root).with_context(|| format!("creating {root}"))?;
+        config.global.set_root_path(&Path::new(root.as_bytes()).with_context(|| format!("iceoryx2 root {root}"))?);
+        Ok(Self { run: run.to_string(), config })
+    }
+
+    pub fn run(&self) -> &str {
+        &self.run
+    }
+
+    /// A node of this run named `name`, after removing what dead processes of
+    /// the run left behind (the number removed is logged).
+    pub fn node(&self, name: &str) -> Result<Node<Service>> {
+        let removed = self.cleanup_dead_nodes()?;
+        if removed > 0 {
+            tracing::warn!(run = %self.run, removed, "removed the iceoryx2 resources of dead processes");
+        }
+        NodeBuilder::new()
+            .name(&NodeName::new(name).with_context(|| format!("node name {name:?}"))?)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .config(&self.config)
+            .create::<Service>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| format!("creating iceoryx2 node {name} of run {}", self.run))
+    }
+
+    /// Remove the resources of this run's dead nodes; returns how many.
+    pub fn cleanup_dead_nodes(&self) -> Result<usize> {
+        let mut removed = 0;
+        Node::<Service>::list(&self.config, |state| {
+            if let NodeState::Dead(view) = state {
+                if view.try_remove_stale_resources().is_ok() {
+                    removed += 1;
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow::anyhow!("{e:?}"))
+        .with_context(|| format!("listing the iceoryx2 nodes of run {}", self.run))?;
+        Ok(removed)
+    }
+
+    /// Names of this run's live nodes (and their process ids).
+    pub fn live_nodes(&self) -> Result<Vec<(String, u32)>> {
+        let mut out = Vec::new();
+        Node::<Service>::list(&self.config, |state| {
+            if let NodeState::Alive(view) = state {
+                if let Some(d) = view.details() {
+                    out.push((d.name().to_string(), d.process_id().value() as u32));
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow::anyhow!("{e:?}"))
+        .with_context(|| format!("listing the iceoryx2 nodes of run {}", self.run))?;
+        Ok(out)
+    }
+
+    fn service_name(&self, stream: &str) -> Result<ServiceName> {
+        ServiceName::new(&format!("cdp/{stream}")).with_context(|| format!("service name for {stream}"))
+    }
+
+    fn protocol() -> Result<AttributeVerifier> {
+        let key = AttributeKey::try_from(PROTOCOL_KEY).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let value = AttributeValue::try_from(PROTOCOL_VERSION.to_string().as_str()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        AttributeVerifier::new().require(&key, &value).map_err(|e| anyhow::anyhow!("{e:?}"))
+    }
+
+    /// Open (or create) the pub-sub service `stream` with `payload` messages.
+    fn open<P, H>(
+        &self,
+        node: &Node<Service>,
+        stream: &str,
+        publishers: usize,
+        subscribers: usize,
+        buffer: usize,
+        history: usize,
+        safe_overflow: bool,
+    ) -> Result<PubSub<Service, [P], H>>
+    where
+        P: Debug + ZeroCopySend + 'static,
+        H: Debug + ZeroCopySend + 'static,
+    {
+        let name = self.service_name(stream)?;
+        let nodes = publishers + subscribers + 4;
+        node.service_builder(&name)
+            .publish_subscribe::<[P]>()
+            .user_header::<H>()
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(nodes)
+            .subscriber_max_buffer_size(buffer)
+            .history_size(history)
+            .subscriber_max_borrowed_samples(4)
+            .enable_safe_overflow(safe_overflow)
+            .open_or_create_with_attributes(&Self::protocol()?)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .with_context(|| {
+                format!(
+                    "opening stream {stream} of run {} (protocol {PROTOCOL_VERSION}; IncompatibleAttributes means a process of another cdp version, \
+                     DoesNotSupportRequested... means a process configured for other sizes; IOX2_LOG_LEVEL=debug tells more)",
+                    self.run
+                )
+            })
+    }
+
+    /// Transition batches, actors to learner.
+    pub fn transitions(&self, node: &Node<Service>, qos: &Qos) -> Result<PubSub<Service, [f32], BatchHeader>> {
+        let safe = qos.backpressure == Backpressure::DropOldest;
+        self.open::<f32, BatchHeader>(node, "transitions", qos.actor_ports(), Qos::READERS, qos.queue_batches, 0, safe)
+    }
+
+    /// The transitions publisher of an actor: blocks or overwrites as `qos` says.
+    pub fn batch_publisher(&self, service: &PubSub<Service, [f32], BatchHeader>, qos: &Qos) -> Result<BatchPublisher> {
+        let strategy = match qos.backpressure {
+            Backpressure::Block => BackpressureStrategy::RetryUntilDelivered,
+            Backpressure::DropOldest => BackpressureStrategy::DiscardData,
+        };
+        service
+            .publisher_builder()
+            .initial_max_slice_len(qos.batch_words)
+            .max_loaned_samples(2)
+            .backpressure_strategy(strategy)
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .context("creating the transitions publisher")
+    }
+
+    /// Policy weights, learner to actors; a late joiner gets the newest at once.
+    pub fn policy(&self, node: &Node<Service>, qos: &Qos) -> Result<PubSub<Service, [f32], PolicyHeader>> {
+        self.open::<f32, PolicyHeader>(node, "policy", 2, qos.actor_ports() + Qos::READERS, 2, 1, true)
+    }
+
+    pub fn policy_publisher(&self, service: &PubSub<Service, [f32], PolicyHeader>, qos: &Qos) -> Result<PolicyPublisher> {
+        service
+            .publisher_builder()
+            .initial_max_slice_len(qos.policy_words)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .context("creating the policy publisher")
+    }
+
+    /// A small-message stream (`control`, `queries`, `labels`, `status`).
+    /// `history` newest messages go to late subscribers; `buffer` queue per
+    /// publisher; the oldest is replaced when a reader falls behind (these
+    /// streams never block their writer: training never waits for a labeler).
+    pub fn messages(&self, node: &Node<Service>, stream: &str, qos: &Qos) -> Result<PubSub<Service, [u8], ()>> {
+        let (publishers, subscribers, buffer, history) = match stream {
+            "control" => (2, qos.actor_ports() + Qos::READERS + 2, 4, 1),
+            "queries" => (2, Qos::READERS + 2, 2048, 0),
+            "labels" => (4, Qos::READERS, 2048, 0),
+            "status" => (qos.actor_ports() + 6, Qos::READERS, 64, 0),
+            other => bail!("no message stream {other:?}"),
+        };
+        self.open::<u8, ()>(node, stream, publishers, subscribers, buffer, history, true)
+    }
+
+    pub fn message_publisher(&self, service: &PubSub<Service, [u8], ()>) -> Result<MsgPublisher> {
+        service
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(4)
+            .create()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .context("creating a message publisher")
+    }
+}
+
+/// Send one small message (already encoded).
+pub fn send_bytes(publisher: &MsgPublisher, bytes: &[u8]) -> Result<()> {
+    let sample = publisher.loan_slice_uninit(bytes.len()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a message")?;
+    sample.write_from_slice(bytes).send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a message")?;
+    Ok(())
+}
+
+/// Wait up to `timeout` for `f` to hold, polling every millisecond.
+pub fn wait_for(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let start = std::time::Instant::now();
+    while start.elapsed() < timeout {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    f()
+}

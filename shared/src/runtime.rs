@@ -1,0 +1,211 @@
+//! What the processes of a multi-process run share besides the wire: the
+//! `[runtime]` table, the part of a run's config file every process reads,
+//! the status messages the launcher shows, and the stop signal.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::env::EnvConfig;
+use crate::ipc::{Backpressure, Qos};
+use crate::teacher::TeacherConfig;
+use crate::wire::Phase;
+
+/// `[runtime]`: how a multi-process run (`cdp run`) is laid out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Actor processes.
+    pub actors: usize,
+    /// Environments each actor steps together (one policy call for all).
+    pub envs_per_actor: usize,
+    /// Env steps of each env in one transition batch.
+    pub batch_steps: usize,
+    /// Batches queued per actor at the learner before backpressure applies.
+    pub queue_batches: usize,
+    /// block (actors wait for the learner) or drop_oldest (actors never wait; losses are counted).
+    pub backpressure: Backpressure,
+    /// SAC updates between two policy publishes.
+    pub policy_every: u64,
+    /// Seconds between status messages of each process.
+    pub status_every: f64,
+    /// Times the launcher restarts a failed actor or labeler before giving up.
+    pub max_restarts: usize,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            actors: 2,
+            envs_per_actor: 1,
+            batch_steps: 10,
+            queue_batches: 8,
+            backpressure: Backpressure::Block,
+            policy_every: 50,
+            status_every: 1.0,
+            max_restarts: 5,
+        }
+    }
+}
+
+impl RuntimeConfig {
+    pub fn validate(&self) -> Result<()> {
+        for (name, v, lo, hi) in [
+            ("actors", self.actors, 1, 64),
+            ("envs_per_actor", self.envs_per_actor, 1, 4096),
+            ("batch_steps", self.batch_steps, 1, 100_000),
+            ("queue_batches", self.queue_batches, 1, 4096),
+        ] {
+            if v < lo || v > hi {
+                bail!("runtime.{name} = {v} must lie in [{lo}, {hi}]");
+            }
+        }
+        if self.policy_every == 0 {
+            bail!("runtime.policy_every must be at least 1");
+        }
+        if !(self.status_every.is_finite() && self.status_every > 0.0) {
+            bail!("runtime.status_every = {} must be a positive number of seconds", self.status_every);
+        }
+        Ok(())
+    }
+
+    /// Transitions in one batch.
+    pub fn batch_transitions(&self) -> usize {
+        self.envs_per_actor * self.batch_steps
+    }
+
+    /// Service sizes for batches of `batch_words` f32 and policies up to `policy_words`.
+    pub fn qos(&self, batch_words: usize, policy_words: usize) -> Qos {
+        Qos { actors: self.actors, queue_batches: self.queue_batches, backpressure: self.backpressure, batch_words, policy_words }
+    }
+}
+
+/// The part of a run's config file that actors and the labeler read. The
+/// learner and the launcher validate the whole file (unknown fields and
+/// impossible values refused); these processes only pick their tables.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct ProcessSettings {
+    #[serde(default = "default_env")]
+    pub env: EnvConfig,
+    #[serde(default = "default_skills")]
+    pub skills: usize,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
+    #[serde(default)]
+    pub teacher: TeacherConfig,
+}
+
+fn default_env() -> EnvConfig {
+    EnvConfig::by_name("nav2d").expect("nav2d exists")
+}
+
+fn default_skills() -> usize {
+    10
+}
+
+impl ProcessSettings {
+    /// Read the tables of `path` this process needs.
+    pub fn from_file(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading the run configuration {}", path.display()))?;
+        let table: toml::Table = toml::from_str(&text).with_context(|| format!("parsing the run configuration {}", path.display()))?;
+        let keep: toml::Table = table.into_iter().filter(|(k, _)| ["env", "skills", "seed", "runtime", "teacher"].contains(&k.as_str())).collect();
+        let s: Self = keep.try_into().with_context(|| format!("in the run configuration {}", path.display()))?;
+        s.runtime.validate().with_context(|| format!("in the run configuration {}", path.display()))?;
+        if s.skills == 0 {
+            bail!("skills must be at least 1 (in {})", path.display());
+        }
+        Ok(s)
+    }
+}
+
+/// What each process reports about every `runtime.status_every` seconds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Status {
+    Learner(LearnerStatus),
+    Actor(ActorStatus),
+    Labeler(LabelerStatus),
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerStatus {
+    pub phase: Option<Phase>,
+    pub explore_steps: u64,
+    pub skill_steps: u64,
+    /// Env steps of the whole run the schedule asks for.
+    pub total_steps: u64,
+    pub updates: u64,
+    pub updates_per_s: f64,
+    pub env_steps_per_s: f64,
+    pub labels_used: usize,
+    pub budget: usize,
+    pub pending_queries: usize,
+    pub policy_version: u64,
+    /// Learner's policy version minus the version that chose each transition
+    /// received since the last status: mean and max.
+    pub policy_lag_mean: f64,
+    pub policy_lag_max: u64,
+    /// Batches lost to drop_oldest (gaps in the actors' sequence numbers).
+    pub batches_lost: u64,
+    /// Batches refused for another protocol version or other shapes.
+    pub batches_refused: u64,
+    /// Batches of an earlier phase, ignored.
+    pub batches_stale: u64,
+    /// Transitions that did not follow their episode (after a loss or a restart), ignored.
+    pub transitions_dropped: u64,
+    /// Batches taken from the queues in the last status period, and the most
+    /// found waiting at once (the queue depth).
+    pub batches_received: u64,
+    pub queue_depth_max: u64,
+    /// Evaluation episodes collected of those needed.
+    pub eval_episodes: usize,
+    pub eval_needed: usize,
+    pub explore_oracle_return: f64,
+    /// The run is over (eval.json written).
+    pub done: bool,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorStatus {
+    pub actor: u32,
+    pub incarnation: u32,
+    pub pid: u32,
+    pub env_steps: u64,
+    pub env_steps_per_s: f64,
+    pub episodes: u64,
+    pub batches_sent: u64,
+    pub policy_version: u64,
+    /// Seconds spent waiting in send (backpressure) since the last status.
+    pub blocked_s: f64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LabelerStatus {
+    pub kind: String,
+    pub pid: u32,
+    pub answered: u64,
+    pub waiting: usize,
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_stop_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Turn SIGINT and SIGTERM into a flag ([`stop_requested`]) so a process
+/// finishes its loop and drops its iceoryx2 ports instead of dying mid-write.
+pub fn install_stop_signals() {
+    // SAFETY: the handler only stores into an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t);
+    }
+}
+
+/// A stop signal arrived.
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
