@@ -4,3 +4,4 @@
 mod parity;
 mod binaries;
 mod learning;
+mod runtime;

@@ -68,3 +68,124 @@ pub fn run_bin(name: &str, args: &[&str]) -> Result<(bool, String, String)> {
         String::from_utf8_lossy(&out.stderr).into_owned(),
     ))
 }
+
+/// A `cdp run` started in the background, its output folder and run id.
+pub struct Launched {
+    pub child: std::process::Child,
+    pub out: PathBuf,
+    pub run_id: String,
+}
+
+/// The repository's `configs/NAME`.
+pub fn config_file(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs").join(name)
+}
+
+/// A fresh output folder under the temp dir for test `tag`.
+pub fn scratch(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cdp-test-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("creating a scratch folder");
+    dir
+}
+
+/// Start `cdp run --config configs/CONFIG` with a run id and output folder of its own.
+pub fn launch(tag: &str, config: &str, extra: &[&str]) -> Result<Launched> {
+    launch_with_id(tag, config, &format!("test-{tag}-{}", std::process::id()), extra)
+}
+
+/// [`launch`] with a given run id.
+pub fn launch_with_id(tag: &str, config: &str, run_id: &str, extra: &[&str]) -> Result<Launched> {
+    let out = scratch(tag);
+    let run_id = run_id.to_string();
+    let child = Command::new(bin("cdp")?)
+        .arg("run")
+        .arg("--config")
+        .arg(config_file(config))
+        .arg("--out")
+        .arg(&out)
+        .args(["--run-id", &run_id, "--progress-every", "1"])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .context("starting cdp run")?;
+    Ok(Launched { child, out, run_id })
+}
+
+impl Launched {
+    /// Wait for the launcher to end: (success, stdout, stderr).
+    pub fn finish(self) -> Result<(bool, String, String)> {
+        let out = self.child.wait_with_output().context("waiting for cdp run")?;
+        Ok((out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned()))
+    }
+
+    /// A JSON file the run wrote into its output folder.
+    pub fn json(out: &std::path::Path, name: &str) -> Result<serde_json::Value> {
+        let path = out.join(name);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    /// The pid of the run's live process whose iceoryx2 node is `node`, once it is up.
+    pub fn pid_of(&self, node: &str, timeout: std::time::Duration) -> Result<u32> {
+        let ipc = cdp_shared::ipc::RunIpc::new(&self.run_id)?;
+        let start = std::time::Instant::now();
+        loop {
+            if let Some((_, pid)) = ipc.live_nodes()?.into_iter().find(|(n, _)| n == node) {
+                return Ok(pid);
+            }
+            if start.elapsed() > timeout {
+                bail!("no live node {node} in run {} after {timeout:?}", self.run_id);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+}
+
+/// Send `signal` to `pid`.
+pub fn signal(pid: u32, signal: libc::c_int) {
+    // SAFETY: kill(2) with a pid from the run's node list.
+    unsafe {
+        libc::kill(pid as libc::pid_t, signal);
+    }
+}
+
+/// Watch a run's status stream.
+pub struct StatusWatch {
+    _node: iceoryx2::prelude::Node<cdp_shared::ipc::Service>,
+    sub: cdp_shared::ipc::MsgSubscriber,
+    pub learner: Option<cdp_shared::runtime::LearnerStatus>,
+}
+
+impl StatusWatch {
+    pub fn new(run_id: &str) -> Result<Self> {
+        let ipc = cdp_shared::ipc::RunIpc::new(run_id)?;
+        let node = ipc.node("test-watch")?;
+        let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
+        let sub = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        Ok(Self { _node: node, sub, learner: None })
+    }
+
+    /// Read status messages until `pred` holds for the learner's newest one.
+    pub fn until(&mut self, timeout: std::time::Duration, pred: impl Fn(&cdp_shared::runtime::LearnerStatus) -> bool) -> Result<cdp_shared::runtime::LearnerStatus> {
+        let start = std::time::Instant::now();
+        loop {
+            while let Some(s) = self.sub.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+                if let Ok(cdp_shared::runtime::Status::Learner(l)) = cdp_shared::wire::decode(s.payload()) {
+                    self.learner = Some(l);
+                }
+            }
+            if let Some(l) = &self.learner {
+                if pred(l) {
+                    return Ok(l.clone());
+                }
+            }
+            if start.elapsed() > timeout {
+                bail!("the learner's status did not reach the condition in {timeout:?}; last: {:?}", self.learner);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+    }
+}

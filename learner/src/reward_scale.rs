@@ -65,8 +65,8 @@ mod tests {
     #[test]
     fn later_batches_move_the_estimate_by_the_rate() {
         let mut scale = RunningScale::default();
-        scale.normalise(&Tensor::from_slice(&[1.0f32, 3.0])); // mean 2, second 5
-        scale.normalise(&Tensor::from_slice(&[10.0f32, 10.0])); // mean 10, second 100
+        let _ = scale.normalise(&Tensor::from_slice(&[1.0f32, 3.0])); // mean 2, second 5
+        let _ = scale.normalise(&Tensor::from_slice(&[10.0f32, 10.0])); // mean 10, second 100
         let mean = 2.0 + RATE * 8.0;
         let second = 5.0 + RATE * 95.0;
         assert!((scale.std() - (second - mean * mean).sqrt()).abs() < 1e-12);

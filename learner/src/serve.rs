@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{self, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc};
+use cdp_shared::ipc::{self, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc, UpdateConnections};
 use cdp_shared::runtime::{stop_requested, LearnerStatus, Status};
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase};
 
@@ -178,6 +178,11 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             send_control(phase, true)?;
             bail!("stopped by a signal in {phase} at env step {}", learner.progress().explore_steps + learner.progress().skill_steps);
         }
+        // A process that joined since (a restarted actor, a late labeler) gets
+        // the newest control and policy from the services' history now.
+        ports.control.update_connections().map_err(iox).context("connecting control to new subscribers")?;
+        ports.policy.update_connections().map_err(iox).context("connecting the policy to new subscribers")?;
+
         // Transitions.
         let mut received = 0u64;
         while let Some(sample) = ports.batches.receive().map_err(iox).context("receiving transitions")? {
@@ -273,6 +278,8 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             s.pending_queries = p.pending_queries;
             s.policy_version = version;
             s.policy_lag_mean = if intake.lag_n > 0 { intake.lag_sum / intake.lag_n as f64 } else { 0.0 };
+            s.actors_seen = intake.next_seq.keys().copied().collect();
+            s.actors_seen.sort_unstable();
             s.eval_episodes = collector.collected();
             s.eval_needed = config.skills * config.schedule.eval_episodes;
             s.explore_oracle_return = p.explore_oracle_return;

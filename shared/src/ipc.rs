@@ -25,6 +25,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
+pub use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};

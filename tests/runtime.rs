@@ -1,0 +1,205 @@
+//! The multi-process runtime as a user runs it (`cdp run`): the smoke test
+//! and the faults of issue 4, each on a real launcher, learner, labeler and
+//! actor processes talking over iceoryx2.
+
+use std::time::Duration;
+
+use cdp_shared::ipc::RunIpc;
+use cdp_shared::runtime::RuntimeConfig;
+use cdp_shared::wire::{BatchHeader, BatchShape, Phase};
+use cdp_tests::{launch, signal, Launched, StatusWatch};
+
+const SMOKE: &str = "nav2d_smoke.toml";
+/// A longer smoke schedule, so faults can be injected mid-run.
+const LONGER: [&str; 4] = ["--set", "schedule.explore_steps=8000", "--set", "schedule.skill_steps=3000"];
+
+fn processes(out: &std::path::Path) -> serde_json::Value {
+    Launched::json(out, "processes.json").unwrap()
+}
+
+fn proc_named<'a>(procs: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    procs.as_array().unwrap().iter().find(|p| p["name"] == name).unwrap_or_else(|| panic!("no process {name} in {procs}"))
+}
+
+/// The whole system on a tiny Nav2D schedule: every process ran and ended
+/// cleanly, labels flowed, the evaluation produced metrics.
+#[test]
+fn smoke_run_every_process_labels_flow_and_the_evaluation_has_metrics() {
+    let run = launch("smoke", SMOKE, &[]).unwrap();
+    let out = run.out.clone();
+    let (ok, stdout, stderr) = run.finish().unwrap();
+    assert!(ok, "cdp run failed:\n{stderr}");
+    assert!(stdout.contains("evaluation: cdp on nav2d"), "{stdout}");
+    assert!(stderr.contains("labels 64/64"), "the progress line never showed the whole budget used:\n{stderr}");
+
+    let procs = processes(&out);
+    for name in ["learner", "labeler", "actor-0", "actor-1"] {
+        let p = proc_named(&procs, name);
+        assert_eq!(p["exits"], serde_json::json!(["exit 0"]), "{name}: {p}");
+        let log = std::fs::read_to_string(out.join("logs").join(format!("{name}.log"))).unwrap();
+        assert!(log.contains("ready"), "{name} never got ready:\n{log}");
+    }
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    assert_eq!(rt["labels_used"], 64, "{rt}");
+    assert_eq!(rt["pending_queries"], 0, "{rt}");
+    assert_eq!(rt["actors_seen"].as_array().unwrap().len(), 2, "{rt}");
+    assert!(rt["policy_version"].as_u64().unwrap() >= 2, "{rt}");
+    for zero in ["batches_lost", "batches_refused", "transitions_dropped"] {
+        assert_eq!(rt[zero], 0, "{zero}: {rt}");
+    }
+    let eval = &Launched::json(&out, "eval.json").unwrap()["eval"];
+    assert_eq!(eval["per_skill"].as_array().unwrap().len(), 4, "{eval}");
+    let in_region = eval["nav2d"]["in_region"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&in_region), "{eval}");
+    assert!(eval["discrim_acc"].as_f64().unwrap().is_finite(), "{eval}");
+    assert!(eval["skill_steps"].as_u64().unwrap() >= 1500, "{eval}");
+}
+
+/// An actor killed with SIGKILL mid-run is restarted (its dead iceoryx2
+/// resources removed) and the run completes with an intact buffer.
+#[test]
+fn an_actor_killed_mid_run_is_restarted_and_the_run_completes() {
+    let run = launch("kill-actor", SMOKE, &LONGER).unwrap();
+    let mut watch = StatusWatch::new(&run.run_id).unwrap();
+    watch.until(Duration::from_secs(60), |l| l.explore_steps > 1500).unwrap();
+    let pid = run.pid_of("actor-1", Duration::from_secs(5)).unwrap();
+    signal(pid, libc::SIGKILL);
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "the run did not survive a killed actor:\n{stderr}");
+    let a1 = proc_named(&processes(&out), "actor-1").clone();
+    assert_eq!(a1["restarts"], 1, "{a1}");
+    assert_eq!(a1["exits"], serde_json::json!(["signal 9", "exit 0"]), "{a1}");
+    assert!(stderr.contains("restarting it"), "{stderr}");
+    let log = std::fs::read_to_string(out.join("logs/actor-1.log")).unwrap();
+    assert!(log.contains("removed the iceoryx2 resources of dead processes"), "the restarted actor did not clean up:\n{log}");
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    // The new incarnation's batches were taken; nothing was refused.
+    let seen: Vec<(u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|p| (p[0].as_u64().unwrap(), p[1].as_u64().unwrap())).collect();
+    assert!(seen.contains(&(1, 0)) && seen.contains(&(1, 1)), "{rt}");
+    assert_eq!(rt["batches_refused"], 0, "{rt}");
+    let eval = Launched::json(&out, "eval.json").unwrap();
+    assert!(eval["eval"]["discrim_acc"].as_f64().unwrap().is_finite());
+}
+
+/// A stalled labeler leaves its queries pending while training goes on; it
+/// is then killed, restarted by the launcher, and the new one answers them.
+#[test]
+fn a_stalled_then_killed_labeler_leaves_queries_pending_and_its_successor_answers_them() {
+    let run = launch("labeler", SMOKE, &LONGER).unwrap();
+    let mut watch = StatusWatch::new(&run.run_id).unwrap();
+    let pid = run.pid_of("labeler", Duration::from_secs(30)).unwrap();
+    signal(pid, libc::SIGSTOP);
+    let stalled = watch.until(Duration::from_secs(60), |l| l.pending_queries > 0).unwrap();
+    let later = watch.until(Duration::from_secs(60), |l| l.updates >= stalled.updates + 500).unwrap();
+    assert!(later.pending_queries > 0 && later.labels_used == stalled.labels_used, "answers arrived from a stopped labeler? {stalled:?} -> {later:?}");
+    signal(pid, libc::SIGKILL);
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "{stderr}");
+    let lab = proc_named(&processes(&out), "labeler").clone();
+    assert_eq!(lab["restarts"], 1, "{lab}");
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    assert_eq!(rt["labels_used"], 64, "the successor did not answer every query: {rt}");
+    assert_eq!(rt["pending_queries"], 0, "{rt}");
+    // The queries sent during the stall died with the stopped labeler's queue:
+    // only the successor's Hello (and the learner sending them again) can have answered them.
+    let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
+    assert!(log.contains("a labeler started; sending the pending queries again"), "{log}");
+}
+
+/// What a crashed run left in shared memory does not block a new run of the
+/// same id, and two runs side by side do not see each other.
+#[test]
+fn leftovers_of_a_crashed_run_do_not_block_and_runs_side_by_side_are_isolated() {
+    // A "crashed run": an actor of run X killed while it waited for its learner.
+    let crashed = launch("crashed", SMOKE, &["--set", "runtime.actors=1"]).unwrap();
+    let run_id = crashed.run_id.clone();
+    let mut victims = Vec::new();
+    for node in ["learner", "labeler", "actor-0"] {
+        victims.push(crashed.pid_of(node, Duration::from_secs(30)).unwrap());
+    }
+    // Kill the launcher first so nothing restarts, then every process of the run.
+    signal(crashed.child.id(), libc::SIGKILL);
+    for pid in victims {
+        signal(pid, libc::SIGKILL);
+    }
+    let _ = crashed.finish();
+    let ipc = RunIpc::new(&run_id).unwrap();
+    assert!(cdp_shared::ipc::wait_for(Duration::from_secs(10), || ipc.live_nodes().unwrap().is_empty()), "the crashed run's processes live on");
+
+    // The same run id again, and another run beside it with other actors.
+    let again = cdp_tests::launch_with_id("crashed-again", SMOKE, &run_id, &["--set", "runtime.actors=1"]).unwrap();
+    let beside = launch("beside", SMOKE, &["--actors", "3"]).unwrap();
+    let (out_a, out_b) = (again.out.clone(), beside.out.clone());
+    let (ok_a, _, err_a) = again.finish().unwrap();
+    let (ok_b, _, err_b) = beside.finish().unwrap();
+    assert!(ok_a, "a run over a crashed run's leftovers failed:\n{err_a}");
+    assert!(ok_b, "the run beside it failed:\n{err_b}");
+    // The launcher's node comes first, so it finds the dead ones.
+    assert!(err_a.contains("removed the iceoryx2 resources of dead processes"), "{err_a}");
+    let seen = |out: &std::path::Path| Launched::json(out, "runtime.json").unwrap()["actors_seen"].clone();
+    assert_eq!(seen(&out_a), serde_json::json!([[0, 0]]), "run A saw batches of other actors");
+    assert_eq!(seen(&out_b), serde_json::json!([[0, 0], [1, 0], [2, 0]]));
+    assert_eq!(processes(&out_b).as_array().unwrap().iter().filter(|p| p["name"].as_str().unwrap().starts_with("actor-")).count(), 3);
+    for out in [&out_a, &out_b] {
+        let rt = Launched::json(out, "runtime.json").unwrap();
+        assert_eq!(rt["labels_used"], 64, "{rt}");
+        assert_eq!(rt["batches_refused"], 0, "{rt}");
+    }
+}
+
+/// The services are sized for the configured actors: a process asking for
+/// more is refused at open, with the reason in the error.
+#[test]
+fn service_sizes_follow_the_configured_actors() {
+    let run = format!("test-qos-{}", std::process::id());
+    let ipc = RunIpc::new(&run).unwrap();
+    let node = ipc.node("sizer").unwrap();
+    let two = RuntimeConfig { actors: 2, ..Default::default() }.qos(64, 64);
+    let service = ipc.transitions(&node, &two).unwrap();
+    let publishers: Vec<_> = (0..5).map(|_| ipc.batch_publisher(&service, &two).unwrap()).collect();
+    assert!(ipc.batch_publisher(&service, &two).is_err(), "a sixth publisher fit a service for 2 actors (2 x 2 + 1 ports)");
+    drop(publishers);
+    let four = RuntimeConfig { actors: 4, ..Default::default() }.qos(64, 64);
+    let err = format!("{:#}", ipc.transitions(&node, &four).unwrap_err());
+    assert!(err.contains("DoesNotSupportRequestedAmountOfPublishers") && err.contains("transitions"), "{err}");
+    // The queue depth follows runtime.queue_batches.
+    let deeper = RuntimeConfig { actors: 2, queue_batches: 64, ..Default::default() }.qos(64, 64);
+    let err = format!("{:#}", ipc.transitions(&node, &deeper).unwrap_err());
+    assert!(err.contains("DoesNotSupportRequestedMinBufferSize"), "{err}");
+}
+
+/// Batches of another protocol version or of the wrong shape reach a
+/// running learner and are refused, each with its reason in the log.
+#[test]
+fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
+    let run = launch("refuse", SMOKE, &LONGER).unwrap();
+    let mut watch = StatusWatch::new(&run.run_id).unwrap();
+    watch.until(Duration::from_secs(60), |l| l.explore_steps > 500).unwrap();
+    let ipc = RunIpc::new(&run.run_id).unwrap();
+    let node = ipc.node("rogue").unwrap();
+    let settings = cdp_shared::runtime::ProcessSettings::from_file(&run.out.join("config.toml")).unwrap();
+    let shape = BatchShape { obs_dim: 2, act_dim: 2, state_dim: 2 };
+    let words = cdp_shared::wire::BatchLayout { count: settings.runtime.batch_transitions(), obs: 2, act: 2, state: 2 }.words();
+    let qos = settings.runtime.qos(words, 0);
+    let publisher = ipc.batch_publisher(&ipc.transitions(&node, &qos).unwrap(), &qos).unwrap();
+    let n = settings.runtime.batch_transitions() as u32;
+    let old = BatchHeader { protocol: 1, ..BatchHeader::new(9, 0, 0, n, shape, Phase::Exploration) };
+    let wide = BatchHeader::new(9, 1, 0, n, BatchShape { obs_dim: 17, ..shape }, Phase::Exploration);
+    for header in [old, wide] {
+        let mut sample = publisher.loan_slice_uninit(words).unwrap().write_from_fn(|_| 0.0);
+        *sample.user_header_mut() = header;
+        sample.send().unwrap();
+    }
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    drop(publisher); // only now: a publisher's undelivered samples go with it
+    drop(node);
+    assert!(ok, "{stderr}");
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    assert_eq!(rt["batches_refused"], 2, "{rt}");
+    let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
+    assert!(log.contains("refused a transition batch: message of protocol version 1, this build speaks 2"), "{log}");
+    assert!(log.contains("refused a transition batch: message with obs_dim 17, expected 2"), "{log}");
+}
