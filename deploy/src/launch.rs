@@ -191,7 +191,8 @@ fn resolve_config(args: &RunArgs, out: &Path) -> Result<PathBuf> {
     }
     let output = cmd.output().context("running cdp-learner resolve")?;
     if !output.status.success() {
-        bail!("the configuration was refused: {}", String::from_utf8_lossy(&output.stderr).trim());
+        let err = String::from_utf8_lossy(&output.stderr);
+        bail!("the configuration was refused: {}", err.trim().trim_start_matches("error: "));
     }
     Ok(path)
 }

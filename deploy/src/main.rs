@@ -16,7 +16,7 @@ use clap::builder::PossibleValuesParser;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(name = "cdp", version, about = "Controlled Diversity with Preference: the launcher.")]
+#[command(name = "cdp", version, about = "Controlled Diversity with Preference: the launcher.", args_override_self = true)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -127,10 +127,13 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let start = Instant::now();
     crate::alloc::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
-    if config.threads > 0 {
-        tch::set_num_threads(config.threads);
-    }
     let rt = config.runtime.clone();
+    // The actors share this machine: libtorch's default (every core) would
+    // oversubscribe it, and its OpenMP threads then wait on each other.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = if config.threads > 0 { config.threads } else { cores.saturating_sub(rt.actors).max(1) as i32 };
+    tch::set_num_threads(threads);
+    tracing::info!(threads, cores, actors = rt.actors, "libtorch threads");
     config.schedule.num_envs = rt.actors * rt.envs_per_actor;
     let spec = config.env.spec().context("reading the env's shapes")?;
     let mut learner = Learner::new(config.clone(), spec.clone(), device)?;

@@ -1,0 +1,311 @@
+//! Runtime benchmarks, side by side in one run (issue 4):
+//!
+//! 1. transition-batch throughput and one-way latency over iceoryx2 (a
+//!    publisher thread and a subscriber thread, the shared-memory path the
+//!    processes use) against memcpy of the same bytes;
+//! 2. total env steps/s with 1, 2 and 4 `cdp-actor run` processes (acting
+//!    with a published 2 x 300 policy) against the single-process loop doing
+//!    the same work (env step + the same policy forward, no IPC);
+//! 3. SAC updates/s (batch 256, 2 x 300) while 2 actors run, against the
+//!    updates alone.
+//!
+//! `cargo bench --profile release -p cdp-tests --bench runtime [-- --quick]`.
+//! Needs the workspace binaries (`cargo build --release --workspace`).
+//! Figures only; nothing here asserts on time.
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use cdp_learner::sac::{Sac, SacBatch, SacConfig};
+use cdp_shared::env::{EnvConfig, StepBatch};
+use cdp_shared::ipc::{self, RunIpc, UpdateConnections};
+use iceoryx2::prelude::PortFactory;
+use cdp_shared::policy::Policy;
+use cdp_shared::runtime::RuntimeConfig;
+use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, Phase, PolicyShape};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes into the timespec we pass.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// 1. Batches of `transitions` HalfCheetah transitions: iceoryx2 vs memcpy.
+fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
+    let layout = BatchLayout { count: transitions, obs: 17, act: 6, state: 18 };
+    let words = layout.words();
+    let bytes = words * 4;
+    let rt = RuntimeConfig { actors: 1, queue_batches: 8, ..Default::default() };
+    let qos = rt.qos(words, 0);
+    let ipc = RunIpc::new(run)?;
+    let source: Vec<f32> = (0..words).map(|i| i as f32).collect();
+
+    // Baseline: copy the same bytes, batch after batch.
+    let mut dest = vec![0.0f32; words];
+    let t0 = Instant::now();
+    for b in 0..batches {
+        dest.copy_from_slice(&source);
+        dest[0] = b as f32;
+        std::hint::black_box(&mut dest);
+    }
+    let memcpy_s = t0.elapsed().as_secs_f64();
+
+    // Throughput: the publisher writes each batch into a loaned slice (one
+    // copy, as an actor writes rows) and sends; the subscriber reads one word.
+    let reader = {
+        let ipc = ipc.clone();
+        std::thread::spawn(move || -> Result<(f64, Vec<f64>)> {
+            let node = ipc.node("bench-sub")?;
+            let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(8).create().map_err(iox)?;
+            let mut got = 0;
+            let mut lat = Vec::new();
+            let mut first = None;
+            let mut secs = 0.0;
+            while got < 2 * batches {
+                match sub.receive().map_err(iox)? {
+                    Some(s) => {
+                        first.get_or_insert_with(Instant::now);
+                        let sent = s.user_header().seq;
+                        if got >= batches {
+                            lat.push((monotonic_ns() - sent) as f64 * 1e-3);
+                        }
+                        std::hint::black_box(s.payload()[words - 1]);
+                        got += 1;
+                        if got == batches {
+                            secs = first.expect("received").elapsed().as_secs_f64();
+                        }
+                    }
+                    None => std::hint::spin_loop(),
+                }
+            }
+            Ok((secs, lat))
+        })
+    };
+    let node = ipc.node("bench-pub")?;
+    let service = ipc.transitions(&node, &qos)?;
+    let publisher = ipc.batch_publisher(&service, &qos)?;
+    while service.dynamic_config().number_of_subscribers() == 0 {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    publisher.update_connections().map_err(iox)?;
+    let shape = BatchShape { obs_dim: 17, act_dim: 6, state_dim: 18 };
+    for b in 0..batches {
+        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
+        *s.user_header_mut() = BatchHeader::new(0, b as u64, 0, transitions as u32, shape, Phase::Exploration);
+        s.send().map_err(iox)?;
+    }
+    // Latency: one batch at a time, 200 us apart (no queueing); the send time
+    // travels in the header's seq field.
+    for _ in 0..batches {
+        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
+        *s.user_header_mut() = BatchHeader::new(0, monotonic_ns(), 0, transitions as u32, shape, Phase::Exploration);
+        s.send().map_err(iox)?;
+        let until = Instant::now() + Duration::from_micros(200);
+        while Instant::now() < until {
+            std::hint::spin_loop();
+        }
+    }
+    let (ipc_s, mut lat) = reader.join().expect("reader thread")?;
+    let mb = (bytes * batches) as f64 / 1e6;
+    println!(
+        "transition batches of {transitions} HalfCheetah transitions ({:.1} KB): iceoryx2 {:.0} batches/s = {:.0} MB/s; memcpy {:.0} MB/s; iceoryx2 / memcpy = {:.3}; one-way latency median {:.1} us, p99 {:.1} us",
+        bytes as f64 / 1e3,
+        batches as f64 / ipc_s,
+        mb / ipc_s,
+        mb / memcpy_s,
+        memcpy_s / ipc_s,
+        percentile(&mut lat, 0.5),
+        percentile(&mut lat, 0.99),
+    );
+    Ok(())
+}
+
+/// A throwaway run's config for the actors.
+fn actor_config(dir: &std::path::Path, env: &str, actors: usize, envs: usize) -> Result<std::path::PathBuf> {
+    let path = dir.join(format!("bench-{env}-{actors}.toml"));
+    std::fs::write(
+        &path,
+        format!("skills = 10\nseed = 1\n[env]\nname = \"{env}\"\n[runtime]\nactors = {actors}\nenvs_per_actor = {envs}\nbatch_steps = 10\nqueue_batches = 8\nstatus_every = 0.5\n"),
+    )?;
+    Ok(path)
+}
+
+fn random_policy(in_dim: usize, act: usize, rng: &mut ChaCha8Rng) -> (PolicyShape, Vec<f32>) {
+    let shape = PolicyShape { dims: vec![in_dim, 300, 300, 2 * act], act_dim: act, log_std_min: -5.0, log_std_max: 2.0 };
+    let w = (0..shape.words()).map(|_| rng.random_range(-0.05f32..0.05)).collect();
+    (shape, w)
+}
+
+/// 2. Env steps/s the learner receives from `actors` actor processes over `secs`.
+fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64) -> Result<f64> {
+    let dir = std::env::temp_dir();
+    let config = actor_config(&dir, env, actors, envs)?;
+    let run = format!("bench-{env}-{actors}-{}", std::process::id());
+    let ipc = RunIpc::new(&run)?;
+    let node = ipc.node("bench-learner")?;
+    let spec = EnvConfig::by_name(env)?.spec()?;
+    let rt = cdp_shared::runtime::ProcessSettings::from_file(&config)?.runtime;
+    let layout = BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let (shape, weights) = random_policy(spec.obs_dim + 10, spec.act_dim, &mut ChaCha8Rng::seed_from_u64(3));
+    let qos = rt.qos(layout.words(), weights.len());
+    let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox)?;
+    let control = ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?;
+    let policy = ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?;
+    let mut sample = policy.loan_slice_uninit(weights.len()).map_err(iox)?.write_from_slice(&weights);
+    *sample.user_header_mut() = shape.header(Phase::Exploration, 1, &weights)?;
+    sample.send().map_err(iox)?;
+    let go = Control { phase: Phase::Exploration, stop: false, eval_seed: 0 };
+    ipc::send_bytes(&control, &wire::encode(&go))?;
+    let bin = cdp_tests::bin("cdp-actor")?;
+    let mut children: Vec<Child> = (0..actors)
+        .map(|a| {
+            Command::new(&bin)
+                .args(["run", "--config"])
+                .arg(&config)
+                .args(["--run-id", &run, "--actor", &a.to_string()])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .context("starting cdp-actor")
+        })
+        .collect::<Result<_>>()?;
+    // Warm up until every actor acts with the policy, then count.
+    let mut seen = std::collections::HashSet::new();
+    let count = |seen: &mut std::collections::HashSet<u32>| -> Result<u64> {
+        control.update_connections().map_err(iox)?;
+        policy.update_connections().map_err(iox)?;
+        let mut n = 0;
+        while let Some(s) = sub.receive().map_err(iox)? {
+            if s.user_header().policy_version == 1 {
+                seen.insert(s.user_header().actor);
+                n += u64::from(s.user_header().count);
+            }
+        }
+        Ok(n)
+    };
+    let warm = Instant::now();
+    while seen.len() < actors && warm.elapsed() < Duration::from_secs(30) {
+        count(&mut seen)?;
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let t0 = Instant::now();
+    let mut steps = 0;
+    while t0.elapsed().as_secs_f64() < secs {
+        steps += count(&mut seen)?;
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let rate = steps as f64 / t0.elapsed().as_secs_f64();
+    ipc::send_bytes(&control, &wire::encode(&Control { stop: true, ..go }))?;
+    let stop_at = Instant::now();
+    for c in children.iter_mut() {
+        while c.try_wait()?.is_none() {
+            control.update_connections().map_err(iox)?;
+            if stop_at.elapsed() > Duration::from_secs(5) {
+                c.kill()?;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    let _ = std::fs::remove_file(config);
+    Ok(rate)
+}
+
+/// 2 (baseline). The same work in one process: `envs` envs stepped with the same policy forward.
+fn single_process_steps_per_s(env: &str, envs: usize, secs: f64) -> Result<f64> {
+    let mut e = EnvConfig::by_name(env)?.build(envs, 1)?;
+    let spec = e.spec().clone();
+    let (shape, weights) = random_policy(spec.obs_dim + 10, spec.act_dim, &mut ChaCha8Rng::seed_from_u64(3));
+    let policy = Policy::from_flat(shape, &weights, Device::Cpu)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut obs = vec![0.0; envs * spec.obs_dim];
+    let mut out = StepBatch::new(&spec, envs);
+    e.reset_all(&mut obs)?;
+    let (d, k, a) = (spec.obs_dim, 10, spec.act_dim);
+    let t0 = Instant::now();
+    let mut steps = 0u64;
+    while t0.elapsed().as_secs_f64() < secs {
+        let mut x = vec![0.0f32; envs * (d + k)];
+        for i in 0..envs {
+            x[i * (d + k)..i * (d + k) + d].copy_from_slice(&obs[i * d..(i + 1) * d]);
+            x[i * (d + k) + d + i % k] = 1.0;
+        }
+        let noise: Vec<f32> = (0..envs * a).map(|_| rng.sample(rand_distr::StandardNormal)).collect();
+        let act = policy.act(&Tensor::from_slice(&x).reshape([envs as i64, (d + k) as i64]), Some(&Tensor::from_slice(&noise).reshape([envs as i64, a as i64])));
+        let act: Vec<f32> = Vec::try_from(act.flatten(0, -1))?;
+        e.step(&act, &mut out)?;
+        obs.copy_from_slice(&out.obs);
+        steps += envs as u64;
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// 3. SAC updates/s at HalfCheetah's shapes for `secs`.
+fn sac_updates_per_s(secs: f64) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let (in_dim, act) = (27, 6);
+    let mut sac = Sac::new(in_dim, act, SacConfig::skills(), Device::Cpu, &mut rng);
+    let b = 256;
+    let batch = SacBatch {
+        x: Tensor::randn([b, in_dim], (Kind::Float, Device::Cpu)),
+        action: Tensor::rand([b, act], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+        reward: Tensor::randn([b], (Kind::Float, Device::Cpu)),
+        next_x: Tensor::randn([b, in_dim], (Kind::Float, Device::Cpu)),
+    };
+    for _ in 0..5 {
+        sac.update(&batch, &mut rng);
+    }
+    let t0 = Instant::now();
+    let mut n = 0;
+    while t0.elapsed().as_secs_f64() < secs {
+        sac.update(&batch, &mut rng);
+        n += 1;
+    }
+    n as f64 / t0.elapsed().as_secs_f64()
+}
+
+fn main() -> Result<()> {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let secs = if quick { 1.5 } else { 5.0 };
+    cdp_learner::alloc::tune_for_tensors();
+    tch::set_num_threads(1);
+    println!("runtime benchmarks ({} mode, {} CPUs, libtorch threads 1)", if quick { "quick" } else { "full" }, std::thread::available_parallelism().map_or(0, |n| n.get()));
+    let run = format!("bench-ipc-{}", std::process::id());
+    ipc_vs_memcpy(&run, 10, if quick { 2_000 } else { 20_000 })?;
+    ipc_vs_memcpy(&format!("{run}-big"), 160, if quick { 2_000 } else { 20_000 })?;
+
+    for env in ["nav2d", "half_cheetah"] {
+        let base = single_process_steps_per_s(env, 1, secs)?;
+        let mut line = format!("{env}: single-process loop (1 env, policy forward) {base:.0} steps/s");
+        for actors in [1, 2, 4] {
+            let rate = actors_steps_per_s(env, actors, 1, secs)?;
+            line += &format!(" | {actors} actor(s) {rate:.0} steps/s ({:.2}x)", rate / base);
+        }
+        println!("{line}");
+    }
+
+    let alone = sac_updates_per_s(secs);
+    // Two HalfCheetah actors stepping as fast as they can while the updates run.
+    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0));
+    std::thread::sleep(Duration::from_secs(2));
+    let with_actors = sac_updates_per_s(secs);
+    let actor_rate = handle.join().expect("actor thread")?;
+    println!(
+        "SAC updates/s (batch 256, 2x300, HalfCheetah shapes, 1 thread): alone {alone:.0}, with 2 actors running ({actor_rate:.0} env steps/s) {with_actors:.0} ({:.2}x)",
+        with_actors / alone
+    );
+    Ok(())
+}
