@@ -42,7 +42,12 @@ fn smoke_run_every_process_labels_flow_and_the_evaluation_has_metrics() {
     let rt = Launched::json(&out, "runtime.json").unwrap();
     assert_eq!(rt["labels_used"], 64, "{rt}");
     assert_eq!(rt["pending_queries"], 0, "{rt}");
-    assert_eq!(rt["actors_seen"].as_array().unwrap().len(), 2, "{rt}");
+    // Both actors fed the learner, in fair shares (the learner is the bottleneck here:
+    // a subscriber that took only the first publisher's queue would starve the other).
+    let shares: Vec<u64> = rt["actors_seen"].as_array().unwrap().iter().map(|a| a[2].as_u64().unwrap()).collect();
+    assert_eq!(shares.len(), 2, "{rt}");
+    let total: u64 = shares.iter().sum();
+    assert!(shares.iter().all(|&n| n * 3 >= total), "unfair intake {shares:?}: {rt}");
     assert!(rt["policy_version"].as_u64().unwrap() >= 2, "{rt}");
     for zero in ["batches_lost", "batches_refused", "transitions_dropped"] {
         assert_eq!(rt[zero], 0, "{zero}: {rt}");
@@ -138,9 +143,12 @@ fn leftovers_of_a_crashed_run_do_not_block_and_runs_side_by_side_are_isolated() 
     assert!(ok_b, "the run beside it failed:\n{err_b}");
     // The launcher's node comes first, so it finds the dead ones.
     assert!(err_a.contains("removed the iceoryx2 resources of dead processes"), "{err_a}");
-    let seen = |out: &std::path::Path| Launched::json(out, "runtime.json").unwrap()["actors_seen"].clone();
-    assert_eq!(seen(&out_a), serde_json::json!([[0, 0]]), "run A saw batches of other actors");
-    assert_eq!(seen(&out_b), serde_json::json!([[0, 0], [1, 0], [2, 0]]));
+    let seen = |out: &std::path::Path| -> Vec<(u64, u64)> {
+        let rt = Launched::json(out, "runtime.json").unwrap();
+        rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap())).collect()
+    };
+    assert_eq!(seen(&out_a), vec![(0, 0)], "run A saw batches of other actors");
+    assert_eq!(seen(&out_b), vec![(0, 0), (1, 0), (2, 0)]);
     assert_eq!(processes(&out_b).as_array().unwrap().iter().filter(|p| p["name"].as_str().unwrap().starts_with("actor-")).count(), 3);
     for out in [&out_a, &out_b] {
         let rt = Launched::json(out, "runtime.json").unwrap();

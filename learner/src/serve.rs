@@ -113,6 +113,8 @@ impl EvalCollector {
 struct Intake {
     /// Next expected sequence number per (actor, incarnation).
     next_seq: HashMap<(u32, u32), u64>,
+    /// Batches taken per (actor, incarnation).
+    taken: HashMap<(u32, u32), u64>,
     lag_sum: f64,
     lag_n: u64,
     status: LearnerStatus,
@@ -186,7 +188,9 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         ports.control.update_connections().map_err(iox).context("connecting control to new subscribers")?;
         ports.policy.update_connections().map_err(iox).context("connecting the policy to new subscribers")?;
 
-        // Transitions.
+        // Transitions: drain every queue. iceoryx2 hands out samples of the
+        // first publisher with data first, so taking only some would starve the
+        // other actors; the queues are bounded (runtime.queue_batches each).
         let mut received = 0u64;
         while let Some(sample) = ports.batches.receive().map_err(iox).context("receiving transitions")? {
             received += 1;
@@ -199,6 +203,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(h.seq);
             intake.status.batches_lost += h.seq.saturating_sub(*expected);
             *expected = h.seq + 1;
+            *intake.taken.entry((h.actor, h.incarnation)).or_insert(0) += 1;
             if Phase::from_code(h.phase).ok() != Some(phase) {
                 intake.status.batches_stale += 1;
                 continue;
@@ -218,9 +223,6 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 trs.iter().for_each(|tr| collector.add(tr));
             } else {
                 intake.status.transitions_dropped += learner.observe_lossy(&trs)? as u64;
-            }
-            if received as usize >= 4 * rt.actors {
-                break; // let training and the labeler's answers in
             }
         }
         intake.status.batches_received += received;
@@ -281,7 +283,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             s.pending_queries = p.pending_queries;
             s.policy_version = version;
             s.policy_lag_mean = if intake.lag_n > 0 { intake.lag_sum / intake.lag_n as f64 } else { 0.0 };
-            s.actors_seen = intake.next_seq.keys().copied().collect();
+            s.actors_seen = intake.taken.iter().map(|(&(a, i), &n)| (a, i, n)).collect();
             s.actors_seen.sort_unstable();
             s.eval_episodes = collector.collected();
             s.eval_needed = config.skills * config.schedule.eval_episodes;

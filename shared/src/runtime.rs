@@ -159,8 +159,8 @@ pub struct LearnerStatus {
     /// found waiting at once (the queue depth).
     pub batches_received: u64,
     pub queue_depth_max: u64,
-    /// Every (actor, incarnation) whose batches arrived.
-    pub actors_seen: Vec<(u32, u32)>,
+    /// (actor, incarnation, batches taken) of every actor whose batches arrived.
+    pub actors_seen: Vec<(u32, u32, u64)>,
     /// Evaluation episodes collected of those needed.
     pub eval_episodes: usize,
     pub eval_needed: usize,
