@@ -22,7 +22,7 @@ use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
 use cdp_shared::ipc::{self, BatchPublisher, MsgPublisher, MsgSubscriber, PolicySubscriber, RunIpc};
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::{stop_requested, ActorStatus, ProcessSettings, Status};
-use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, Phase, TransitionRef};
+use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, EpisodeTag, Phase, TransitionRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Tensor};
@@ -172,7 +172,6 @@ impl Actor {
     fn one_batch(&mut self, ports: &Ports, phase: Phase) -> Result<()> {
         let (n, steps) = (self.envs.z.len(), self.settings.runtime.batch_steps);
         let spec = self.envs.env.spec().clone();
-        let (d, a, sd) = (spec.obs_dim, spec.act_dim, spec.state_dim);
         let loan = ports.batches.loan_slice_uninit(self.layout.words()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a transition batch")?;
         let mut sample = loan.write_from_fn(|_| 0.0);
         let version = self.policy.as_ref().map_or(0, |(_, v)| *v);
@@ -181,16 +180,8 @@ impl Actor {
             self.envs.env.step(&actions, &mut self.envs.out).context("stepping the envs")?;
             let e = &self.envs;
             for i in 0..n {
-                let tr = TransitionRef {
-                    episode: e.episode[i],
-                    t: e.t[i],
-                    z: e.z[i] as u32,
-                    obs: &e.obs[i * d..(i + 1) * d],
-                    action: &actions[i * a..(i + 1) * a],
-                    next_obs: &e.out.next_obs[i * d..(i + 1) * d],
-                    state: &e.out.state[i * sd..(i + 1) * sd],
-                    reward: e.out.reward[i],
-                };
+                let tag = EpisodeTag { episode: e.episode[i], t: e.t[i], z: e.z[i] as u32 };
+                let tr = TransitionRef::of_step(&spec, i, tag, &e.obs, &actions, &e.out);
                 self.layout.write_row(sample.payload_mut(), step * n + i, &tr)?;
             }
             for i in 0..n {

@@ -102,12 +102,7 @@ fn rust_seconds_per_update(in_dim: i64, act: i64, updates: usize) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let config = SacConfig { hidden: HIDDEN.to_vec(), ..SacConfig::exploration() };
     let mut sac = Sac::new(in_dim, act, config, Device::Cpu, &mut rng);
-    let batch = SacBatch {
-        x: Tensor::randn([BATCH, in_dim], (Kind::Float, Device::Cpu)),
-        action: Tensor::rand([BATCH, act], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
-        reward: Tensor::randn([BATCH], (Kind::Float, Device::Cpu)),
-        next_x: Tensor::randn([BATCH, in_dim], (Kind::Float, Device::Cpu)),
-    };
+    let batch = SacBatch::random(BATCH, in_dim, act);
     for _ in 0..20 {
         sac.update(&batch, &mut rng);
     }

@@ -18,6 +18,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use cdp_shared::env::{StepBatch, VecEnv};
 use cdp_shared::teacher::Teacher;
+use cdp_shared::wire::EpisodeTag;
 use serde::{Deserialize, Serialize};
 
 use crate::cdp::{Event, Learner, Phase, Progress};
@@ -113,18 +114,11 @@ impl Rollout {
         let spec = self.env.spec().clone();
         let actions = learner.act(&self.obs, &self.state.z);
         self.env.step(&actions, &mut self.out)?;
-        let (d, a, sd) = (spec.obs_dim, spec.act_dim, spec.state_dim);
         let st = &mut self.state;
         let transitions: Vec<Transition> = (0..st.z.len())
-            .map(|i| Transition {
-                episode: st.episode[i],
-                t: st.t[i] as u32,
-                z: st.z[i] as u32,
-                obs: &self.obs[i * d..(i + 1) * d],
-                action: &actions[i * a..(i + 1) * a],
-                next_obs: &self.out.next_obs[i * d..(i + 1) * d],
-                state: &self.out.state[i * sd..(i + 1) * sd],
-                reward: self.out.reward[i],
+            .map(|i| {
+                let tag = EpisodeTag { episode: st.episode[i], t: st.t[i] as u32, z: st.z[i] as u32 };
+                Transition::of_step(&spec, i, tag, &self.obs, &actions, &self.out)
             })
             .collect();
         learner.observe(&transitions)?;

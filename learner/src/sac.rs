@@ -104,6 +104,19 @@ pub struct SacBatch {
     pub next_x: Tensor,
 }
 
+impl SacBatch {
+    /// A batch of `b` random inputs and actions (benchmarks and tests).
+    pub fn random(b: i64, in_dim: i64, act: i64) -> Self {
+        let opts = (Kind::Float, Device::Cpu);
+        Self {
+            x: Tensor::randn([b, in_dim], opts),
+            action: Tensor::rand([b, act], opts) * 2.0 - 1.0,
+            reward: Tensor::randn([b], opts),
+            next_x: Tensor::randn([b, in_dim], opts),
+        }
+    }
+}
+
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct SacStats {

@@ -183,6 +183,32 @@ pub struct TransitionRef<'a> {
     pub reward: f32,
 }
 
+/// Where env `i` of a batch is in its episode.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeTag {
+    pub episode: u64,
+    pub t: u32,
+    pub z: u32,
+}
+
+impl<'a> TransitionRef<'a> {
+    /// Env `i`'s transition of one [`crate::env::VecEnv::step`]: it acted
+    /// `actions` on `obs` (flat over the batch) and `out` holds the result.
+    pub fn of_step(spec: &crate::env::EnvSpec, i: usize, tag: EpisodeTag, obs: &'a [f32], actions: &'a [f32], out: &'a crate::env::StepBatch) -> Self {
+        let (d, a, sd) = (spec.obs_dim, spec.act_dim, spec.state_dim);
+        Self {
+            episode: tag.episode,
+            t: tag.t,
+            z: tag.z,
+            obs: &obs[i * d..(i + 1) * d],
+            action: &actions[i * a..(i + 1) * a],
+            next_obs: &out.next_obs[i * d..(i + 1) * d],
+            state: &out.state[i * sd..(i + 1) * sd],
+            reward: out.reward[i],
+        }
+    }
+}
+
 impl BatchLayout {
     fn offsets(&self) -> [usize; 8] {
         let n = self.count;

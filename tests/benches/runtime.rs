@@ -26,7 +26,7 @@ use cdp_shared::runtime::RuntimeConfig;
 use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, Phase, PolicyShape};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow::anyhow!("{e:?}")
@@ -258,13 +258,7 @@ fn sac_updates_per_s(secs: f64) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let (in_dim, act) = (27, 6);
     let mut sac = Sac::new(in_dim, act, SacConfig::skills(), Device::Cpu, &mut rng);
-    let b = 256;
-    let batch = SacBatch {
-        x: Tensor::randn([b, in_dim], (Kind::Float, Device::Cpu)),
-        action: Tensor::rand([b, act], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
-        reward: Tensor::randn([b], (Kind::Float, Device::Cpu)),
-        next_x: Tensor::randn([b, in_dim], (Kind::Float, Device::Cpu)),
-    };
+    let batch = SacBatch::random(256, in_dim, act);
     for _ in 0..5 {
         sac.update(&batch, &mut rng);
     }
