@@ -4,11 +4,39 @@ use cdp_tests::run_bin;
 
 #[test]
 fn every_binary_explains_itself() {
-    for (bin, word) in [("cdp", "rollouts"), ("cdp-actor", "random"), ("cdp-learner", "device"), ("cdp-labeler", "teacher")] {
+    for (bin, word) in [("cdp", "rollouts"), ("cdp", "every process"), ("cdp-actor", "random"), ("cdp-learner", "serve"), ("cdp-labeler", "teacher")] {
         let (ok, out, err) = run_bin(bin, &["--help"]).unwrap();
         assert!(ok, "{bin} --help failed: {err}");
         assert!(out.contains(word), "{bin} --help does not mention {word}: {out}");
     }
+}
+
+#[test]
+fn each_process_of_a_run_explains_how_to_start_it_alone() {
+    for (bin, sub, words) in [
+        ("cdp", "run", &["--actors", "Ctrl-C", "processes.json"][..]),
+        ("cdp-learner", "serve", &["--run-id", "terminals"][..]),
+        ("cdp-actor", "run", &["--actor", "--run-id"][..]),
+        ("cdp-labeler", "run", &["--run-id", "pending"][..]),
+    ] {
+        let (ok, out, err) = run_bin(bin, &[sub, "--help"]).unwrap();
+        assert!(ok, "{bin} {sub} --help failed: {err}");
+        for w in words {
+            assert!(out.contains(w), "{bin} {sub} --help does not mention {w}: {out}");
+        }
+    }
+}
+
+#[test]
+fn a_bad_run_configuration_is_refused_before_anything_starts() {
+    let out = std::env::temp_dir().join(format!("cdp-test-badcfg-{}", std::process::id()));
+    let config = cdp_tests::config_file("nav2d_smoke.toml");
+    let (ok, _, err) = run_bin("cdp", &["run", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap(), "--set", "runtime.actors=0"]).unwrap();
+    assert!(!ok);
+    assert!(err.contains("runtime.actors = 0 must lie in [1, 64]"), "{err}");
+    assert!(!out.join("logs/learner.log").exists(), "a process was started for a refused configuration");
+    let (ok, _, err) = run_bin("cdp", &["run", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap(), "--set", "runtime.queue=3"]).unwrap();
+    assert!(!ok && err.contains("no field 'runtime.queue'") && err.contains("queue_batches"), "{err}");
 }
 
 #[test]

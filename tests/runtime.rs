@@ -211,3 +211,24 @@ fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
     assert!(log.contains("refused a transition batch: message of protocol version 1, this build speaks 2"), "{log}");
     assert!(log.contains("refused a transition batch: message with obs_dim 17, expected 2"), "{log}");
 }
+
+/// With `backpressure = "drop_oldest"` actors never wait: a learner slower
+/// than its actors loses batches, counts every one from the sequence gaps,
+/// never stores a transition out of order, and the run still completes.
+#[test]
+fn drop_oldest_counts_every_lost_batch_and_the_run_completes() {
+    let run = launch("drop", SMOKE, &["--set", "runtime.backpressure=\"drop_oldest\"", "--set", "runtime.queue_batches=2"]).unwrap();
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "{stderr}");
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    let lost = rt["batches_lost"].as_u64().unwrap();
+    assert!(lost > 0, "free-running Nav2D actors outran the learner without a loss? {rt}");
+    // Each lost batch breaks the episodes in it: their later steps are dropped, not stored out of order.
+    assert!(rt["transitions_dropped"].as_u64().unwrap() > 0, "{rt}");
+    assert!(stderr.contains(" | lost "), "the progress line never showed the losses:\n{stderr}");
+    // Learning went on with what arrived, to the end (broken episodes make fewer segments to ask about).
+    assert!(rt["labels_used"].as_u64().unwrap() > 0, "{rt}");
+    let eval = Launched::json(&out, "eval.json").unwrap();
+    assert!(eval["eval"]["discrim_acc"].as_f64().unwrap().is_finite(), "{eval}");
+}

@@ -154,7 +154,14 @@ impl Actor {
             return Ok(());
         }
         let spec = self.envs.env.spec();
-        let shape = h.check(spec.obs_dim + self.settings.skills, spec.act_dim, weights).with_context(|| format!("policy weights version {}", h.version))?;
+        let shape = match h.check(spec.obs_dim + self.settings.skills, spec.act_dim, weights) {
+            Ok(shape) => shape,
+            Err(e) => {
+                tracing::error!(actor = self.id.actor, version = h.version, "refused policy weights: {e}");
+                self.latest = None;
+                return Ok(());
+            }
+        };
         self.policy = Some((Policy::from_flat(shape, weights, Device::Cpu)?, h.version));
         self.stats.policy_version = h.version;
         Ok(())
