@@ -232,3 +232,31 @@ fn drop_oldest_counts_every_lost_batch_and_the_run_completes() {
     let eval = Launched::json(&out, "eval.json").unwrap();
     assert!(eval["eval"]["discrim_acc"].as_f64().unwrap().is_finite(), "{eval}");
 }
+
+/// Ctrl-C (SIGINT to the launcher) stops every process of the run and the
+/// launcher says so with a non-zero exit.
+#[test]
+fn ctrl_c_stops_every_process_and_exits_non_zero() {
+    let run = launch("ctrl-c", SMOKE, &LONGER).unwrap();
+    let mut watch = StatusWatch::new(&run.run_id).unwrap();
+    watch.until(Duration::from_secs(60), |l| l.explore_steps > 500).unwrap();
+    let pids: Vec<u32> = ["learner", "labeler", "actor-0", "actor-1"].iter().map(|n| run.pid_of(n, Duration::from_secs(5)).unwrap()).collect();
+    signal(run.child.id(), libc::SIGINT);
+    let (out, run_id) = (run.out.clone(), run.run_id.clone());
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(!ok, "an interrupted run reported success");
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    for pid in pids {
+        // SAFETY: signal 0 only asks whether the process exists.
+        let alive = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
+        assert!(!alive, "process {pid} outlived the launcher");
+    }
+    let procs = processes(&out);
+    for p in procs.as_array().unwrap() {
+        assert_eq!(p["exits"].as_array().unwrap().len(), 1, "{p}");
+    }
+    drop(watch);
+    let live = RunIpc::new(&run_id).unwrap().live_nodes().unwrap();
+    assert!(live.is_empty(), "live iceoryx2 nodes after Ctrl-C: {live:?}");
+    assert!(!out.join("eval.json").exists());
+}
