@@ -178,6 +178,29 @@ fn service_sizes_follow_the_configured_actors() {
     assert!(err.contains("DoesNotSupportRequestedMinBufferSize"), "{err}");
 }
 
+/// A process of another protocol version is refused when it opens a stream:
+/// the services carry `cdp.protocol`.
+#[test]
+fn a_stream_made_by_another_protocol_version_is_refused_at_open() {
+    use iceoryx2::prelude::*;
+    use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+    let run = format!("test-proto-{}", std::process::id());
+    let ipc = RunIpc::new(&run).unwrap();
+    let node = NodeBuilder::new().config(ipc.config()).create::<cdp_shared::ipc::Service>().unwrap();
+    let old = AttributeSpecifier::new()
+        .define(&AttributeKey::try_from("cdp.protocol").unwrap(), &AttributeValue::try_from("1").unwrap())
+        .unwrap();
+    let _service = node
+        .service_builder(&ServiceName::new("cdp/queries").unwrap())
+        .publish_subscribe::<[u8]>()
+        .create_with_attributes(&old)
+        .unwrap();
+    let ours = ipc.node("ours").unwrap();
+    let qos = RuntimeConfig::default().qos(0, 0);
+    let err = format!("{:#}", ipc.messages(&ours, "queries", &qos).unwrap_err());
+    assert!(err.contains("IncompatibleAttributes") && err.contains("another cdp version") && err.contains("queries"), "{err}");
+}
+
 /// Batches of another protocol version or of the wrong shape reach a
 /// running learner and are refused, each with its reason in the log.
 #[test]

@@ -9,7 +9,7 @@
 //!        the learner exits 0 -> the others stop on its word; print its table
 //!        the learner fails   -> stop the others; the error names it
 //!        Ctrl-C              -> SIGTERM to all, SIGKILL after a grace period
-//! OUT/processes.json: every process started, its restarts and how it ended.
+//! OUT/processes.json: every process started, its restarts, how it ended, its last status.
 //! ```
 //!
 //! Children run in their own process group, so a Ctrl-C in the terminal
@@ -51,6 +51,8 @@ struct Proc {
     restarts: usize,
     /// How each incarnation ended.
     exits: Vec<String>,
+    /// The last status message it sent (rates, counters), if any.
+    last_status: Option<serde_json::Value>,
     #[serde(skip)]
     args: Vec<String>,
     #[serde(skip)]
@@ -242,7 +244,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
         v
     };
-    let proc = |name: String, binary: &'static str, args: Vec<String>, restartable: bool| Proc { name, child: None, pids: vec![], restarts: 0, exits: vec![], args, binary, restartable, stdout: String::new() };
+    let proc = |name: String, binary: &'static str, args: Vec<String>, restartable: bool| Proc { name, child: None, pids: vec![], restarts: 0, exits: vec![], last_status: None, args, binary, restartable, stdout: String::new() };
     let mut procs = vec![proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), false)];
     procs.push(proc("labeler".into(), "cdp-labeler", common(&["run"]), true));
     for a in 0..settings.runtime.actors {
@@ -322,6 +324,13 @@ pub fn run(args: RunArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(20));
     }
     stop_all(&mut procs, Duration::from_secs(3))?;
+    for p in procs.iter_mut() {
+        p.last_status = match p.name.as_str() {
+            "learner" => board.learner.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            "labeler" => board.labeler.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            name => name.strip_prefix("actor-").and_then(|a| a.parse::<u32>().ok()).and_then(|a| board.actors.get(&a)).and_then(|s| serde_json::to_value(s).ok()),
+        };
+    }
     let record = out.join("processes.json");
     std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
     let table = result?;

@@ -111,6 +111,11 @@ impl RunIpc {
         &self.run
     }
 
+    /// The iceoryx2 configuration every process of the run uses.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
     /// A node of this run named `name`, after removing what dead processes of
     /// the run left behind (the number removed is logged).
     pub fn node(&self, name: &str) -> Result<Node<Service>> {
