@@ -240,7 +240,11 @@ fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
 /// never stores a transition out of order, and the run still completes.
 #[test]
 fn drop_oldest_counts_every_lost_batch_and_the_run_completes() {
-    let run = launch("drop", SMOKE, &["--set", "runtime.backpressure=\"drop_oldest\"", "--set", "runtime.queue_batches=2"]).unwrap();
+    // Segments of one batch (10 steps): an episode's first batch is always
+    // stored whole, so queries (and a reward model) exist despite the losses;
+    // without one, CDP refuses to leave exploration.
+    let sets = ["--set", "runtime.backpressure=\"drop_oldest\"", "--set", "runtime.queue_batches=2", "--set", "preference.segment_len=10"];
+    let run = launch("drop", SMOKE, &sets).unwrap();
     let out = run.out.clone();
     let (ok, _, stderr) = run.finish().unwrap();
     assert!(ok, "{stderr}");

@@ -66,6 +66,8 @@ pub struct Actor {
     policy: Option<(Policy, u64)>,
     /// The newest weights received (of any phase), until a phase uses them.
     latest: Option<(wire::PolicyHeader, Vec<f32>)>,
+    /// A batch no subscriber received, to send again before the next one.
+    unsent: Option<(BatchHeader, Vec<f32>)>,
     seq: u64,
     stats: ActorStatus,
     blocked: f64,
@@ -89,7 +91,7 @@ impl Actor {
         let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
         let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
         let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
-        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, seq: 0, stats, blocked: 0.0, settings })
+        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, seq: 0, stats, blocked: 0.0, settings })
     }
 
     /// Start a fresh episode in env `i`, with a skill for `phase`.
@@ -204,12 +206,30 @@ impl Actor {
         header.incarnation = self.id.incarnation;
         *sample.user_header_mut() = header;
         let t0 = Instant::now();
-        sample.send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a transition batch")?;
+        let kept = (header, sample.payload().to_vec());
+        let reached = sample.send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a transition batch")?;
         self.blocked += t0.elapsed().as_secs_f64();
+        if reached == 0 {
+            // No learner connected yet (its connection to a new publisher can
+            // form a moment after the first send): keep the batch for a resend.
+            self.unsent = Some(kept);
+        }
         self.seq += 1;
         self.stats.batches_sent += 1;
         self.stats.env_steps += (n * steps) as u64;
         Ok(())
+    }
+
+    /// Send the batch that reached no subscriber again; true once it is out.
+    fn resend(&mut self, ports: &Ports) -> Result<bool> {
+        let Some((header, payload)) = &self.unsent else { return Ok(true) };
+        let mut sample = ports.batches.loan_slice_uninit(payload.len()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a transition batch")?.write_from_slice(payload);
+        *sample.user_header_mut() = *header;
+        if sample.send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a transition batch again")? == 0 {
+            return Ok(false);
+        }
+        self.unsent = None;
+        Ok(true)
     }
 
     /// Run until the learner says stop or a stop signal arrives.
@@ -247,6 +267,10 @@ impl Actor {
             // Evaluation only makes sense with the skill policy.
             if phase == Phase::Evaluation && self.policy.is_none() {
                 std::thread::sleep(std::time::Duration::from_millis(5));
+                continue;
+            }
+            if !self.resend(&ports)? {
+                std::thread::sleep(std::time::Duration::from_millis(1));
                 continue;
             }
             self.one_batch(&ports, phase)?;

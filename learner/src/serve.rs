@@ -200,7 +200,8 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 tracing::error!(actor = h.actor, "refused a transition batch: {e}");
                 continue;
             }
-            let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(h.seq);
+            // Every actor incarnation counts from 0: a batch lost before its first one counts too.
+            let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(0);
             intake.status.batches_lost += h.seq.saturating_sub(*expected);
             *expected = h.seq + 1;
             *intake.taken.entry((h.actor, h.incarnation)).or_insert(0) += 1;

@@ -66,33 +66,36 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
 
     // Throughput: the publisher writes each batch into a loaned slice (one
     // copy, as an actor writes rows) and sends; the subscriber reads one word.
+    // The header's actor field says which part a batch belongs to (0 warm-up,
+    // 1 throughput, 2 latency); the reader stops after 3 s without a batch, so
+    // a batch lost while the connection forms cannot hang the benchmark.
     let reader = {
         let ipc = ipc.clone();
-        std::thread::spawn(move || -> Result<(f64, Vec<f64>)> {
+        std::thread::spawn(move || -> Result<(usize, f64, Vec<f64>)> {
             let node = ipc.node("bench-sub")?;
             let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(8).create().map_err(iox)?;
-            let mut got = 0;
+            let (mut count, mut first, mut last) = (0usize, None::<Instant>, Instant::now());
             let mut lat = Vec::new();
-            let mut first = None;
-            let mut secs = 0.0;
-            while got < 2 * batches {
-                match sub.receive().map_err(iox)? {
-                    Some(s) => {
+            let mut idle = Instant::now();
+            while lat.len() < batches && idle.elapsed() < Duration::from_secs(3) {
+                let Some(s) = sub.receive().map_err(iox)? else {
+                    std::hint::spin_loop();
+                    continue;
+                };
+                idle = Instant::now();
+                std::hint::black_box(s.payload()[words - 1]);
+                match s.user_header().actor {
+                    1 => {
                         first.get_or_insert_with(Instant::now);
-                        let sent = s.user_header().seq;
-                        if got >= batches {
-                            lat.push((monotonic_ns() - sent) as f64 * 1e-3);
-                        }
-                        std::hint::black_box(s.payload()[words - 1]);
-                        got += 1;
-                        if got == batches {
-                            secs = first.expect("received").elapsed().as_secs_f64();
-                        }
+                        last = Instant::now();
+                        count += 1;
                     }
-                    None => std::hint::spin_loop(),
+                    2 => lat.push((monotonic_ns().saturating_sub(s.user_header().seq)) as f64 * 1e-3),
+                    _ => {}
                 }
             }
-            Ok((secs, lat))
+            let secs = first.map_or(0.0, |f| last.duration_since(f).as_secs_f64());
+            Ok((count, secs, lat))
         })
     };
     let node = ipc.node("bench-pub")?;
@@ -103,31 +106,49 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
     }
     publisher.update_connections().map_err(iox)?;
     let shape = BatchShape { obs_dim: 17, act_dim: 6, state_dim: 18 };
-    for b in 0..batches {
+    let send = |part: u32, seq: u64| -> Result<()> {
         let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
-        *s.user_header_mut() = BatchHeader::new(0, b as u64, 0, transitions as u32, shape, Phase::Exploration);
+        *s.user_header_mut() = BatchHeader::new(part, seq, 0, transitions as u32, shape, Phase::Exploration);
         s.send().map_err(iox)?;
+        Ok(())
+    };
+    // Warm up until the subscriber takes batches (a new publisher's connection
+    // can form a moment after its first sends; those reach nobody).
+    let mut b = 0;
+    loop {
+        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
+        *s.user_header_mut() = BatchHeader::new(0, b, 0, transitions as u32, shape, Phase::Exploration);
+        b += 1;
+        if s.send().map_err(iox)? > 0 && b > 100 {
+            break;
+        }
+    }
+    for b in 0..batches {
+        send(1, b as u64)?;
     }
     // Latency: one batch at a time, 200 us apart (no queueing); the send time
     // travels in the header's seq field.
     for _ in 0..batches {
-        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
-        *s.user_header_mut() = BatchHeader::new(0, monotonic_ns(), 0, transitions as u32, shape, Phase::Exploration);
-        s.send().map_err(iox)?;
+        send(2, monotonic_ns())?;
         let until = Instant::now() + Duration::from_micros(200);
         while Instant::now() < until {
             std::hint::spin_loop();
         }
     }
-    let (ipc_s, mut lat) = reader.join().expect("reader thread")?;
-    let mb = (bytes * batches) as f64 / 1e6;
+    let (count, ipc_s, mut lat) = reader.join().expect("reader thread")?;
+    anyhow::ensure!(count > 1 && lat.len() > 1, "the subscriber received {count} throughput and {} latency batches of {batches}", lat.len());
+    if count < batches || lat.len() < batches {
+        println!("(note: {count} of {batches} throughput and {} of {batches} latency batches arrived)", lat.len());
+    }
+    let batches_got = count;
+    let mb = (bytes * batches_got) as f64 / 1e6;
     println!(
         "transition batches of {transitions} HalfCheetah transitions ({:.1} KB): iceoryx2 {:.0} batches/s = {:.0} MB/s; memcpy {:.0} MB/s; iceoryx2 / memcpy = {:.3}; one-way latency median {:.1} us, p99 {:.1} us",
         bytes as f64 / 1e3,
-        batches as f64 / ipc_s,
+        batches_got as f64 / ipc_s,
         mb / ipc_s,
-        mb / memcpy_s,
-        memcpy_s / ipc_s,
+        (bytes * batches) as f64 / 1e6 / memcpy_s,
+        (memcpy_s / batches as f64) / (ipc_s / batches_got as f64),
         percentile(&mut lat, 0.5),
         percentile(&mut lat, 0.99),
     );
