@@ -164,7 +164,7 @@ impl StatusWatch {
         let ipc = cdp_shared::ipc::RunIpc::new(run_id)?;
         let node = ipc.node("test-watch")?;
         let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
-        let sub = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let sub = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox)?;
         Ok(Self { _node: node, sub, learner: None })
     }
 
@@ -172,7 +172,7 @@ impl StatusWatch {
     pub fn until(&mut self, timeout: std::time::Duration, pred: impl Fn(&cdp_shared::runtime::LearnerStatus) -> bool) -> Result<cdp_shared::runtime::LearnerStatus> {
         let start = std::time::Instant::now();
         loop {
-            while let Some(s) = self.sub.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            while let Some(s) = self.sub.receive().map_err(cdp_shared::ipc::iox)? {
                 if let Ok(cdp_shared::runtime::Status::Learner(l)) = cdp_shared::wire::decode(s.payload()) {
                     self.learner = Some(l);
                 }

@@ -148,7 +148,7 @@ impl Actor {
     /// Keep the newest weights received; act with them once they are newer
     /// than the current ones and for `phase`.
     fn take_policy(&mut self, sub: &PolicySubscriber, phase: Phase) -> Result<()> {
-        while let Some(sample) = sub.receive().map_err(|e| anyhow::anyhow!("{e:?}")).context("receiving policy weights")? {
+        while let Some(sample) = sub.receive().map_err(cdp_shared::ipc::iox).context("receiving policy weights")? {
             self.latest = Some((*sample.user_header(), sample.payload().to_vec()));
         }
         let Some((h, weights)) = &self.latest else { return Ok(()) };
@@ -171,7 +171,7 @@ impl Actor {
 
     fn newest_control(sub: &MsgSubscriber) -> Result<Option<Control>> {
         let mut newest = None;
-        while let Some(sample) = sub.receive().map_err(|e| anyhow::anyhow!("{e:?}")).context("receiving control")? {
+        while let Some(sample) = sub.receive().map_err(cdp_shared::ipc::iox).context("receiving control")? {
             newest = Some(wire::decode::<Control>(sample.payload()).context("a control message")?);
         }
         Ok(newest)
@@ -181,7 +181,7 @@ impl Actor {
     fn one_batch(&mut self, ports: &Ports, phase: Phase) -> Result<()> {
         let (n, steps) = (self.envs.z.len(), self.settings.runtime.batch_steps);
         let spec = self.envs.env.spec().clone();
-        let loan = ports.batches.loan_slice_uninit(self.layout.words()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a transition batch")?;
+        let loan = ports.batches.loan_slice_uninit(self.layout.words()).map_err(cdp_shared::ipc::iox).context("loaning a transition batch")?;
         let mut sample = loan.write_from_fn(|_| 0.0);
         let version = self.policy.as_ref().map_or(0, |(_, v)| *v);
         for step in 0..steps {
@@ -207,7 +207,7 @@ impl Actor {
         *sample.user_header_mut() = header;
         let t0 = Instant::now();
         let kept = (header, sample.payload().to_vec());
-        let reached = sample.send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a transition batch")?;
+        let reached = sample.send().map_err(cdp_shared::ipc::iox).context("sending a transition batch")?;
         self.blocked += t0.elapsed().as_secs_f64();
         if reached == 0 {
             // No learner connected yet (its connection to a new publisher can
@@ -223,9 +223,9 @@ impl Actor {
     /// Send the batch that reached no subscriber again; true once it is out.
     fn resend(&mut self, ports: &Ports) -> Result<bool> {
         let Some((header, payload)) = &self.unsent else { return Ok(true) };
-        let mut sample = ports.batches.loan_slice_uninit(payload.len()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a transition batch")?.write_from_slice(payload);
+        let mut sample = ports.batches.loan_slice_uninit(payload.len()).map_err(cdp_shared::ipc::iox).context("loaning a transition batch")?.write_from_slice(payload);
         *sample.user_header_mut() = *header;
-        if sample.send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a transition batch again")? == 0 {
+        if sample.send().map_err(cdp_shared::ipc::iox).context("sending a transition batch again")? == 0 {
             return Ok(false);
         }
         self.unsent = None;
@@ -239,8 +239,8 @@ impl Actor {
         let qos = self.settings.runtime.qos(self.layout.words(), 0);
         let ports = Ports {
             batches: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
-            policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}")).context("subscribing to the policy")?,
-            control: ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}")).context("subscribing to control")?,
+            policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to the policy")?,
+            control: ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to control")?,
             status: ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?,
         };
         tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");

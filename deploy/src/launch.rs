@@ -237,7 +237,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("launcher")?;
     let qos = settings.runtime.qos(0, 0);
-    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}")).context("subscribing to status")?;
+    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to status")?;
 
     let common = |extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
@@ -262,7 +262,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             tracing::warn!("interrupted: stopping every process");
             break Err(anyhow::anyhow!("interrupted"));
         }
-        while let Some(sample) = status.receive().map_err(|e| anyhow::anyhow!("{e:?}")).context("receiving status")? {
+        while let Some(sample) = status.receive().map_err(cdp_shared::ipc::iox).context("receiving status")? {
             match wire::decode::<Status>(sample.payload()) {
                 Ok(Status::Learner(l)) => board.learner = Some(l),
                 Ok(Status::Actor(a)) => {

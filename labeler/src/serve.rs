@@ -16,7 +16,7 @@ use std::collections::{HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{self, RunIpc};
+use cdp_shared::ipc::{self, iox, RunIpc};
 use cdp_shared::runtime::{stop_requested, LabelerStatus, ProcessSettings, Status};
 use cdp_shared::teacher::{Answer, Teacher};
 use cdp_shared::wire::{self, Control, LabelerMsg, Query};
@@ -63,9 +63,6 @@ impl Answerer for Simulated {
     }
 }
 
-fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("{e:?}")
-}
 
 /// Answer the run's queries with `answerer` until the learner says stop.
 pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answerer) -> Result<LabelerStatus> {

@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{self, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc, UpdateConnections};
+use cdp_shared::ipc::{self, iox, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc, UpdateConnections};
 use cdp_shared::runtime::{stop_requested, LearnerStatus, Status};
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase};
 
@@ -120,9 +120,6 @@ struct Intake {
     status: LearnerStatus,
 }
 
-fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("{e:?}")
-}
 
 /// Serve `config` until the evaluation is written; returns the summary.
 pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary> {

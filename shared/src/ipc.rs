@@ -128,7 +128,7 @@ impl RunIpc {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .config(&self.config)
             .create::<Service>()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .map_err(iox)
             .with_context(|| format!("creating iceoryx2 node {name} of run {}", self.run))
     }
 
@@ -143,7 +143,7 @@ impl RunIpc {
             }
             CallbackProgression::Continue
         })
-        .map_err(|e| anyhow::anyhow!("{e:?}"))
+        .map_err(iox)
         .with_context(|| format!("listing the iceoryx2 nodes of run {}", self.run))?;
         Ok(removed)
     }
@@ -159,7 +159,7 @@ impl RunIpc {
             }
             CallbackProgression::Continue
         })
-        .map_err(|e| anyhow::anyhow!("{e:?}"))
+        .map_err(iox)
         .with_context(|| format!("listing the iceoryx2 nodes of run {}", self.run))?;
         Ok(out)
     }
@@ -169,9 +169,9 @@ impl RunIpc {
     }
 
     fn protocol() -> Result<AttributeVerifier> {
-        let key = AttributeKey::try_from(PROTOCOL_KEY).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let value = AttributeValue::try_from(PROTOCOL_VERSION.to_string().as_str()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        AttributeVerifier::new().require(&key, &value).map_err(|e| anyhow::anyhow!("{e:?}"))
+        let key = AttributeKey::try_from(PROTOCOL_KEY).map_err(iox)?;
+        let value = AttributeValue::try_from(PROTOCOL_VERSION.to_string().as_str()).map_err(iox)?;
+        AttributeVerifier::new().require(&key, &value).map_err(iox)
     }
 
     /// Open (or create) the pub-sub service `stream` with `payload` messages.
@@ -202,7 +202,7 @@ impl RunIpc {
             .subscriber_max_borrowed_samples(4)
             .enable_safe_overflow(safe_overflow)
             .open_or_create_with_attributes(&Self::protocol()?)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .map_err(iox)
             .with_context(|| {
                 format!(
                     "opening stream {stream} of run {} (protocol {PROTOCOL_VERSION}; IncompatibleAttributes means a process of another cdp version, \
@@ -230,7 +230,7 @@ impl RunIpc {
             .max_loaned_samples(2)
             .backpressure_strategy(strategy)
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .map_err(iox)
             .context("creating the transitions publisher")
     }
 
@@ -246,7 +246,7 @@ impl RunIpc {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(2)
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .map_err(iox)
             .context("creating the policy publisher")
     }
 
@@ -272,15 +272,20 @@ impl RunIpc {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(4)
             .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .map_err(iox)
             .context("creating a message publisher")
     }
 }
 
+/// An iceoryx2 error as an `anyhow` error (iceoryx2's `Display` is its `Debug` form).
+pub fn iox<E: Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
 /// Send one small message (already encoded).
 pub fn send_bytes(publisher: &MsgPublisher, bytes: &[u8]) -> Result<()> {
-    let sample = publisher.loan_slice_uninit(bytes.len()).map_err(|e| anyhow::anyhow!("{e:?}")).context("loaning a message")?;
-    sample.write_from_slice(bytes).send().map_err(|e| anyhow::anyhow!("{e:?}")).context("sending a message")?;
+    let sample = publisher.loan_slice_uninit(bytes.len()).map_err(iox).context("loaning a message")?;
+    sample.write_from_slice(bytes).send().map_err(iox).context("sending a message")?;
     Ok(())
 }
 

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use cdp_learner::sac::{Sac, SacBatch, SacConfig};
 use cdp_shared::env::{EnvConfig, StepBatch};
-use cdp_shared::ipc::{self, RunIpc, UpdateConnections};
+use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
 use iceoryx2::prelude::PortFactory;
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::RuntimeConfig;
@@ -28,9 +28,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Tensor};
 
-fn iox<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("{e:?}")
-}
 
 fn monotonic_ns() -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
