@@ -68,6 +68,8 @@ pub struct Actor {
     latest: Option<(wire::PolicyHeader, Vec<f32>)>,
     /// A batch no subscriber received, to send again before the next one.
     unsent: Option<(BatchHeader, Vec<f32>)>,
+    /// A batch has reached the learner: the connection stands, no more copies kept.
+    connected: bool,
     seq: u64,
     stats: ActorStatus,
     blocked: f64,
@@ -91,7 +93,7 @@ impl Actor {
         let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
         let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
         let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
-        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, seq: 0, stats, blocked: 0.0, settings })
+        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats, blocked: 0.0, settings })
     }
 
     /// Start a fresh episode in env `i`, with a skill for `phase`.
@@ -206,13 +208,16 @@ impl Actor {
         header.incarnation = self.id.incarnation;
         *sample.user_header_mut() = header;
         let t0 = Instant::now();
-        let kept = (header, sample.payload().to_vec());
+        // Only until the connection stands is a copy kept, off the hot path after.
+        let kept = (!self.connected).then(|| (header, sample.payload().to_vec()));
         let reached = sample.send().map_err(cdp_shared::ipc::iox).context("sending a transition batch")?;
         self.blocked += t0.elapsed().as_secs_f64();
         if reached == 0 {
             // No learner connected yet (its connection to a new publisher can
             // form a moment after the first send): keep the batch for a resend.
-            self.unsent = Some(kept);
+            self.unsent = kept;
+        } else {
+            self.connected = true;
         }
         self.seq += 1;
         self.stats.batches_sent += 1;
@@ -229,6 +234,7 @@ impl Actor {
             return Ok(false);
         }
         self.unsent = None;
+        self.connected = true;
         Ok(true)
     }
 
