@@ -74,43 +74,69 @@ fn flops(mm: &[Mm]) -> f64 {
     mm.iter().map(|x| 2.0 * (x.batch * x.m * x.k * x.n) as f64 * x.count as f64).sum()
 }
 
-/// Seconds the matmuls of one update take alone (each shape timed on its own, best of 3).
+/// Seconds the matmuls of one update take alone: each shape run `reps` times
+/// on the same inputs (warm caches, the best case), the times summed.
 fn matmul_seconds(mm: &[Mm], reps: usize) -> f64 {
     mm.iter()
         .map(|x| {
             let a = Tensor::randn([x.batch, x.m, x.k], (Kind::Float, Device::Cpu));
             let w = Tensor::randn([x.batch, x.k, x.n], (Kind::Float, Device::Cpu));
             let run = || if x.batch == 1 { a.get(0).mm(&w.get(0)) } else { a.bmm(&w) };
-            for _ in 0..10 {
+            for _ in 0..3 {
                 let _ = run();
             }
-            let best = (0..3)
-                .map(|_| {
-                    let start = Instant::now();
-                    for _ in 0..reps {
-                        let _ = run();
-                    }
-                    start.elapsed().as_secs_f64() / reps as f64
-                })
-                .fold(f64::INFINITY, f64::min);
-            best * x.count as f64
+            let start = Instant::now();
+            for _ in 0..reps {
+                let _ = run();
+            }
+            start.elapsed().as_secs_f64() / reps as f64 * x.count as f64
         })
         .sum()
 }
 
-fn rust_seconds_per_update(in_dim: i64, act: i64, updates: usize) -> f64 {
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let config = SacConfig { hidden: HIDDEN.to_vec(), ..SacConfig::exploration() };
-    let mut sac = Sac::new(in_dim, act, config, Device::Cpu, &mut rng);
-    let batch = SacBatch::random(BATCH, in_dim, act);
-    for _ in 0..20 {
-        sac.update(&batch, &mut rng);
+/// One SAC learner at the given shapes, updated on one fixed random batch.
+struct Updater {
+    sac: Sac,
+    batch: SacBatch,
+    rng: ChaCha8Rng,
+}
+
+impl Updater {
+    fn new(in_dim: i64, act: i64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let config = SacConfig { hidden: HIDDEN.to_vec(), ..SacConfig::exploration() };
+        let sac = Sac::new(in_dim, act, config, Device::Cpu, &mut rng);
+        let mut me = Self { sac, batch: SacBatch::random(BATCH, in_dim, act), rng };
+        me.seconds_per_update(20);
+        me
     }
-    let start = Instant::now();
-    for _ in 0..updates {
-        sac.update(&batch, &mut rng);
+
+    fn seconds_per_update(&mut self, updates: usize) -> f64 {
+        let start = Instant::now();
+        for _ in 0..updates {
+            self.sac.update(&self.batch, &mut self.rng);
+        }
+        start.elapsed().as_secs_f64() / updates as f64
     }
-    start.elapsed().as_secs_f64() / updates as f64
+}
+
+/// The share of the matmul limit, measured in interleaved rounds (an update
+/// window, then the same matmuls alone), so that a slow phase of the machine
+/// slows both sides of a round; each update window starts with untimed
+/// updates, as the matmul window leaves the caches and the allocator cold.
+/// Returns each round's (update seconds, matmul seconds).
+fn matmul_rounds(updater: &mut Updater, mm: &[Mm], rounds: usize, updates: usize, reps: usize) -> Vec<(f64, f64)> {
+    (0..rounds)
+        .map(|_| {
+            updater.seconds_per_update(updates / 2);
+            (updater.seconds_per_update(updates), matmul_seconds(mm, reps))
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32) -> Result<f64, String> {
@@ -125,7 +151,7 @@ fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
-        .envs(cdp_learner::alloc::env_vars())
+        .envs(cdp_learner::cpu::env_vars())
         .spawn()
         .map_err(|e| format!("starting {python}: {e}"))?;
     let input = serde_json::json!({"in_dim": in_dim, "act_dim": act, "hidden": HIDDEN, "batch": BATCH, "updates": updates, "warmup": 20, "threads": threads});
@@ -137,39 +163,51 @@ fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
-    // Both sides run with the same malloc settings (ours by mallopt, Python's by environment).
-    let tuned = cdp_learner::alloc::tune_for_tensors();
-    let (updates, reps) = if quick { (30, 5) } else { (300, 50) };
+    // Both sides run with the same malloc settings (ours by mallopt, Python's by
+    // environment) and flush subnormals to zero (Python's by torch.set_flush_denormal).
+    let tuned = cdp_learner::cpu::tune_for_tensors();
+    let (updates, reps, rounds) = if quick { (30, 5, 3) } else { (300, 50, 9) };
     let threads = tch::get_num_threads();
     println!("SAC update benchmark: batch {BATCH}, hidden {HIDDEN:?}, {threads} threads, {updates} updates per side{}", if quick { " (--quick: a smoke run, figures indicative only)" } else { "" });
-    println!("  glibc malloc tuned for tensors on both sides: {tuned} (learner/src/alloc.rs)");
+    println!("  subnormals flushed and glibc malloc tuned on both sides: {tuned} (learner/src/cpu.rs)");
     for (name, obs, act) in [("nav2d", 2i64, 2i64), ("half_cheetah", 17, 6)] {
         let in_dim = obs + 10;
+        let mut updater = Updater::new(in_dim, act);
         // Interleave the two sides twice and keep the better of each, so a slow
         // phase of the machine does not favour either.
         let mut ours = f64::INFINITY;
         let mut theirs: Result<f64, String> = Err("not run".into());
         for _ in 0..2 {
-            ours = ours.min(rust_seconds_per_update(in_dim, act, updates));
+            ours = ours.min(updater.seconds_per_update(updates));
             theirs = match (python_seconds_per_update(in_dim, act, updates, threads), theirs) {
                 (Ok(t), Ok(best)) => Ok(t.min(best)),
                 (r, _) => r,
             };
         }
-        let mm = update_matmuls(in_dim, act);
-        let (f, limit) = (flops(&mm), matmul_seconds(&mm, reps));
         println!("  {name:<13} ours {:>7.1} updates/s ({:.2} ms)", 1.0 / ours, ours * 1e3);
         match &theirs {
             Ok(t) => println!("  {:<13} PyTorch eager {:>7.1} updates/s ({:.2} ms): ours is {:.2}x (target > 1)", "", 1.0 / t, t * 1e3, t / ours),
             Err(why) => println!("  {:<13} PyTorch eager skipped: {why}", ""),
         }
+        let mm = update_matmuls(in_dim, act);
+        let f = flops(&mm);
+        let measured = matmul_rounds(&mut updater, &mm, rounds, (updates / 3).max(5), reps);
+        let shares: Vec<f64> = measured.iter().map(|(u, m)| m / u).collect();
+        let (lo, hi) = shares.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &s| (lo.min(s), hi.max(s)));
+        let (u, m) = (median(measured.iter().map(|x| x.0).collect()), median(measured.iter().map(|x| x.1).collect()));
         println!(
-            "  {:<13} {:.1} MFLOP per update: {:.1} GFLOP/s achieved, matmuls alone {:.1} GFLOP/s: {:.0}% of the matmul limit (target >= 60%)",
+            "  {:<13} {:.1} MFLOP per update: {:.1} GFLOP/s achieved, matmuls alone {:.1} GFLOP/s (medians of {rounds} interleaved rounds)",
             "",
             f / 1e6,
-            f / ours / 1e9,
-            f / limit / 1e9,
-            100.0 * limit / ours
+            f / u / 1e9,
+            f / m / 1e9,
+        );
+        println!(
+            "  {:<13} share of the matmul limit: median {:.0}%, rounds {:.0}-{:.0}% (target >= 60%)",
+            "",
+            100.0 * median(shares.clone()),
+            100.0 * lo,
+            100.0 * hi
         );
     }
 }

@@ -26,6 +26,8 @@ def mlp(i, hidden, o):
 
 def main():
     cfg = json.load(sys.stdin)
+    # As the Rust side (learner/src/cpu.rs): subnormals to zero, before the thread pool starts.
+    torch.set_flush_denormal(True)
     torch.set_num_threads(cfg["threads"])
     torch.manual_seed(0)
     i, a, hidden, b = cfg["in_dim"], cfg["act_dim"], cfg["hidden"], cfg["batch"]

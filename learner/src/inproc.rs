@@ -141,7 +141,7 @@ impl Rollout {
 /// `progress_every` seconds.
 pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Progress, Phase)) -> Result<Option<RunSummary>> {
     let start = Instant::now();
-    crate::alloc::tune_for_tensors();
+    crate::cpu::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
     if config.threads > 0 {
         tch::set_num_threads(config.threads);

@@ -6,7 +6,7 @@
 //! - [`inproc`]: the in-process loop (env batch, learner, simulated teacher in one thread).
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
-//! - [`alloc`]: glibc malloc settings that keep libtorch from page-faulting.
+//! - [`cpu`]: process-wide CPU settings for libtorch (subnormals flushed to zero, glibc malloc tuned).
 //! - [`cdp`]: the learning core: the EDL phases with preference-guided exploration.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
 //! - [`config`]: the run configuration file.
@@ -17,7 +17,7 @@
 //! - [`vqvae`]: the VQ-VAE skill discriminator q_phi.
 
 pub mod adam;
-pub mod alloc;
+pub mod cpu;
 pub mod checkpoint;
 pub mod cdp;
 pub mod config;

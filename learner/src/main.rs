@@ -96,8 +96,8 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run() -> Result<()> {
-    if !cdp_learner::alloc::tune_for_tensors() {
-        tracing::warn!("glibc refused the malloc settings; training will be slower");
+    if !cdp_learner::cpu::tune_for_tensors() {
+        tracing::warn!("the CPU settings for libtorch (flush subnormals, malloc tuning) could not all be applied; training will be slower");
     }
     match Cli::parse().command {
         Command::Train { config, out, sets, progress_every, resume } => {

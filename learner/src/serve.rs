@@ -124,7 +124,7 @@ struct Intake {
 /// Serve `config` until the evaluation is written; returns the summary.
 pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary> {
     let start = Instant::now();
-    crate::alloc::tune_for_tensors();
+    crate::cpu::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
     let rt = config.runtime.clone();
     // The actors share this machine: libtorch's default (every core) would

@@ -292,7 +292,7 @@ fn sac_updates_per_s(secs: f64) -> f64 {
 fn main() -> Result<()> {
     let quick = std::env::args().any(|a| a == "--quick");
     let secs = if quick { 1.5 } else { 5.0 };
-    cdp_learner::alloc::tune_for_tensors();
+    cdp_learner::cpu::tune_for_tensors();
     tch::set_num_threads(1);
     println!("runtime benchmarks ({} mode, {} CPUs, libtorch threads 1)", if quick { "quick" } else { "full" }, std::thread::available_parallelism().map_or(0, |n| n.get()));
     let run = format!("bench-ipc-{}", std::process::id());
