@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! cdp-learner resolve  -> OUT/config.toml (the whole configuration, checked)
+//! start  cdp record -> OUT/run.mcap (runtime.record), and wait until it listens
 //! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
 //! loop:  status stream -> one progress line every few seconds
 //!        an actor or the labeler fails -> restart it (runtime.max_restarts)
@@ -23,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::RunIpc;
-use cdp_shared::runtime::{stop_requested, ActorStatus, LabelerStatus, LearnerStatus, ProcessSettings, Status};
+use cdp_shared::runtime::{stop_requested, ActorStatus, LabelerStatus, LearnerStatus, ProcessSettings, RecorderStatus, Status};
 use cdp_shared::wire;
 use serde::Serialize;
 
@@ -141,6 +142,7 @@ struct Board {
     learner: Option<LearnerStatus>,
     actors: std::collections::BTreeMap<u32, ActorStatus>,
     labeler: Option<LabelerStatus>,
+    recorder: Option<RecorderStatus>,
 }
 
 impl Board {
@@ -171,7 +173,52 @@ impl Board {
         if l.eval_needed > 0 && l.eval_episodes > 0 {
             s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);
         }
+        if let Some(r) = &self.recorder {
+            s += &format!(" | log {:.1} MB", r.file_bytes as f64 / 1e6);
+            if r.batches_missed > 0 {
+                s += &format!(" ({} batches missed)", r.batches_missed);
+            }
+        }
         s
+    }
+
+    /// Take one status message; returns whether it was the recorder's.
+    fn take(&mut self, bytes: &[u8]) -> bool {
+        match wire::decode::<Status>(bytes) {
+            Ok(Status::Learner(l)) => self.learner = Some(l),
+            Ok(Status::Actor(a)) => {
+                self.actors.insert(a.actor, a);
+            }
+            Ok(Status::Labeler(l)) => self.labeler = Some(l),
+            Ok(Status::Recorder(r)) => {
+                self.recorder = Some(r);
+                return true;
+            }
+            Err(e) => tracing::warn!("unreadable status message: {e}"),
+        }
+        false
+    }
+}
+
+/// Start the recorder and wait until it listens (its first status), so no
+/// stream's first messages go unrecorded.
+fn start_recorder(p: &mut Proc, out: &Path, status: &cdp_shared::ipc::MsgSubscriber, board: &mut Board) -> Result<()> {
+    p.start(out)?;
+    let start = Instant::now();
+    loop {
+        while let Some(sample) = status.receive().map_err(cdp_shared::ipc::iox).context("receiving status")? {
+            if board.take(sample.payload()) {
+                return Ok(());
+            }
+        }
+        if let Some(exit) = p.poll()? {
+            bail!("the recorder failed to start ({}); the end of {}:\n{}", describe(exit), p.log_path(out).display(), p.log_tail(out, 15));
+        }
+        if start.elapsed() > Duration::from_secs(30) || stop_requested() {
+            p.signal(libc::SIGKILL);
+            bail!("the recorder did not start listening within 30 s; see {}", p.log_path(out).display());
+        }
+        std::thread::sleep(Duration::from_millis(10));
     }
 }
 
@@ -245,17 +292,25 @@ pub fn run(args: RunArgs) -> Result<()> {
         v
     };
     let proc = |name: String, binary: &'static str, args: Vec<String>, restartable: bool| Proc { name, child: None, pids: vec![], restarts: 0, exits: vec![], last_status: None, args, binary, restartable, stdout: String::new() };
-    let mut procs = vec![proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), false)];
+    let mut board = Board::default();
+    let mut procs = Vec::new();
+    if settings.runtime.record {
+        let log = out.join("run.mcap");
+        let mut recorder = proc("recorder".into(), "cdp", [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), false);
+        start_recorder(&mut recorder, &out, &status, &mut board)?;
+        procs.push(recorder);
+    }
+    let first = procs.len();
+    procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), false));
     procs.push(proc("labeler".into(), "cdp-labeler", common(&["run"]), true));
     for a in 0..settings.runtime.actors {
         procs.push(proc(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true));
     }
-    for p in procs.iter_mut() {
+    for p in procs[first..].iter_mut() {
         p.start(&out)?;
     }
     tracing::info!(run = %run_id, actors = settings.runtime.actors, out = %out.display(), "run started; logs in {}", out.join("logs").display());
 
-    let mut board = Board::default();
     let mut last_line = Instant::now();
     let result = loop {
         if stop_requested() {
@@ -263,14 +318,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             break Err(anyhow::anyhow!("interrupted"));
         }
         while let Some(sample) = status.receive().map_err(cdp_shared::ipc::iox).context("receiving status")? {
-            match wire::decode::<Status>(sample.payload()) {
-                Ok(Status::Learner(l)) => board.learner = Some(l),
-                Ok(Status::Actor(a)) => {
-                    board.actors.insert(a.actor, a);
-                }
-                Ok(Status::Labeler(l)) => board.labeler = Some(l),
-                Err(e) => tracing::warn!("unreadable status message: {e}"),
-            }
+            board.take(sample.payload());
         }
         if last_line.elapsed().as_secs_f64() >= args.progress_every {
             eprintln!("{}", board.line(started, settings.runtime.actors));
@@ -328,6 +376,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         p.last_status = match p.name.as_str() {
             "learner" => board.learner.as_ref().and_then(|s| serde_json::to_value(s).ok()),
             "labeler" => board.labeler.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            "recorder" => board.recorder.as_ref().and_then(|s| serde_json::to_value(s).ok()),
             name => name.strip_prefix("actor-").and_then(|a| a.parse::<u32>().ok()).and_then(|a| board.actors.get(&a)).and_then(|s| serde_json::to_value(s).ok()),
         };
     }

@@ -4,9 +4,12 @@
 //!   actors), with live progress (`launch.rs`).
 //! - `cdp rollouts`: one actor process per environment stepping it with
 //!   random actions, and a table of their speed.
+//! - `cdp record`: the recorder process (every stream into run.mcap; `runlog/`).
+//! - `cdp inspect run.mcap`: what a run log holds.
 
 mod launch;
 mod procs;
+mod runlog;
 
 use std::path::PathBuf;
 
@@ -53,6 +56,38 @@ enum Command {
         #[arg(long, default_value_t = 5.0)]
         progress_every: f64,
     },
+    /// Record every stream of a run into one MCAP file (the launcher starts this).
+    ///
+    /// Subscribes to transitions, policy, control, queries, labels and
+    /// status of run RUN_ID and writes each message as it arrives (zstd
+    /// chunks, flushed every runtime.record_flush_every seconds, so a killed
+    /// recorder loses at most that much). Ends when the learner says stop,
+    /// or on SIGTERM / Ctrl-C, writing the file's summary.
+    Record {
+        /// The run configuration (recorded whole as the log's metadata).
+        #[arg(long)]
+        config: PathBuf,
+        /// The run to record.
+        #[arg(long)]
+        run_id: String,
+        /// The log to write (replaced if it exists).
+        #[arg(long, default_value = "run.mcap")]
+        out: PathBuf,
+    },
+    /// What a run log holds: channels with counts and rates, time range, configuration, final figures.
+    ///
+    /// Reads logs whose recorder was killed too (up to their last complete
+    /// chunk; a warning says so).
+    Inspect {
+        /// The run log (OUT/run.mcap of a `cdp run`).
+        log: PathBuf,
+        /// Print the whole configuration.
+        #[arg(long)]
+        config: bool,
+        /// Print the report as JSON instead.
+        #[arg(long)]
+        json: bool,
+    },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
     /// Starts `cdp-actor random` for each env named by --env (default: all),
@@ -83,6 +118,19 @@ fn run() -> Result<()> {
             launch::run(launch::RunArgs { config, actors: actors.map(|a| a as usize), out, run_id, sets, progress_every })
         }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
+        Command::Record { config, run_id, out } => runlog::record::run(runlog::record::RecordArgs { config, run_id, out }),
+        Command::Inspect { log, config, json } => {
+            let report = runlog::inspect::report(&log)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                runlog::inspect::print(&report, config);
+            }
+            if let Some(w) = &report.warning {
+                tracing::warn!("{w}");
+            }
+            Ok(())
+        }
     }
 }
 

@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use schemars::JsonSchema;
 
 use crate::env::EnvConfig;
 use crate::ipc::{Backpressure, Qos};
@@ -32,6 +33,15 @@ pub struct RuntimeConfig {
     pub status_every: f64,
     /// Times the launcher restarts a failed actor or labeler before giving up.
     pub max_restarts: usize,
+    /// Start the recorder: every stream of the run into OUT/run.mcap.
+    pub record: bool,
+    /// The recorder keeps the full policy weights of every this-many-th
+    /// version (and the first of each phase, and the last); every version's
+    /// number and checksum are always kept.
+    pub record_weights_every: u64,
+    /// Seconds between two flushes of the log (a closed chunk each): what a
+    /// killed recorder can lose.
+    pub record_flush_every: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -45,6 +55,9 @@ impl Default for RuntimeConfig {
             policy_every: 50,
             status_every: 1.0,
             max_restarts: 5,
+            record: true,
+            record_weights_every: 50,
+            record_flush_every: 2.0,
         }
     }
 }
@@ -64,8 +77,13 @@ impl RuntimeConfig {
         if self.policy_every == 0 {
             bail!("runtime.policy_every must be at least 1");
         }
-        if !(self.status_every.is_finite() && self.status_every > 0.0) {
-            bail!("runtime.status_every = {} must be a positive number of seconds", self.status_every);
+        for (name, v) in [("status_every", self.status_every), ("record_flush_every", self.record_flush_every)] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("runtime.{name} = {v} must be a positive number of seconds");
+            }
+        }
+        if self.record_weights_every == 0 {
+            bail!("runtime.record_weights_every must be at least 1");
         }
         Ok(())
     }
@@ -127,9 +145,10 @@ pub enum Status {
     Learner(LearnerStatus),
     Actor(ActorStatus),
     Labeler(LabelerStatus),
+    Recorder(RecorderStatus),
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct LearnerStatus {
     pub phase: Option<Phase>,
     pub explore_steps: u64,
@@ -169,7 +188,7 @@ pub struct LearnerStatus {
     pub done: bool,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ActorStatus {
     pub actor: u32,
     pub incarnation: u32,
@@ -183,12 +202,29 @@ pub struct ActorStatus {
     pub blocked_s: f64,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct LabelerStatus {
     pub kind: String,
     pub pid: u32,
     pub answered: u64,
     pub waiting: usize,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct RecorderStatus {
+    pub pid: u32,
+    /// Messages written so far, every channel.
+    pub messages: u64,
+    /// Message bytes written (before compression), and the file's size on disk.
+    pub data_bytes: u64,
+    pub file_bytes: u64,
+    /// Rates since the last status.
+    pub messages_per_s: f64,
+    pub data_mb_per_s: f64,
+    /// Transition batches missing from the log: gaps in an actor's sequence numbers.
+    pub batches_missed: u64,
+    /// Messages that could not be decoded (another protocol version), not written.
+    pub undecodable: u64,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);

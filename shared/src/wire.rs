@@ -30,12 +30,13 @@ use std::fmt;
 
 use iceoryx2::prelude::ZeroCopySend;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
+use schemars::JsonSchema;
 
 /// Version of every message layout in this module; bump on any change.
 pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Where a run is; the learner decides, the actors follow.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Phase {
     Exploration,
@@ -289,6 +290,18 @@ impl BatchLayout {
     }
 }
 
+/// The payload columns of a batch of n transitions, in order (the table above).
+pub const BATCH_COLUMNS: &[(&str, &str)] = &[
+    ("episode", "2n words: episode id, u64 as two f32 bit patterns, low word first"),
+    ("t", "n words: step in episode, u32 bits"),
+    ("z", "n words: skill, u32 bits"),
+    ("obs", "n * obs_dim f32: s"),
+    ("action", "n * act_dim f32: a"),
+    ("next_obs", "n * obs_dim f32: s'"),
+    ("state", "n * state_dim f32: full env state after the step"),
+    ("reward", "n f32: the env's true reward"),
+];
+
 /// The most layers (sizes) a policy header can describe.
 pub const MAX_POLICY_DIMS: usize = 8;
 
@@ -389,6 +402,160 @@ impl PolicyHeader {
     }
 }
 
+/// The headers as log records (MCAP, `deploy/src/runlog`): every field in
+/// declaration order, little-endian, no padding, then the `[f32]` payload
+/// little-endian. [`LogRecord::FIELDS`] names them for the log's schema.
+pub trait LogRecord: Sized {
+    /// (name, type) of each field in order; types are `u32`, `u64`, `f32`, `u32[N]`.
+    const FIELDS: &'static [(&'static str, &'static str)];
+    /// Bytes of the header part.
+    const BYTES: usize;
+    fn put(&self, out: &mut Vec<u8>);
+    fn take(bytes: &[u8]) -> Result<Self, WireError>;
+
+    /// Header and payload as one record.
+    fn record(&self, payload: &[f32]) -> Vec<u8> {
+        let mut out = Vec::with_capacity(Self::BYTES + 4 * payload.len());
+        self.put(&mut out);
+        for w in payload {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        out
+    }
+
+    /// A record's header and its payload words.
+    fn split_record(bytes: &[u8]) -> Result<(Self, Vec<f32>), WireError> {
+        let head = Self::take(bytes)?;
+        let rest = &bytes[Self::BYTES..];
+        if rest.len() % 4 != 0 {
+            return Err(WireError::Decode(format!("payload of {} bytes is not whole f32 words", rest.len())));
+        }
+        Ok((head, rest.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
+    }
+}
+
+/// Bytes of one [`LogRecord::FIELDS`] type.
+pub fn log_field_bytes(ty: &str) -> usize {
+    match ty {
+        "u64" => 8,
+        "u32[8]" => 4 * MAX_POLICY_DIMS,
+        _ => 4,
+    }
+}
+
+/// Reads little-endian fields in order.
+struct Le<'a>(&'a [u8]);
+
+impl Le<'_> {
+    fn bytes<const N: usize>(&mut self) -> [u8; N] {
+        let (head, rest) = self.0.split_at(N);
+        self.0 = rest;
+        head.try_into().expect("split_at gave N bytes")
+    }
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes(self.bytes())
+    }
+    fn u64(&mut self) -> u64 {
+        u64::from_le_bytes(self.bytes())
+    }
+    fn f32(&mut self) -> f32 {
+        f32::from_le_bytes(self.bytes())
+    }
+}
+
+fn need(bytes: &[u8], n: usize, what: &str) -> Result<(), WireError> {
+    if bytes.len() < n {
+        return Err(WireError::Decode(format!("{what} record of {} bytes, its header alone is {n}", bytes.len())));
+    }
+    Ok(())
+}
+
+impl LogRecord for BatchHeader {
+    const FIELDS: &'static [(&'static str, &'static str)] = &[
+        ("protocol", "u32"),
+        ("actor", "u32"),
+        ("seq", "u64"),
+        ("policy_version", "u64"),
+        ("count", "u32"),
+        ("obs_dim", "u32"),
+        ("act_dim", "u32"),
+        ("state_dim", "u32"),
+        ("phase", "u32"),
+        ("incarnation", "u32"),
+    ];
+    const BYTES: usize = 48;
+
+    fn put(&self, out: &mut Vec<u8>) {
+        for w in [self.protocol, self.actor] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        for w in [self.seq, self.policy_version] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        for w in [self.count, self.obs_dim, self.act_dim, self.state_dim, self.phase, self.incarnation] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+    }
+
+    fn take(bytes: &[u8]) -> Result<Self, WireError> {
+        need(bytes, Self::BYTES, "transition batch")?;
+        let mut r = Le(bytes);
+        Ok(Self {
+            protocol: r.u32(),
+            actor: r.u32(),
+            seq: r.u64(),
+            policy_version: r.u64(),
+            count: r.u32(),
+            obs_dim: r.u32(),
+            act_dim: r.u32(),
+            state_dim: r.u32(),
+            phase: r.u32(),
+            incarnation: r.u32(),
+        })
+    }
+}
+
+impl LogRecord for PolicyHeader {
+    const FIELDS: &'static [(&'static str, &'static str)] = &[
+        ("protocol", "u32"),
+        ("phase", "u32"),
+        ("version", "u64"),
+        ("checksum", "u64"),
+        ("dims", "u32[8]"),
+        ("dims_len", "u32"),
+        ("act_dim", "u32"),
+        ("log_std_min", "f32"),
+        ("log_std_max", "f32"),
+    ];
+    const BYTES: usize = 72;
+
+    fn put(&self, out: &mut Vec<u8>) {
+        for w in [self.protocol, self.phase] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        for w in [self.version, self.checksum] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        for w in self.dims.iter().chain([&self.dims_len, &self.act_dim]) {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        for w in [self.log_std_min, self.log_std_max] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+    }
+
+    fn take(bytes: &[u8]) -> Result<Self, WireError> {
+        need(bytes, Self::BYTES, "policy weights")?;
+        let mut r = Le(bytes);
+        let (protocol, phase, version, checksum) = (r.u32(), r.u32(), r.u64(), r.u64());
+        let mut dims = [0u32; MAX_POLICY_DIMS];
+        for d in &mut dims {
+            *d = r.u32();
+        }
+        Ok(Self { protocol, phase, version, checksum, dims, dims_len: r.u32(), act_dim: r.u32(), log_std_min: r.f32(), log_std_max: r.f32() })
+    }
+}
+
 /// FNV-1a over the bit patterns of `words`.
 pub fn checksum(words: &[f32]) -> u64 {
     words.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, w| {
@@ -397,7 +564,7 @@ pub fn checksum(words: &[f32]) -> u64 {
 }
 
 /// What the learner tells every actor (latest value kept for late joiners).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 pub struct Control {
     pub phase: Phase,
     /// The run is over: actors finish and exit.
@@ -407,7 +574,7 @@ pub struct Control {
 }
 
 /// One preference query: two segments of stored episodes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Query {
     pub id: u64,
     /// Exploration env step at which it was asked.
@@ -417,7 +584,7 @@ pub struct Query {
 }
 
 /// A segment as a teacher or a person sees it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Segment {
     /// `len * obs_dim` observations s'_t (what the reward model is fitted on).
     pub obs: Vec<f32>,
@@ -428,7 +595,7 @@ pub struct Segment {
 }
 
 /// What a labeler sends the learner.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub enum LabelerMsg {
     /// A labeler (re)started knowing no queries: send the pending ones again.
     Hello { labeler: String },
@@ -469,6 +636,34 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, WireError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn field_bytes(fields: &[(&str, &str)]) -> usize {
+        assert!(fields.iter().all(|(_, t)| ["u32", "u64", "f32", "u32[8]"].contains(t)), "{fields:?}");
+        fields.iter().map(|(_, t)| log_field_bytes(t)).sum()
+    }
+
+    #[test]
+    fn log_records_round_trip_and_match_their_field_lists() {
+        assert_eq!(field_bytes(BatchHeader::FIELDS), BatchHeader::BYTES);
+        assert_eq!(field_bytes(PolicyHeader::FIELDS), PolicyHeader::BYTES);
+        let mut b = BatchHeader::new(3, u64::MAX - 1, 9, 2, BatchShape { obs_dim: 2, act_dim: 1, state_dim: 3 }, Phase::Evaluation);
+        b.incarnation = 4;
+        let rec = b.record(&[1.5, -2.0]);
+        assert_eq!(rec.len(), BatchHeader::BYTES + 8);
+        // The documented offsets: seq at 8, incarnation last.
+        assert_eq!(u64::from_le_bytes(rec[8..16].try_into().unwrap()), u64::MAX - 1);
+        assert_eq!(u32::from_le_bytes(rec[44..48].try_into().unwrap()), 4);
+        assert_eq!(BatchHeader::split_record(&rec).unwrap(), (b, vec![1.5, -2.0]));
+        let shape = PolicyShape { dims: vec![3, 4, 2], act_dim: 1, log_std_min: -5.0, log_std_max: 2.0 };
+        let w: Vec<f32> = (0..shape.words()).map(|i| i as f32 * 0.5).collect();
+        let p = shape.header(Phase::Exploration, 12, &w).unwrap();
+        let (back, words) = PolicyHeader::split_record(&p.record(&w)).unwrap();
+        assert_eq!((back, words.as_slice()), (p, w.as_slice()));
+        let short = BatchHeader::take(&rec[..20]).unwrap_err().to_string();
+        assert!(short.contains("20 bytes"), "{short}");
+        let ragged = BatchHeader::split_record(&rec[..rec.len() - 1]).unwrap_err().to_string();
+        assert!(ragged.contains("whole f32"), "{ragged}");
+    }
 
     #[test]
     fn batches_round_trip_exactly_and_bad_headers_are_named() {

@@ -1,0 +1,178 @@
+//! `cdp inspect run.mcap`: what a run log holds: its channels with counts
+//! and rates, its time range, the run's configuration and its final figures.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Result;
+use serde::Serialize;
+
+use super::read::{scan, LogEnd};
+use super::{Topic, RUN_METADATA};
+
+#[derive(Debug, Default, Serialize)]
+pub struct ChannelReport {
+    pub topic: String,
+    pub schema: String,
+    pub encoding: String,
+    pub messages: u64,
+    pub bytes: u64,
+    /// Messages per second over the log's time range.
+    pub rate_per_s: f64,
+}
+
+#[derive(Debug, Default, Serialize)]
+pub struct Report {
+    pub path: String,
+    pub file_bytes: u64,
+    pub complete: bool,
+    pub warning: Option<String>,
+    pub run: BTreeMap<String, String>,
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub seconds: f64,
+    pub messages: u64,
+    pub channels: Vec<ChannelReport>,
+    /// The last message of each status channel (JSON).
+    pub last_status: BTreeMap<String, serde_json::Value>,
+}
+
+/// Read the whole log and summarise it.
+pub fn report(path: &Path) -> Result<Report> {
+    let mut counts: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    let mut last_status = BTreeMap::new();
+    let (mut start, mut end) = (u64::MAX, 0u64);
+    let log: LogEnd = scan(path, |m| {
+        let c = counts.entry(m.topic.to_string()).or_default();
+        c.0 += 1;
+        c.1 += m.data.len() as u64;
+        start = start.min(m.log_time);
+        end = end.max(m.log_time);
+        if m.topic.starts_with("/status/") {
+            if let Ok(v) = serde_json::from_slice(m.data) {
+                last_status.insert(m.topic.to_string(), v);
+            }
+        }
+        Ok(true)
+    })?;
+    let seconds = if end > start { (end - start) as f64 / 1e9 } else { 0.0 };
+    let channels = log
+        .channels
+        .iter()
+        .map(|(topic, (schema, encoding))| {
+            let (messages, bytes) = counts.get(topic).copied().unwrap_or_default();
+            ChannelReport { topic: topic.clone(), schema: schema.clone(), encoding: encoding.clone(), messages, bytes, rate_per_s: if seconds > 0.0 { messages as f64 / seconds } else { 0.0 } }
+        })
+        .collect();
+    Ok(Report {
+        path: path.display().to_string(),
+        file_bytes: log.file_bytes,
+        complete: log.complete,
+        warning: log.warning(path),
+        run: log.metadata.get(RUN_METADATA).cloned().unwrap_or_default(),
+        start_ns: if log.messages > 0 { start } else { 0 },
+        end_ns: end,
+        seconds,
+        messages: log.messages,
+        channels,
+        last_status,
+    })
+}
+
+/// The report as text for a terminal.
+pub fn print(r: &Report, with_config: bool) {
+    println!("{}: {:.1} MB, {} messages over {:.1} s{}", r.path, r.file_bytes as f64 / 1e6, r.messages, r.seconds, if r.complete { "" } else { " (not finished)" });
+    if let Some(w) = &r.warning {
+        println!("warning: {w}");
+    }
+    let get = |k: &str| r.run.get(k).map_or("?", String::as_str);
+    println!("run {} (protocol {}, cdp {}), started {}", get("run_id"), get("protocol"), get("cdp_version"), time_of(r.run.get("started_unix_ns")));
+    if r.messages > 0 {
+        println!("time range {} .. {}", time_of(Some(&r.start_ns.to_string())), time_of(Some(&r.end_ns.to_string())));
+    }
+    println!();
+    println!("{:<18} {:<22} {:<8} {:>10} {:>12} {:>10}", "channel", "schema", "encoding", "messages", "MB", "per s");
+    let mut rows: Vec<&ChannelReport> = r.channels.iter().collect();
+    rows.sort_by_key(|c| Topic::from_name(&c.topic).map_or(usize::MAX, |t| Topic::ALL.iter().position(|x| *x == t).unwrap_or(usize::MAX)));
+    for c in rows {
+        println!("{:<18} {:<22} {:<8} {:>10} {:>12.3} {:>10.2}", c.topic, c.schema, c.encoding, c.messages, c.bytes as f64 / 1e6, c.rate_per_s);
+    }
+    if let Some(config) = r.run.get("config") {
+        println!();
+        if with_config {
+            println!("configuration:\n{config}");
+        } else {
+            let table: toml::Table = toml::from_str(config).unwrap_or_default();
+            let pick = |path: &[&str]| -> String {
+                let mut v: Option<&toml::Value> = None;
+                for (i, k) in path.iter().enumerate() {
+                    v = if i == 0 { table.get(*k) } else { v.and_then(|t| t.get(*k)) };
+                }
+                v.map_or("-".into(), |v| v.to_string().trim_matches('"').to_string())
+            };
+            println!(
+                "configuration: env {}, method {}, skills {}, seed {}, {} exploration + {} skill steps, {} actors (--config prints it whole)",
+                pick(&["env", "name"]),
+                pick(&["method"]),
+                pick(&["skills"]),
+                pick(&["seed"]),
+                pick(&["schedule", "explore_steps"]),
+                pick(&["schedule", "skill_steps"]),
+                pick(&["runtime", "actors"])
+            );
+        }
+    }
+    if let Some(l) = r.last_status.get(Topic::StatusLearner.name()) {
+        println!();
+        let n = |k: &str| l.get(k).map_or("-".to_string(), |v| v.to_string().trim_matches('"').to_string());
+        println!(
+            "final learner status: phase {}, env steps {} + {}, updates {}, labels {}/{}, policy v{}, batches lost {} refused {}, done {}",
+            n("phase"),
+            n("explore_steps"),
+            n("skill_steps"),
+            n("updates"),
+            n("labels_used"),
+            n("budget"),
+            n("policy_version"),
+            n("batches_lost"),
+            n("batches_refused"),
+            n("done")
+        );
+    }
+    if let Some(rec) = r.last_status.get(Topic::StatusRecorder.name()) {
+        let n = |k: &str| rec.get(k).map_or("-".to_string(), |v| v.to_string());
+        println!("recorder: {} messages, transition batches missed {}, undecodable {}", n("messages"), n("batches_missed"), n("undecodable"));
+    }
+}
+
+/// A Unix-nanosecond stamp as UTC date and time.
+fn time_of(ns: Option<&String>) -> String {
+    let Some(ns) = ns.and_then(|s| s.parse::<u64>().ok()) else { return "?".into() };
+    let secs = ns / 1_000_000_000;
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    let (y, m, d) = civil_from_days(days as i64);
+    format!("{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02}.{:03} UTC", rem / 3600, rem % 3600 / 60, rem % 60, ns / 1_000_000 % 1000)
+}
+
+/// Days since 1970-01-01 to (year, month, day), proleptic Gregorian (H. Hinnant's algorithm).
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn dates_from_unix_days() {
+        assert_eq!(super::civil_from_days(0), (1970, 1, 1));
+        assert_eq!(super::civil_from_days(20_436), (2025, 12, 13));
+        assert_eq!(super::civil_from_days(11_016), (2000, 2, 29));
+    }
+}

@@ -1,0 +1,212 @@
+//! Run logs: every stream of a run in one MCAP file (`OUT/run.mcap`).
+//!
+//! ```text
+//! topic              encoding   one message per                      schema
+//! /transitions       cdp-le     transition batch (every one)          BatchHeader fields + BATCH_COLUMNS
+//! /policy            json       policy publish (version, checksum)    PolicyInfo
+//! /policy/weights    cdp-le     kept publish (runtime.record_weights_every, first of a phase, last)
+//! /control           json       control message (phase, stop)         Control
+//! /queries           json       preference query                      Query
+//! /labels            json       labeler message (hello, answer)       LabelerMsg
+//! /status/learner    json       learner status                        LearnerStatus
+//! /status/actor      json       actor status                          ActorStatus
+//! /status/labeler    json       labeler status                        LabelerStatus
+//! /status/recorder   json       recorder status                       RecorderStatus
+//! metadata cdp.run              run id, protocol, cdp version, the whole configuration (TOML)
+//! ```
+//!
+//! JSON channels carry a JSON Schema (generated from the wire types), so
+//! Foxglove Studio decodes and plots them. The bulk channels carry their
+//! layout as the schema (encoding `cdp-layout`, a JSON document): a
+//! little-endian header (`wire::LogRecord::FIELDS`) then the `f32` payload
+//! exactly as it travelled over shared memory.
+//!
+//! - [`write`]: the log writer (channels, metadata, flushes, finish).
+//! - [`read`]: reading a log back, also one whose recorder was killed.
+//! - [`record`]: the recorder process.
+//! - [`inspect`]: `cdp inspect`.
+
+pub mod inspect;
+pub mod read;
+pub mod record;
+pub mod write;
+
+use cdp_shared::runtime::{ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus};
+use cdp_shared::wire::{self, BatchHeader, Control, LabelerMsg, LogRecord, PolicyHeader, Query};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// The MCAP profile of our logs.
+pub const PROFILE: &str = "cdp";
+/// Name of the metadata record that describes the run.
+pub const RUN_METADATA: &str = "cdp.run";
+/// Schema encoding of the bulk channels: a JSON layout document.
+pub const LAYOUT_ENCODING: &str = "cdp-layout";
+/// Message encoding of the bulk channels: `wire::LogRecord` bytes.
+pub const RECORD_ENCODING: &str = "cdp-le";
+
+/// Every channel of a run log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Topic {
+    Transitions,
+    Policy,
+    PolicyWeights,
+    Control,
+    Queries,
+    Labels,
+    StatusLearner,
+    StatusActor,
+    StatusLabeler,
+    StatusRecorder,
+}
+
+/// One policy publish, as `/policy` records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct PolicyInfo {
+    pub version: u64,
+    pub phase: wire::Phase,
+    /// FNV-1a of the weights, hex (a u64 does not fit a JSON number exactly).
+    pub checksum: String,
+    /// f32 words of the weights.
+    pub words: usize,
+    /// Layer sizes, input to output.
+    pub dims: Vec<u32>,
+    pub act_dim: u32,
+    /// Whether `/policy/weights` holds this version's weights.
+    pub weights_kept: bool,
+}
+
+impl PolicyInfo {
+    pub fn of(header: &PolicyHeader, words: usize, weights_kept: bool) -> Self {
+        Self {
+            version: header.version,
+            phase: wire::Phase::from_code(header.phase).unwrap_or(wire::Phase::Exploration),
+            checksum: format!("{:#018x}", header.checksum),
+            words,
+            dims: header.dims[..(header.dims_len as usize).min(header.dims.len())].to_vec(),
+            act_dim: header.act_dim,
+            weights_kept,
+        }
+    }
+}
+
+impl Topic {
+    pub const ALL: [Topic; 10] = [
+        Topic::Transitions,
+        Topic::Policy,
+        Topic::PolicyWeights,
+        Topic::Control,
+        Topic::Queries,
+        Topic::Labels,
+        Topic::StatusLearner,
+        Topic::StatusActor,
+        Topic::StatusLabeler,
+        Topic::StatusRecorder,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Topic::Transitions => "/transitions",
+            Topic::Policy => "/policy",
+            Topic::PolicyWeights => "/policy/weights",
+            Topic::Control => "/control",
+            Topic::Queries => "/queries",
+            Topic::Labels => "/labels",
+            Topic::StatusLearner => "/status/learner",
+            Topic::StatusActor => "/status/actor",
+            Topic::StatusLabeler => "/status/labeler",
+            Topic::StatusRecorder => "/status/recorder",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Topic> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    pub fn is_json(self) -> bool {
+        !matches!(self, Topic::Transitions | Topic::PolicyWeights)
+    }
+
+    pub fn message_encoding(self) -> &'static str {
+        if self.is_json() {
+            "json"
+        } else {
+            RECORD_ENCODING
+        }
+    }
+
+    /// (schema name, schema encoding, schema data) of the channel.
+    pub fn schema(self) -> (&'static str, &'static str, Vec<u8>) {
+        fn json<T: JsonSchema>() -> Vec<u8> {
+            serde_json::to_vec_pretty(&schemars::schema_for!(T)).expect("a schema serialises")
+        }
+        match self {
+            Topic::Transitions => ("cdp.TransitionBatch", LAYOUT_ENCODING, layout::<BatchHeader>("one transition batch of n = count transitions", wire::BATCH_COLUMNS)),
+            Topic::PolicyWeights => ("cdp.PolicyWeights", LAYOUT_ENCODING, layout::<PolicyHeader>("the actor network's flat weights", POLICY_COLUMNS)),
+            Topic::Policy => ("cdp.PolicyInfo", "jsonschema", json::<PolicyInfo>()),
+            Topic::Control => ("cdp.Control", "jsonschema", json::<Control>()),
+            Topic::Queries => ("cdp.Query", "jsonschema", json::<Query>()),
+            Topic::Labels => ("cdp.LabelerMsg", "jsonschema", json::<LabelerMsg>()),
+            Topic::StatusLearner => ("cdp.LearnerStatus", "jsonschema", json::<LearnerStatus>()),
+            Topic::StatusActor => ("cdp.ActorStatus", "jsonschema", json::<ActorStatus>()),
+            Topic::StatusLabeler => ("cdp.LabelerStatus", "jsonschema", json::<LabelerStatus>()),
+            Topic::StatusRecorder => ("cdp.RecorderStatus", "jsonschema", json::<RecorderStatus>()),
+        }
+    }
+}
+
+const POLICY_COLUMNS: &[(&str, &str)] = &[(
+    "weights",
+    "f32 words: for each layer dims[i] -> dims[i+1] the weight [in, out] row-major, then the bias [out]; the last layer's output is the mean and the raw log std of a tanh-Gaussian",
+)];
+
+/// The layout document of a bulk channel.
+fn layout<H: LogRecord>(what: &str, columns: &[(&str, &str)]) -> Vec<u8> {
+    let mut offset = 0;
+    let header: Vec<serde_json::Value> = H::FIELDS
+        .iter()
+        .map(|(name, ty)| {
+            let v = serde_json::json!({"name": name, "type": ty, "offset": offset});
+            offset += wire::log_field_bytes(ty);
+            v
+        })
+        .collect();
+    serde_json::to_vec_pretty(&serde_json::json!({
+        "message": what,
+        "byte_order": "little-endian",
+        "header": header,
+        "header_bytes": H::BYTES,
+        "payload": "f32 words after the header, in these columns:",
+        "columns": columns.iter().map(|(n, d)| serde_json::json!({"name": n, "layout": d})).collect::<Vec<_>>(),
+    }))
+    .expect("a layout serialises")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_topic_has_a_unique_name_and_a_schema() {
+        let mut names: Vec<&str> = Topic::ALL.iter().map(|t| t.name()).collect();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), Topic::ALL.len());
+        for t in Topic::ALL {
+            assert_eq!(Topic::from_name(t.name()), Some(t));
+            let (name, encoding, data) = t.schema();
+            assert!(name.starts_with("cdp."));
+            let doc: serde_json::Value = serde_json::from_slice(&data).unwrap();
+            if t.is_json() {
+                assert_eq!(encoding, "jsonschema");
+                assert!(doc.get("$schema").is_some() || doc.get("type").is_some(), "{name}: {doc}");
+            } else {
+                // The layout's offsets add up to the header size.
+                let fields = doc["header"].as_array().unwrap();
+                let last = fields.last().unwrap();
+                let width = wire::log_field_bytes(last["type"].as_str().unwrap()) as u64;
+                assert_eq!(last["offset"].as_u64().unwrap() + width, doc["header_bytes"].as_u64().unwrap());
+            }
+        }
+    }
+}

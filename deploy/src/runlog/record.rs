@@ -1,0 +1,250 @@
+//! The recorder process: subscribes to every stream of a run and writes each
+//! message to the run log as it arrives.
+//!
+//! ```text
+//! start:  open every stream, write the channels and the run's configuration,
+//!         send a recorder status (the launcher waits for it before starting the rest)
+//! loop:   drain transitions, policy, control, queries, labels, status -> the log
+//!         every runtime.record_flush_every s: close the chunk (a kill loses at most this)
+//!         every runtime.status_every s: a recorder status (rates, bytes, gaps)
+//! end:    control says stop (then 1 s more for the last words), or SIGTERM/SIGINT:
+//!         drain, keep the last policy weights, write the summary
+//! ```
+//!
+//! Transitions are never dropped by the recorder: with `backpressure = block`
+//! an actor waits for the slowest subscriber, the recorder included; with
+//! `drop_oldest` a batch overwritten before the recorder took it shows as a
+//! gap in its actor's sequence numbers and is counted (`batches_missed`).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use cdp_shared::ipc::{iox, send_bytes, MsgSubscriber, RunIpc};
+use cdp_shared::runtime::{stop_requested, ProcessSettings, RecorderStatus, Status};
+use cdp_shared::wire::{self, Control, LabelerMsg, LogRecord, PolicyHeader, Query};
+use serde::Serialize;
+
+use super::write::{now_ns, LogWriter, RunInfo};
+use super::{PolicyInfo, Topic};
+
+/// What `cdp record` was asked.
+#[derive(Debug, Clone)]
+pub struct RecordArgs {
+    pub config: PathBuf,
+    pub run_id: String,
+    pub out: PathBuf,
+}
+
+/// Seconds the recorder keeps listening after the learner said stop.
+const LINGER: Duration = Duration::from_secs(1);
+
+fn json<T: Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).expect("wire types serialise to JSON")
+}
+
+/// Which policy versions keep their full weights.
+struct WeightsKeeper {
+    every: u64,
+    last_phase: Option<u32>,
+    /// The newest weights not written yet (written at the end).
+    pending: Option<Vec<u8>>,
+}
+
+impl WeightsKeeper {
+    fn keep(&mut self, header: &PolicyHeader) -> bool {
+        let first_of_phase = self.last_phase != Some(header.phase);
+        self.last_phase = Some(header.phase);
+        first_of_phase || header.version % self.every == 0
+    }
+}
+
+/// The recorder's counters.
+#[derive(Default)]
+struct Counters {
+    /// Next expected seq per (actor, incarnation).
+    next_seq: HashMap<(u32, u32), u64>,
+    batches_missed: u64,
+    undecodable: u64,
+}
+
+impl Counters {
+    fn batch(&mut self, actor: u32, incarnation: u32, seq: u64) {
+        let next = self.next_seq.entry((actor, incarnation)).or_insert(0);
+        if seq > *next {
+            self.batches_missed += seq - *next;
+        }
+        *next = seq + 1;
+    }
+}
+
+pub fn run(args: RecordArgs) -> Result<()> {
+    cdp_shared::runtime::install_stop_signals();
+    let settings = ProcessSettings::from_file(&args.config)?;
+    let rt = &settings.runtime;
+    let config = std::fs::read_to_string(&args.config).with_context(|| format!("reading {}", args.config.display()))?;
+    let qos = rt.qos(0, 0);
+    let ipc = RunIpc::new(&args.run_id)?;
+    let node = ipc.node("recorder")?;
+    let transitions = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?;
+    let policy = ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to the policy")?;
+    let sub = |stream: &str| -> Result<MsgSubscriber> {
+        ipc.messages(&node, stream, &qos)?.subscriber_builder().create().map_err(iox).with_context(|| format!("subscribing to {stream}"))
+    };
+    let (control, queries, labels, status) = (sub("control")?, sub("queries")?, sub("labels")?, sub("status")?);
+    let status_out = ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?;
+
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut log = LogWriter::create(&args.out, &RunInfo { run_id: args.run_id.clone(), config })?;
+    tracing::info!(run = %args.run_id, out = %args.out.display(), "recording");
+
+    let mut keeper = WeightsKeeper { every: rt.record_weights_every, last_phase: None, pending: None };
+    let mut counters = Counters::default();
+    let flush_every = Duration::from_secs_f64(rt.record_flush_every);
+    let status_every = Duration::from_secs_f64(rt.status_every);
+    let (mut last_flush, mut last_status) = (Instant::now(), Instant::now() - status_every);
+    let (mut period_messages, mut period_bytes) = (0u64, 0u64);
+    let mut stop_at: Option<Instant> = None;
+    loop {
+        let before = (log.messages(), log.data_bytes());
+        while let Some(s) = transitions.receive().map_err(iox).context("receiving transitions")? {
+            let h = *s.user_header();
+            counters.batch(h.actor, h.incarnation, h.seq);
+            log.write(Topic::Transitions, now_ns(), &h.record(s.payload()))?;
+        }
+        while let Some(s) = policy.receive().map_err(iox).context("receiving the policy")? {
+            let h = *s.user_header();
+            let keep = keeper.keep(&h);
+            let t = now_ns();
+            log.write(Topic::Policy, t, &json(&PolicyInfo::of(&h, s.payload().len(), keep)))?;
+            let record = h.record(s.payload());
+            if keep {
+                log.write(Topic::PolicyWeights, t, &record)?;
+                keeper.pending = None;
+            } else {
+                keeper.pending = Some(record);
+            }
+        }
+        while let Some(s) = control.receive().map_err(iox).context("receiving control")? {
+            match wire::decode::<Control>(s.payload()) {
+                Ok(c) => {
+                    log.write(Topic::Control, now_ns(), &json(&c))?;
+                    if c.stop && stop_at.is_none() {
+                        stop_at = Some(Instant::now() + LINGER);
+                    }
+                }
+                Err(e) => undecodable(&mut counters, "control", &e),
+            }
+        }
+        for (sub, topic) in [(&queries, Topic::Queries), (&labels, Topic::Labels)] {
+            while let Some(s) = sub.receive().map_err(iox).with_context(|| format!("receiving {}", topic.name()))? {
+                let body = match topic {
+                    Topic::Queries => wire::decode::<Query>(s.payload()).map(|q| json(&q)),
+                    _ => wire::decode::<LabelerMsg>(s.payload()).map(|m| json(&m)),
+                };
+                match body {
+                    Ok(b) => log.write(topic, now_ns(), &b)?,
+                    Err(e) => undecodable(&mut counters, topic.name(), &e),
+                }
+            }
+        }
+        while let Some(s) = status.receive().map_err(iox).context("receiving status")? {
+            match wire::decode::<Status>(s.payload()) {
+                // Its own status is written where it is made (the last one never comes back).
+                Ok(Status::Recorder(r)) if r.pid == std::process::id() => {}
+                Ok(st) => write_status(&mut log, &st)?,
+                Err(e) => undecodable(&mut counters, "status", &e),
+            }
+        }
+        let (msgs, bytes) = (log.messages() - before.0, log.data_bytes() - before.1);
+        period_messages += msgs;
+        period_bytes += bytes;
+
+        let ending = stop_requested() || stop_at.is_some_and(|t| Instant::now() >= t);
+        if last_flush.elapsed() >= flush_every || ending {
+            log.flush()?;
+            last_flush = Instant::now();
+        }
+        if last_status.elapsed() >= status_every || ending {
+            let secs = last_status.elapsed().as_secs_f64().max(1e-9);
+            let st = RecorderStatus {
+                pid: std::process::id(),
+                messages: log.messages(),
+                data_bytes: log.data_bytes(),
+                file_bytes: std::fs::metadata(log.path()).map_or(0, |m| m.len()),
+                messages_per_s: period_messages as f64 / secs,
+                data_mb_per_s: period_bytes as f64 / secs / 1e6,
+                batches_missed: counters.batches_missed,
+                undecodable: counters.undecodable,
+            };
+            let status = Status::Recorder(st);
+            write_status(&mut log, &status)?;
+            send_bytes(&status_out, &wire::encode(&status))?;
+            (period_messages, period_bytes) = (0, 0);
+            last_status = Instant::now();
+        }
+        if ending {
+            break;
+        }
+        if msgs == 0 {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    if let Some(record) = keeper.pending.take() {
+        log.write(Topic::PolicyWeights, now_ns(), &record)?;
+    }
+    let (messages, missed) = (log.messages(), counters.batches_missed);
+    log.finish()?;
+    if missed > 0 {
+        tracing::warn!(missed, "transition batches were overwritten before the recorder took them (drop_oldest)");
+    }
+    tracing::info!(messages, out = %args.out.display(), "run log finished");
+    Ok(())
+}
+
+fn write_status(log: &mut LogWriter, status: &Status) -> Result<()> {
+    let (topic, body) = match status {
+        Status::Learner(s) => (Topic::StatusLearner, json(s)),
+        Status::Actor(s) => (Topic::StatusActor, json(s)),
+        Status::Labeler(s) => (Topic::StatusLabeler, json(s)),
+        Status::Recorder(s) => (Topic::StatusRecorder, json(s)),
+    };
+    log.write(topic, now_ns(), &body)
+}
+
+fn undecodable(counters: &mut Counters, stream: &str, e: &wire::WireError) {
+    counters.undecodable += 1;
+    if counters.undecodable <= 5 {
+        tracing::warn!(stream, "not recorded: {e}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cdp_shared::wire::Phase;
+
+    #[test]
+    fn gaps_in_sequence_numbers_are_counted_per_actor_and_incarnation() {
+        let mut c = Counters::default();
+        for (actor, inc, seq) in [(0, 0, 0), (0, 0, 1), (0, 0, 4), (1, 0, 0), (0, 1, 0), (0, 1, 2)] {
+            c.batch(actor, inc, seq);
+        }
+        assert_eq!(c.batches_missed, 2 + 1);
+    }
+
+    #[test]
+    fn weights_are_kept_at_the_first_of_each_phase_and_every_nth() {
+        let mut k = WeightsKeeper { every: 3, last_phase: None, pending: None };
+        let h = |version, phase: Phase| PolicyHeader { version, phase: phase.code(), ..PolicyHeader::default() };
+        let kept: Vec<u64> = [(1, Phase::Exploration), (2, Phase::Exploration), (3, Phase::Exploration), (4, Phase::Exploration), (5, Phase::SkillLearning), (6, Phase::SkillLearning), (7, Phase::SkillLearning)]
+            .into_iter()
+            .filter(|&(v, p)| k.keep(&h(v, p)))
+            .map(|(v, _)| v)
+            .collect();
+        assert_eq!(kept, vec![1, 3, 5, 6]);
+    }
+}
