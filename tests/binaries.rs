@@ -18,6 +18,8 @@ fn each_process_of_a_run_explains_how_to_start_it_alone() {
         ("cdp-learner", "serve", &["--run-id", "terminals"][..]),
         ("cdp-actor", "run", &["--actor", "--run-id"][..]),
         ("cdp-labeler", "run", &["--run-id", "pending"][..]),
+        ("cdp", "record", &["--run-id", "SIGTERM", "record_flush_every"][..]),
+        ("cdp", "inspect", &["killed", "--json", "--config"][..]),
     ] {
         let (ok, out, err) = run_bin(bin, &[sub, "--help"]).unwrap();
         assert!(ok, "{bin} {sub} --help failed: {err}");

@@ -5,3 +5,4 @@ mod parity;
 mod binaries;
 mod learning;
 mod runtime;
+mod runlog;

@@ -121,7 +121,7 @@ fn leftovers_of_a_crashed_run_do_not_block_and_runs_side_by_side_are_isolated() 
     let crashed = launch("crashed", SMOKE, &["--set", "runtime.actors=1"]).unwrap();
     let run_id = crashed.run_id.clone();
     let mut victims = Vec::new();
-    for node in ["learner", "labeler", "actor-0"] {
+    for node in ["recorder", "learner", "labeler", "actor-0"] {
         victims.push(crashed.pid_of(node, Duration::from_secs(30)).unwrap());
     }
     // Kill the launcher first so nothing restarts, then every process of the run.

@@ -1,7 +1,8 @@
 //! Reading a run log back, in file order, also when its writer never
 //! finished it.
 //!
-//! The scan reads record by record (chunks decompressed, their CRCs checked)
+//! The scan reads record by record (chunks decompressed; the CRCs of every
+//! chunk, of the data section and of the summary checked)
 //! and never needs the summary: what the summary's index would say (channels,
 //! counts, time range) is rebuilt from the records themselves. A file that
 //! ends inside a record (a killed recorder) or whose tail is damaged yields
@@ -11,7 +12,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::Read;
+use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
@@ -20,6 +21,9 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 
 /// The first bytes of every MCAP file.
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+
+/// Most bytes read at once.
+const READ_PIECE: usize = 1 << 20;
 
 /// One message as the scan hands it over.
 #[derive(Debug, Clone, Copy)]
@@ -53,7 +57,7 @@ impl LogEnd {
             return None;
         }
         Some(match &self.problem {
-            Some(p) => format!("{} was not finished ({p}); read the {} messages before that point", path.display(), self.messages),
+            Some(p) => format!("{} is damaged or unfinished ({p}); read the {} messages before that point", path.display(), self.messages),
             None => format!("{} has no summary (its writer did not finish); read all {} messages", path.display(), self.messages),
         })
     }
@@ -73,19 +77,25 @@ pub fn scan(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogE
             if got == 0 { "is empty".to_string() } else { format!("starts with {:02X?}", &head[..got]) }
         );
     }
-    let options = LinearReaderOptions::default().with_skip_start_magic(true).with_validate_chunk_crcs(true);
+    // The data section's CRC covers the magic: the reader reads it again.
+    file.seek(SeekFrom::Start(0)).with_context(|| format!("reading {}", path.display()))?;
+    let options = LinearReaderOptions::default()
+        .with_validate_chunk_crcs(true).with_validate_data_section_crc(true)
+        .with_validate_summary_section_crc(true)
+        // No record is longer than the file: a damaged length is refused, not allocated.
+        .with_record_length_limit(usize::try_from(file_bytes).unwrap_or(usize::MAX));
     let mut reader = LinearReader::new_with_options(options);
     let mut end = LogEnd { file_bytes, ..LogEnd::default() };
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
     let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
-    let mut offset = 8u64;
-    let mut at_eof = false;
+    let mut offset = 0u64;
     while let Some(event) = reader.next_event() {
         let event = match event {
             Ok(e) => e,
             Err(e) => {
-                end.problem = Some(if at_eof {
-                    format!("it ends inside a record at byte {offset} of {file_bytes}: its writer was stopped before finishing it")
+                // Everything was read and a record is still open: the file stops short.
+                end.problem = Some(if offset >= file_bytes {
+                    format!("it ends inside a record at byte {offset} of {file_bytes}: its writer was stopped before finishing it, or a record's length is damaged")
                 } else {
                     format!("damaged near byte {offset} of {file_bytes}: {e}")
                 });
@@ -94,8 +104,8 @@ pub fn scan(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogE
         };
         match event {
             LinearReadEvent::ReadRequest(n) => {
-                let got = file.read(reader.insert(n)).with_context(|| format!("reading {}", path.display()))?;
-                at_eof = got == 0;
+                // The request is a hint, sized by a length field that may be damaged: read in pieces.
+                let got = file.read(reader.insert(n.min(READ_PIECE))).with_context(|| format!("reading {}", path.display()))?;
                 offset += got as u64;
                 reader.notify_read(got);
             }

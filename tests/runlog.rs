@@ -1,0 +1,186 @@
+//! Run logs (issue 5): every `cdp run` leaves a run.mcap that the official
+//! PyPI reader accepts and `cdp inspect` summarises; a recorder killed with
+//! SIGKILL leaves a log still read up to its last flush; bad files get clear
+//! errors.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use cdp_tests::{bin, config_file, launch, run_bin, run_python_json, scratch, signal, Launched, StatusWatch};
+use serde_json::{json, Value};
+
+const SMOKE: &str = "nav2d_smoke.toml";
+const TOPICS: [&str; 10] = [
+    "/transitions",
+    "/policy",
+    "/policy/weights",
+    "/control",
+    "/queries",
+    "/labels",
+    "/status/learner",
+    "/status/actor",
+    "/status/labeler",
+    "/status/recorder",
+];
+
+fn official_reader(path: &Path, seeking: bool) -> Value {
+    run_python_json("python/read_run_log.py", &json!({"path": path, "seeking": seeking})).unwrap()
+}
+
+fn inspect_json(path: &Path) -> (bool, Value, String) {
+    let (ok, stdout, stderr) = run_bin("cdp", &["inspect", "--json", path.to_str().unwrap()]).unwrap();
+    for crash in ["panicked", "memory allocation", "backtrace"] {
+        assert!(!stderr.contains(crash), "cdp inspect crashed on {}: {stderr}", path.display());
+    }
+    (ok, if ok { serde_json::from_str(&stdout).unwrap() } else { Value::Null }, stderr)
+}
+
+fn counts_of(inspect: &Value) -> serde_json::Map<String, Value> {
+    inspect["channels"].as_array().unwrap().iter().filter(|c| c["messages"].as_u64().unwrap() > 0).map(|c| (c["topic"].as_str().unwrap().to_string(), c["messages"].clone())).collect()
+}
+
+/// The smoke run's log: every channel with its schema, every transition batch
+/// of every actor in order, weights intact, queries and answers complete,
+/// the configuration as metadata; the official reader and `cdp inspect` agree.
+#[test]
+fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
+    let run = launch("runlog", SMOKE, &[]).unwrap();
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "{stderr}");
+    let log = out.join("run.mcap");
+    let py = official_reader(&log, true);
+    assert_eq!(py["ended_early"], Value::Null, "{py}");
+
+    for topic in TOPICS {
+        let c = &py["channels"][topic];
+        assert!(c.is_object(), "channel {topic} missing or empty: {}", py["channels"]);
+        let bulk = topic == "/transitions" || topic == "/policy/weights";
+        assert_eq!(c["schema_encoding"], if bulk { "cdp-layout" } else { "jsonschema" }, "{topic}: {c}");
+        assert_eq!(c["message_encoding"], if bulk { "cdp-le" } else { "json" }, "{topic}: {c}");
+    }
+    let total: u64 = py["counts"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(py["statistics_messages"], total, "the summary's statistics disagree with the messages read");
+    let config = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert_eq!(py["metadata"]["cdp.run"]["config"], config.as_str());
+
+    // Every batch the learner took was recorded, each actor's in sequence without a gap.
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    for seen in rt["actors_seen"].as_array().unwrap() {
+        let key = format!("{}/{}", seen[0], seen[1]);
+        let rec = &py["actors"][&key];
+        assert_eq!(rec["contiguous"], true, "actor {key}: {rec}");
+        assert!(rec["batches"].as_u64().unwrap() >= seen[2].as_u64().unwrap(), "actor {key}: recorded {rec}, learner took {}", seen[2]);
+        assert_eq!(rec["transitions"].as_u64().unwrap(), 10 * rec["batches"].as_u64().unwrap(), "{rec}");
+    }
+    // Full weights: checksums hold, the last version is the learner's last publish.
+    let weights = py["weights"].as_array().unwrap();
+    assert!(weights.iter().all(|w| w["checksum_ok"] == true), "{weights:?}");
+    assert_eq!(weights.last().unwrap()["version"], rt["policy_version"], "{weights:?} vs {rt}");
+    assert_eq!(py["counts"]["/policy"], rt["policy_version"], "every publish has its /policy record");
+    // Preferences: 64 queries, 64 answers (plus the labeler's hello), the stop.
+    assert_eq!(py["counts"]["/queries"], 64);
+    assert!(py["counts"]["/labels"].as_u64().unwrap() >= 65, "{}", py["counts"]);
+    assert_eq!(py["json"]["/control"]["last"]["stop"], true);
+    assert_eq!(py["json"]["/status/learner"]["last"]["done"], true, "{}", py["json"]["/status/learner"]["last"]);
+    assert_eq!(py["json"]["/status/recorder"]["last"]["batches_missed"], 0);
+
+    let (ok, inspect, stderr) = inspect_json(&log);
+    assert!(ok, "{stderr}");
+    assert_eq!(inspect["complete"], true);
+    assert_eq!(inspect["warning"], Value::Null);
+    assert_eq!(inspect["messages"], total);
+    assert_eq!(Value::Object(counts_of(&inspect)), py["counts"]);
+    let (ok, text, _) = run_bin("cdp", &["inspect", log.to_str().unwrap()]).unwrap();
+    assert!(ok && text.contains("/transitions") && text.contains("method cdp"), "{text}");
+}
+
+/// A recorder killed with SIGKILL mid-run: the run stops naming it, and the
+/// log reads (ours and the official streaming reader alike) up to its last
+/// flush, no more than runtime.record_flush_every before the kill.
+#[test]
+fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
+    let run = launch("runlog-kill", SMOKE, &["--set", "schedule.explore_steps=8000", "--set", "schedule.skill_steps=3000"]).unwrap();
+    let mut watch = StatusWatch::new(&run.run_id).unwrap();
+    watch.until(Duration::from_secs(60), |l| l.explore_steps > 2500).unwrap();
+    let pid = run.pid_of("recorder", Duration::from_secs(5)).unwrap();
+    signal(pid, libc::SIGKILL);
+    let killed_at = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64;
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(!ok, "the run went on without its recorder");
+    assert!(stderr.contains("recorder ended (signal 9)"), "{stderr}");
+
+    let log = out.join("run.mcap");
+    let (ok, inspect, stderr) = inspect_json(&log);
+    assert!(ok, "{stderr}");
+    assert_eq!(inspect["complete"], false);
+    assert!(inspect["warning"].as_str().unwrap().contains("ends inside a record"), "{inspect}");
+    let counts = counts_of(&inspect);
+    assert!(counts["/transitions"].as_u64().unwrap() > 100, "{counts:?}");
+    let lost_ns = killed_at.saturating_sub(inspect["end_ns"].as_u64().unwrap());
+    assert!(lost_ns < 3_500_000_000, "the log ends {:.1} s before the kill (flush every 2 s)", lost_ns as f64 / 1e9);
+
+    let py = official_reader(&log, false);
+    assert_eq!(Value::Object(counts), py["counts"], "ours and the official reader read different messages");
+    assert!(py["actors"].as_object().unwrap().values().all(|a| a["contiguous"] == true), "{}", py["actors"]);
+}
+
+/// `cdp record` alone (no run around it) writes a finished log on SIGTERM;
+/// truncated, damaged, empty and foreign files get clear errors or warnings, never a panic.
+#[test]
+fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
+    let dir = scratch("runlog-bad");
+    let log = dir.join("alone.mcap");
+    let mut child = Command::new(bin("cdp").unwrap())
+        .args(["record", "--config", config_file(SMOKE).to_str().unwrap(), "--run-id", &format!("test-alone-{}", std::process::id()), "--out", log.to_str().unwrap()])
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(2500));
+    signal(child.id(), libc::SIGTERM);
+    assert!(child.wait().unwrap().success());
+    let (ok, inspect, stderr) = inspect_json(&log);
+    assert!(ok && inspect["complete"] == true, "{stderr} {inspect}");
+    assert!(counts_of(&inspect)["/status/recorder"].as_u64().unwrap() >= 2, "{inspect}");
+
+    let bytes = std::fs::read(&log).unwrap();
+    let write = |name: &str, b: &[u8]| {
+        let p = dir.join(name);
+        std::fs::write(&p, b).unwrap();
+        p
+    };
+    // Cut inside the data: a warning, the earlier messages kept.
+    let half = write("half.mcap", &bytes[..bytes.len() * 2 / 3]);
+    let (ok, cut, stderr) = inspect_json(&half);
+    assert!(ok, "{stderr}");
+    assert_eq!(cut["complete"], false);
+    assert!(cut["warning"].is_string(), "{cut}");
+    // Not MCAP at all, empty, only the magic, missing: errors that say so.
+    for (name, content, expect) in [
+        ("text.mcap", &b"hello, this is not a log"[..], "is not an MCAP file"),
+        ("empty.mcap", &b""[..], "is empty"),
+        ("magic.mcap", &bytes[..8], "holds no readable message"),
+    ] {
+        let p = write(name, content);
+        let (ok, _, stderr) = inspect_json(&p);
+        assert!(!ok && stderr.contains(expect), "{name}: {stderr}");
+    }
+    let (ok, _, stderr) = inspect_json(&dir.join("missing.mcap"));
+    assert!(!ok && stderr.contains("opening the run log"), "{stderr}");
+    // Bytes flipped in the data (inside a chunk) or in the summary: a CRC
+    // fails, and the error or the warning names the damage.
+    let data_end = inspect["last_status"]["/status/recorder"]["file_bytes"].as_u64().unwrap() as usize;
+    for (name, at) in [("flipped-data.mcap", data_end / 2), ("flipped-summary.mcap", bytes.len() - 200)] {
+        let mut bad = bytes.clone();
+        for b in &mut bad[at..at + 16] {
+            *b ^= 0x5a;
+        }
+        let p = write(name, &bad);
+        let (ok, damaged, stderr) = inspect_json(&p);
+        let named = damaged["warning"].as_str().is_some_and(|w| w.contains("damaged") || w.contains("CRC"));
+        assert!((!ok && stderr.contains("error:")) || named, "{name}: {stderr} {damaged}");
+    }
+}
