@@ -172,7 +172,7 @@ mod tests {
     #[test]
     fn dates_from_unix_days() {
         assert_eq!(super::civil_from_days(0), (1970, 1, 1));
-        assert_eq!(super::civil_from_days(20_436), (2025, 12, 13));
+        assert_eq!(super::civil_from_days(20_435), (2025, 12, 13));
         assert_eq!(super::civil_from_days(11_016), (2000, 2, 29));
     }
 }
