@@ -11,7 +11,8 @@ use cdp_tests::{bin, config_file, launch, run_bin, run_python_json, scratch, sig
 use serde_json::{json, Value};
 
 const SMOKE: &str = "nav2d_smoke.toml";
-const TOPICS: [&str; 10] = [
+/// Every channel a finished run writes to (`/log` only has messages when something warned).
+const TOPICS: [&str; 14] = [
     "/transitions",
     "/policy",
     "/policy/weights",
@@ -22,6 +23,10 @@ const TOPICS: [&str; 10] = [
     "/status/actor",
     "/status/labeler",
     "/status/recorder",
+    "/events/reward",
+    "/events/discovery",
+    "/events/region",
+    "/events/evaluation",
 ];
 
 fn official_reader(path: &Path, seeking: bool) -> Value {
@@ -85,6 +90,19 @@ fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
     assert_eq!(py["json"]["/control"]["last"]["stop"], true);
     assert_eq!(py["json"]["/status/learner"]["last"]["done"], true, "{}", py["json"]["/status/learner"]["last"]);
     assert_eq!(py["json"]["/status/recorder"]["last"]["batches_missed"], 0);
+    // The learner's rounds, as eval.json lists them, each with a region snapshot; the evaluation itself.
+    let eval = Launched::json(&out, "eval.json").unwrap();
+    let events = eval["events"].as_array().unwrap();
+    let rounds = |kind: &str| events.iter().filter(|e| e["event"] == kind).count() as u64;
+    assert_eq!(py["counts"]["/events/reward"], rounds("reward_fitted"), "{}", py["counts"]);
+    assert_eq!(py["counts"]["/events/discovery"], rounds("discovered"));
+    assert_eq!(py["counts"]["/events/region"], rounds("reward_fitted") + rounds("discovered"));
+    let last_region = &py["json"]["/events/region"]["last"];
+    let n = last_region["reward"].as_array().unwrap().len();
+    assert!(n > 100 && last_region["skill"].as_array().unwrap().len() == n && last_region["obs"].as_array().unwrap().len() == 2 * n, "{last_region}");
+    assert_eq!(py["json"]["/events/evaluation"]["last"]["eval"], eval["eval"]);
+    let accuracy = py["json"]["/events/reward"]["last"]["accuracy"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&accuracy));
 
     let (ok, inspect, stderr) = inspect_json(&log);
     assert!(ok, "{stderr}");
@@ -133,18 +151,31 @@ fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
 fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     let dir = scratch("runlog-bad");
     let log = dir.join("alone.mcap");
+    let run_id = format!("test-alone-{}", std::process::id());
     let mut child = Command::new(bin("cdp").unwrap())
-        .args(["record", "--config", config_file(SMOKE).to_str().unwrap(), "--run-id", &format!("test-alone-{}", std::process::id()), "--out", log.to_str().unwrap()])
+        .args(["record", "--config", config_file(SMOKE).to_str().unwrap(), "--run-id", &run_id, "--out", log.to_str().unwrap()])
         .stdin(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(2500));
+    // A message of another protocol version on its status stream: the
+    // recorder refuses it with a warning, and the warning itself lands in /log.
+    let ipc = cdp_shared::ipc::RunIpc::new(&run_id).unwrap();
+    let node = ipc.node("test-foreign").unwrap();
+    let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
+    let status = ipc.message_publisher(&ipc.messages(&node, "status", &qos).unwrap()).unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    cdp_shared::ipc::send_bytes(&status, &[99, 0, 0, 0]).unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
     signal(child.id(), libc::SIGTERM);
     assert!(child.wait().unwrap().success());
     let (ok, inspect, stderr) = inspect_json(&log);
     assert!(ok && inspect["complete"] == true, "{stderr} {inspect}");
     assert!(counts_of(&inspect)["/status/recorder"].as_u64().unwrap() >= 2, "{inspect}");
+    assert_eq!(inspect["warnings"]["recorder"], 1, "the refused message's warning is not in /log: {inspect}");
+    let py = official_reader(&log, true);
+    let line = &py["json"]["/log"]["last"];
+    assert!(line["level"] == "WARN" && line["message"].as_str().unwrap().contains("protocol version 99"), "{line}");
 
     let bytes = std::fs::read(&log).unwrap();
     let write = |name: &str, b: &[u8]| {

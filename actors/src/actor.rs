@@ -19,9 +19,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
-use cdp_shared::ipc::{self, BatchPublisher, MsgPublisher, MsgSubscriber, PolicySubscriber, RunIpc};
+use cdp_shared::ipc::{BatchPublisher, MsgSubscriber, PolicySubscriber, RunIpc};
 use cdp_shared::policy::Policy;
-use cdp_shared::runtime::{stop_requested, ActorStatus, ProcessSettings, Status};
+use cdp_shared::runtime::{stop_requested, ActorStatus, ProcessSettings, Reporter, Status};
 use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, EpisodeTag, Phase, TransitionRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -39,7 +39,7 @@ struct Ports {
     batches: BatchPublisher,
     policy: PolicySubscriber,
     control: MsgSubscriber,
-    status: MsgPublisher,
+    report: Reporter,
 }
 
 /// The envs and the per-env episode bookkeeping.
@@ -247,19 +247,19 @@ impl Actor {
             batches: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
             policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to the policy")?,
             control: ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to control")?,
-            status: ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?,
+            report: Reporter::new(ipc, &node, &qos, &format!("actor-{}", self.id.actor))?,
         };
         tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");
         let mut last_status = (Instant::now(), 0u64);
         loop {
             if stop_requested() {
                 tracing::info!(actor = self.id.actor, "stop signal: leaving");
-                return Ok(());
+                return ports.report.warnings();
             }
             if let Some(c) = Self::newest_control(&ports.control)? {
                 if c.stop {
                     tracing::info!(actor = self.id.actor, steps = self.stats.env_steps, "the learner says stop");
-                    return Ok(());
+                    return ports.report.warnings();
                 }
                 if self.phase != Some(c.phase) {
                     self.enter(&c)?;
@@ -285,7 +285,7 @@ impl Actor {
             if dt >= self.settings.runtime.status_every {
                 self.stats.env_steps_per_s = (self.stats.env_steps - last_status.1) as f64 / dt;
                 self.stats.blocked_s = std::mem::take(&mut self.blocked);
-                ipc::send_bytes(&ports.status, &wire::encode(&Status::Actor(self.stats.clone())))?;
+                ports.report.status(&Status::Actor(self.stats.clone()))?;
                 last_status = (now, self.stats.env_steps);
             }
         }

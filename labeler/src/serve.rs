@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::ipc::{self, iox, RunIpc};
-use cdp_shared::runtime::{stop_requested, LabelerStatus, ProcessSettings, Status};
+use cdp_shared::runtime::{stop_requested, LabelerStatus, ProcessSettings, Reporter, Status};
 use cdp_shared::teacher::{Answer, Teacher};
 use cdp_shared::wire::{self, Control, LabelerMsg, Query};
 
@@ -71,7 +71,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     let queries = ipc.messages(&node, "queries", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to queries")?;
     let control = ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to control")?;
     let labels = ipc.message_publisher(&ipc.messages(&node, "labels", &qos)?)?;
-    let status_pub = ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?;
+    let report = Reporter::new(ipc, &node, &qos, "labeler")?;
     let kind = answerer.kind();
     let mut status = LabelerStatus { kind: kind.clone(), pid: std::process::id(), ..Default::default() };
     ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) }))?;
@@ -81,11 +81,13 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     loop {
         if stop_requested() {
             tracing::info!("stop signal: leaving");
+            report.warnings()?;
             return Ok(status);
         }
         while let Some(sample) = control.receive().map_err(iox).context("receiving control")? {
             if wire::decode::<Control>(sample.payload()).context("a control message")?.stop {
                 tracing::info!(answered = status.answered, "the learner says stop");
+                report.warnings()?;
                 return Ok(status);
             }
         }
@@ -104,7 +106,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
         }
         if last_status.elapsed().as_secs_f64() >= settings.runtime.status_every {
             status.waiting = answerer.waiting();
-            ipc::send_bytes(&status_pub, &wire::encode(&Status::Labeler(status.clone())))?;
+            report.status(&Status::Labeler(status.clone()))?;
             last_status = Instant::now();
         }
         if idle {

@@ -8,9 +8,10 @@
 //!        train        -> the updates the received transitions paid for, rounds when due
 //!        queries      -> new ones to the labeler (training never waits for answers)
 //!        policy       -> weights when the phase changes and every runtime.policy_every updates
-//!        status       -> every runtime.status_every seconds
+//!        status       -> every runtime.status_every seconds (with the last SAC losses)
+//!        events       -> each reward round and discovery (with a region snapshot), warnings
 //! in evaluation: collect K x eval_episodes deterministic episodes from the
-//! actors, score them (eval::score), write eval.json, publish stop.
+//! actors, score them (eval::score), write eval.json (and send it as an event), publish stop.
 //! ```
 //!
 //! The learner knows shapes, not env internals: the spec comes from the
@@ -22,7 +23,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::{self, iox, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc, UpdateConnections};
-use cdp_shared::runtime::{stop_requested, LearnerStatus, Status};
+use cdp_shared::runtime::{stop_requested, LearnerStatus, Reporter, Status};
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase};
 
 use crate::cdp::Learner;
@@ -45,7 +46,7 @@ struct Ports {
     policy: PolicyPublisher,
     control: MsgPublisher,
     queries: MsgPublisher,
-    status: MsgPublisher,
+    report: Reporter,
 }
 
 /// The evaluation episodes gathered so far.
@@ -149,7 +150,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         policy: ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?,
         control: ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?,
         queries: ipc.message_publisher(&ipc.messages(&node, "queries", &qos)?)?,
-        status: ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?,
+        report: Reporter::new(&ipc, &node, &qos, "learner")?,
     };
     let eval_seed = config.seed.wrapping_add(1_000_003);
     let mut phase = learner.phase();
@@ -178,6 +179,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     loop {
         if stop_requested() {
             send_control(phase, true)?;
+            ports.report.warnings()?;
             bail!("stopped by a signal in {phase} at env step {}", learner.progress().explore_steps + learner.progress().skill_steps);
         }
         // A process that joined since (a restarted actor, a late labeler) gets
@@ -245,6 +247,9 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         // Learning.
         for event in learner.train()? {
             tracing::info!(?event, "learner");
+            for record in learner.record_of(&event)? {
+                ports.report.event(&record)?;
+            }
         }
         for q in learner.take_queries() {
             ipc::send_bytes(&ports.queries, &wire::encode(&q)).with_context(|| format!("sending query {}", q.id))?;
@@ -286,8 +291,10 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             s.eval_episodes = collector.collected();
             s.eval_needed = config.skills * config.schedule.eval_episodes;
             s.explore_oracle_return = p.explore_oracle_return;
+            let sac = p.last_sac;
+            (s.critic_loss, s.actor_loss, s.alpha, s.q_mean, s.entropy) = (sac.critic_loss, sac.actor_loss, sac.alpha, sac.q_mean, sac.entropy);
             s.done = false;
-            ipc::send_bytes(&ports.status, &wire::encode(&Status::Learner(s.clone())))?;
+            ports.report.status(&Status::Learner(s.clone()))?;
             (intake.lag_sum, intake.lag_n) = (0.0, 0);
             last_status = (now, steps, p.updates);
         }
@@ -297,11 +304,13 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             let summary = RunSummary { eval: report, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64() };
             std::fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
             let path = options.out_dir.join("eval.json");
-            std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+            let text = serde_json::to_string_pretty(&summary)?;
+            std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+            ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
             intake.status.done = true;
             let path = options.out_dir.join("runtime.json");
             std::fs::write(&path, serde_json::to_vec_pretty(&intake.status)?).with_context(|| format!("writing {}", path.display()))?;
-            ipc::send_bytes(&ports.status, &wire::encode(&Status::Learner(intake.status.clone())))?;
+            ports.report.status(&Status::Learner(intake.status.clone()))?;
             send_control(phase, true)?;
             // Give subscribers a moment to take the last messages before the node goes.
             std::thread::sleep(Duration::from_millis(200));

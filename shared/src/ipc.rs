@@ -9,6 +9,7 @@
 //! queries        pub-sub   [u8]  Query             learner          labeler, recorder
 //! labels         pub-sub   [u8]  LabelerMsg        labeler          learner, recorder
 //! status         pub-sub   [u8]  Status            every process    launcher, recorder
+//! events         pub-sub   [u8]  Event             every process    recorder
 //! ```
 //!
 //! Isolation: every run has its own iceoryx2 prefix and root directory
@@ -250,7 +251,7 @@ impl RunIpc {
             .context("creating the policy publisher")
     }
 
-    /// A small-message stream (`control`, `queries`, `labels`, `status`).
+    /// A small-message stream (`control`, `queries`, `labels`, `status`, `events`).
     /// `history` newest messages go to late subscribers; `buffer` queue per
     /// publisher; the oldest is replaced when a reader falls behind (these
     /// streams never block their writer: training never waits for a labeler).
@@ -260,6 +261,7 @@ impl RunIpc {
             "queries" => (2, Qos::READERS + 2, 2048, 0),
             "labels" => (4, Qos::READERS, 2048, 0),
             "status" => (qos.actor_ports() + 6, Qos::READERS, 64, 0),
+            "events" => (qos.actor_ports() + 6, Qos::READERS, 256, 0),
             other => bail!("no message stream {other:?}"),
         };
         self.open::<u8, ()>(node, stream, publishers, subscribers, buffer, history, true)

@@ -3,14 +3,97 @@
 //! The filter comes from `RUST_LOG` in the usual `env_logger` syntax
 //! (`RUST_LOG=debug`, `RUST_LOG=cdp_learner=trace,info`); without it, `info`.
 //! Logs go to stderr so that stdout stays free for a command's results.
+//!
+//! Warnings and errors are also kept (the newest [`CAPTURE_MAX`]) until the
+//! process's reporter sends them on the events stream, so the run log holds
+//! every process's warnings ([`take_captured`]).
 
-use tracing_subscriber::EnvFilter;
+use std::collections::VecDeque;
+use std::fmt::Write as _;
+use std::sync::Mutex;
+
+use tracing::field::{Field, Visit};
+use tracing::{Level, Subscriber};
+use tracing_subscriber::layer::{Context, SubscriberExt};
+use tracing_subscriber::util::SubscriberInitExt;
+use tracing_subscriber::{EnvFilter, Layer};
+
+use crate::wire::LogLine;
+
+/// Captured lines kept at most; older ones are dropped (and counted).
+pub const CAPTURE_MAX: usize = 256;
+
+struct Captured {
+    lines: VecDeque<LogLine>,
+    dropped: u64,
+}
+
+static CAPTURED: Mutex<Captured> = Mutex::new(Captured { lines: VecDeque::new(), dropped: 0 });
 
 /// Install the global subscriber. Call once, first thing in `main`.
 pub fn init() {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(true).with_filter(filter);
     // A second call (tests that start several mains) keeps the first subscriber.
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(true).try_init();
+    let _ = tracing_subscriber::registry().with(fmt).with(Capture).try_init();
+}
+
+/// The warnings and errors logged since the last call; `dropped_before` of
+/// the first counts those lost to the cap.
+pub fn take_captured() -> Vec<LogLine> {
+    let mut c = CAPTURED.lock().unwrap_or_else(|e| e.into_inner());
+    let mut lines: Vec<LogLine> = c.lines.drain(..).collect();
+    if let Some(first) = lines.first_mut() {
+        first.dropped_before = c.dropped;
+    }
+    c.dropped = 0;
+    lines
+}
+
+/// Keeps WARN and ERROR events for [`take_captured`].
+struct Capture;
+
+impl<S: Subscriber> Layer<S> for Capture {
+    fn on_event(&self, event: &tracing::Event<'_>, _ctx: Context<'_, S>) {
+        let meta = event.metadata();
+        if *meta.level() > Level::WARN {
+            return;
+        }
+        let mut text = Text::default();
+        event.record(&mut text);
+        let line = LogLine { process: String::new(), level: meta.level().to_string(), target: meta.target().to_string(), message: text.0, dropped_before: 0 };
+        let mut c = CAPTURED.lock().unwrap_or_else(|e| e.into_inner());
+        if c.lines.len() == CAPTURE_MAX {
+            c.lines.pop_front();
+            c.dropped += 1;
+        }
+        c.lines.push_back(line);
+    }
+}
+
+/// An event's message, then its other fields as `name=value`.
+#[derive(Default)]
+struct Text(String);
+
+impl Visit for Text {
+    fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
+        let sep = if self.0.is_empty() { "" } else { " " };
+        if field.name() == "message" {
+            let rest = std::mem::take(&mut self.0);
+            self.0 = format!("{value:?}{}{rest}", if rest.is_empty() { "" } else { " " });
+        } else {
+            let _ = write!(self.0, "{sep}{}={value:?}", field.name());
+        }
+    }
+
+    fn record_str(&mut self, field: &Field, value: &str) {
+        if field.name() == "message" {
+            self.record_debug(field, &format_args!("{value}"));
+        } else {
+            let sep = if self.0.is_empty() { "" } else { " " };
+            let _ = write!(self.0, "{sep}{}={value}", field.name());
+        }
+    }
 }
 
 /// The body of every binary's `main`: install logging, run `body`, and on
@@ -25,5 +108,22 @@ pub fn run_main(body: impl FnOnce() -> anyhow::Result<()>) -> std::process::Exit
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn warnings_are_captured_with_their_fields_and_info_is_not() {
+        init();
+        let _ = take_captured();
+        tracing::info!("not kept");
+        tracing::warn!(batches = 3, actor = "a1", "lost some");
+        let lines: Vec<LogLine> = take_captured().into_iter().filter(|l| l.target.contains("logging")).collect();
+        assert_eq!(lines.len(), 1, "{lines:?}");
+        assert_eq!(lines[0].level, "WARN");
+        assert_eq!(lines[0].message, "lost some batches=3 actor=a1");
     }
 }

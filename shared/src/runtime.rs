@@ -9,7 +9,9 @@ use serde::{Deserialize, Serialize};
 use schemars::JsonSchema;
 
 use crate::env::EnvConfig;
-use crate::ipc::{Backpressure, Qos};
+use crate::ipc::{send_bytes, Backpressure, MsgPublisher, Qos, RunIpc, Service};
+use crate::wire::{self, Event};
+use iceoryx2::prelude::Node;
 use crate::teacher::TeacherConfig;
 use crate::wire::Phase;
 
@@ -184,6 +186,12 @@ pub struct LearnerStatus {
     pub eval_episodes: usize,
     pub eval_needed: usize,
     pub explore_oracle_return: f64,
+    /// The last SAC update of the phase's learner: losses, temperature, mean Q, entropy.
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub q_mean: f64,
+    pub entropy: f64,
     /// The run is over (eval.json written).
     pub done: bool,
 }
@@ -225,6 +233,43 @@ pub struct RecorderStatus {
     pub batches_missed: u64,
     /// Messages that could not be decoded (another protocol version), not written.
     pub undecodable: u64,
+}
+
+/// How a process reports: its status on the status stream, events (rounds,
+/// evaluation) and its captured warnings on the events stream.
+pub struct Reporter {
+    process: String,
+    status: MsgPublisher,
+    events: MsgPublisher,
+}
+
+impl Reporter {
+    pub fn new(ipc: &RunIpc, node: &Node<Service>, qos: &Qos, process: &str) -> Result<Self> {
+        Ok(Self {
+            process: process.to_string(),
+            status: ipc.message_publisher(&ipc.messages(node, "status", qos)?)?,
+            events: ipc.message_publisher(&ipc.messages(node, "events", qos)?)?,
+        })
+    }
+
+    /// Send a status, and the warnings logged since the last one.
+    pub fn status(&self, status: &Status) -> Result<()> {
+        send_bytes(&self.status, &wire::encode(status)).context("sending a status")?;
+        self.warnings()
+    }
+
+    pub fn event(&self, event: &Event) -> Result<()> {
+        send_bytes(&self.events, &wire::encode(event)).context("sending an event")
+    }
+
+    /// Send the warnings and errors logged since the last call.
+    pub fn warnings(&self) -> Result<()> {
+        for mut line in crate::logging::take_captured() {
+            line.process.clone_from(&self.process);
+            self.event(&Event::Log(line))?;
+        }
+        Ok(())
+    }
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);

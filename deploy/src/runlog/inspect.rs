@@ -35,12 +35,18 @@ pub struct Report {
     pub channels: Vec<ChannelReport>,
     /// The last message of each status channel (JSON).
     pub last_status: BTreeMap<String, serde_json::Value>,
+    /// The run's evaluation (eval.json's `eval`), if the log reached it.
+    pub evaluation: Option<serde_json::Value>,
+    /// Warnings and errors logged, by process.
+    pub warnings: BTreeMap<String, u64>,
 }
 
 /// Read the whole log and summarise it.
 pub fn report(path: &Path) -> Result<Report> {
     let mut counts: BTreeMap<String, (u64, u64)> = BTreeMap::new();
     let mut last_status = BTreeMap::new();
+    let mut evaluation = None;
+    let mut warnings: BTreeMap<String, u64> = BTreeMap::new();
     let (mut start, mut end) = (u64::MAX, 0u64);
     let log: LogEnd = scan(path, |m| {
         let c = counts.entry(m.topic.to_string()).or_default();
@@ -52,6 +58,11 @@ pub fn report(path: &Path) -> Result<Report> {
             if let Ok(v) = serde_json::from_slice(m.data) {
                 last_status.insert(m.topic.to_string(), v);
             }
+        } else if m.topic == Topic::Evaluation.name() {
+            evaluation = serde_json::from_slice::<serde_json::Value>(m.data).ok().map(|v| v["eval"].clone());
+        } else if m.topic == Topic::Log.name() {
+            let process = serde_json::from_slice::<serde_json::Value>(m.data).ok().and_then(|v| v["process"].as_str().map(String::from)).unwrap_or_default();
+            *warnings.entry(process).or_default() += 1;
         }
         Ok(true)
     })?;
@@ -76,6 +87,8 @@ pub fn report(path: &Path) -> Result<Report> {
         messages: log.messages,
         channels,
         last_status,
+        evaluation,
+        warnings,
     })
 }
 
@@ -91,11 +104,11 @@ pub fn print(r: &Report, with_config: bool) {
         println!("time range {} .. {}", time_of(Some(&r.start_ns.to_string())), time_of(Some(&r.end_ns.to_string())));
     }
     println!();
-    println!("{:<18} {:<22} {:<8} {:>10} {:>12} {:>10}", "channel", "schema", "encoding", "messages", "MB", "per s");
+    println!("{:<19} {:<22} {:<8} {:>10} {:>12} {:>10}", "channel", "schema", "encoding", "messages", "MB", "per s");
     let mut rows: Vec<&ChannelReport> = r.channels.iter().collect();
     rows.sort_by_key(|c| Topic::from_name(&c.topic).map_or(usize::MAX, |t| Topic::ALL.iter().position(|x| *x == t).unwrap_or(usize::MAX)));
     for c in rows {
-        println!("{:<18} {:<22} {:<8} {:>10} {:>12.3} {:>10.2}", c.topic, c.schema, c.encoding, c.messages, c.bytes as f64 / 1e6, c.rate_per_s);
+        println!("{:<19} {:<22} {:<8} {:>10} {:>12.3} {:>10.2}", c.topic, c.schema, c.encoding, c.messages, c.bytes as f64 / 1e6, c.rate_per_s);
     }
     if let Some(config) = r.run.get("config") {
         println!();
@@ -139,9 +152,31 @@ pub fn print(r: &Report, with_config: bool) {
             n("done")
         );
     }
+    if let Some(e) = &r.evaluation {
+        // The scalar figures of the report and of its env's section.
+        let scalars = |v: &serde_json::Value| -> Vec<String> {
+            v.as_object().map_or(Vec::new(), |o| o.iter().filter(|(_, x)| x.is_number()).map(|(k, x)| format!("{k} {}", fmt_number(x))).collect())
+        };
+        let mut parts = scalars(e);
+        for env in ["nav2d", "half_cheetah"] {
+            parts.extend(scalars(&e[env]));
+        }
+        println!("evaluation: {}", parts.join(", "));
+    }
+    if !r.warnings.is_empty() {
+        let per: Vec<String> = r.warnings.iter().map(|(p, n)| format!("{p} {n}")).collect();
+        println!("warnings and errors (channel /log): {}", per.join(", "));
+    }
     if let Some(rec) = r.last_status.get(Topic::StatusRecorder.name()) {
         let n = |k: &str| rec.get(k).map_or("-".to_string(), |v| v.to_string());
         println!("recorder: {} messages, transition batches missed {}, undecodable {}", n("messages"), n("batches_missed"), n("undecodable"));
+    }
+}
+
+fn fmt_number(v: &serde_json::Value) -> String {
+    match v.as_f64() {
+        Some(x) if v.is_f64() => format!("{x:.3}"),
+        _ => v.to_string(),
     }
 }
 

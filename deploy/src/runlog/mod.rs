@@ -12,6 +12,11 @@
 //! /status/actor      json       actor status                          ActorStatus
 //! /status/labeler    json       labeler status                        LabelerStatus
 //! /status/recorder   json       recorder status                       RecorderStatus
+//! /events/reward     json       reward-model fit (accuracy, labels)    RewardRound
+//! /events/discovery  json       discriminator training                 DiscoveryRound
+//! /events/region     json       buffer states with r_hat and skill     RegionSnapshot
+//! /events/evaluation json       the run's eval.json                    (an object)
+//! /log               json       a warning or error of any process      LogLine
 //! metadata cdp.run              run id, protocol, cdp version, the whole configuration (TOML)
 //! ```
 //!
@@ -32,7 +37,7 @@ pub mod record;
 pub mod write;
 
 use cdp_shared::runtime::{ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus};
-use cdp_shared::wire::{self, BatchHeader, Control, LabelerMsg, LogRecord, PolicyHeader, Query};
+use cdp_shared::wire::{self, BatchHeader, Control, DiscoveryRound, LabelerMsg, LogLine, LogRecord, PolicyHeader, Query, RegionSnapshot, RewardRound};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +63,11 @@ pub enum Topic {
     StatusActor,
     StatusLabeler,
     StatusRecorder,
+    RewardRound,
+    Discovery,
+    Region,
+    Evaluation,
+    Log,
 }
 
 /// One policy publish, as `/policy` records it.
@@ -91,7 +101,7 @@ impl PolicyInfo {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 10] = [
+    pub const ALL: [Topic; 15] = [
         Topic::Transitions,
         Topic::Policy,
         Topic::PolicyWeights,
@@ -102,6 +112,11 @@ impl Topic {
         Topic::StatusActor,
         Topic::StatusLabeler,
         Topic::StatusRecorder,
+        Topic::RewardRound,
+        Topic::Discovery,
+        Topic::Region,
+        Topic::Evaluation,
+        Topic::Log,
     ];
 
     pub fn name(self) -> &'static str {
@@ -116,6 +131,11 @@ impl Topic {
             Topic::StatusActor => "/status/actor",
             Topic::StatusLabeler => "/status/labeler",
             Topic::StatusRecorder => "/status/recorder",
+            Topic::RewardRound => "/events/reward",
+            Topic::Discovery => "/events/discovery",
+            Topic::Region => "/events/region",
+            Topic::Evaluation => "/events/evaluation",
+            Topic::Log => "/log",
         }
     }
 
@@ -151,9 +171,23 @@ impl Topic {
             Topic::StatusActor => ("cdp.ActorStatus", "jsonschema", json::<ActorStatus>()),
             Topic::StatusLabeler => ("cdp.LabelerStatus", "jsonschema", json::<LabelerStatus>()),
             Topic::StatusRecorder => ("cdp.RecorderStatus", "jsonschema", json::<RecorderStatus>()),
+            Topic::RewardRound => ("cdp.RewardRound", "jsonschema", json::<RewardRound>()),
+            Topic::Discovery => ("cdp.DiscoveryRound", "jsonschema", json::<DiscoveryRound>()),
+            Topic::Region => ("cdp.RegionSnapshot", "jsonschema", json::<RegionSnapshot>()),
+            Topic::Evaluation => ("cdp.Evaluation", "jsonschema", EVALUATION_SCHEMA.as_bytes().to_vec()),
+            Topic::Log => ("cdp.LogLine", "jsonschema", json::<LogLine>()),
         }
     }
 }
+
+/// eval.json is the learner's own report (`RunSummary`); its schema is an open object.
+const EVALUATION_SCHEMA: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "cdp.Evaluation",
+  "description": "The run's eval.json: eval (SPEC section 3's metrics, per skill), progress, events, wall_seconds.",
+  "type": "object",
+  "properties": {"eval": {"type": "object"}, "progress": {"type": "object"}, "events": {"type": "array"}, "wall_seconds": {"type": "number"}}
+}"#;
 
 const POLICY_COLUMNS: &[(&str, &str)] = &[(
     "weights",

@@ -4,7 +4,7 @@
 //! ```text
 //! start:  open every stream, write the channels and the run's configuration,
 //!         send a recorder status (the launcher waits for it before starting the rest)
-//! loop:   drain transitions, policy, control, queries, labels, status -> the log
+//! loop:   drain transitions, policy, control, queries, labels, status, events -> the log
 //!         every runtime.record_flush_every s: close the chunk (a kill loses at most this)
 //!         every runtime.status_every s: a recorder status (rates, bytes, gaps)
 //! end:    control says stop (then 1 s more for the last words), or SIGTERM/SIGINT:
@@ -21,9 +21,9 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{iox, send_bytes, MsgSubscriber, RunIpc};
-use cdp_shared::runtime::{stop_requested, ProcessSettings, RecorderStatus, Status};
-use cdp_shared::wire::{self, Control, LabelerMsg, LogRecord, PolicyHeader, Query};
+use cdp_shared::ipc::{iox, MsgSubscriber, RunIpc};
+use cdp_shared::runtime::{stop_requested, ProcessSettings, RecorderStatus, Reporter, Status};
+use cdp_shared::wire::{self, Control, Event, LabelerMsg, LogRecord, PolicyHeader, Query};
 use serde::Serialize;
 
 use super::write::{now_ns, LogWriter, RunInfo};
@@ -92,8 +92,8 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let sub = |stream: &str| -> Result<MsgSubscriber> {
         ipc.messages(&node, stream, &qos)?.subscriber_builder().create().map_err(iox).with_context(|| format!("subscribing to {stream}"))
     };
-    let (control, queries, labels, status) = (sub("control")?, sub("queries")?, sub("labels")?, sub("status")?);
-    let status_out = ipc.message_publisher(&ipc.messages(&node, "status", &qos)?)?;
+    let (control, queries, labels, status, events) = (sub("control")?, sub("queries")?, sub("labels")?, sub("status")?, sub("events")?);
+    let report = Reporter::new(&ipc, &node, &qos, "recorder")?;
 
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -159,6 +159,12 @@ pub fn run(args: RecordArgs) -> Result<()> {
                 Err(e) => undecodable(&mut counters, "status", &e),
             }
         }
+        while let Some(s) = events.receive().map_err(iox).context("receiving events")? {
+            match wire::decode::<Event>(s.payload()) {
+                Ok(e) => write_event(&mut log, &e)?,
+                Err(e) => undecodable(&mut counters, "events", &e),
+            }
+        }
         let (msgs, bytes) = (log.messages() - before.0, log.data_bytes() - before.1);
         period_messages += msgs;
         period_bytes += bytes;
@@ -182,7 +188,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
             };
             let status = Status::Recorder(st);
             write_status(&mut log, &status)?;
-            send_bytes(&status_out, &wire::encode(&status))?;
+            report.status(&status)?;
             (period_messages, period_bytes) = (0, 0);
             last_status = Instant::now();
         }
@@ -211,6 +217,18 @@ fn write_status(log: &mut LogWriter, status: &Status) -> Result<()> {
         Status::Actor(s) => (Topic::StatusActor, json(s)),
         Status::Labeler(s) => (Topic::StatusLabeler, json(s)),
         Status::Recorder(s) => (Topic::StatusRecorder, json(s)),
+    };
+    log.write(topic, now_ns(), &body)
+}
+
+fn write_event(log: &mut LogWriter, event: &Event) -> Result<()> {
+    let (topic, body) = match event {
+        Event::RewardRound(e) => (Topic::RewardRound, json(e)),
+        Event::Discovery(e) => (Topic::Discovery, json(e)),
+        Event::Region(e) => (Topic::Region, json(e)),
+        // The report itself, so a reader sees eval.json's fields directly.
+        Event::Evaluation(e) => (Topic::Evaluation, e.json.as_bytes().to_vec()),
+        Event::Log(e) => (Topic::Log, json(e)),
     };
     log.write(topic, now_ns(), &body)
 }
