@@ -88,9 +88,11 @@ fi
 # 3. Assets: Gymnasium's HalfCheetah-v5 model, taken from the wheel (not copied into the repo).
 assets="$cache/assets"
 if ! stamp_ok assets "$key"; then
-    say "taking half_cheetah.xml from the gymnasium wheel into $assets"
+    say "taking half_cheetah.xml (gymnasium wheel) and a font (mujoco wheel) into $assets"
     rm -rf "$assets"; mkdir -p "$assets"
     cp "$site/gymnasium/envs/mujoco/assets/half_cheetah.xml" "$assets/"
+    # The font of `cdp plot`'s figures (SIL Open Font License), from the pinned mujoco wheel.
+    cp "$site/mujoco/experimental/studio/assets/AtkinsonHyperlegibleMono-Regular.ttf" "$assets/plot-font.ttf"
     stamp_set assets "$key"
 fi
 

@@ -112,7 +112,17 @@ fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
     assert_eq!(Value::Object(counts_of(&inspect)), py["counts"]);
     let (ok, text, _) = run_bin("cdp", &["inspect", log.to_str().unwrap()]).unwrap();
     assert!(ok && text.contains("/transitions") && text.contains("method cdp"), "{text}");
+
+    // cdp run drew every figure from the log.
+    let figures: Vec<String> = FIGURES.iter().map(|f| out.join("plots").join(f).display().to_string()).collect();
+    let images = run_python_json("python/png_summary.py", &json!({"paths": figures})).unwrap();
+    for (f, img) in FIGURES.iter().zip(images.as_array().unwrap()) {
+        assert_eq!(img["size"], json!([900, 800]), "{f}: {img}");
+        assert!(img["ink"].as_f64().unwrap() > 0.01, "{f} is nearly blank: {img}");
+    }
 }
+
+const FIGURES: [&str; 5] = ["skills.png", "preferred_region.png", "discriminator.png", "exploration.png", "reward_accuracy.png"];
 
 /// A recorder killed with SIGKILL mid-run: the run stops naming it, and the
 /// log reads (ours and the official streaming reader alike) up to its last
@@ -142,6 +152,12 @@ fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
 
     let py = official_reader(&log, false);
     assert_eq!(Value::Object(counts), py["counts"], "ours and the official reader read different messages");
+    // The figures of what was recorded: exploration and rounds, no evaluation yet.
+    let plots = out.join("plots-after-kill");
+    let (ok, listed, stderr) = run_bin("cdp", &["plot", log.to_str().unwrap(), "--out", plots.to_str().unwrap()]).unwrap();
+    assert!(ok, "{stderr}");
+    assert!(listed.contains("exploration.png") && listed.contains("reward_accuracy.png") && !listed.contains("skills.png"), "{listed}");
+    assert!(stderr.contains("ends inside a record"), "cdp plot did not say the log was cut: {stderr}");
     assert!(py["actors"].as_object().unwrap().values().all(|a| a["contiguous"] == true), "{}", py["actors"]);
 }
 
@@ -199,6 +215,8 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
         let (ok, _, stderr) = inspect_json(&p);
         assert!(!ok && stderr.contains(expect), "{name}: {stderr}");
     }
+    let (ok, _, stderr) = run_bin("cdp", &["plot", dir.join("text.mcap").to_str().unwrap(), "--out", dir.join("plots").to_str().unwrap()]).unwrap();
+    assert!(!ok && stderr.contains("is not an MCAP file") && !stderr.contains("panicked"), "{stderr}");
     let (ok, _, stderr) = inspect_json(&dir.join("missing.mcap"));
     assert!(!ok && stderr.contains("opening the run log"), "{stderr}");
     // Bytes flipped in the data (inside a chunk) or in the summary: a CRC

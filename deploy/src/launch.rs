@@ -10,6 +10,7 @@
 //!        the learner exits 0 -> the others stop on its word; print its table
 //!        the learner fails   -> stop the others; the error names it
 //!        Ctrl-C              -> SIGTERM to all, SIGKILL after a grace period
+//! end:   the figures of OUT/run.mcap into OUT/plots/ (cdp plot)
 //! OUT/processes.json: every process started, its restarts, how it ended, its last status.
 //! ```
 //!
@@ -384,6 +385,14 @@ pub fn run(args: RunArgs) -> Result<()> {
     std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
     let table = result?;
     eprintln!("{}", board.line(started, settings.runtime.actors));
+    if settings.runtime.record {
+        // The recorder has finished the log (it stopped on the learner's word): draw it.
+        let log = out.join("run.mcap");
+        match crate::runlog::plot::plot(&log, &out.join("plots")) {
+            Ok(made) => tracing::info!(figures = made.len(), dir = %out.join("plots").display(), "figures drawn from the run log"),
+            Err(e) => tracing::warn!("could not draw the figures from {}: {e:#}", log.display()),
+        }
+    }
     print!("{table}");
     tracing::info!(out = %out.display(), seconds = started.elapsed().as_secs_f64(), "run finished");
     Ok(())

@@ -6,6 +6,7 @@
 //!   random actions, and a table of their speed.
 //! - `cdp record`: the recorder process (every stream into run.mcap; `runlog/`).
 //! - `cdp inspect run.mcap`: what a run log holds.
+//! - `cdp plot run.mcap --out DIR`: the paper's figures from a run log.
 
 mod launch;
 mod procs;
@@ -88,6 +89,21 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// The paper's figures from a run log, as PNG files in OUT.
+    ///
+    /// skills.png (Nav2D: evaluation trajectories over the true preferred
+    /// region; HalfCheetah: each skill's x-velocity over time),
+    /// preferred_region.png (the estimated S_hat), discriminator.png (the
+    /// skill assigned to each buffer state, with centroids), exploration.png
+    /// (oracle return of every exploration episode), reward_accuracy.png
+    /// (reward-model accuracy per round). `cdp run` writes them to OUT/plots.
+    Plot {
+        /// The run log.
+        log: PathBuf,
+        /// Folder for the figures.
+        #[arg(long, default_value = "plots")]
+        out: PathBuf,
+    },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
     /// Starts `cdp-actor random` for each env named by --env (default: all),
@@ -118,6 +134,12 @@ fn run() -> Result<()> {
             launch::run(launch::RunArgs { config, actors: actors.map(|a| a as usize), out, run_id, sets, progress_every })
         }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
+        Command::Plot { log, out } => {
+            for p in runlog::plot::plot(&log, &out)? {
+                println!("{}", p.display());
+            }
+            Ok(())
+        }
         Command::Record { config, run_id, out } => runlog::record::run(runlog::record::RecordArgs { config, run_id, out }),
         Command::Inspect { log, config, json } => {
             let report = runlog::inspect::report(&log)?;

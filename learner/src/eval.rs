@@ -21,8 +21,6 @@ use tch::{Device, Kind, Tensor};
 
 use crate::cdp::Learner;
 
-/// Index of the root x velocity (qvel[0]) in HalfCheetah's reported state.
-const CHEETAH_VX: usize = 9;
 /// Centroids at least this far apart count as distinct skills.
 const DISTINCT: f64 = 0.1;
 
@@ -200,7 +198,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         }
         EnvConfig::HalfCheetah(_) => {
             let sd = spec.state_dim;
-            let vx = |t: usize, i: usize| f64::from(states[(t * n + i) * sd + CHEETAH_VX]);
+            let vx = |t: usize, i: usize| f64::from(states[(t * n + i) * sd + cdp_shared::env::half_cheetah::STATE_VX]);
             for s in per_skill.iter_mut() {
                 let v: f64 = (0..l).flat_map(|t| (s.skill * e..(s.skill + 1) * e).map(move |i| (t, i))).map(|(t, i)| vx(t, i)).sum();
                 s.mean_x_velocity = Some(v / (l * e) as f64);

@@ -130,12 +130,17 @@ impl ProcessSettings {
     /// Read the tables of `path` this process needs.
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading the run configuration {}", path.display()))?;
-        let table: toml::Table = toml::from_str(&text).with_context(|| format!("parsing the run configuration {}", path.display()))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// The same from a configuration's text; `origin` names it in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let table: toml::Table = toml::from_str(text).with_context(|| format!("parsing the run configuration {origin}"))?;
         let keep: toml::Table = table.into_iter().filter(|(k, _)| ["env", "skills", "seed", "runtime", "teacher"].contains(&k.as_str())).collect();
-        let s: Self = keep.try_into().with_context(|| format!("in the run configuration {}", path.display()))?;
-        s.runtime.validate().with_context(|| format!("in the run configuration {}", path.display()))?;
+        let s: Self = keep.try_into().with_context(|| format!("in the run configuration {origin}"))?;
+        s.runtime.validate().with_context(|| format!("in the run configuration {origin}"))?;
         if s.skills == 0 {
-            bail!("skills must be at least 1 (in {})", path.display());
+            bail!("skills must be at least 1 (in {origin})");
         }
         Ok(s)
     }

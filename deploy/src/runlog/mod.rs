@@ -30,8 +30,10 @@
 //! - [`read`]: reading a log back, also one whose recorder was killed.
 //! - [`record`]: the recorder process.
 //! - [`inspect`]: `cdp inspect`.
+//! - [`plot`]: `cdp plot`, the paper's figures as PNG.
 
 pub mod inspect;
+pub mod plot;
 pub mod read;
 pub mod record;
 pub mod write;

@@ -123,6 +123,8 @@ const NQ: usize = 9;
 const NV: usize = 9;
 /// Observation: qpos without root x, then qvel.
 const OBS_DIM: usize = NQ - 1 + NV;
+/// Index of the root x velocity (qvel[0]) in the reported state (qpos ++ qvel).
+pub const STATE_VX: usize = NQ;
 
 /// One simulated cheetah with its own reset-noise generator.
 struct Cheetah {
