@@ -20,6 +20,8 @@ fn each_process_of_a_run_explains_how_to_start_it_alone() {
         ("cdp-labeler", "run", &["--run-id", "pending"][..]),
         ("cdp", "record", &["--run-id", "SIGTERM", "record_flush_every"][..]),
         ("cdp", "inspect", &["killed", "--json", "--config"][..]),
+        ("cdp", "replay", &["recorded labels", "--speed", "refused"][..]),
+        ("cdp", "plot", &["skills.png", "reward_accuracy.png"][..]),
     ] {
         let (ok, out, err) = run_bin(bin, &[sub, "--help"]).unwrap();
         assert!(ok, "{bin} {sub} --help failed: {err}");

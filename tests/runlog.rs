@@ -233,3 +233,44 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
         assert!((!ok && stderr.contains("error:")) || named, "{name}: {stderr} {damaged}");
     }
 }
+
+/// The final reward-model accuracy of a run, from its eval.json.
+fn final_accuracy(out: &Path) -> f64 {
+    let eval = Launched::json(out, "eval.json").unwrap();
+    let fits: Vec<f64> = eval["events"].as_array().unwrap().iter().filter(|e| e["event"] == "reward_fitted").map(|e| e["report"]["accuracy"].as_f64().unwrap()).collect();
+    *fits.last().expect("no reward round")
+}
+
+/// `cdp replay` trains a new learner from a recorded run, answering its
+/// queries from the recorded labels, to the same reward-model accuracy
+/// within noise; a learner of another env or skill count is refused before
+/// anything starts; a file that is not a log is refused.
+#[test]
+fn a_replayed_log_trains_a_new_learner_to_the_same_reward_accuracy() {
+    let run = launch("replay-src", SMOKE, &[]).unwrap();
+    let src = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "{stderr}");
+    let log = src.join("run.mcap");
+    let out = scratch("replay-dst");
+    let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", out.to_str().unwrap()]).unwrap();
+    assert!(ok, "{stderr}");
+    assert!(table.contains("evaluation: cdp on nav2d"), "{table}");
+    assert!(stderr.contains("queries answered from the log"), "{stderr}");
+    let rt = Launched::json(&out, "runtime.json").unwrap();
+    assert_eq!(rt["labels_used"], 64, "the replayed learner did not get its labels: {rt}");
+    let (a, b) = (final_accuracy(&src), final_accuracy(&out));
+    assert!((a - b).abs() < 0.1, "reward-model accuracy: recorded run {a:.3}, replayed {b:.3}");
+    assert!(b > 0.8, "the replayed reward model did not learn: {b:.3}");
+
+    for (set, named) in [("env.goal=[-0.75, 0.75]", "env.goal: recorded [0.75, 0.75], learner [-0.75, 0.75]"), ("skills=5", "skills: recorded 4, learner 5")] {
+        let refused = scratch("replay-refused");
+        let (ok, _, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", refused.to_str().unwrap(), "--set", set]).unwrap();
+        assert!(!ok && stderr.contains(named), "{set}: {stderr}");
+        assert!(!refused.join("logs/learner.log").exists(), "a learner was started for an incompatible configuration");
+    }
+    let text = scratch("replay-text").join("x.mcap");
+    std::fs::write(&text, "not a log").unwrap();
+    let (ok, _, stderr) = run_bin("cdp", &["replay", text.to_str().unwrap(), "--out", scratch("replay-text-out").to_str().unwrap()]).unwrap();
+    assert!(!ok && stderr.contains("is not an MCAP file"), "{stderr}");
+}

@@ -45,7 +45,7 @@ pub struct RunArgs {
 
 /// One child process and its history.
 #[derive(Debug, Serialize)]
-struct Proc {
+pub(crate) struct Proc {
     name: String,
     #[serde(skip)]
     child: Option<Child>,
@@ -66,7 +66,7 @@ struct Proc {
     stdout: String,
 }
 
-fn describe(status: ExitStatus) -> String {
+pub(crate) fn describe(status: ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
         (Some(c), _) => format!("exit {c}"),
@@ -76,11 +76,16 @@ fn describe(status: ExitStatus) -> String {
 }
 
 impl Proc {
-    fn log_path(&self, out: &Path) -> PathBuf {
+    /// A process `name` (its log is OUT/logs/NAME.log) running `binary args`, not started yet.
+    pub(crate) fn new(name: String, binary: &'static str, args: Vec<String>, restartable: bool) -> Self {
+        Self { name, child: None, pids: vec![], restarts: 0, exits: vec![], last_status: None, args, binary, restartable, stdout: String::new() }
+    }
+
+    pub(crate) fn log_path(&self, out: &Path) -> PathBuf {
         out.join("logs").join(format!("{}.log", self.name))
     }
 
-    fn start(&mut self, out: &Path) -> Result<()> {
+    pub(crate) fn start(&mut self, out: &Path) -> Result<()> {
         let log = File::options().create(true).append(true).open(self.log_path(out)).with_context(|| format!("opening {}", self.log_path(out).display()))?;
         let mut args = self.args.clone();
         if self.binary == "cdp-actor" {
@@ -100,7 +105,7 @@ impl Proc {
         Ok(())
     }
 
-    fn signal(&self, sig: libc::c_int) {
+    pub(crate) fn signal(&self, sig: libc::c_int) {
         if let Some(c) = &self.child {
             // SAFETY: kill(2) on a pid we started and have not reaped.
             unsafe {
@@ -110,7 +115,7 @@ impl Proc {
     }
 
     /// Reap the child if it ended (then it is no longer running).
-    fn poll(&mut self) -> Result<Option<ExitStatus>> {
+    pub(crate) fn poll(&mut self) -> Result<Option<ExitStatus>> {
         let Some(c) = self.child.as_mut() else { return Ok(None) };
         let status = c.try_wait().with_context(|| format!("waiting for {}", self.name))?;
         if let Some(s) = status {
@@ -125,12 +130,17 @@ impl Proc {
         Ok(status)
     }
 
-    fn running(&self) -> bool {
+    /// What the last incarnation printed on stdout (the learner's table).
+    pub(crate) fn stdout(&self) -> &str {
+        &self.stdout
+    }
+
+    pub(crate) fn running(&self) -> bool {
         self.child.is_some()
     }
 
     /// The last lines of its log, for an error message.
-    fn log_tail(&self, out: &Path, lines: usize) -> String {
+    pub(crate) fn log_tail(&self, out: &Path, lines: usize) -> String {
         let text = std::fs::read_to_string(self.log_path(out)).unwrap_or_default();
         let all: Vec<&str> = text.lines().collect();
         all[all.len().saturating_sub(lines)..].join("\n")
@@ -223,21 +233,19 @@ fn start_recorder(p: &mut Proc, out: &Path, status: &cdp_shared::ipc::MsgSubscri
     }
 }
 
-fn default_run_id() -> String {
+pub(crate) fn default_run_id() -> String {
     let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
     format!("run-{secs}-{}", std::process::id())
 }
 
-/// Write the checked, whole configuration to `out/config.toml` (through the learner, which owns its schema).
-fn resolve_config(args: &RunArgs, out: &Path) -> Result<PathBuf> {
+/// Write the checked, whole configuration of `config` (with `sets` applied)
+/// to `out/config.toml`, through the learner, which owns its schema.
+pub fn resolve_config(config: &Path, sets: &[String], out: &Path) -> Result<PathBuf> {
     let path = out.join("config.toml");
     let mut cmd = procs::command("cdp-learner")?;
-    cmd.args(["resolve", "--config"]).arg(&args.config).arg("--write").arg(&path).stderr(Stdio::piped());
-    for s in &args.sets {
+    cmd.args(["resolve", "--config"]).arg(config).arg("--write").arg(&path).stderr(Stdio::piped());
+    for s in sets {
         cmd.args(["--set", s]);
-    }
-    if let Some(n) = args.actors {
-        cmd.args(["--set", &format!("runtime.actors={n}")]);
     }
     let output = cmd.output().context("running cdp-learner resolve")?;
     if !output.status.success() {
@@ -248,7 +256,7 @@ fn resolve_config(args: &RunArgs, out: &Path) -> Result<PathBuf> {
 }
 
 /// Stop every child still running: SIGTERM, then SIGKILL after `grace`.
-fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
+pub(crate) fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
     for p in procs.iter() {
         p.signal(libc::SIGTERM);
     }
@@ -278,7 +286,11 @@ pub fn run(args: RunArgs) -> Result<()> {
     let started = Instant::now();
     let out = args.out.clone();
     std::fs::create_dir_all(out.join("logs")).with_context(|| format!("creating {}", out.join("logs").display()))?;
-    let config = resolve_config(&args, &out)?;
+    let mut sets = args.sets.clone();
+    if let Some(n) = args.actors {
+        sets.push(format!("runtime.actors={n}"));
+    }
+    let config = resolve_config(&args.config, &sets, &out)?;
     let settings = ProcessSettings::from_file(&config)?;
     let run_id = args.run_id.clone().unwrap_or_else(default_run_id);
     cdp_shared::ipc::check_run_id(&run_id)?;
@@ -292,7 +304,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
         v
     };
-    let proc = |name: String, binary: &'static str, args: Vec<String>, restartable: bool| Proc { name, child: None, pids: vec![], restarts: 0, exits: vec![], last_status: None, args, binary, restartable, stdout: String::new() };
+    let proc = Proc::new;
     let mut board = Board::default();
     let mut procs = Vec::new();
     if settings.runtime.record {

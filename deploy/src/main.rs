@@ -7,6 +7,7 @@
 //! - `cdp record`: the recorder process (every stream into run.mcap; `runlog/`).
 //! - `cdp inspect run.mcap`: what a run log holds.
 //! - `cdp plot run.mcap --out DIR`: the paper's figures from a run log.
+//! - `cdp replay run.mcap`: a new learner trained offline from a run log.
 
 mod launch;
 mod procs;
@@ -104,6 +105,31 @@ enum Command {
         #[arg(long, default_value = "plots")]
         out: PathBuf,
     },
+    /// Train a new learner offline from a run log: its transitions and its labels.
+    ///
+    /// Starts `cdp-learner serve` with the recorded configuration (or
+    /// --config, with --set; a learner whose [env] or skills differ from the
+    /// recorded ones is refused, the differences named), publishes the
+    /// recorded transitions to it phase by phase, answers its preference
+    /// queries with the recorded labels (nobody is asked again), and for the
+    /// evaluation starts fresh actors that roll the new policy out. OUT gets
+    /// config.toml, eval.json, runtime.json and the logs.
+    Replay {
+        /// The run log (OUT/run.mcap of a `cdp run`).
+        log: PathBuf,
+        /// The learner's configuration; default the recorded one.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override a config field, TOML value (repeatable): --set explore_sac.lr=1e-3.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Output folder of the new learner.
+        #[arg(long, default_value = "runs/replay")]
+        out: PathBuf,
+        /// max: as fast as the learner takes them; recorded: at the recorded pace.
+        #[arg(long, value_enum, default_value = "max")]
+        speed: runlog::replay::Speed,
+    },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
     /// Starts `cdp-actor random` for each env named by --env (default: all),
@@ -140,6 +166,7 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
+        Command::Replay { log, config, sets, out, speed } => runlog::replay::run(runlog::replay::ReplayArgs { log, config, sets, out, speed }),
         Command::Record { config, run_id, out } => runlog::record::run(runlog::record::RecordArgs { config, run_id, out }),
         Command::Inspect { log, config, json } => {
             let report = runlog::inspect::report(&log)?;

@@ -7,7 +7,10 @@
 //!    with a published 2 x 300 policy) against the single-process loop doing
 //!    the same work (env step + the same policy forward, no IPC);
 //! 3. SAC updates/s (batch 256, 2 x 300) while 2 actors run, against the
-//!    updates alone.
+//!    updates alone;
+//! 4. the recorder (`cdp record`, issue 5) beside 1, 2 and 4 actors: the
+//!    transition stream's rate with it against without it, and what it
+//!    writes (messages/s, MB/s before compression, batches missed).
 //!
 //! `cargo bench --profile release -p cdp-tests --bench runtime [-- --quick]`.
 //! Needs the workspace binaries (`cargo build --release --workspace`).
@@ -168,8 +171,17 @@ fn random_policy(in_dim: usize, act: usize, rng: &mut ChaCha8Rng) -> (PolicyShap
     (shape, w)
 }
 
-/// 2. Env steps/s the learner receives from `actors` actor processes over `secs`.
-fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64) -> Result<f64> {
+/// What the recorder reported while the actors ran.
+#[derive(Default)]
+struct Recorded {
+    messages_per_s: f64,
+    mb_per_s: f64,
+    batches_missed: u64,
+}
+
+/// 2. Env steps/s the learner receives from `actors` actor processes over
+/// `secs`, with a recorder writing every stream to `record` if given.
+fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, record: Option<&std::path::Path>) -> Result<(f64, Recorded)> {
     let dir = std::env::temp_dir();
     let config = actor_config(&dir, env, actors, envs)?;
     let run = format!("bench-{env}-{actors}-{}", std::process::id());
@@ -188,6 +200,25 @@ fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64) -> Resul
     sample.send().map_err(iox)?;
     let go = Control { phase: Phase::Exploration, stop: false, eval_seed: 0 };
     ipc::send_bytes(&control, &wire::encode(&go))?;
+    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox)?;
+    let mut recorder = match record {
+        Some(path) => {
+            let child = Command::new(cdp_tests::bin("cdp")?)
+                .args(["record", "--config"])
+                .arg(&config)
+                .args(["--run-id", &run, "--out"])
+                .arg(path)
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .context("starting cdp record")?;
+            if !ipc::wait_for(Duration::from_secs(10), || ipc.live_nodes().is_ok_and(|n| n.iter().any(|(name, _)| name == "recorder"))) {
+                anyhow::bail!("the recorder did not start");
+            }
+            Some(child)
+        }
+        None => None,
+    };
     let bin = cdp_tests::bin("cdp-actor")?;
     let mut children: Vec<Child> = (0..actors)
         .map(|a| {
@@ -220,13 +251,28 @@ fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64) -> Resul
         count(&mut seen)?;
         std::thread::sleep(Duration::from_micros(200));
     }
+    while status.receive().map_err(iox)?.is_some() {}
     let t0 = Instant::now();
     let mut steps = 0;
+    let mut periods = Vec::new();
     while t0.elapsed().as_secs_f64() < secs {
         steps += count(&mut seen)?;
+        while let Some(m) = status.receive().map_err(iox)? {
+            if let Ok(cdp_shared::runtime::Status::Recorder(r)) = wire::decode(m.payload()) {
+                periods.push((Instant::now(), r));
+            }
+        }
         std::thread::sleep(Duration::from_micros(200));
     }
     let rate = steps as f64 / t0.elapsed().as_secs_f64();
+    // From the recorder's running totals between its first and last status in the window.
+    let recorded = match (periods.first(), periods.last()) {
+        (Some((t0, a)), Some((t1, b))) if t1 > t0 => {
+            let dt = t1.duration_since(*t0).as_secs_f64();
+            Recorded { messages_per_s: (b.messages - a.messages) as f64 / dt, mb_per_s: (b.data_bytes - a.data_bytes) as f64 / dt / 1e6, batches_missed: b.batches_missed }
+        }
+        _ => Recorded::default(),
+    };
     ipc::send_bytes(&control, &wire::encode(&Control { stop: true, ..go }))?;
     let stop_at = Instant::now();
     for c in children.iter_mut() {
@@ -238,8 +284,18 @@ fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64) -> Resul
             std::thread::sleep(Duration::from_millis(5));
         }
     }
+    if let Some(r) = recorder.as_mut() {
+        // It finishes the log a second after the stop.
+        let stop_at = Instant::now();
+        while r.try_wait()?.is_none() {
+            if stop_at.elapsed() > Duration::from_secs(10) {
+                r.kill()?;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
     let _ = std::fs::remove_file(config);
-    Ok(rate)
+    Ok((rate, recorded))
 }
 
 /// 2 (baseline). The same work in one process: `envs` envs stepped with the same policy forward.
@@ -303,15 +359,36 @@ fn main() -> Result<()> {
         let base = single_process_steps_per_s(env, 1, secs)?;
         let mut line = format!("{env}: single-process loop (1 env, policy forward) {base:.0} steps/s");
         for actors in [1, 2, 4] {
-            let rate = actors_steps_per_s(env, actors, 1, secs)?;
+            let (rate, _) = actors_steps_per_s(env, actors, 1, secs, None)?;
             line += &format!(" | {actors} actor(s) {rate:.0} steps/s ({:.2}x)", rate / base);
         }
         println!("{line}");
     }
 
+    // 4. The recorder beside the actors.
+    let log = std::env::temp_dir().join(format!("bench-record-{}.mcap", std::process::id()));
+    for env in ["nav2d", "half_cheetah"] {
+        let spec = EnvConfig::by_name(env)?.spec()?;
+        let bytes_per_step = 4.0 * (4 + 2 * spec.obs_dim + spec.act_dim + spec.state_dim + 1) as f64;
+        for actors in [1, 2, 4] {
+            let (plain, _) = actors_steps_per_s(env, actors, 1, secs, None)?;
+            let (with, rec) = actors_steps_per_s(env, actors, 1, secs, Some(&log))?;
+            println!(
+                "recorder, {env}, {actors} actor(s): transitions {with:.0} steps/s = {:.1} MB/s with it, {plain:.0} without ({:.2}x); it wrote {:.0} messages/s, {:.1} MB/s ({:.2}x the transition stream), batches missed {}",
+                with * bytes_per_step / 1e6,
+                with / plain,
+                rec.messages_per_s,
+                rec.mb_per_s,
+                rec.mb_per_s / (with * bytes_per_step / 1e6).max(1e-9),
+                rec.batches_missed
+            );
+        }
+    }
+    let _ = std::fs::remove_file(&log);
+
     let alone = sac_updates_per_s(secs);
     // Two HalfCheetah actors stepping as fast as they can while the updates run.
-    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0));
+    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0, None).map(|r| r.0));
     std::thread::sleep(Duration::from_secs(2));
     let with_actors = sac_updates_per_s(secs);
     let actor_rate = handle.join().expect("actor thread")?;

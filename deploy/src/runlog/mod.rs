@@ -31,11 +31,13 @@
 //! - [`record`]: the recorder process.
 //! - [`inspect`]: `cdp inspect`.
 //! - [`plot`]: `cdp plot`, the paper's figures as PNG.
+//! - [`replay`]: `cdp replay`, a new learner trained offline from a log.
 
 pub mod inspect;
 pub mod plot;
 pub mod read;
 pub mod record;
+pub mod replay;
 pub mod write;
 
 use cdp_shared::runtime::{ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus};
