@@ -158,6 +158,10 @@ fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
     assert!(ok, "{stderr}");
     assert!(listed.contains("exploration.png") && listed.contains("reward_accuracy.png") && !listed.contains("skills.png"), "{listed}");
     assert!(stderr.contains("ends inside a record"), "cdp plot did not say the log was cut: {stderr}");
+    // And a learner trains from what it holds, on a schedule that fits it.
+    let again = out.join("replayed");
+    let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", again.to_str().unwrap(), "--set", "schedule.explore_steps=2000", "--set", "schedule.skill_steps=0"]).unwrap();
+    assert!(ok && table.contains("evaluation: cdp on nav2d"), "{stderr}");
     assert!(py["actors"].as_object().unwrap().values().all(|a| a["contiguous"] == true), "{}", py["actors"]);
 }
 

@@ -101,6 +101,12 @@ impl Visit for Text {
 /// exit with status 1. No backtrace, whatever `RUST_BACKTRACE` says: the
 /// context chain names what failed, where and with which value.
 pub fn run_main(body: impl FnOnce() -> anyhow::Result<()>) -> std::process::ExitCode {
+    // Output piped into `head` and closed early ends the process quietly, as
+    // for any Unix tool, instead of a panic on the next print.
+    // SAFETY: restoring the default disposition of one signal at start-up.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     init();
     match body() {
         Ok(()) => std::process::ExitCode::SUCCESS,
