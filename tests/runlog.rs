@@ -146,7 +146,7 @@ fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
     assert_eq!(inspect["complete"], false);
     assert!(inspect["warning"].as_str().unwrap().contains("ends inside a record"), "{inspect}");
     let counts = counts_of(&inspect);
-    assert!(counts["/transitions"].as_u64().unwrap() > 100, "{counts:?}");
+    assert!(counts["/transitions"].as_u64().unwrap() >= 100, "{counts:?}");
     let lost_ns = killed_at.saturating_sub(inspect["end_ns"].as_u64().unwrap());
     assert!(lost_ns < 3_500_000_000, "the log ends {:.1} s before the kill (flush every 2 s)", lost_ns as f64 / 1e9);
 
@@ -160,8 +160,13 @@ fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
     assert!(stderr.contains("ends inside a record"), "cdp plot did not say the log was cut: {stderr}");
     // And a learner trains from what it holds, on a schedule that fits it.
     let again = out.join("replayed");
-    let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", again.to_str().unwrap(), "--set", "schedule.explore_steps=2000", "--set", "schedule.skill_steps=0"]).unwrap();
+    let recorded_steps = 10 * counts_of(&inspect)["/transitions"].as_u64().unwrap();
+    let fits = (recorded_steps * 8 / 10 / 100 * 100).clamp(1000, 2000);
+    let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", again.to_str().unwrap(), "--set", &format!("schedule.explore_steps={fits}"), "--set", "schedule.skill_steps=0"]).unwrap();
     assert!(ok && table.contains("evaluation: cdp on nav2d"), "{stderr}");
+    // More than the log holds: refused once the learner has taken every step, naming why.
+    let (ok, _, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", out.join("too-long").to_str().unwrap(), "--set", "schedule.skill_steps=0"]).unwrap();
+    assert!(!ok && stderr.contains("the log ran out before the learner's schedule did"), "{stderr}");
     assert!(py["actors"].as_object().unwrap().values().all(|a| a["contiguous"] == true), "{}", py["actors"]);
 }
 

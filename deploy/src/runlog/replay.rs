@@ -35,9 +35,13 @@ use super::read::scan;
 use super::{Topic, RUN_METADATA};
 use crate::launch::{self, describe, Proc};
 
-/// After the last batch, a learner whose env steps stay put this long (and
-/// is not evaluating) is starved: the log held fewer steps than its schedule.
-const STARVED: Duration = Duration::from_secs(120);
+/// After the last batch, a learner that has taken every step fed to it in
+/// its phase and stays put this long (not evaluating) is starved: the log
+/// held fewer steps than its schedule.
+const STARVED: Duration = Duration::from_secs(5);
+/// The same for a learner that has not reported taking them all (a long
+/// round may be running).
+const STARVED_UNSURE: Duration = Duration::from_secs(120);
 
 /// How fast the transitions go out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -236,6 +240,8 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let mut tally = Tally::default();
     let mut phase: Option<Phase> = None;
     let mut next_seq: BTreeMap<(u32, u32), u64> = BTreeMap::new();
+    // Env steps published per phase code.
+    let mut fed: BTreeMap<u32, u64> = BTreeMap::new();
     let started = Instant::now();
     let mut first_time = None;
     let check_learner = |learner: &mut Proc| -> Result<()> {
@@ -247,7 +253,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         }
         Ok(())
     };
-    let fed = scan(&args.log, |m| {
+    scan(&args.log, |m| {
         if m.topic != Topic::Transitions.name() {
             return Ok(true);
         }
@@ -289,14 +295,15 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         *sample.user_header_mut() = h;
         sample.send().map_err(iox).context("publishing a replayed batch")?;
         tally.replayed += 1;
+        *fed.entry(batch_phase.code()).or_insert(0) += u64::from(h.count);
         Ok(true)
     })?;
-    let _ = fed;
     tracing::info!(replayed = tally.replayed, skipped = tally.skipped, "the log's transitions are out; waiting for the learner's evaluation phase");
 
     // Until the learner evaluates: keep answering; then actors roll the new policy out.
     let mut actors: Vec<Proc> = Vec::new();
     let mut progress = (0u64, Instant::now());
+    let mut took_all = false;
     loop {
         if let Some(c) = newest_phase(&control)? {
             phase = Some(c.phase);
@@ -307,6 +314,8 @@ pub fn run(args: ReplayArgs) -> Result<()> {
                 if steps != progress.0 {
                     progress = (steps, Instant::now());
                 }
+                let in_phase = if l.phase == Some(Phase::SkillLearning) { l.skill_steps } else { l.explore_steps };
+                took_all = l.phase.is_some_and(|p| in_phase >= fed.get(&p.code()).copied().unwrap_or(0));
             }
         }
         labeler.answer(&mut tally)?;
@@ -330,7 +339,8 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             }
             tracing::info!(actors = actors.len(), "evaluation: actors roll the new policy out");
         }
-        if phase != Some(Phase::Evaluation) && progress.1.elapsed() > STARVED {
+        let patience = if took_all { STARVED } else { STARVED_UNSURE };
+        if phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience {
             learner.signal(libc::SIGTERM);
             bail!(
                 "the log ran out before the learner's schedule did: it is still in {} after every recorded batch ({} replayed, {} skipped); \
