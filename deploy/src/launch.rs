@@ -41,6 +41,8 @@ pub struct RunArgs {
     pub sets: Vec<String>,
     /// Seconds between progress lines.
     pub progress_every: f64,
+    /// `Some(bind)`: a person answers on the web labeler served there.
+    pub human: Option<String>,
 }
 
 /// One child process and its history.
@@ -200,7 +202,12 @@ impl Board {
             Ok(Status::Actor(a)) => {
                 self.actors.insert(a.actor, a);
             }
-            Ok(Status::Labeler(l)) => self.labeler = Some(l),
+            Ok(Status::Labeler(l)) => {
+                if !l.url.is_empty() && self.labeler.as_ref().is_none_or(|old| old.url != l.url) {
+                    eprintln!("answer the preference queries at {}", l.url);
+                }
+                self.labeler = Some(l);
+            }
             Ok(Status::Recorder(r)) => {
                 self.recorder = Some(r);
                 return true;
@@ -315,7 +322,11 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     let first = procs.len();
     procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), false));
-    procs.push(proc("labeler".into(), "cdp-labeler", common(&["run"]), true));
+    let mut labeler_args = common(&["run"]);
+    if let Some(bind) = &args.human {
+        labeler_args.extend(["--human".into(), "--bind".into(), bind.clone()]);
+    }
+    procs.push(proc("labeler".into(), "cdp-labeler", labeler_args, true));
     for a in 0..settings.runtime.actors {
         procs.push(proc(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true));
     }

@@ -57,6 +57,14 @@ enum Command {
         /// Seconds between progress lines.
         #[arg(long, default_value_t = 5.0)]
         progress_every: f64,
+        /// Who answers the preference queries: the config's [teacher], or a
+        /// person on the web page (its address is printed).
+        #[arg(long, value_enum, default_value = "teacher")]
+        labeler: LabelerKind,
+        /// With --labeler human: where the page is served; any address but
+        /// loopback needs the access token it prints.
+        #[arg(long, default_value = "127.0.0.1:8765")]
+        labeler_bind: String,
     },
     /// Record every stream of a run into one MCAP file (the launcher starts this).
     ///
@@ -150,14 +158,23 @@ enum Command {
     },
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LabelerKind {
+    /// The simulated teacher of the config's [teacher] table.
+    Teacher,
+    /// A person, on the web page.
+    Human,
+}
+
 fn main() -> std::process::ExitCode {
     cdp_shared::logging::run_main(run)
 }
 
 fn run() -> Result<()> {
     match Cli::parse().command {
-        Command::Run { config, actors, out, run_id, sets, progress_every } => {
-            launch::run(launch::RunArgs { config, actors: actors.map(|a| a as usize), out, run_id, sets, progress_every })
+        Command::Run { config, actors, out, run_id, sets, progress_every, labeler, labeler_bind } => {
+            let human = (labeler == LabelerKind::Human).then_some(labeler_bind);
+            launch::run(launch::RunArgs { config, actors: actors.map(|a| a as usize), out, run_id, sets, progress_every, human })
         }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
         Command::Plot { log, out } => {

@@ -1,10 +1,11 @@
 //! `cdp-labeler`: the labeler process. It answers preference queries.
 //!
 //! `cdp-labeler run` answers a run's queries with the simulated teacher of
-//! the config's `[teacher]` table (`serve.rs`). The human web page plugs in
-//! as another [`serve::Answerer`].
+//! the config's `[teacher]` table (`serve.rs`), or with `--human` on a web
+//! page a person uses (`web.rs`), both [`serve::Answerer`]s.
 
 mod serve;
+mod web;
 
 use std::path::PathBuf;
 
@@ -15,9 +16,10 @@ use clap::{Parser, Subcommand};
 #[command(
     name = "cdp-labeler",
     version,
-    about = "The cdp labeler process: answers preference queries as a simulated teacher.",
+    about = "The cdp labeler process: answers preference queries as a simulated teacher or through a person's web page.",
     long_about = "The cdp labeler process: answers a run's preference queries as a simulated teacher \
-                  (oracle, stochastic, myopic, skip, equal, mistake; SPEC 1.3)."
+                  (oracle, stochastic, myopic, skip, equal, mistake; SPEC 1.3), or with --human on a web \
+                  page where a person compares the two segments of each query."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -37,6 +39,16 @@ enum Command {
         /// The run id the learner was started with.
         #[arg(long)]
         run_id: String,
+        /// A person answers on a web page instead of the [teacher].
+        #[arg(long)]
+        human: bool,
+        /// With --human: where the page is served (port 0: any free port).
+        /// Any address but loopback needs the access token.
+        #[arg(long, default_value = "127.0.0.1:8765")]
+        bind: std::net::SocketAddr,
+        /// With --human: the access token (default: none on loopback, a random one otherwise).
+        #[arg(long, env = "CDP_LABELER_TOKEN")]
+        token: Option<String>,
     },
 }
 
@@ -46,13 +58,22 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<()> {
     match Cli::parse().command {
-        Command::Run { config, run_id } => {
+        Command::Run { config, run_id, human, bind, token } => {
             cdp_shared::runtime::install_stop_signals();
             let settings = cdp_shared::runtime::ProcessSettings::from_file(&config)?;
-            settings.teacher.validate().map_err(anyhow::Error::msg).with_context(|| format!("[teacher] in {}", config.display()))?;
             let ipc = cdp_shared::ipc::RunIpc::new(&run_id)?;
-            let teacher = cdp_shared::teacher::Teacher::new(settings.teacher.clone());
-            let status = serve::serve(&ipc, &settings, serve::Simulated::new(teacher)).with_context(|| format!("labeler of run {run_id}"))?;
+            let status = if human {
+                let spec = settings.env.spec().context("the env's shapes, to draw its segments")?;
+                let env = web::EnvView { name: spec.name.clone(), state_dim: spec.state_dim };
+                let page = web::Web::start(web::WebConfig { bind, token }, env)?;
+                tracing::info!(url = %page.url(), "human labeler: answer the queries on this page");
+                serve::serve(&ipc, &settings, page)
+            } else {
+                settings.teacher.validate().map_err(anyhow::Error::msg).with_context(|| format!("[teacher] in {}", config.display()))?;
+                let teacher = cdp_shared::teacher::Teacher::new(settings.teacher.clone());
+                serve::serve(&ipc, &settings, serve::Simulated::new(teacher))
+            };
+            let status = status.with_context(|| format!("labeler of run {run_id}"))?;
             tracing::info!(answered = status.answered, "labeler done");
         }
     }

@@ -17,9 +17,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::ipc::{self, iox, RunIpc};
-use cdp_shared::runtime::{stop_requested, LabelerStatus, ProcessSettings, Reporter, Status};
+use cdp_shared::runtime::{stop_requested, LabelerStatus, LearnerStatus, ProcessSettings, Reporter, Status};
 use cdp_shared::teacher::{Answer, Teacher};
-use cdp_shared::wire::{self, Control, LabelerMsg, Query};
+use cdp_shared::wire::{self, Control, Event, LabelerMsg, Query, RewardRound};
 
 /// Where answers come from.
 pub trait Answerer {
@@ -31,6 +31,14 @@ pub trait Answerer {
     fn answers(&mut self) -> Vec<(u64, Answer)>;
     /// Queries offered and not answered yet.
     fn waiting(&self) -> usize;
+    /// The learner's newest status (labels used of the budget), for a person.
+    fn learner_status(&mut self, _status: &LearnerStatus) {}
+    /// A reward-model round (its accuracy), for a person.
+    fn reward_round(&mut self, _round: &RewardRound) {}
+    /// Where a person answers, if a person does.
+    fn url(&self) -> Option<String> {
+        None
+    }
 }
 
 /// A simulated teacher: answers every query at once from the segments' true rewards.
@@ -72,8 +80,11 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     let control = ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to control")?;
     let labels = ipc.message_publisher(&ipc.messages(&node, "labels", &qos)?)?;
     let report = Reporter::new(ipc, &node, &qos, "labeler")?;
+    // What the learner reports, for an answerer that shows it to a person.
+    let status_in = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?;
+    let events_in = ipc.messages(&node, "events", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to events")?;
     let kind = answerer.kind();
-    let mut status = LabelerStatus { kind: kind.clone(), pid: std::process::id(), ..Default::default() };
+    let mut status = LabelerStatus { kind: kind.clone(), url: answerer.url().unwrap_or_default(), pid: std::process::id(), ..Default::default() };
     ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) }))?;
     tracing::info!(%kind, "labeler ready");
     let mut seen: HashSet<u64> = HashSet::new();
@@ -98,6 +109,16 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
                 Ok(q) if seen.insert(q.id) => answerer.offer(q),
                 Ok(_) => {} // sent again after a Hello; already answered or waiting
                 Err(e) => tracing::error!("refused a query: {e}"),
+            }
+        }
+        while let Some(sample) = status_in.receive().map_err(iox).context("receiving status")? {
+            if let Ok(Status::Learner(l)) = wire::decode::<Status>(sample.payload()) {
+                answerer.learner_status(&l);
+            }
+        }
+        while let Some(sample) = events_in.receive().map_err(iox).context("receiving events")? {
+            if let Ok(Event::RewardRound(r)) = wire::decode::<Event>(sample.payload()) {
+                answerer.reward_round(&r);
             }
         }
         for (query, answer) in answerer.answers() {

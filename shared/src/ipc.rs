@@ -260,8 +260,9 @@ impl RunIpc {
             "control" => (2, qos.actor_ports() + Qos::READERS + 2, 4, 1),
             "queries" => (2, Qos::READERS + 2, 2048, 0),
             "labels" => (4, Qos::READERS, 2048, 0),
-            "status" => (qos.actor_ports() + 6, Qos::READERS, 64, 0),
-            "events" => (qos.actor_ports() + 6, Qos::READERS, 256, 0),
+            // Read by the launcher, the recorder, the labeler (and a restarted one), a replayer, tools.
+            "status" => (qos.actor_ports() + 6, Qos::READERS + 4, 64, 0),
+            "events" => (qos.actor_ports() + 6, Qos::READERS + 4, 256, 0),
             other => bail!("no message stream {other:?}"),
         };
         self.open::<u8, ()>(node, stream, publishers, subscribers, buffer, history, true)

@@ -218,6 +218,8 @@ pub struct ActorStatus {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct LabelerStatus {
     pub kind: String,
+    /// Where a person answers (the human labeler's page), else empty.
+    pub url: String,
     pub pid: u32,
     pub answered: u64,
     pub waiting: usize,
