@@ -6,3 +6,4 @@ mod binaries;
 mod learning;
 mod runtime;
 mod runlog;
+mod labeler;

@@ -189,3 +189,14 @@ impl StatusWatch {
         }
     }
 }
+
+/// One HTTP/1.1 request over a real socket to `addr` (`host:port`): (status, body).
+pub fn http(addr: &str, method: &str, path: &str, body: &str) -> Result<(u16, String)> {
+    use std::io::Read;
+    let mut s = std::net::TcpStream::connect(addr).with_context(|| format!("connecting to {addr}"))?;
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
+    let mut out = String::new();
+    s.read_to_string(&mut out)?;
+    let status = out.get(9..12).context("no HTTP status line")?.parse()?;
+    Ok((status, out.split("\r\n\r\n").nth(1).unwrap_or_default().to_string()))
+}

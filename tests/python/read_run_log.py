@@ -79,7 +79,10 @@ def main():
                 payload = data[layouts[topic]["header_bytes"]:]
                 report["weights"].append({"version": h["version"], "checksum_ok": fnv1a(payload) == h["checksum"], "words": len(payload) // 4})
             elif channel.message_encoding == "json":
-                report["json"].setdefault(topic, []).append(json.loads(data))
+                body = json.loads(data)
+                report["json"].setdefault(topic, []).append(body)
+                if topic == "/labels" and "Answer" in body:
+                    report.setdefault("answers", {})[str(body["Answer"]["query"])] = body["Answer"]["answer"]
     except McapError as e:
         report["ended_early"] = f"{type(e).__name__}: {e}"
     except struct.error as e:
