@@ -18,5 +18,7 @@ cargo test --release --workspace
 cargo bench --profile release -p cdp-shared --bench envs -- --quick
 # The PyTorch-eager column of the SAC benchmark appears after `deploy/setup.sh --torch-python`.
 cargo bench --profile release -p cdp-learner --bench sac -- --quick
-# iceoryx2 against memcpy, 1/2/4 actor processes against one process, the learner beside actors.
+# iceoryx2 against memcpy, 1/2/4 actor processes against one process, the learner and the recorder beside actors.
 cargo bench --profile release -p cdp-tests --bench runtime -- --quick
+# The web labeler: an answer on the page to the learner.
+cargo bench --profile release -p cdp-tests --bench labeler -- --quick
