@@ -189,9 +189,19 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     let node = ipc.node("test-foreign").unwrap();
     let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
     let status = ipc.message_publisher(&ipc.messages(&node, "status", &qos).unwrap()).unwrap();
-    std::thread::sleep(Duration::from_millis(1000));
+    let status_in = ipc.messages(&node, "status", &qos).unwrap().subscriber_builder().create().map_err(cdp_shared::ipc::iox).unwrap();
+    let events_in = ipc.messages(&node, "events", &qos).unwrap().subscriber_builder().create().map_err(cdp_shared::ipc::iox).unwrap();
+    use cdp_shared::runtime::Status;
+    use cdp_shared::wire::Event;
+    // Once the recorder reports (it listens), the foreign message; then its warning on the events stream.
+    let heard = |want: &dyn Fn() -> bool| assert!(cdp_shared::ipc::wait_for(Duration::from_secs(60), want), "the recorder never answered");
+    heard(&|| std::iter::from_fn(|| status_in.receive().unwrap()).any(|s| matches!(cdp_shared::wire::decode::<Status>(s.payload()), Ok(Status::Recorder(_)))));
     cdp_shared::ipc::send_bytes(&status, &[99, 0, 0, 0]).unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    heard(&|| std::iter::from_fn(|| events_in.receive().unwrap()).any(|s| matches!(cdp_shared::wire::decode::<Event>(s.payload()), Ok(Event::Log(_)))));
+    // Two more statuses, so the log holds its warning (written on its way back) for sure.
+    for _ in 0..2 {
+        heard(&|| std::iter::from_fn(|| status_in.receive().unwrap()).any(|s| matches!(cdp_shared::wire::decode::<Status>(s.payload()), Ok(Status::Recorder(_)))));
+    }
     signal(child.id(), libc::SIGTERM);
     assert!(child.wait().unwrap().success());
     let (ok, inspect, stderr) = inspect_json(&log);

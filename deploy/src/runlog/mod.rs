@@ -78,7 +78,8 @@ pub enum Topic {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct PolicyInfo {
     pub version: u64,
-    pub phase: wire::Phase,
+    /// The phase the weights act in (null for a code this build does not know).
+    pub phase: Option<wire::Phase>,
     /// FNV-1a of the weights, hex (a u64 does not fit a JSON number exactly).
     pub checksum: String,
     /// f32 words of the weights.
@@ -94,7 +95,7 @@ impl PolicyInfo {
     pub fn of(header: &PolicyHeader, words: usize, weights_kept: bool) -> Self {
         Self {
             version: header.version,
-            phase: wire::Phase::from_code(header.phase).unwrap_or(wire::Phase::Exploration),
+            phase: wire::Phase::from_code(header.phase).ok(),
             checksum: format!("{:#018x}", header.checksum),
             words,
             dims: header.dims[..(header.dims_len as usize).min(header.dims.len())].to_vec(),

@@ -361,6 +361,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     Ok(())
 }
 
+/// Phases run in the order of their codes (exploration, skill learning, evaluation).
 fn phase_order(p: Phase) -> u32 {
     p.code()
 }
