@@ -6,9 +6,10 @@
 //! start  cdp record -> OUT/run.mcap (runtime.record), and wait until it listens
 //! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
 //! loop:  status stream -> one progress line every few seconds
-//!        an actor or the labeler fails -> restart it (runtime.max_restarts)
+//!        a process fails -> restart it (runtime.max_restarts); a learner with
+//!                           --restart: its checkpoint and query journal, no label lost
 //!        the learner exits 0 -> the others stop on its word; print its table
-//!        the learner fails   -> stop the others; the error names it
+//!        restarts used up    -> stop the others; the error names the process and its log
 //!        Ctrl-C              -> SIGTERM to all, SIGKILL after a grace period
 //! end:   the figures of OUT/run.mcap into OUT/plots/ (cdp plot)
 //! OUT/processes.json: every process started, its restarts, how it ended, its last status.
@@ -92,6 +93,10 @@ impl Proc {
         let mut args = self.args.clone();
         if self.binary == "cdp-actor" {
             args.extend(["--incarnation".into(), self.restarts.to_string()]);
+        }
+        if self.binary == "cdp-learner" && self.restarts > 0 {
+            // Continue from its checkpoint and query journal (learner/src/serve.rs).
+            args.extend(["--restart".into(), "--incarnation".into(), self.restarts.to_string()]);
         }
         let child = Command::new(procs::binary(self.binary)?)
             .args(&args)
@@ -321,7 +326,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         procs.push(recorder);
     }
     let first = procs.len();
-    procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), false));
+    procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
     let mut labeler_args = common(&["run"]);
     if let Some(bind) = &args.human {
         labeler_args.extend(["--human".into(), "--bind".into(), bind.clone()]);
@@ -352,12 +357,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         for i in 0..procs.len() {
             let Some(exit) = procs[i].poll()? else { continue };
             let p = &mut procs[i];
-            if p.name == "learner" {
-                outcome = Some(if exit.success() {
-                    Ok(p.stdout.clone())
-                } else {
-                    Err(anyhow::anyhow!("the learner failed ({}); the end of {}:\n{}", describe(exit), p.log_path(&out).display(), p.log_tail(&out, 15)))
-                });
+            if p.name == "learner" && exit.success() {
+                outcome = Some(Ok(p.stdout.clone()));
                 break;
             }
             if exit.success() {

@@ -3,7 +3,9 @@
 //!
 //! ```text
 //! start:  Hello  (the learner sends its pending queries again)
-//! loop:   queries -> offer each unseen one to the answerer
+//! loop:   queries -> offer each unseen one to the answerer; one answered
+//!                    already (a restarted learner lost the answer): send it again
+//!         events  -> expired queries leave the answerer; reward rounds
 //!         answers -> to the learner at once
 //!         status  -> every runtime.status_every seconds
 //! until the learner says stop (or SIGINT / SIGTERM).
@@ -12,7 +14,7 @@
 //! The labeler knows queries and answers. The simulated teachers of SPEC 1.3
 //! are one [`Answerer`]; the human web page is another.
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -29,6 +31,8 @@ pub trait Answerer {
     fn offer(&mut self, query: Query);
     /// The answers ready now, each (query id, answer).
     fn answers(&mut self) -> Vec<(u64, Answer)>;
+    /// The learner stopped waiting for these queries (at exploration step `at_step`).
+    fn expire(&mut self, ids: &[u64], at_step: u64);
     /// Queries offered and not answered yet.
     fn waiting(&self) -> usize;
     /// The learner's newest status (labels used of the budget), for a person.
@@ -69,6 +73,10 @@ impl Answerer for Simulated {
     fn waiting(&self) -> usize {
         self.queue.len()
     }
+
+    fn expire(&mut self, ids: &[u64], _at_step: u64) {
+        self.queue.retain(|q| !ids.contains(&q.id));
+    }
 }
 
 
@@ -88,6 +96,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) }))?;
     tracing::info!(%kind, "labeler ready");
     let mut seen: HashSet<u64> = HashSet::new();
+    let mut given: HashMap<u64, Answer> = HashMap::new();
     let mut last_status = Instant::now();
     loop {
         if stop_requested() {
@@ -107,7 +116,13 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
             idle = false;
             match wire::decode::<Query>(sample.payload()) {
                 Ok(q) if seen.insert(q.id) => answerer.offer(q),
-                Ok(_) => {} // sent again after a Hello; already answered or waiting
+                // Sent again: by a restarted learner that lost our answer, or after our Hello.
+                Ok(q) => {
+                    if let Some(&answer) = given.get(&q.id) {
+                        tracing::info!(query = q.id, ?answer, "the learner asks again: sending the answer again");
+                        ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Answer { query: q.id, answer })).with_context(|| format!("sending the answer to query {} again", q.id))?;
+                    }
+                }
                 Err(e) => tracing::error!("refused a query: {e}"),
             }
         }
@@ -117,12 +132,18 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
             }
         }
         while let Some(sample) = events_in.receive().map_err(iox).context("receiving events")? {
-            if let Ok(Event::RewardRound(r)) = wire::decode::<Event>(sample.payload()) {
-                answerer.reward_round(&r);
+            match wire::decode::<Event>(sample.payload()) {
+                Ok(Event::RewardRound(r)) => answerer.reward_round(&r),
+                Ok(Event::Expired(e)) => {
+                    tracing::info!(count = e.ids.len(), at_step = e.at_step, "queries expired unanswered");
+                    answerer.expire(&e.ids, e.at_step);
+                }
+                _ => {}
             }
         }
         for (query, answer) in answerer.answers() {
             ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Answer { query, answer })).with_context(|| format!("sending the answer to query {query}"))?;
+            given.insert(query, answer);
             status.answered += 1;
         }
         if last_status.elapsed().as_secs_f64() >= settings.runtime.status_every {

@@ -7,6 +7,7 @@
 //! GET  /api/state    JSON: pending queries with their segments' states, answered, budget, rounds
 //! POST /api/answer   {"query": ID, "answer": "left" | "right" | "equal" | "skip"}
 //!                    200 taken | 400 malformed | 404 no such query | 409 answered already
+//!                    | 410 expired (the learner stopped waiting for it)
 //! ```
 //!
 //! The server runs on its own tokio runtime; the labeler loop (`serve.rs`)
@@ -54,6 +55,8 @@ struct Board {
     pending: BTreeMap<u64, Query>,
     /// Every answer given, by query id.
     answered: HashMap<u64, Answer>,
+    /// Queries the learner stopped waiting for: the exploration step they expired at.
+    expired: HashMap<u64, u64>,
     /// Answers not yet sent to the learner.
     outbox: Vec<(u64, Answer)>,
     labels_used: usize,
@@ -142,7 +145,7 @@ impl Answerer for Web {
 
     fn offer(&mut self, query: Query) {
         let mut b = self.board();
-        if !b.answered.contains_key(&query.id) {
+        if !b.answered.contains_key(&query.id) && !b.expired.contains_key(&query.id) {
             b.pending.insert(query.id, query);
         }
     }
@@ -153,6 +156,15 @@ impl Answerer for Web {
 
     fn waiting(&self) -> usize {
         self.board().pending.len()
+    }
+
+    fn expire(&mut self, ids: &[u64], at_step: u64) {
+        let mut b = self.board();
+        for id in ids {
+            if b.pending.remove(id).is_some() {
+                b.expired.insert(*id, at_step);
+            }
+        }
     }
 
     fn learner_status(&mut self, status: &LearnerStatus) {
@@ -252,6 +264,9 @@ async fn answer(State(app): State<App>, body: Result<Json<AnswerBody>, axum::ext
     if let Some(previous) = b.answered.get(&body.query) {
         return refuse(StatusCode::CONFLICT, format!("query {} was answered already ({previous:?})", body.query));
     }
+    if let Some(step) = b.expired.get(&body.query) {
+        return refuse(StatusCode::GONE, format!("query {} expired: the learner stopped waiting for it at exploration step {step}", body.query));
+    }
     if b.pending.remove(&body.query).is_none() {
         return refuse(StatusCode::NOT_FOUND, format!("no pending query {}", body.query));
     }
@@ -322,6 +337,15 @@ mod tests {
         // Sent again after a labeler Hello: an answered query is not shown again.
         web.offer(query(8));
         assert_eq!(web.waiting(), 1);
+
+        // The learner stops waiting for query 7: it leaves the page and its answer is refused.
+        web.expire(&[7], 1234);
+        assert_eq!(web.waiting(), 0);
+        let (code, text) = http(web.addr(), "POST", "/api/answer", "{\"query\": 7, \"answer\": \"left\"}", None);
+        assert!(code == 410 && text.contains("expired") && text.contains("1234"), "{code} {text}");
+        assert!(web.answers().is_empty());
+        web.offer(query(7));
+        assert_eq!(web.waiting(), 0, "an expired query came back");
     }
 
     #[test]

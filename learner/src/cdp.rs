@@ -50,6 +50,8 @@ pub enum Event {
     RewardFitted { round: usize, report: FitReport, labels_used: usize, region_states: usize, region_fraction: f64 },
     Discovered { report: VqReport, at_step: u64, on: String },
     PhaseChanged { phase: Phase, at_step: u64 },
+    /// Queries unanswered for `preference.expire_after` env steps, dropped.
+    QueriesExpired { ids: Vec<u64>, at_step: u64 },
 }
 
 /// Counters a progress line shows.
@@ -426,6 +428,7 @@ impl Learner {
     fn rounds(&mut self) -> Result<()> {
         let s = self.config.schedule.clone();
         let p = self.config.preference.clone();
+        self.expire_queries();
         while self.st.explore_steps >= self.st.next_reward_round && self.st.next_reward_round <= s.explore_steps {
             self.st.next_reward_round += s.reward_every;
             if self.config.method.uses_preferences() && self.st.labels_used + self.st.pending.len() < p.budget {
@@ -490,6 +493,58 @@ impl Learner {
         self.st.reward_rounds += 1;
         self.events.push(Event::QueriesAsked { round: self.st.reward_rounds, count: n, at_step: self.st.explore_steps });
         Ok(())
+    }
+
+    /// Drop the queries unanswered for `preference.expire_after` env steps.
+    fn expire_queries(&mut self) {
+        let after = self.config.preference.expire_after;
+        if after == 0 {
+            return;
+        }
+        let now = self.st.explore_steps;
+        let (expired, kept): (Vec<Pending>, Vec<Pending>) = std::mem::take(&mut self.st.pending).into_iter().partition(|p| now >= p.query.asked_at + after);
+        self.st.pending = kept;
+        if !expired.is_empty() {
+            let ids: Vec<u64> = expired.iter().map(|p| p.query.id).collect();
+            tracing::info!(count = ids.len(), at_step = now, "queries expired unanswered");
+            self.events.push(Event::QueriesExpired { ids, at_step: now });
+        }
+    }
+
+    /// Take back what a served run's journal holds beyond this learner's state
+    /// (a fresh learner, or one restored from an older checkpoint): queries
+    /// asked since become pending again (to be handed out once more), then
+    /// answers and expiries apply as they did. Returns the labels taken.
+    pub fn replay_journal(&mut self, entries: &[crate::journal::Entry]) -> Result<usize> {
+        use crate::journal::Entry;
+        let mut labels = 0;
+        let mut round_at = None; // the step of the last round replayed (one round asks at one step)
+        for entry in entries {
+            match entry {
+                Entry::Asked(q) if q.id >= self.st.next_query_id => {
+                    // The round that asked it ran (a round runs when explore_steps reaches it).
+                    let s = &self.config.schedule;
+                    while self.st.next_reward_round <= q.asked_at && self.st.next_reward_round <= s.explore_steps {
+                        self.st.next_reward_round += s.reward_every;
+                    }
+                    if round_at != Some(q.asked_at) {
+                        round_at = Some(q.asked_at);
+                        self.st.reward_rounds += 1;
+                    }
+                    self.st.next_query_id = q.id + 1;
+                    self.st.pending.push(Pending { query: q.clone(), sent: false });
+                }
+                Entry::Asked(_) => {} // in this state already
+                Entry::Answered { query, answer } => {
+                    if self.st.pending.iter().any(|p| p.query.id == *query) {
+                        self.answer(*query, *answer)?;
+                        labels += 1;
+                    }
+                }
+                Entry::Expired { query } => self.st.pending.retain(|p| p.query.id != *query),
+            }
+        }
+        Ok(labels)
     }
 
     /// The queries not yet handed out (each once); they stay pending until answered.
@@ -687,6 +742,7 @@ impl Learner {
                 W::Discovery(DiscoveryRound { round: self.st.discovery_rounds, at_step: *at_step, samples: report.samples, codes_used: report.codes_used, on: on.clone() }),
                 W::Region(self.region_snapshot(SNAPSHOT_STATES, "discovery")?),
             ],
+            Event::QueriesExpired { ids, at_step } => vec![W::Expired(cdp_shared::wire::QueriesExpired { ids: ids.clone(), at_step: *at_step })],
             Event::QueriesAsked { .. } | Event::PhaseChanged { .. } => Vec::new(),
         })
     }
@@ -888,5 +944,67 @@ mod tests {
         let q = &qs[2];
         assert_eq!((q.left.obs.len(), q.left.true_rewards.len()), (20, 10));
         assert_eq!(q.left.true_rewards[0], -q.left.obs[0]);
+    }
+
+    #[test]
+    fn unanswered_queries_expire_and_free_their_budget() {
+        let mut l = fitted_learner(crate::config::Method::Cdp);
+        l.config.preference.expire_after = 100;
+        l.ask_queries().unwrap();
+        let asked_at = l.st.explore_steps;
+        let qs = l.take_queries();
+        l.answer(qs[0].id, Answer::Left).unwrap();
+        l.st.explore_steps = asked_at + 99;
+        l.expire_queries();
+        assert_eq!(l.pending_queries(), 127, "expired a step early");
+        l.st.explore_steps = asked_at + 100;
+        l.expire_queries();
+        assert_eq!((l.pending_queries(), l.st.labels_used), (0, 1));
+        let Some(Event::QueriesExpired { ids, at_step }) = l.events.last() else { panic!("no expiry event: {:?}", l.events.last()) };
+        assert_eq!((ids.len(), ids[0], *at_step), (127, qs[1].id, asked_at + 100));
+        assert!(l.answer(qs[1].id, Answer::Right).is_err(), "an expired query took an answer");
+    }
+
+    /// A learner that died after a checkpoint comes back with every label
+    /// and every waiting query from the journal, and asks no id twice.
+    #[test]
+    fn the_journal_brings_back_answers_and_waiting_queries() {
+        use crate::journal::Entry;
+        let mut l = fitted_learner(crate::config::Method::Cdp);
+        let dir = std::env::temp_dir().join(format!("cdp-journal-learner-{}", std::process::id()));
+        l.st.next_reward_round = 40; // the round at step 40 is the one after the checkpoint
+        l.save(&dir, serde_json::Value::Null).unwrap();
+        let (labels, prefs, rounds) = (l.st.labels_used, l.prefs.len(), l.st.reward_rounds);
+        // After the checkpoint: a round asked at step 40, three answers (one a skip), one expiry.
+        l.st.explore_steps = 40;
+        l.ask_queries().unwrap();
+        let qs = l.take_queries();
+        let mut journal: Vec<Entry> = qs.iter().cloned().map(Entry::Asked).collect();
+        journal.extend([
+            Entry::Answered { query: qs[0].id, answer: Answer::Left },
+            Entry::Answered { query: qs[1].id, answer: Answer::Skip },
+            Entry::Answered { query: qs[2].id, answer: Answer::Right },
+            Entry::Expired { query: qs[3].id },
+            Entry::Answered { query: qs[0].id, answer: Answer::Right }, // a duplicate: not taken twice
+        ]);
+        let mut back = fitted_learner(crate::config::Method::Cdp);
+        back.restore(&dir).unwrap();
+        assert_eq!(back.replay_journal(&journal).unwrap(), 3);
+        assert_eq!((back.st.labels_used, back.prefs.len()), (labels + 3, prefs + 2));
+        assert_eq!(back.prefs.y0[prefs..], [1.0, 0.0]);
+        assert_eq!(back.pending_queries(), qs.len() - 4);
+        assert_eq!(back.st.next_query_id, qs.last().unwrap().id + 1);
+        assert_eq!(back.st.reward_rounds, rounds + 1);
+        assert_eq!(back.st.next_reward_round, 40 + back.config.schedule.reward_every, "the round of step 40 would run again");
+        let again = back.take_queries();
+        assert_eq!(again.iter().map(|q| q.id).collect::<Vec<_>>(), qs[4..].iter().map(|q| q.id).collect::<Vec<_>>());
+        assert_eq!(again[0].left.obs, qs[4].left.obs, "a waiting query came back changed");
+        // The same journal again (a second crash before any news): nothing changes.
+        let mut twice = fitted_learner(crate::config::Method::Cdp);
+        twice.restore(&dir).unwrap();
+        twice.replay_journal(&journal).unwrap();
+        twice.replay_journal(&journal).unwrap();
+        assert_eq!((twice.st.labels_used, twice.pending_queries()), (labels + 3, qs.len() - 4));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

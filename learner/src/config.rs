@@ -110,6 +110,10 @@ pub struct PreferenceConfig {
     pub selection: QuerySelection,
     /// Candidate pairs per query for disagreement / entropy selection.
     pub pool_factor: usize,
+    /// Exploration env steps a query waits for its answer before the learner
+    /// drops it (0: forever). Expired queries do not count against the budget;
+    /// the next round asks new ones. For a person who may step away.
+    pub expire_after: u64,
 }
 
 /// `[reward]`: the coefficients of eq. 12.
@@ -240,7 +244,7 @@ impl Schedule {
 
 impl Default for PreferenceConfig {
     fn default() -> Self {
-        Self { beta: 0.75, segment_len: 50, queries_per_round: 128, budget: 1400, selection: QuerySelection::Uniform, pool_factor: 10 }
+        Self { beta: 0.75, segment_len: 50, queries_per_round: 128, budget: 1400, selection: QuerySelection::Uniform, pool_factor: 10, expire_after: 0 }
     }
 }
 

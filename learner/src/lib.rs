@@ -25,6 +25,7 @@ pub mod density;
 pub mod device;
 pub mod eval;
 pub mod inproc;
+pub mod journal;
 pub mod nn;
 pub mod region;
 pub mod replay;

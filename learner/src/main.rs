@@ -59,12 +59,20 @@ enum Command {
         /// The run's id: letters, digits, '-', '_' (its iceoryx2 services are private to it).
         #[arg(long)]
         run_id: String,
-        /// Folder for eval.json and runtime.json.
+        /// Folder for eval.json, runtime.json, the query journal (queries.jsonl)
+        /// and the checkpoint (every schedule.checkpoint_every env steps).
         #[arg(long, default_value = "runs/serve")]
         out: PathBuf,
         /// Override a config field (as for train).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
+        /// Continue the run in --out after its learner died: restore OUT/checkpoint
+        /// if there is one, then take back every query and answer of OUT/queries.jsonl.
+        #[arg(long)]
+        restart: bool,
+        /// Times this run's learner was started before (`cdp run` counts them).
+        #[arg(long, default_value_t = 0)]
+        incarnation: u32,
     },
     /// Check a configuration (with overrides) and write it whole: every field
     /// explicit, the file every process of a `cdp run` reads.
@@ -120,10 +128,11 @@ fn run() -> Result<()> {
             print!("{}", eval::table(&summary.eval));
             println!("wall clock {:.1} s", summary.wall_seconds);
         }
-        Command::Serve { config, run_id, out, sets } => {
+        Command::Serve { config, run_id, out, sets, restart, incarnation } => {
             cdp_shared::runtime::install_stop_signals();
             let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
-            let summary = cdp_learner::serve::serve(cfg, &cdp_learner::serve::ServeOptions { run_id: run_id.clone(), out_dir: out })
+            let options = cdp_learner::serve::ServeOptions { run_id: run_id.clone(), out_dir: out, restart, incarnation };
+            let summary = cdp_learner::serve::serve(cfg, &options)
                 .with_context(|| format!("learner of run {run_id}"))?;
             print!("{}", eval::table(&summary.eval));
             println!("wall clock {:.1} s", summary.wall_seconds);

@@ -10,9 +10,17 @@
 //!        policy       -> weights when the phase changes and every runtime.policy_every updates
 //!        status       -> every runtime.status_every seconds (with the last SAC losses)
 //!        events       -> each reward round and discovery (with a region snapshot), warnings
+//! journal     -> every query handed out, answer and expiry, to OUT/queries.jsonl
+//! checkpoint  -> OUT/checkpoint every schedule.checkpoint_every env steps
 //! in evaluation: collect K x eval_episodes deterministic episodes from the
 //! actors, score them (eval::score), write eval.json (and send it as an event), publish stop.
 //! ```
+//!
+//! Restarted (`--restart`, by `cdp run` after a crash), it takes back its
+//! checkpoint if it wrote one, then the journal on top: the answered labels
+//! all count, the queries still waiting are handed out again (the labeler
+//! re-sends the answers it gave that never arrived), and its policy versions
+//! start above any of the last incarnation's.
 //!
 //! The learner knows shapes, not env internals: the spec comes from the
 //! config, everything else from the batches.
@@ -30,14 +38,25 @@ use crate::cdp::Learner;
 use crate::config::RunConfig;
 use crate::eval::{self, EvalRollouts};
 use crate::inproc::RunSummary;
+use crate::journal::{Entry, Journal};
 use crate::replay::Transition;
 
 /// How to serve, besides the configuration.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
     pub run_id: String,
-    /// Where eval.json and runtime.json go.
+    /// Where eval.json, runtime.json, the journal and the checkpoint go.
     pub out_dir: PathBuf,
+    /// Continue the run of `out_dir` after a crash (checkpoint and journal).
+    pub restart: bool,
+    /// How many times this run's learner was started before.
+    pub incarnation: u32,
+}
+
+/// Policy versions of incarnation `i` start here, above every earlier one's
+/// (the actors take only newer versions).
+fn version_base(incarnation: u32) -> u64 {
+    u64::from(incarnation) << 40
 }
 
 struct Ports {
@@ -137,6 +156,23 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     config.schedule.num_envs = rt.actors * rt.envs_per_actor;
     let spec = config.env.spec().context("reading the env's shapes")?;
     let mut learner = Learner::new(config.clone(), spec.clone(), device)?;
+    std::fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
+    let checkpoint_dir = options.out_dir.join("checkpoint");
+    let journal_path = options.out_dir.join("queries.jsonl");
+    let mut journaled = 0u64; // queries below this id are in the journal already
+    let mut journal = if options.restart {
+        if checkpoint_dir.join("meta.json").exists() {
+            learner.restore(&checkpoint_dir)?;
+            tracing::info!(checkpoint = %checkpoint_dir.display(), step = learner.progress().explore_steps + learner.progress().skill_steps, "restarted from the checkpoint");
+        }
+        let (journal, entries) = Journal::reopen(&journal_path)?;
+        let labels = learner.replay_journal(&entries).with_context(|| format!("taking back the journal {}", journal_path.display()))?;
+        journaled = entries.iter().filter_map(|e| if let Entry::Asked(q) = e { Some(q.id + 1) } else { None }).max().unwrap_or(0);
+        tracing::info!(entries = entries.len(), labels, labels_used = learner.progress().labels_used, pending = learner.pending_queries(), "took back the query journal");
+        journal
+    } else {
+        Journal::create(&journal_path)?
+    };
     let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
     let layout = wire::BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
     let policy_words = learner.policy_weights(Phase::Exploration).1.len().max(learner.policy_weights(Phase::SkillLearning).1.len());
@@ -159,7 +195,8 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     tracing::info!(run = %options.run_id, actors = rt.actors, envs = config.schedule.num_envs, "learner ready");
 
     let total_steps = config.schedule.explore_steps + config.schedule.skill_steps;
-    let mut version = 0u64;
+    let mut version = version_base(options.incarnation);
+    let mut last_checkpoint = learner.progress().explore_steps + learner.progress().skill_steps;
     let mut published = (None::<Phase>, 0u64); // (phase, updates at publish)
     let mut intake = Intake::default();
     intake.status.total_steps = total_steps;
@@ -199,8 +236,9 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 tracing::error!(actor = h.actor, "refused a transition batch: {e}");
                 continue;
             }
-            // Every actor incarnation counts from 0: a batch lost before its first one counts too.
-            let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(0);
+            // Every actor incarnation counts from 0: a batch lost before its first one
+            // counts too (for a restarted learner, from the first batch it sees).
+            let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(if options.restart { h.seq } else { 0 });
             intake.status.batches_lost += h.seq.saturating_sub(*expected);
             *expected = h.seq + 1;
             *intake.taken.entry((h.actor, h.incarnation)).or_insert(0) += 1;
@@ -213,7 +251,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             for i in 0..l.count {
                 trs.push(l.read(sample.payload(), i).with_context(|| format!("batch {} of actor {}", h.seq, h.actor))?);
             }
-            if h.policy_version > 0 {
+            if h.policy_version > version_base(options.incarnation) {
                 let lag = version.saturating_sub(h.policy_version);
                 intake.lag_sum += lag as f64;
                 intake.lag_n += 1;
@@ -235,11 +273,10 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                     tracing::info!(%labeler, pending = learner.pending_queries(), "a labeler started; sending the pending queries again");
                     learner.resend_pending();
                 }
-                Ok(LabelerMsg::Answer { query, answer }) => {
-                    if let Err(e) = learner.answer(query, answer) {
-                        tracing::warn!("ignored an answer: {e:#}");
-                    }
-                }
+                Ok(LabelerMsg::Answer { query, answer }) => match learner.answer(query, answer) {
+                    Ok(()) => journal.write(&Entry::Answered { query, answer })?,
+                    Err(e) => tracing::warn!("ignored an answer: {e:#}"),
+                },
                 Err(e) => tracing::error!("refused a labeler message: {e}"),
             }
         }
@@ -247,11 +284,18 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         // Learning.
         for event in learner.train()? {
             tracing::info!(?event, "learner");
+            if let crate::cdp::Event::QueriesExpired { ids, .. } = &event {
+                ids.iter().try_for_each(|&query| journal.write(&Entry::Expired { query }))?;
+            }
             for record in learner.record_of(&event)? {
                 ports.report.event(&record)?;
             }
         }
         for q in learner.take_queries() {
+            if q.id >= journaled {
+                journal.write(&Entry::Asked(q.clone()))?;
+                journaled = q.id + 1;
+            }
             ipc::send_bytes(&ports.queries, &wire::encode(&q)).with_context(|| format!("sending query {}", q.id))?;
         }
         if learner.phase() != phase {
@@ -266,6 +310,15 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 publish(phase, &learner, &mut version)?;
                 published = (Some(phase), updates);
             }
+        }
+
+        let p = learner.progress();
+        let step = p.explore_steps + p.skill_steps;
+        let every = config.schedule.checkpoint_every;
+        if every > 0 && phase != Phase::Evaluation && step >= last_checkpoint + every {
+            learner.save(&checkpoint_dir, serde_json::Value::Null)?;
+            last_checkpoint = step;
+            tracing::info!(step, dir = %checkpoint_dir.display(), "checkpoint written");
         }
 
         // Status.

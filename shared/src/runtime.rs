@@ -33,7 +33,7 @@ pub struct RuntimeConfig {
     pub policy_every: u64,
     /// Seconds between status messages of each process.
     pub status_every: f64,
-    /// Times the launcher restarts a failed actor or labeler before giving up.
+    /// Times the launcher restarts a failed actor, labeler or learner (each) before giving up.
     pub max_restarts: usize,
     /// Start the recorder: every stream of the run into OUT/run.mcap.
     pub record: bool,

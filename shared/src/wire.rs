@@ -611,6 +611,16 @@ pub enum Event {
     Region(RegionSnapshot),
     Evaluation(EvaluationReport),
     Log(LogLine),
+    Expired(QueriesExpired),
+}
+
+/// Queries the learner stopped waiting for (`preference.expire_after`): an
+/// answer to one of them is refused. They do not count against the budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct QueriesExpired {
+    pub ids: Vec<u64>,
+    /// Exploration env steps when they expired.
+    pub at_step: u64,
 }
 
 /// One fit of the reward model (paper eqs. 4-5) and the region it implies (eq. 6).

@@ -16,6 +16,7 @@
 //! /events/discovery  json       discriminator training                 DiscoveryRound
 //! /events/region     json       buffer states with r_hat and skill     RegionSnapshot
 //! /events/evaluation json       the run's eval.json                    (an object)
+//! /events/expired    json       queries the learner stopped waiting for QueriesExpired
 //! /log               json       a warning or error of any process      LogLine
 //! metadata cdp.run              run id, protocol, cdp version, the whole configuration (TOML)
 //! ```
@@ -41,7 +42,7 @@ pub mod replay;
 pub mod write;
 
 use cdp_shared::runtime::{ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus};
-use cdp_shared::wire::{self, BatchHeader, Control, DiscoveryRound, LabelerMsg, LogLine, LogRecord, PolicyHeader, Query, RegionSnapshot, RewardRound};
+use cdp_shared::wire::{self, BatchHeader, Control, DiscoveryRound, LabelerMsg, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RegionSnapshot, RewardRound};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -71,6 +72,7 @@ pub enum Topic {
     Discovery,
     Region,
     Evaluation,
+    Expired,
     Log,
 }
 
@@ -106,7 +108,7 @@ impl PolicyInfo {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 15] = [
+    pub const ALL: [Topic; 16] = [
         Topic::Transitions,
         Topic::Policy,
         Topic::PolicyWeights,
@@ -121,6 +123,7 @@ impl Topic {
         Topic::Discovery,
         Topic::Region,
         Topic::Evaluation,
+        Topic::Expired,
         Topic::Log,
     ];
 
@@ -140,6 +143,7 @@ impl Topic {
             Topic::Discovery => "/events/discovery",
             Topic::Region => "/events/region",
             Topic::Evaluation => "/events/evaluation",
+            Topic::Expired => "/events/expired",
             Topic::Log => "/log",
         }
     }
@@ -180,6 +184,7 @@ impl Topic {
             Topic::Discovery => ("cdp.DiscoveryRound", "jsonschema", json::<DiscoveryRound>()),
             Topic::Region => ("cdp.RegionSnapshot", "jsonschema", json::<RegionSnapshot>()),
             Topic::Evaluation => ("cdp.Evaluation", "jsonschema", EVALUATION_SCHEMA.as_bytes().to_vec()),
+            Topic::Expired => ("cdp.QueriesExpired", "jsonschema", json::<QueriesExpired>()),
             Topic::Log => ("cdp.LogLine", "jsonschema", json::<LogLine>()),
         }
     }

@@ -229,6 +229,7 @@ fn write_event(log: &mut LogWriter, event: &Event) -> Result<()> {
         // The report itself, so a reader sees eval.json's fields directly.
         Event::Evaluation(e) => (Topic::Evaluation, e.json.as_bytes().to_vec()),
         Event::Log(e) => (Topic::Log, json(e)),
+        Event::Expired(e) => (Topic::Expired, json(e)),
     };
     log.write(topic, now_ns(), &body)
 }
