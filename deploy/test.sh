@@ -14,6 +14,8 @@ cd "$repo"
 command -v cargo >/dev/null || { echo "test.sh: cargo is not on PATH (install Rust with rustup)" >&2; exit 1; }
 bash deploy/setup.sh
 cargo build --release --workspace --all-targets
+# The browser test drives the web labeler in Debian's chromium (installed here if missing).
+bash deploy/browser.sh
 cargo test --release --workspace
 cargo bench --profile release -p cdp-shared --bench envs -- --quick
 # The PyTorch-eager column of the SAC benchmark appears after `deploy/setup.sh --torch-python`.

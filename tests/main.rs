@@ -7,3 +7,4 @@ mod learning;
 mod runtime;
 mod runlog;
 mod labeler;
+mod browser;

@@ -190,13 +190,41 @@ impl StatusWatch {
     }
 }
 
-/// One HTTP/1.1 request over a real socket to `addr` (`host:port`): (status, body).
+/// One HTTP/1.1 request over a real socket to `addr` (`host:port`): (status,
+/// body). The body is read to its Content-Length (chromedriver says
+/// `Connection: close` and keeps the socket open), else to the end.
 pub fn http(addr: &str, method: &str, path: &str, body: &str) -> Result<(u16, String)> {
-    use std::io::Read;
+    use std::io::{BufRead, BufReader, Read};
     let mut s = std::net::TcpStream::connect(addr).with_context(|| format!("connecting to {addr}"))?;
+    s.set_read_timeout(Some(std::time::Duration::from_secs(60)))?;
     write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
-    let mut out = String::new();
-    s.read_to_string(&mut out)?;
-    let status = out.get(9..12).context("no HTTP status line")?.parse()?;
-    Ok((status, out.split("\r\n\r\n").nth(1).unwrap_or_default().to_string()))
+    let mut r = BufReader::new(s);
+    let mut line = String::new();
+    r.read_line(&mut line).with_context(|| format!("{method} {path}: reading the status line"))?;
+    let status = line.get(9..12).with_context(|| format!("{method} {path}: no HTTP status line in {line:?}"))?.parse()?;
+    let mut length = None;
+    loop {
+        line.clear();
+        r.read_line(&mut line)?;
+        let header = line.trim_end();
+        if header.is_empty() {
+            break;
+        }
+        if let Some((name, value)) = header.split_once(':') {
+            if name.eq_ignore_ascii_case("content-length") {
+                length = Some(value.trim().parse::<usize>().with_context(|| format!("a Content-Length of {value:?}"))?);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    match length {
+        Some(n) => {
+            out.resize(n, 0);
+            r.read_exact(&mut out).with_context(|| format!("{method} {path}: reading {n} bytes of body"))?;
+        }
+        None => {
+            r.read_to_end(&mut out)?;
+        }
+    }
+    Ok((status, String::from_utf8(out).with_context(|| format!("{method} {path}: a body that is not UTF-8"))?))
 }

@@ -64,8 +64,13 @@ fn run() -> Result<()> {
             let ipc = cdp_shared::ipc::RunIpc::new(&run_id)?;
             let status = if human {
                 let spec = settings.env.spec().context("the env's shapes, to draw its segments")?;
-                let env = web::EnvView { name: spec.name.clone(), state_dim: spec.state_dim };
-                let page = web::Web::start(web::WebConfig { bind, token }, env)?;
+                let side_view = match &settings.env {
+                    cdp_shared::env::EnvConfig::HalfCheetah(c) => Some(cdp_shared::env::SideView::new(c).context("the cheetah's side view")?),
+                    _ => None,
+                };
+                let limbs = side_view.as_ref().map(|v| v.limbs().to_vec()).unwrap_or_default();
+                let env = web::EnvView { name: spec.name.clone(), state_dim: spec.state_dim, dt: spec.dt, limbs };
+                let page = web::Web::start(web::WebConfig { bind, token }, env, side_view)?;
                 tracing::info!(url = %page.url(), "human labeler: answer the queries on this page");
                 serve::serve(&ipc, &settings, page)
             } else {

@@ -15,6 +15,11 @@
 //! leaves for the learner on the loop's next turn (a few milliseconds).
 //! Answers stay on the board: a reloaded page shows the same state.
 //!
+//! HalfCheetah segments come with their side view: for each state, the
+//! model's capsules placed by MuJoCo's forward kinematics
+//! (`cdp_shared::env::SideView`), computed here when the query arrives;
+//! the page animates them.
+//!
 //! Bound to a loopback address the page is open; bound to any other address
 //! every request needs the access token (`?token=` or `Authorization:
 //! Bearer`), which is generated and printed with the address if none is given.
@@ -30,6 +35,8 @@ use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
+use cdp_shared::env::half_cheetah::Limb;
+use cdp_shared::env::SideView;
 use cdp_shared::runtime::LearnerStatus;
 use cdp_shared::teacher::Answer;
 use cdp_shared::wire::{Query, RewardRound};
@@ -45,7 +52,14 @@ pub struct EnvView {
     /// `nav2d` or `half_cheetah`.
     pub name: String,
     pub state_dim: usize,
+    /// Seconds per env step (the animation's frame time).
+    pub dt: f64,
+    /// The side view's capsules (HalfCheetah; empty for other envs).
+    pub limbs: Vec<Limb>,
 }
+
+/// Each limb's `[x0, z0, x1, z1]` per frame of a segment.
+type Frames = Vec<Vec<[f32; 4]>>;
 
 /// Everything the page shows, shared by the server and the labeler loop.
 #[derive(Debug, Default)]
@@ -53,6 +67,8 @@ struct Board {
     env: Option<EnvView>,
     /// Queries waiting for a person, by id (oldest first).
     pending: BTreeMap<u64, Query>,
+    /// The side view of each pending query's (left, right) segment.
+    frames: HashMap<u64, (Frames, Frames)>,
     /// Every answer given, by query id.
     answered: HashMap<u64, Answer>,
     /// Queries the learner stopped waiting for: the exploration step they expired at.
@@ -79,6 +95,7 @@ impl App {
 /// The web labeler: serves the page while the labeler loop runs.
 pub struct Web {
     board: Arc<Mutex<Board>>,
+    side_view: Option<SideView>,
     addr: SocketAddr,
     token: Option<String>,
     _runtime: tokio::runtime::Runtime,
@@ -93,8 +110,9 @@ pub struct WebConfig {
 }
 
 impl Web {
-    /// Start serving on `config.bind` (port 0: any free port).
-    pub fn start(config: WebConfig, env: EnvView) -> Result<Self> {
+    /// Start serving on `config.bind` (port 0: any free port); segments are
+    /// drawn with `side_view` when given (its limbs must be `env.limbs`).
+    pub fn start(config: WebConfig, env: EnvView, side_view: Option<SideView>) -> Result<Self> {
         let token = match config.token {
             Some(t) if t.is_empty() => anyhow::bail!("an empty access token protects nothing"),
             Some(t) => Some(t),
@@ -117,7 +135,7 @@ impl Web {
                 tracing::error!("the web labeler stopped serving: {e}");
             }
         });
-        Ok(Self { board, addr, token, _runtime: runtime })
+        Ok(Self { board, side_view, addr, token, _runtime: runtime })
     }
 
     /// The address it listens on.
@@ -144,8 +162,19 @@ impl Answerer for Web {
     }
 
     fn offer(&mut self, query: Query) {
+        let frames = self.side_view.as_mut().map(|view| -> Result<(Frames, Frames)> {
+            let side = |view: &mut SideView, states: &[f32], which: &str| view.frames(states).with_context(|| format!("the {which} segment of query {}", query.id));
+            Ok((side(view, &query.left.states, "left")?, side(view, &query.right.states, "right")?))
+        });
         let mut b = self.board();
         if !b.answered.contains_key(&query.id) && !b.expired.contains_key(&query.id) {
+            match frames {
+                Some(Ok(f)) => {
+                    b.frames.insert(query.id, f);
+                }
+                Some(Err(e)) => tracing::error!("no side view: {e:#}"),
+                None => {}
+            }
             b.pending.insert(query.id, query);
         }
     }
@@ -161,6 +190,7 @@ impl Answerer for Web {
     fn expire(&mut self, ids: &[u64], at_step: u64) {
         let mut b = self.board();
         for id in ids {
+            b.frames.remove(id);
             if b.pending.remove(id).is_some() {
                 b.expired.insert(*id, at_step);
             }
@@ -217,6 +247,9 @@ async fn page() -> Html<&'static str> {
 struct PageSegment<'a> {
     /// `len * state_dim` states.
     states: &'a [f32],
+    /// The side view per state (HalfCheetah).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    frames: Option<&'a Frames>,
 }
 
 #[derive(Serialize)]
@@ -242,7 +275,15 @@ async fn state(State(app): State<App>) -> Response {
     let pending = b
         .pending
         .values()
-        .map(|q| PageQuery { id: q.id, asked_at: q.asked_at, left: PageSegment { states: &q.left.states }, right: PageSegment { states: &q.right.states } })
+        .map(|q| {
+            let frames = b.frames.get(&q.id);
+            PageQuery {
+                id: q.id,
+                asked_at: q.asked_at,
+                left: PageSegment { states: &q.left.states, frames: frames.map(|f| &f.0) },
+                right: PageSegment { states: &q.right.states, frames: frames.map(|f| &f.1) },
+            }
+        })
         .collect();
     let body = PageState { env: &b.env, pending, answered: b.answered.len(), labels_used: b.labels_used, budget: b.budget, rounds: &b.rounds };
     Json(body).into_response()
@@ -270,6 +311,7 @@ async fn answer(State(app): State<App>, body: Result<Json<AnswerBody>, axum::ext
     if b.pending.remove(&body.query).is_none() {
         return refuse(StatusCode::NOT_FOUND, format!("no pending query {}", body.query));
     }
+    b.frames.remove(&body.query);
     b.answered.insert(body.query, body.answer);
     b.outbox.push((body.query, body.answer));
     tracing::info!(query = body.query, answer = ?body.answer, "answered on the page");
@@ -299,7 +341,8 @@ mod tests {
     }
 
     fn start(bind: &str, token: Option<&str>) -> Web {
-        Web::start(WebConfig { bind: bind.parse().unwrap(), token: token.map(String::from) }, EnvView { name: "nav2d".into(), state_dim: 2 }).unwrap()
+        let env = EnvView { name: "nav2d".into(), state_dim: 2, dt: 0.1, limbs: Vec::new() };
+        Web::start(WebConfig { bind: bind.parse().unwrap(), token: token.map(String::from) }, env, None).unwrap()
     }
 
     #[test]

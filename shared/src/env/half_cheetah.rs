@@ -267,6 +267,86 @@ impl VecEnv for HalfCheetah {
     }
 }
 
+/// A capsule of the cheetah's side view: its radius and colour (from the model).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Limb {
+    pub radius: f32,
+    /// `#rrggbb`.
+    pub color: String,
+}
+
+/// The cheetah seen from its side (the world's x-z plane): each capsule geom
+/// of the model placed by MuJoCo's forward kinematics for a given qpos. No
+/// rendering context is needed: the page draws the segments it gets.
+pub struct SideView {
+    data: MjData<Arc<MjModel>>,
+    /// (geom index, half length) of each capsule.
+    capsules: Vec<(usize, f64)>,
+    limbs: Vec<Limb>,
+}
+
+impl SideView {
+    /// The view of `config`'s model.
+    pub fn new(config: &HalfCheetahConfig) -> Result<Self, EnvError> {
+        let path = config.xml_path()?;
+        let model_err = |message: String| EnvError::Model { env: "half_cheetah".into(), path: path.display().to_string(), message };
+        let model = Arc::new(MjModel::from_xml(&path).map_err(|e| model_err(e.to_string()))?);
+        if (model.ffi().nq as usize, model.ffi().nv as usize) != (NQ, NV) {
+            return Err(model_err(format!("expected nq = {NQ}, nv = {NV} to read states of qpos ++ qvel")));
+        }
+        let mut capsules = Vec::new();
+        let mut limbs = Vec::new();
+        for (g, ty) in model.geom_type().iter().enumerate() {
+            if *ty == mujoco_rs::prelude::MjtGeomBase::mjGEOM_CAPSULE {
+                let [radius, half, _] = model.geom_size()[g];
+                let [r, gr, b, _] = model.geom_rgba()[g];
+                let hex = |c: f32| (c.clamp(0.0, 1.0) * 255.0).round() as u8;
+                capsules.push((g, half));
+                limbs.push(Limb { radius: radius as f32, color: format!("#{:02x}{:02x}{:02x}", hex(r), hex(gr), hex(b)) });
+            }
+        }
+        if capsules.is_empty() {
+            return Err(model_err("no capsule geoms to draw".into()));
+        }
+        let data = MjData::try_new(model).map_err(|e| model_err(e.to_string()))?;
+        Ok(Self { data, capsules, limbs })
+    }
+
+    /// The capsules drawn, in the order of each frame's segments.
+    pub fn limbs(&self) -> &[Limb] {
+        &self.limbs
+    }
+
+    /// One frame per state of `states` (`len * 18`, qpos ++ qvel): for each
+    /// limb its axis from end to end, `[x0, z0, x1, z1]` in metres.
+    pub fn frames(&mut self, states: &[f32]) -> Result<Vec<Vec<[f32; 4]>>, EnvError> {
+        let dim = NQ + NV;
+        if states.len() % dim != 0 {
+            return Err(EnvError::BufferShape { env: "half_cheetah".into(), what: "states (18 per frame)", got: states.len(), expected: states.len().div_ceil(dim) * dim });
+        }
+        let mut frames = Vec::with_capacity(states.len() / dim);
+        for state in states.chunks_exact(dim) {
+            for (q, s) in self.data.qpos_mut().iter_mut().zip(&state[..NQ]) {
+                *q = f64::from(*s);
+            }
+            self.data.kinematics();
+            let (pos, mat) = (self.data.geom_xpos(), self.data.geom_xmat());
+            frames.push(
+                self.capsules
+                    .iter()
+                    .map(|&(g, half)| {
+                        // A capsule's axis is its local z: column 2 of the row-major rotation.
+                        let (p, m) = (pos[g], mat[g]);
+                        let (ax, az) = (m[2] * half, m[8] * half);
+                        [(p[0] - ax) as f32, (p[2] - az) as f32, (p[0] + ax) as f32, (p[2] + az) as f32]
+                    })
+                    .collect(),
+            );
+        }
+        Ok(frames)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -315,6 +395,27 @@ mod tests {
         }
         assert_ne!(out.obs, out.next_obs, "the episode restarted after truncation");
         assert_eq!(out.state.len(), 2 * 18);
+    }
+
+    /// The side view places the torso where qpos puts it: its centre at
+    /// (x, z), tilted by the root angle, a metre long (fromto -.5 .. .5).
+    #[test]
+    fn the_side_view_follows_the_root_from_forward_kinematics() {
+        let mut view = SideView::new(&HalfCheetahConfig::default()).unwrap();
+        assert_eq!(view.limbs().len(), 8, "{:?}", view.limbs());
+        let mut state = [0.0f32; 18];
+        (state[0], state[1], state[2]) = (2.0, 0.3, 0.25);
+        let frames = view.frames(&[[0.0f32; 18], state].concat()).unwrap();
+        assert_eq!(frames.len(), 2);
+        let [x0, z0, x1, z1] = frames[1][0];
+        assert!(((x0 + x1) / 2.0 - 2.0).abs() < 1e-4 && ((z0 + z1) / 2.0 - (0.7 + 0.3)).abs() < 1e-4, "{:?}", frames[1][0]);
+        assert!((((x1 - x0).powi(2) + (z1 - z0).powi(2)).sqrt() - 1.0).abs() < 1e-4);
+        // The root angle turns the torso about y: its front end (larger x) dips, by sin(0.25) over its metre.
+        let (front_z, back_z) = if x0 > x1 { (z0, z1) } else { (z1, z0) };
+        assert!((back_z - front_z - 0.25f32.sin()).abs() < 1e-4, "{:?}", frames[1][0]);
+        // Every limb of the rest pose is above the floor.
+        assert!(frames[0].iter().all(|l| l[1] > 0.0 && l[3] > 0.0), "{:?}", frames[0]);
+        assert!(view.frames(&[0.0; 17]).is_err());
     }
 
     #[test]

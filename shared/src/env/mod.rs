@@ -22,7 +22,7 @@ pub mod random;
 
 use serde::{Deserialize, Serialize};
 
-pub use half_cheetah::{HalfCheetah, HalfCheetahConfig, HalfCheetahTask};
+pub use half_cheetah::{HalfCheetah, HalfCheetahConfig, HalfCheetahTask, SideView};
 pub use nav2d::{Nav2d, Nav2dConfig, Nav2dRewardShape, Nav2dTask};
 pub use random::{random_rollout, RolloutStats};
 

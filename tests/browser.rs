@@ -1,0 +1,280 @@
+//! The web labeler in a real browser (issue 6): headless Debian chromium,
+//! driven over WebDriver by chromedriver (deploy/browser.sh installs both).
+//! A whole Nav2D smoke run and a HalfCheetah smoke run are answered on the
+//! page by clicks and keys only; the learners get exactly those labels; the
+//! two query pages are saved as screenshots (test artifacts).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use cdp_tests::{http, launch, Launched};
+use serde_json::{json, Value};
+
+use crate::labeler::page_address;
+
+/// Where the screenshots go: `$CDP_TEST_ARTIFACTS`, else `test-artifacts/` in the repository.
+fn artifacts() -> PathBuf {
+    let dir = std::env::var_os("CDP_TEST_ARTIFACTS").map(PathBuf::from).unwrap_or_else(|| cdp_tests::tests_file("../test-artifacts"));
+    std::fs::create_dir_all(&dir).expect("creating the artifacts folder");
+    dir
+}
+
+/// chromedriver and one headless chromium session.
+struct Browser {
+    driver: Child,
+    addr: String,
+    session: String,
+}
+
+/// WebDriver's key codes for the keys the page knows.
+const ARROW_LEFT: &str = "\u{E012}";
+const ARROW_RIGHT: &str = "\u{E014}";
+const ENTER: &str = "\u{E007}";
+const TAB: &str = "\u{E004}";
+
+impl Browser {
+    fn start() -> Result<Self> {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let driver = Command::new("chromedriver")
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .context("starting chromedriver (run deploy/browser.sh to install chromium and chromium-driver)")?;
+        let addr = format!("127.0.0.1:{port}");
+        let start = Instant::now();
+        while http(&addr, "GET", "/status", "").is_err() {
+            if start.elapsed() > Duration::from_secs(20) {
+                bail!("chromedriver did not listen on {addr}");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let caps = json!({"capabilities": {"alwaysMatch": {"browserName": "chrome", "goog:chromeOptions": {
+            "binary": "/usr/bin/chromium",
+            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1000,1000"]}}}});
+        let mut b = Self { driver, addr, session: String::new() };
+        let v = b.call("POST", "/session", &caps)?;
+        b.session = v["sessionId"].as_str().context("no session id")?.to_string();
+        Ok(b)
+    }
+
+    /// One WebDriver command: its `value`, or the driver's error.
+    fn call(&self, method: &str, path: &str, body: &Value) -> Result<Value> {
+        let path = if self.session.is_empty() { path.to_string() } else { format!("/session/{}{path}", self.session) };
+        let body = if method == "GET" || method == "DELETE" { String::new() } else { body.to_string() };
+        let (code, text) = http(&self.addr, method, &path, &body)?;
+        let v: Value = serde_json::from_str(&text).with_context(|| format!("WebDriver {method} {path}: {text}"))?;
+        if code != 200 {
+            bail!("WebDriver {method} {path}: {code} {}", v["value"]);
+        }
+        Ok(v["value"].clone())
+    }
+
+    fn goto(&self, url: &str) -> Result<()> {
+        self.call("POST", "/url", &json!({ "url": url })).map(drop)
+    }
+
+    fn element(&self, css: &str) -> Result<String> {
+        let v = self.call("POST", "/element", &json!({"using": "css selector", "value": css}))?;
+        Ok(v.as_object().and_then(|o| o.values().next()).and_then(Value::as_str).context("no element id")?.to_string())
+    }
+
+    fn click(&self, css: &str) -> Result<()> {
+        let id = self.element(css)?;
+        self.call("POST", &format!("/element/{id}/click"), &json!({})).map(drop)
+    }
+
+    fn text(&self, css: &str) -> Result<String> {
+        let id = self.element(css)?;
+        Ok(self.call("GET", &format!("/element/{id}/text"), &Value::Null)?.as_str().unwrap_or_default().to_string())
+    }
+
+    /// Press and release `key` (a character or a WebDriver key code) on the page.
+    fn key(&self, key: &str) -> Result<()> {
+        let actions = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [{"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}]}]});
+        self.call("POST", "/actions", &actions).map(drop)
+    }
+
+    fn script(&self, js: &str) -> Result<Value> {
+        self.call("POST", "/execute/sync", &json!({"script": js, "args": []}))
+    }
+
+    fn screenshot(&self, path: &std::path::Path) -> Result<()> {
+        let b64 = self.call("GET", "/screenshot", &Value::Null)?;
+        let png = decode_base64(b64.as_str().context("no screenshot")?)?;
+        std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// The id of the query the page shows, once one is shown.
+    fn shown_query(&self, timeout: Duration) -> Result<Option<u64>> {
+        let start = Instant::now();
+        loop {
+            let title = self.text("#query")?;
+            if let Some(id) = title.strip_prefix("Query ").and_then(|r| r.split(' ').next()).and_then(|n| n.parse().ok()) {
+                return Ok(Some(id));
+            }
+            if start.elapsed() > timeout {
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.call("DELETE", "", &Value::Null);
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+/// Standard base64 (WebDriver's screenshots).
+fn decode_base64(text: &str) -> Result<Vec<u8>> {
+    let mut out = Vec::with_capacity(text.len() * 3 / 4);
+    let (mut acc, mut bits) = (0u32, 0);
+    for c in text.bytes().filter(|c| !c.is_ascii_whitespace() && *c != b'=') {
+        let v = match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' => 62,
+            b'/' => 63,
+            _ => bail!("not base64: {:?}", c as char),
+        };
+        acc = (acc << 6) | u32::from(v);
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+        }
+    }
+    Ok(out)
+}
+
+/// The ways a person answers, in turn: each button clicked, each key pressed,
+/// and a button reached with Tab and pressed with Enter. (answer, how)
+const WAYS: [(&str, &str); 10] = [
+    ("left", "click #b-left"),
+    ("right", "click #b-right"),
+    ("equal", "click #b-equal"),
+    ("skip", "click #b-skip"),
+    ("left", "key a"),
+    ("right", "key d"),
+    ("left", "key ArrowLeft"),
+    ("right", "key ArrowRight"),
+    ("equal", "key e"),
+    ("right", "tab to #b-right, Enter"),
+];
+
+fn answer_one(b: &Browser, way: &str) -> Result<()> {
+    match way.split_once(' ').context("a way")? {
+        ("click", css) => b.click(css),
+        ("key", "ArrowLeft") => b.key(ARROW_LEFT),
+        ("key", "ArrowRight") => b.key(ARROW_RIGHT),
+        ("key", k) => b.key(k),
+        _ => {
+            // Tab moves the focus through the page's controls until the right button has it.
+            for _ in 0..8 {
+                if b.script("return document.activeElement.id")? == "b-right" {
+                    return b.key(ENTER);
+                }
+                b.key(TAB)?;
+            }
+            bail!("eight Tabs never reached the right button");
+        }
+    }
+}
+
+/// Answer every query of a run on its page until the run ends: (query, answer)
+/// in order. Screenshot the first query page (after `settle`) to `shot`; reload
+/// the page once on the way, which must lose nothing.
+fn answer_run_in_browser(run: &mut Launched, shot: &std::path::Path, settle: Duration) -> Result<BTreeMap<u64, String>> {
+    let (addr, _lines) = page_address(run);
+    let b = Browser::start()?;
+    b.goto(&format!("http://{addr}/"))?;
+    // Every control has a name a screen reader says, and says its key.
+    for id in ["b-left", "b-right", "b-equal", "b-skip"] {
+        let label = b.text(&format!("#{id}"))?;
+        let keys = b.script(&format!("return document.getElementById('{id}').getAttribute('aria-keyshortcuts')"))?;
+        assert!(!label.is_empty() && keys.as_str().is_some_and(|k| !k.is_empty()), "{id}: {label:?} {keys}");
+    }
+    let mut given = BTreeMap::new();
+    let start = Instant::now();
+    let mut reloaded = false;
+    while run.child.try_wait()?.is_none() {
+        if start.elapsed() > Duration::from_secs(300) {
+            bail!("the run did not end in 300 s; {} answers given", given.len());
+        }
+        let Some(id) = b.shown_query(Duration::from_secs(2))? else { continue };
+        if given.is_empty() {
+            std::thread::sleep(settle);
+            b.screenshot(shot)?;
+        }
+        if given.len() == 5 && !reloaded {
+            // A reload shows the same query and the same count of answers.
+            let before = b.text("#budget")?;
+            b.call("POST", "/refresh", &json!({}))?;
+            assert_eq!(b.shown_query(Duration::from_secs(5))?, Some(id), "the reload showed another query");
+            let after = b.text("#budget")?;
+            assert!(before.contains(&format!("({} answered here)", given.len())) && after.contains(&format!("({} answered here)", given.len())), "{before} / {after}");
+            reloaded = true;
+        }
+        let (answer, way) = WAYS[given.len() % WAYS.len()];
+        answer_one(&b, way).with_context(|| format!("answering query {id} by {way}"))?;
+        // The page confirms it, and moves on.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let message = b.text("#message")?;
+            if message == format!("query {id}: {answer}") {
+                break;
+            }
+            if Instant::now() > deadline {
+                bail!("query {id}, answered by {way}: the page says {message:?}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        given.insert(id, answer.to_string());
+    }
+    Ok(given)
+}
+
+/// The answers a served learner took, from its journal (each at most once).
+fn journal_answers(out: &std::path::Path) -> BTreeMap<u64, String> {
+    let mut taken = BTreeMap::new();
+    for line in std::fs::read_to_string(out.join("queries.jsonl")).unwrap().lines() {
+        let e: Value = serde_json::from_str(line).unwrap();
+        if let Some(a) = e.get("answered") {
+            assert!(taken.insert(a["query"].as_u64().unwrap(), a["answer"].as_str().unwrap().to_string()).is_none(), "taken twice: {a}");
+        }
+    }
+    taken
+}
+
+fn browser_run(tag: &str, config: &str, shot: &str, settle: Duration, budget: usize) {
+    let mut run = launch(tag, config, &["--labeler", "human", "--labeler-bind", "127.0.0.1:0"]).unwrap();
+    let path = artifacts().join(shot);
+    let given = answer_run_in_browser(&mut run, &path, settle).unwrap();
+    let out = run.out.clone();
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "the run answered in the browser failed:\n{stderr}");
+    assert_eq!(given.len(), budget, "{given:?}");
+    assert_eq!(journal_answers(&out), given, "the learner took other labels than the browser gave");
+    assert_eq!(Launched::json(&out, "runtime.json").unwrap()["labels_used"], budget);
+    let png = std::fs::read(&path).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{}: {} bytes", path.display(), png.len());
+}
+
+#[test]
+fn a_nav2d_run_answered_in_a_real_browser_by_clicks_and_keys() {
+    browser_run("browser-nav2d", "nav2d_smoke.toml", "labeler-nav2d.png", Duration::from_millis(200), 64);
+}
+
+#[test]
+fn a_half_cheetah_run_answered_in_a_real_browser_on_the_animated_side_view() {
+    // The screenshot is taken mid-animation.
+    browser_run("browser-cheetah", "half_cheetah_smoke.toml", "labeler-half-cheetah.png", Duration::from_millis(700), 16);
+}
