@@ -32,7 +32,7 @@ def main():
         with urllib.request.urlopen(req, timeout=30) as r:
             return json.loads(r.read())
 
-    start, answered, seen_page = time.time(), 0, False
+    start, answered, reported, seen_page = time.time(), 0, 0, False
     while True:
         try:
             state = call("/api/state")
@@ -56,8 +56,9 @@ def main():
                 answered += 1
             except urllib.error.HTTPError as e:
                 print(f"scripted person: query {q['id']}: {e.code} {e.read().decode()}", file=sys.stderr)
-        if answered and answered % 128 == 0:
+        if answered // 128 > reported // 128:
             print(f"scripted person: {answered} answers given", file=sys.stderr)
+            reported = answered
         time.sleep(0.5)
 
 

@@ -116,9 +116,21 @@ pub fn launch_with_id(tag: &str, config: &str, run_id: &str, extra: &[&str]) -> 
 
 impl Launched {
     /// Wait for the launcher to end: (success, stdout, stderr).
-    pub fn finish(self) -> Result<(bool, String, String)> {
-        let out = self.child.wait_with_output().context("waiting for cdp run")?;
-        Ok((out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned()))
+    pub fn finish(mut self) -> Result<(bool, String, String)> {
+        use std::io::Read;
+        let read_all = |pipe: Option<Box<dyn Read + Send>>| {
+            std::thread::spawn(move || {
+                let mut text = Vec::new();
+                if let Some(mut p) = pipe {
+                    let _ = p.read_to_end(&mut text);
+                }
+                String::from_utf8_lossy(&text).into_owned()
+            })
+        };
+        let stdout = read_all(self.child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+        let stderr = read_all(self.child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+        let status = self.child.wait().context("waiting for cdp run")?;
+        Ok((status.success(), stdout.join().unwrap_or_default(), stderr.join().unwrap_or_default()))
     }
 
     /// A JSON file the run wrote into its output folder.
@@ -141,6 +153,24 @@ impl Launched {
             }
             std::thread::sleep(std::time::Duration::from_millis(20));
         }
+    }
+}
+
+/// A test that fails half-way must not leave its run behind (it would wait
+/// for answers for ever, and slow every later test): stop the launcher, which
+/// stops its processes, as Ctrl-C would.
+impl Drop for Launched {
+    fn drop(&mut self) {
+        if !matches!(self.child.try_wait(), Ok(None)) {
+            return;
+        }
+        signal(self.child.id(), libc::SIGTERM);
+        let start = std::time::Instant::now();
+        while matches!(self.child.try_wait(), Ok(None)) && start.elapsed() < std::time::Duration::from_secs(10) {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
