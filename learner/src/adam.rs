@@ -9,10 +9,9 @@
 //! p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)
 //! ```
 //!
-//! On the CPU the step is one pass over each parameter's memory (`fused_cpu`,
-//! split over libtorch's thread count) instead of libtorch's seven kernels
-//! per tensor, each a full pass: the step is memory-bound, so this is about
-//! 2x faster and a tenth of a SAC update. Other devices use libtorch's ops.
+//! On the CPU the step is one pass over each parameter's memory (`fused_cpu`)
+//! instead of libtorch's seven kernels per tensor, each a full pass over
+//! memory (SAC update 5.67 -> 5.31 ms, README). Other devices use libtorch's ops.
 
 use std::collections::HashMap;
 
@@ -94,7 +93,7 @@ impl Adam {
                 let _ = p.addcdiv_(m, &denom);
             }
         });
-        fused_cpu(&mut fused, coeffs);
+        fused_cpu(&fused, coeffs);
     }
 
     pub fn lr(&self) -> f64 {
@@ -156,11 +155,6 @@ struct FusedParts {
     n: usize,
 }
 
-// SAFETY: the pointers are only used inside `fused_cpu`, where each thread
-// takes a disjoint range of every tensor, while the tensors outlive the scope.
-unsafe impl Send for FusedParts {}
-unsafe impl Sync for FusedParts {}
-
 impl FusedParts {
     /// The parts when all four are contiguous f32 CPU tensors of one size.
     fn of(p: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor) -> Option<Self> {
@@ -173,45 +167,28 @@ impl FusedParts {
     }
 }
 
-/// The Adam step over every part, one pass each, split over libtorch's threads.
-fn fused_cpu(parts: &mut [FusedParts], c: Coeffs) {
-    let total: usize = parts.iter().map(|x| x.n).sum();
-    if total == 0 {
-        return;
-    }
-    // Small steps are not worth a thread.
-    let threads = (tch::get_num_threads().max(1) as usize).min(total.div_ceil(1 << 15)).max(1);
-    let run = |k: usize| {
-        for x in parts.iter() {
-            let (lo, hi) = (x.n * k / threads, x.n * (k + 1) / threads);
-            // SAFETY: `FusedParts::of` checked four distinct buffers of n f32 each
-            // (m and v are this optimiser's own, g is autograd's fresh output, p the
-            // parameter); thread k alone touches [lo, hi) of each.
-            let (p, m, v, g) = unsafe {
-                (
-                    std::slice::from_raw_parts_mut(x.p.add(lo), hi - lo),
-                    std::slice::from_raw_parts_mut(x.m.add(lo), hi - lo),
-                    std::slice::from_raw_parts_mut(x.v.add(lo), hi - lo),
-                    std::slice::from_raw_parts(x.g.add(lo), hi - lo),
-                )
-            };
-            for i in 0..p.len() {
-                let gi = g[i];
-                m[i] += c.w1 * (gi - m[i]); // m.lerp_(g, 1 - b1)
-                v[i] += c.w2 * (gi * gi - v[i]); // v.lerp_(g^2, 1 - b2)
-                p[i] += m[i] / (v[i].sqrt() * c.scale + c.shift); // addcdiv_
-            }
+/// The Adam step over every part, one pass each, on this thread: a thread of
+/// our own would compete with libtorch's OpenMP workers, which spin for a
+/// while after each parallel region (measured: 7.5 ms per SAC update split
+/// over 2 threads, 5.3 ms on one).
+fn fused_cpu(parts: &[FusedParts], c: Coeffs) {
+    for x in parts.iter() {
+        // SAFETY: `FusedParts::of` checked four distinct buffers of n f32 each
+        // (m and v are this optimiser's own, g is autograd's fresh output, p the
+        // parameter), and nothing else touches them during the step.
+        let (p, m, v, g) = unsafe {
+            (
+                std::slice::from_raw_parts_mut(x.p, x.n),
+                std::slice::from_raw_parts_mut(x.m, x.n),
+                std::slice::from_raw_parts_mut(x.v, x.n),
+                std::slice::from_raw_parts(x.g, x.n),
+            )
+        };
+        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            *m += c.w1 * (g - *m); // m.lerp_(g, 1 - b1)
+            *v += c.w2 * (g * g - *v); // v.lerp_(g^2, 1 - b2)
+            *p += *m / (v.sqrt() * c.scale + c.shift); // addcdiv_
         }
-    };
-    if threads == 1 {
-        run(0);
-    } else {
-        std::thread::scope(|s| {
-            for k in 1..threads {
-                s.spawn(move || run(k));
-            }
-            run(0);
-        });
     }
 }
 
