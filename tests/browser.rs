@@ -108,12 +108,15 @@ impl Browser {
         std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
     }
 
-    /// The id of the query the page shows, once one is shown.
+    /// The id of the query the page shows, once one is shown and ready for
+    /// an answer (its title names the query the buttons and keys answer).
     fn shown_query(&self, timeout: Duration) -> Result<Option<u64>> {
         let start = Instant::now();
         loop {
             let title = self.text("#query")?;
-            if let Some(id) = title.strip_prefix("Query ").and_then(|r| r.split(' ').next()).and_then(|n| n.parse().ok()) {
+            let id = title.strip_prefix("Query ").and_then(|r| r.split(' ').next()).and_then(|n| n.parse::<u64>().ok());
+            let ready = self.script("return current !== null && !busy ? current.id : null")?;
+            if let Some(id) = id.filter(|id| ready.as_u64() == Some(*id)) {
                 return Ok(Some(id));
             }
             if start.elapsed() > timeout {
