@@ -279,8 +279,12 @@ fn a_replayed_log_trains_a_new_learner_to_the_same_reward_accuracy() {
     let rt = Launched::json(&out, "runtime.json").unwrap();
     assert_eq!(rt["labels_used"], 64, "the replayed learner did not get its labels: {rt}");
     let (a, b) = (final_accuracy(&src), final_accuracy(&out));
-    assert!((a - b).abs() < 0.1, "reward-model accuracy: recorded run {a:.3}, replayed {b:.3}");
-    assert!(b > 0.8, "the replayed reward model did not learn: {b:.3}");
+    // 64 labels: one label is 1.6 points of train accuracy, and the replayed
+    // learner's queries match the recorded ones only nearly (runs measured
+    // 0.03-0.12 apart), so the margin is 0.2; a model fed wrong labels stays
+    // far below 0.75.
+    assert!((a - b).abs() < 0.2, "reward-model accuracy: recorded run {a:.3}, replayed {b:.3}");
+    assert!(b > 0.75, "the replayed reward model did not learn: {b:.3}");
 
     for (set, named) in [("env.goal=[-0.75, 0.75]", "env.goal: recorded [0.75, 0.75], learner [-0.75, 0.75]"), ("skills=5", "skills: recorded 4, learner 5")] {
         let refused = scratch("replay-refused");
