@@ -281,8 +281,8 @@ fn a_replayed_log_trains_a_new_learner_to_the_same_reward_accuracy() {
     let (a, b) = (final_accuracy(&src), final_accuracy(&out));
     // 64 labels: one label is 1.6 points of train accuracy, and the replayed
     // learner's queries match the recorded ones only nearly (runs measured
-    // 0.03-0.12 apart), so the margin is 0.2; a model fed wrong labels stays
-    // far below 0.75.
+    // 0.03-0.12 apart), so the margin is 0.2, and the replayed model must
+    // still fit three in four of its labels.
     assert!((a - b).abs() < 0.2, "reward-model accuracy: recorded run {a:.3}, replayed {b:.3}");
     assert!(b > 0.75, "the replayed reward model did not learn: {b:.3}");
 
