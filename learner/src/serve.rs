@@ -312,6 +312,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             }
         }
 
+        // Progress, for the checkpoint and the status (saving changes neither).
         let p = learner.progress();
         let step = p.explore_steps + p.skill_steps;
         let every = config.schedule.checkpoint_every;
@@ -324,8 +325,6 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         // Status.
         let now = Instant::now();
         let dt = now.duration_since(last_status.0).as_secs_f64();
-        let p = learner.progress();
-        let steps = p.explore_steps + p.skill_steps;
         let done = phase == Phase::Evaluation && collector.complete();
         if dt >= rt.status_every || done {
             let s = &mut intake.status;
@@ -334,7 +333,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             s.skill_steps = p.skill_steps;
             s.updates = p.updates;
             s.updates_per_s = (p.updates - last_status.2) as f64 / dt.max(1e-9);
-            s.env_steps_per_s = (steps - last_status.1) as f64 / dt.max(1e-9);
+            s.env_steps_per_s = (step - last_status.1) as f64 / dt.max(1e-9);
             s.labels_used = p.labels_used;
             s.pending_queries = p.pending_queries;
             s.policy_version = version;
@@ -349,7 +348,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             s.done = false;
             ports.report.status(&Status::Learner(s.clone()))?;
             (intake.lag_sum, intake.lag_n) = (0.0, 0);
-            last_status = (now, steps, p.updates);
+            last_status = (now, step, p.updates);
         }
         if done {
             let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);

@@ -141,22 +141,36 @@ pub struct HalfCheetah {
     clipped: Vec<f32>,
 }
 
+/// An error about the model file at `path`.
+fn model_error(path: &str, message: String) -> EnvError {
+    EnvError::Model { env: "half_cheetah".into(), path: path.into(), message }
+}
+
+/// The model `config` names, loaded and checked to have HalfCheetah's
+/// shapes; with its path, for later errors.
+fn load_model(config: &HalfCheetahConfig) -> Result<(Arc<MjModel>, String), EnvError> {
+    let path = config.xml_path()?;
+    let shown = path.display().to_string();
+    if !path.is_file() {
+        return Err(model_error(&shown, "no such file (run deploy/setup.sh, or set xml in the config)".into()));
+    }
+    let model = Arc::new(MjModel::from_xml(&path).map_err(|e| model_error(&shown, e.to_string()))?);
+    let m = model.ffi();
+    if (m.nq as usize, m.nv as usize, m.nu as usize) != (NQ, NV, ACT_DIM) {
+        return Err(model_error(
+            &shown,
+            format!("expected nq = {NQ}, nv = {NV}, nu = {ACT_DIM}; the model has nq = {}, nv = {}, nu = {}", m.nq, m.nv, m.nu),
+        ));
+    }
+    Ok((model, shown))
+}
+
 impl HalfCheetah {
     pub fn new(config: HalfCheetahConfig, num_envs: usize, seed: u64) -> Result<Self, EnvError> {
         config.validate()?;
-        let path = config.xml_path()?;
-        let model_err = |message: String| EnvError::Model { env: "half_cheetah".into(), path: path.display().to_string(), message };
-        if !path.is_file() {
-            return Err(model_err("no such file (run deploy/setup.sh, or set xml in the config)".into()));
-        }
-        let model = Arc::new(MjModel::from_xml(&path).map_err(|e| model_err(e.to_string()))?);
+        let (model, path) = load_model(&config)?;
+        let model_err = |message: String| model_error(&path, message);
         let m = model.ffi();
-        if (m.nq as usize, m.nv as usize, m.nu as usize) != (NQ, NV, ACT_DIM) {
-            return Err(model_err(format!(
-                "expected nq = {NQ}, nv = {NV}, nu = {ACT_DIM}; the model has nq = {}, nv = {}, nu = {}",
-                m.nq, m.nv, m.nu
-            )));
-        }
         let dt = m.opt.timestep * config.frame_skip as f64;
         let spec = EnvSpec {
             name: "half_cheetah".into(),
@@ -288,12 +302,8 @@ pub struct SideView {
 impl SideView {
     /// The view of `config`'s model.
     pub fn new(config: &HalfCheetahConfig) -> Result<Self, EnvError> {
-        let path = config.xml_path()?;
-        let model_err = |message: String| EnvError::Model { env: "half_cheetah".into(), path: path.display().to_string(), message };
-        let model = Arc::new(MjModel::from_xml(&path).map_err(|e| model_err(e.to_string()))?);
-        if (model.ffi().nq as usize, model.ffi().nv as usize) != (NQ, NV) {
-            return Err(model_err(format!("expected nq = {NQ}, nv = {NV} to read states of qpos ++ qvel")));
-        }
+        let (model, path) = load_model(config)?;
+        let model_err = |message: String| model_error(&path, message);
         let mut capsules = Vec::new();
         let mut limbs = Vec::new();
         for (g, ty) in model.geom_type().iter().enumerate() {
