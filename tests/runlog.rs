@@ -85,7 +85,10 @@ fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
     assert_eq!(weights.last().unwrap()["version"], rt["policy_version"], "{weights:?} vs {rt}");
     assert_eq!(py["counts"]["/policy"], rt["policy_version"], "every publish has its /policy record");
     // Preferences: 64 queries, 64 answers (plus the labeler's hello), the stop.
-    assert_eq!(py["counts"]["/queries"], 64);
+    // A query goes out again when the labeler's hello arrives after it (the
+    // labeler takes each id once), so the log holds the 64 ids, some twice.
+    assert_eq!(py["query_ids"].as_array().unwrap().len(), 64, "{}", py["counts"]);
+    assert!(py["counts"]["/queries"].as_u64().unwrap() >= 64, "{}", py["counts"]);
     assert!(py["counts"]["/labels"].as_u64().unwrap() >= 65, "{}", py["counts"]);
     assert_eq!(py["json"]["/control"]["last"]["stop"], true);
     assert_eq!(py["json"]["/status/learner"]["last"]["done"], true, "{}", py["json"]["/status/learner"]["last"]);

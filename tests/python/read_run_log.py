@@ -81,6 +81,8 @@ def main():
             elif channel.message_encoding == "json":
                 body = json.loads(data)
                 report["json"].setdefault(topic, []).append(body)
+                if topic == "/queries":
+                    report.setdefault("query_ids", set()).add(body["id"])
                 if topic == "/labels" and "Answer" in body:
                     report.setdefault("answers", {})[str(body["Answer"]["query"])] = body["Answer"]["answer"]
     except McapError as e:
@@ -93,6 +95,7 @@ def main():
         report["metadata"] = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     # Keep the report small: the first and last of each JSON topic.
     report["json"] = {t: {"first": v[0], "last": v[-1], "all_if_small": v if len(v) <= 8 else None} for t, v in report["json"].items()}
+    report["query_ids"] = sorted(report.get("query_ids", ()))
     json.dump(report, sys.stdout)
 
 
