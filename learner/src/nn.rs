@@ -4,6 +4,18 @@
 //! its parts: [`Mlp::features`] is every layer but the last (the preferred
 //! latent representation f_psi of paper eq. 13 when the MLP is the reward
 //! model), [`Mlp::head`] is the last layer (h_psi).
+//!
+//! Both kinds of MLP also run a forward pass that keeps what its backward pass
+//! needs ([`Tape`]) and a backward pass written out by hand ([`Mlp::backward`],
+//! [`EnsembleMlp::backward`]): SAC updates its networks that way, without
+//! autograd, whose bookkeeping cost more than a third of the update on the CPU
+//! (the README's SAC benchmark). For layer l with input x_l, weight W_l and
+//! activation g, `y_l = g(x_l W_l + b_l)`, and from delta_l = dL/d(x_l W_l + b_l):
+//!
+//! ```text
+//! dL/dW_l = x_l^T delta_l     dL/db_l = sum over rows of delta_l     dL/dx_l = delta_l W_l^T
+//! delta_{l-1} = g'(y_{l-1}) * dL/dx_l
+//! ```
 
 use tch::{nn, Tensor};
 
@@ -26,6 +38,88 @@ impl Activation {
             Self::Tanh => x.tanh(),
         }
     }
+
+    /// dL/d(input) from dL/d(output) `grad` and this activation's output `y`.
+    pub fn backward(self, grad: &Tensor, y: &Tensor) -> Tensor {
+        match self {
+            Self::Identity => grad.shallow_clone(),
+            Self::Relu => y.threshold_backward(grad, 0.0),
+            Self::LeakyRelu => y.leaky_relu_backward(grad, 0.01, true),
+            Self::Tanh => Tensor::tanh_backward(grad, y),
+        }
+    }
+}
+
+/// What a forward pass keeps for its backward pass: each layer's input (the
+/// previous layer's activated output) and the network's output.
+pub struct Tape {
+    inputs: Vec<Tensor>,
+    output: Tensor,
+}
+
+impl Tape {
+    pub fn output(&self) -> &Tensor {
+        &self.output
+    }
+}
+
+/// Which gradients a backward pass computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Need {
+    /// The parameters' (a network being trained).
+    Params,
+    /// The input's only (a loss through a network that is not being trained).
+    Input,
+}
+
+/// The layer algebra that [`forward_taped`] and [`backprop`] share between
+/// plain and ensemble MLPs.
+trait Layers {
+    fn layer_count(&self) -> usize;
+    fn activations(&self) -> (Activation, Activation);
+    /// `x W_l + b_l`.
+    fn affine(&self, l: usize, x: &Tensor) -> Tensor;
+    /// (dL/dW_l, dL/db_l) from the layer's input and delta.
+    fn param_grads(&self, l: usize, x: &Tensor, delta: &Tensor) -> (Tensor, Tensor);
+    /// dL/dx_l from the layer's delta.
+    fn input_grad(&self, l: usize, delta: &Tensor) -> Tensor;
+}
+
+fn forward_taped(net: &impl Layers, x: &Tensor) -> Tape {
+    let (hidden, out) = net.activations();
+    let last = net.layer_count() - 1;
+    let mut inputs = vec![x.shallow_clone()];
+    for l in 0..last {
+        let h = hidden.apply(net.affine(l, &inputs[l]));
+        inputs.push(h);
+    }
+    let output = out.apply(net.affine(last, &inputs[last]));
+    Tape { inputs, output }
+}
+
+/// The backward pass from `d_out` = dL/d(output): the parameters' gradients
+/// in creation order (w0, b0, w1, b1, .., as the VarStore lists them), or the
+/// input's gradient.
+fn backprop(net: &impl Layers, tape: &Tape, d_out: &Tensor, need: Need) -> Vec<Tensor> {
+    let (hidden, out) = net.activations();
+    let layers = net.layer_count();
+    let mut delta = out.backward(d_out, &tape.output);
+    let mut grads = Vec::with_capacity(2 * layers);
+    for l in (0..layers).rev() {
+        if need == Need::Params {
+            let (w, b) = net.param_grads(l, &tape.inputs[l], &delta);
+            grads.extend([b, w]);
+        }
+        if l == 0 {
+            if need == Need::Input {
+                grads.push(net.input_grad(0, &delta));
+            }
+        } else {
+            delta = hidden.backward(&net.input_grad(l, &delta), &tape.inputs[l]);
+        }
+    }
+    grads.reverse();
+    grads
 }
 
 /// `dims[0] -> dims[1] -> ... -> dims[n]`, `hidden` after every layer but the
@@ -94,6 +188,41 @@ impl Mlp {
     pub fn feature_dim(&self) -> i64 {
         self.layers.last().expect("at least one layer").0.size()[0]
     }
+
+    /// [`Mlp::forward`] on `[N, in]`, keeping what [`Mlp::backward`] needs.
+    pub fn forward_taped(&self, x: &Tensor) -> Tape {
+        forward_taped(self, x)
+    }
+
+    /// Gradients of a loss from its gradient `d_out` with respect to the
+    /// output of `tape`'s pass: the parameters' (w0, b0, w1, b1, ..) or `[dL/dx]`.
+    pub fn backward(&self, tape: &Tape, d_out: &Tensor, need: Need) -> Vec<Tensor> {
+        backprop(self, tape, d_out, need)
+    }
+
+    /// The parameters in the order of [`Mlp::backward`]'s gradients.
+    pub fn params(&self) -> Vec<Tensor> {
+        self.layers.iter().flat_map(|(w, b)| [w.shallow_clone(), b.shallow_clone()]).collect()
+    }
+}
+
+impl Layers for Mlp {
+    fn layer_count(&self) -> usize {
+        self.layers.len()
+    }
+    fn activations(&self) -> (Activation, Activation) {
+        (self.hidden, self.out)
+    }
+    fn affine(&self, l: usize, x: &Tensor) -> Tensor {
+        let (w, b) = &self.layers[l];
+        b.addmm(x, w)
+    }
+    fn param_grads(&self, _: usize, x: &Tensor, delta: &Tensor) -> (Tensor, Tensor) {
+        (x.tr().mm(delta), delta.sum_dim_intlist(0, false, delta.kind()))
+    }
+    fn input_grad(&self, l: usize, delta: &Tensor) -> Tensor {
+        delta.mm(&self.layers[l].0.tr())
+    }
 }
 
 /// `b + x w` for inputs of any leading shape (`[.., in]`), as one addmm when 2-d.
@@ -124,6 +253,53 @@ mod tests {
         assert!(mlp.forward(&x).allclose(&mlp.head(&f), 0.0, 0.0, false));
         assert!(mlp.forward(&x).abs().max().double_value(&[]) <= 1.0, "tanh output");
         assert_eq!(vs.trainable_variables().len(), 6);
+    }
+
+    /// Each activation's backward against autograd's, on both kinds of MLP,
+    /// for the parameters and for the input.
+    #[test]
+    fn hand_written_backward_passes_match_autograd() {
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
+        tch::manual_seed(2);
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            assert_eq!(a.size(), b.size(), "{what}");
+            let err = (a - b).abs().max().double_value(&[]);
+            let scale = b.abs().max().double_value(&[]).max(1e-3);
+            assert!(err <= 1e-4 * scale, "{what}: max difference {err} at scale {scale}");
+        };
+        for (hidden, out) in [(Activation::Relu, Activation::Identity), (Activation::LeakyRelu, Activation::Tanh), (Activation::Tanh, Activation::Relu)] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let mlp = Mlp::new(&(vs.root() / "m"), &[5, 16, 8, 3], hidden, out, &mut rng);
+            let ens = EnsembleMlp::new(&(vs.root() / "e"), 2, &[5, 16, 8, 3], hidden, out, &mut rng);
+            let x = Tensor::randn([7, 5], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            for (name, params, output, tape) in [
+                ("mlp", mlp.params(), mlp.forward(&x), mlp.forward_taped(&x.detach())),
+                ("ensemble", ens.params(), ens.forward_shared(&x), ens.forward_shared_taped(&x.detach())),
+            ] {
+                let what = format!("{name} {hidden:?}/{out:?}");
+                close(tape.output(), &output.detach(), &format!("{what} output"));
+                let r = Tensor::randn(output.size(), (Kind::Float, Device::Cpu));
+                let loss = (&output * &r).sum(Kind::Float);
+                let mut wrt: Vec<Tensor> = params.iter().map(Tensor::shallow_clone).collect();
+                wrt.push(x.shallow_clone());
+                let auto = Tensor::run_backward(&[loss], &wrt, false, false);
+                let (mine, mine_x) = if name == "mlp" {
+                    (mlp.backward(&tape, &r, Need::Params), mlp.backward(&tape, &r, Need::Input))
+                } else {
+                    (ens.backward(&tape, &r, Need::Params), vec![ens.backward(&tape, &r, Need::Input)[0].sum_dim_intlist(0, false, Kind::Float)])
+                };
+                assert_eq!(mine.len(), params.len(), "{what}");
+                for (i, (a, m)) in auto.iter().zip(&mine).enumerate() {
+                    close(m, a, &format!("{what} parameter {i}"));
+                }
+                close(&mine_x[0], auto.last().unwrap(), &format!("{what} input"));
+            }
+            // The parameters come in the order the VarStore (and so Adam) lists them.
+            let ptrs = |v: Vec<Tensor>| v.iter().map(|t| t.data_ptr() as usize).collect::<Vec<_>>();
+            let mut both = mlp.params();
+            both.extend(ens.params());
+            assert_eq!(ptrs(both), ptrs(vs.trainable_variables()));
+        }
     }
 
     /// An ensemble computes what its members would compute one by one.
@@ -213,6 +389,41 @@ impl EnsembleMlp {
     /// Size of [`EnsembleMlp::features`].
     pub fn feature_dim(&self) -> i64 {
         self.w.last().expect("at least one layer").size()[1]
+    }
+
+    /// [`EnsembleMlp::forward_shared`], keeping what [`EnsembleMlp::backward`] needs.
+    pub fn forward_shared_taped(&self, x: &Tensor) -> Tape {
+        forward_taped(self, &self.expand(x))
+    }
+
+    /// Gradients of a loss from `d_out` = dL/d(output) `[M, N, out]`: the
+    /// parameters' (w0, b0, w1, b1, ..) or `[dL/dx]` per member, `[M, N, in]`
+    /// (sum over members for a shared input).
+    pub fn backward(&self, tape: &Tape, d_out: &Tensor, need: Need) -> Vec<Tensor> {
+        backprop(self, tape, d_out, need)
+    }
+
+    /// The parameters in the order of [`EnsembleMlp::backward`]'s gradients.
+    pub fn params(&self) -> Vec<Tensor> {
+        self.w.iter().zip(&self.b).flat_map(|(w, b)| [w.shallow_clone(), b.shallow_clone()]).collect()
+    }
+}
+
+impl Layers for EnsembleMlp {
+    fn layer_count(&self) -> usize {
+        self.w.len()
+    }
+    fn activations(&self) -> (Activation, Activation) {
+        (self.hidden, self.out)
+    }
+    fn affine(&self, l: usize, x: &Tensor) -> Tensor {
+        self.b[l].baddbmm(x, &self.w[l], 1.0, 1.0)
+    }
+    fn param_grads(&self, _: usize, x: &Tensor, delta: &Tensor) -> (Tensor, Tensor) {
+        (x.transpose(1, 2).bmm(delta), delta.sum_dim_intlist(1, true, delta.kind()))
+    }
+    fn input_grad(&self, l: usize, delta: &Tensor) -> Tensor {
+        delta.bmm(&self.w[l].transpose(1, 2))
     }
 }
 

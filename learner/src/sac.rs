@@ -27,7 +27,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{load_vars, save_vars};
-use crate::nn::{gaussian, Activation, EnsembleMlp, Mlp};
+use crate::nn::{gaussian, Activation, EnsembleMlp, Mlp, Need, Tape};
 
 /// SAC settings (one `[sac]`-style table; two of them in a run: exploration and skills).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -172,8 +172,9 @@ impl Sac {
         target_vs.copy(&critic_vs).expect("target and critic have the same variables");
         target_vs.freeze();
         let log_alpha = alpha_vs.root().var_copy("log_alpha", &Tensor::from(config.alpha_init.ln() as f32));
-        let actor_opt = Adam::new(&actor_vs, config.lr);
-        let critic_opt = Adam::new(&critic_vs, config.lr);
+        // Over the parameters in the order their hand-written gradients come (the VarStores' order).
+        let actor_opt = Adam::over(actor.params(), config.lr);
+        let critic_opt = Adam::over(q.params(), config.lr);
         let alpha_opt = Adam::new(&alpha_vs, config.lr);
         let critic_vars = critic_vs.variables();
         let mut target_pairs: Vec<(String, Tensor, Tensor)> =
@@ -216,77 +217,119 @@ impl Sac {
         self.log_alpha.exp().double_value(&[])
     }
 
-    /// Mean and log standard deviation of u given x.
-    fn gaussian_params(&self, x: &Tensor) -> (Tensor, Tensor) {
-        let out = self.actor.forward(x);
-        cdp_shared::policy::mean_and_log_std(&out, self.act_dim, self.config.log_std_min, self.config.log_std_max)
-    }
-
-    /// A reparameterised sample `a = tanh(mu + sigma * noise)` and its log-probability `[B]`.
-    fn sample(&self, x: &Tensor, noise: &Tensor) -> (Tensor, Tensor) {
-        let (mean, log_std) = self.gaussian_params(x);
-        let u = &mean + log_std.exp() * noise;
+    /// A reparameterised sample `a = tanh(mu + sigma * noise)` with its
+    /// log-probability, and what the actor's backward pass needs.
+    fn sample(&self, x: &Tensor, noise: &Tensor) -> Sample {
+        let tape = self.actor.forward_taped(x);
+        let (mean, log_std) = cdp_shared::policy::mean_and_log_std(tape.output(), self.act_dim, self.config.log_std_min, self.config.log_std_max);
+        let std_noise = log_std.exp() * noise;
+        let u = mean + &std_noise;
         let log_normal = (noise.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
             .sum_dim_intlist(-1, false, Kind::Float);
         let logp = log_normal - log1m_tanh_sq(&u).sum_dim_intlist(-1, false, Kind::Float);
-        (u.tanh(), logp)
+        Sample { a: u.tanh(), logp, log_std, std_noise, tape }
     }
 
     /// Actions for a batch of inputs, without gradients: `tanh(mu)` when
     /// `rng` is None (deterministic evaluation), a sample otherwise.
     pub fn act(&self, x: &Tensor, rng: Option<&mut dyn rand::RngCore>) -> Tensor {
         tch::no_grad(|| match rng {
-            None => self.gaussian_params(x).0.tanh(),
+            None => {
+                let out = self.actor.forward(x);
+                cdp_shared::policy::mean_and_log_std(&out, self.act_dim, self.config.log_std_min, self.config.log_std_max).0.tanh()
+            }
             Some(rng) => {
                 let noise = gaussian(&mut RngRef(rng), &[x.size()[0], self.act_dim], x.device());
-                self.sample(x, &noise).0
+                self.sample(x, &noise).a
             }
         })
     }
 
-    /// Q_1(x, a) and Q_2(x, a), each `[B]`.
-    fn q_min(nets: &EnsembleMlp, x: &Tensor, a: &Tensor) -> (Tensor, Tensor) {
-        let q = nets.forward_shared(&Tensor::cat(&[x, a], -1)).squeeze_dim(-1);
-        (q.get(0), q.get(1))
+    /// Both critics on (x, a): the pass `[2, B, 1]`, kept for a backward pass.
+    fn critics(nets: &EnsembleMlp, x: &Tensor, a: &Tensor) -> Tape {
+        nets.forward_shared_taped(&Tensor::cat(&[x, a], -1))
     }
 
     /// One SAC update on `batch` (critics, then actor and alpha, then targets).
+    /// Every gradient is written out by hand (no autograd), each step below
+    /// beside the formula of the module header it differentiates;
+    /// `tests::hand_written_gradients_match_autograd` checks them.
     pub fn update(&mut self, batch: &SacBatch, rng: &mut impl Rng) -> SacStats {
         let b = batch.x.size()[0];
         let device = self.device();
         let alpha = self.alpha();
-        let target = tch::no_grad(|| {
-            let noise = gaussian(rng, &[b, self.act_dim], device);
-            let (next_a, next_logp) = self.sample(&batch.next_x, &noise);
-            let (q1, q2) = Self::q_min(&self.q_target, &batch.next_x, &next_a);
-            td_target(&batch.reward, &q1, &q2, &next_logp, alpha, self.config.gamma)
-        });
-        let (q1, q2) = Self::q_min(&self.q, &batch.x, &batch.action);
-        let critic_loss = (&q1 - &target).square().mean(Kind::Float) + (&q2 - &target).square().mean(Kind::Float);
-        self.critic_opt.minimise(&critic_loss);
-
+        let target_noise = gaussian(rng, &[b, self.act_dim], device);
         let noise = gaussian(rng, &[b, self.act_dim], device);
-        let (a, logp) = self.sample(&batch.x, &noise);
-        let (pq1, pq2) = Self::q_min(&self.q, &batch.x, &a);
-        let actor_loss = (&logp * alpha - pq1.minimum(&pq2)).mean(Kind::Float);
-        self.actor_opt.minimise(&actor_loss);
-        if self.config.learn_alpha {
-            let alpha_loss = -(&self.log_alpha * (logp.detach() + self.target_entropy)).mean(Kind::Float);
-            self.alpha_opt.minimise(&alpha_loss);
-        }
         tch::no_grad(|| {
-            for (t, s) in self.target_pairs.iter_mut() {
-                let _ = t.lerp_(s, self.config.tau);
+            let y = self.td_target(batch, &target_noise, alpha);
+            let critic = self.critic_grads(batch, &y);
+            self.critic_opt.step_with(&critic.grads);
+            let actor = self.actor_grads(&batch.x, &noise, alpha);
+            self.actor_opt.step_with(&actor.grads);
+            if self.config.learn_alpha {
+                // L_alpha = -mean log_alpha * (log pi + target_entropy): dL/dlog_alpha = -mean(log pi + target_entropy).
+                let g = -(&actor.logp + self.target_entropy).mean(Kind::Float);
+                self.alpha_opt.step_with(&[g.reshape(self.log_alpha.size())]);
             }
-        });
-        self.updates += 1;
-        SacStats {
-            critic_loss: critic_loss.double_value(&[]),
-            actor_loss: actor_loss.double_value(&[]),
-            alpha,
-            q_mean: q1.mean(Kind::Float).double_value(&[]),
-            entropy: -logp.mean(Kind::Float).double_value(&[]),
-        }
+            for (t, s) in self.target_pairs.iter_mut() {
+                let _ = t.lerp_(s, self.config.tau); // Q'_k <- (1 - tau) Q'_k + tau Q_k
+            }
+            self.updates += 1;
+            SacStats {
+                critic_loss: critic.loss.double_value(&[]),
+                actor_loss: actor.loss.double_value(&[]),
+                alpha,
+                q_mean: critic.q.get(0).mean(Kind::Float).double_value(&[]),
+                entropy: -actor.logp.mean(Kind::Float).double_value(&[]),
+            }
+        })
+    }
+
+    /// y = r + gamma * (min_k Q'_k(x', a') - alpha log pi(a'|x')), a' ~ pi(.|x'), `[B]`.
+    fn td_target(&self, batch: &SacBatch, noise: &Tensor, alpha: f64) -> Tensor {
+        let next = self.sample(&batch.next_x, noise);
+        let q = Self::critics(&self.q_target, &batch.next_x, &next.a).output().squeeze_dim(-1);
+        td_target(&batch.reward, &q.get(0), &q.get(1), &next.logp, alpha, self.config.gamma)
+    }
+
+    /// L_Q = sum_k mean (Q_k(x, a) - y)^2 and its gradient for the critics' parameters.
+    fn critic_grads(&self, batch: &SacBatch, y: &Tensor) -> Step {
+        let b = batch.x.size()[0];
+        let tape = Self::critics(&self.q, &batch.x, &batch.action);
+        let err = tape.output() - y.reshape([1, b, 1]);
+        let loss = err.square().sum(Kind::Float) / b as f64;
+        let d_q = err * (2.0 / b as f64); // dL_Q/dQ_k = 2 (Q_k - y) / B
+        let grads = self.q.backward(&tape, &d_q, Need::Params);
+        Step { grads, loss, q: tape.output().squeeze_dim(-1), logp: Tensor::new() }
+    }
+
+    /// L_pi = mean (alpha log pi(a~|x) - min_k Q_k(x, a~)), a~ = tanh(u),
+    /// u = mu + sigma * noise, and its gradient for the actor's parameters,
+    /// back through the critics to a~ and through the sample to mu and log sigma.
+    fn actor_grads(&self, x: &Tensor, noise: &Tensor, alpha: f64) -> Step {
+        let b = x.size()[0] as f64;
+        let s = self.sample(x, noise);
+        let tape = Self::critics(&self.q, x, &s.a);
+        let q = tape.output().squeeze_dim(-1);
+        let (q1, q2) = (q.get(0), q.get(1));
+        let loss = (&s.logp * alpha - q1.minimum(&q2)).mean(Kind::Float);
+        // dL/dQ_k = -1/B for the smaller critic of each sample, 0 for the other.
+        let first = q1.le_tensor(&q2).to_kind(Kind::Float);
+        let d_q = Tensor::stack(&[&first, &(1.0 - &first)], 0).unsqueeze(-1) * (-1.0 / b);
+        let d_in = self.q.backward(&tape, &d_q, Need::Input).remove(0).sum_dim_intlist(0, false, Kind::Float);
+        let d_a = d_in.narrow(-1, x.size()[1], self.act_dim);
+        // With g = dL/dlog pi = alpha / B, and log pi = sum log N(noise) - sum log sigma - sum log(1 - tanh(u)^2):
+        // dL/du = dL/da (1 - a^2) + g 2a, since d/du -log(1 - tanh(u)^2) = 2 tanh(u);
+        // dL/dmu = dL/du; dL/dlog sigma = dL/du sigma noise - g.
+        let g = alpha / b;
+        let d_u = d_a * (1.0 - s.a.square()) + &s.a * (2.0 * g);
+        let d_log_std = &d_u * &s.std_noise - g;
+        // log sigma = lo + (hi - lo) (tanh(o) + 1) / 2 of the network's output o:
+        // dlog sigma/do = (log sigma - lo) (hi - log sigma) / ((hi - lo) / 2).
+        let (lo, hi) = (self.config.log_std_min, self.config.log_std_max);
+        let d_raw = d_log_std * (&s.log_std - lo) * (hi - &s.log_std) / (0.5 * (hi - lo));
+        let grads = self.actor.backward(&s.tape, &Tensor::cat(&[d_u, d_raw], -1), Need::Params);
+        Step { grads, loss, q, logp: s.logp }
     }
 
     /// The actor's shape and flat weights, as actors rebuild it
@@ -331,6 +374,27 @@ impl Sac {
     }
 }
 
+/// An actor sample and what its backward pass needs.
+struct Sample {
+    a: Tensor,
+    /// log pi(a|x), `[B]`.
+    logp: Tensor,
+    log_std: Tensor,
+    /// sigma * noise.
+    std_noise: Tensor,
+    tape: Tape,
+}
+
+/// One loss and its gradients, in the order of the network's parameters.
+struct Step {
+    grads: Vec<Tensor>,
+    loss: Tensor,
+    /// Q_1, Q_2 `[2, B]` as the loss saw them.
+    q: Tensor,
+    /// log pi of the actor's samples (the actor's step only).
+    logp: Tensor,
+}
+
 /// Lets a `&mut dyn RngCore` be used where `impl Rng` is expected.
 struct RngRef<'a>(&'a mut dyn rand::RngCore);
 
@@ -369,6 +433,51 @@ mod tests {
         let u = Tensor::from_slice(&[-3.0f32, -0.5, 0.0, 0.7, 4.0]);
         let direct = (u.tanh().square() * -1.0 + 1.0).log();
         assert!(log1m_tanh_sq(&u).allclose(&direct, 1e-4, 1e-4, false));
+    }
+
+    /// The hand-written gradients of L_Q, L_pi and L_alpha against autograd's
+    /// gradients of the same losses written as plain tensor expressions.
+    #[test]
+    fn hand_written_gradients_match_autograd() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        tch::manual_seed(3);
+        let cfg = SacConfig { hidden: vec![32, 24], alpha_init: 0.3, ..SacConfig::skills() };
+        let (in_dim, act) = (7, 3);
+        let sac = Sac::new(in_dim, act, cfg, Device::Cpu, &mut rng);
+        let batch = SacBatch::random(64, in_dim, act);
+        let noise = gaussian(&mut rng, &[64, act], Device::Cpu);
+        let alpha = sac.alpha();
+        let close = |mine: &Tensor, auto: &Tensor, what: &str| {
+            let err = (mine - auto).abs().max().double_value(&[]);
+            let scale = auto.abs().max().double_value(&[]);
+            assert!(scale > 1e-6 && err <= 1e-4 * scale, "{what}: max difference {err} at scale {scale}");
+        };
+        let y = tch::no_grad(|| sac.td_target(&batch, &noise, alpha));
+        let critic = tch::no_grad(|| sac.critic_grads(&batch, &y));
+        let q = sac.q.forward_shared(&Tensor::cat(&[&batch.x, &batch.action], -1)).squeeze_dim(-1);
+        let l_q = (q.get(0) - &y).square().mean(Kind::Float) + (q.get(1) - &y).square().mean(Kind::Float);
+        close(&critic.loss, &l_q.detach(), "L_Q");
+        let auto = Tensor::run_backward(&[&l_q], &sac.q.params(), false, false);
+        for (i, (m, a)) in critic.grads.iter().zip(&auto).enumerate() {
+            close(m, a, &format!("dL_Q/dparameter {i}"));
+        }
+        let actor = tch::no_grad(|| sac.actor_grads(&batch.x, &noise, alpha));
+        // L_pi the direct way: mean and log sigma from the network, the sample, its log-probability.
+        let out = sac.actor.forward(&batch.x);
+        let (mean, log_std) = cdp_shared::policy::mean_and_log_std(&out, act, sac.config.log_std_min, sac.config.log_std_max);
+        let u = &mean + log_std.exp() * &noise;
+        let a = u.tanh();
+        let logp = (noise.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(-1, false, Kind::Float)
+            - (a.square() * -1.0 + 1.0).log().sum_dim_intlist(-1, false, Kind::Float);
+        let pq = sac.q.forward_shared(&Tensor::cat(&[&batch.x, &a], -1)).squeeze_dim(-1);
+        let l_pi = (&logp * alpha - pq.get(0).minimum(&pq.get(1))).mean(Kind::Float);
+        close(&actor.loss, &l_pi.detach(), "L_pi");
+        close(&actor.logp, &logp.detach(), "log pi");
+        let auto = Tensor::run_backward(&[&l_pi], &sac.actor.params(), false, false);
+        assert_eq!(actor.grads.len(), auto.len());
+        for (i, (m, a)) in actor.grads.iter().zip(&auto).enumerate() {
+            close(m, a, &format!("dL_pi/dparameter {i}"));
+        }
     }
 
     /// On a one-step bandit with reward -(a - 0.5)^2 (gamma 0) and random actions in
