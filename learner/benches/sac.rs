@@ -38,14 +38,15 @@ struct Mm {
     count: usize,
 }
 
-/// The matmuls one update needs. The actor's layers are plain matmuls; the twin
-/// critics run as one batched matmul of 2 per layer (as `Sac` runs them; the
-/// PyTorch baseline runs two networks, the same arithmetic).
+/// The matmuls one update needs, as `Sac::update` runs them: the twin critics
+/// as one batched matmul of 2 per layer, the actor's two forward passes (a' at
+/// x' for the target, a~ at x for its loss) as one over 2B rows. The PyTorch
+/// baseline runs two critic networks and two actor passes: the same arithmetic.
 fn update_matmuls(in_dim: i64, act: i64) -> Vec<Mm> {
     let (a, q) = (layers(in_dim, 2 * act), layers(in_dim + act, 1));
     let b = BATCH;
     let mut v = Vec::new();
-    let fwd = |v: &mut Vec<Mm>, net: &[(i64, i64)], batch: i64| net.iter().for_each(|&(i, o)| v.push(Mm { batch, m: b, k: i, n: o, count: 1 }));
+    let fwd = |v: &mut Vec<Mm>, net: &[(i64, i64)], batch: i64, rows: i64| net.iter().for_each(|&(i, o)| v.push(Mm { batch, m: rows, k: i, n: o, count: 1 }));
     // Backward: grads of the weights being trained (o x b x i), grads of the inputs
     // (b x o x i) of every layer whose input needs one. The actor's loss needs no
     // critic weight gradients.
@@ -59,12 +60,11 @@ fn update_matmuls(in_dim: i64, act: i64) -> Vec<Mm> {
             }
         }
     };
-    fwd(&mut v, &a, 1); // target: a' ~ pi(x')
-    fwd(&mut v, &q, 2); // target: Q'_1, Q'_2
-    fwd(&mut v, &q, 2); // critic loss
+    fwd(&mut v, &a, 1, 2 * b); // a' ~ pi(x') and a~ ~ pi(x)
+    fwd(&mut v, &q, 2, b); // target: Q'_1, Q'_2
+    fwd(&mut v, &q, 2, b); // critic loss
     bwd(&mut v, &q, 2, true, false);
-    fwd(&mut v, &a, 1); // actor loss: a~ ~ pi(x)
-    fwd(&mut v, &q, 2);
+    fwd(&mut v, &q, 2, b); // actor loss: Q(x, a~)
     bwd(&mut v, &q, 2, false, true); // through Q to a~
     bwd(&mut v, &a, 1, true, false);
     v

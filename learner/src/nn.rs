@@ -30,22 +30,37 @@ pub enum Activation {
 }
 
 impl Activation {
-    pub fn apply(self, x: Tensor) -> Tensor {
+    /// The activation of a fresh layer output, in place (autograd allows it:
+    /// no layer's backward pass needs its own output).
+    pub fn apply(self, mut x: Tensor) -> Tensor {
         match self {
             Self::Identity => x,
-            Self::Relu => x.relu(),
-            Self::LeakyRelu => x.leaky_relu(),
-            Self::Tanh => x.tanh(),
+            Self::Relu => x.relu_(),
+            Self::LeakyRelu => x.leaky_relu_(),
+            Self::Tanh => x.tanh_(),
         }
     }
 
-    /// dL/d(input) from dL/d(output) `grad` and this activation's output `y`.
-    pub fn backward(self, grad: &Tensor, y: &Tensor) -> Tensor {
+    /// `self(y + b)` over a fresh `y`, in place: one pass for ReLU (libtorch's
+    /// `_add_relu_`), where an addmm would first copy the bias into its output.
+    pub fn apply_biased(self, mut y: Tensor, b: &Tensor) -> Tensor {
         match self {
-            Self::Identity => grad.shallow_clone(),
-            Self::Relu => y.threshold_backward(grad, 0.0),
-            Self::LeakyRelu => y.leaky_relu_backward(grad, 0.01, true),
-            Self::Tanh => Tensor::tanh_backward(grad, y),
+            Self::Relu => y.internal_add_relu_(b),
+            _ => {
+                let _ = y.g_add_(b);
+                self.apply(y)
+            }
+        }
+    }
+
+    /// dL/d(input) from dL/d(output) `grad` and this activation's output `y`,
+    /// written over `grad`.
+    pub fn backward_in_place(self, grad: Tensor, y: &Tensor) -> Tensor {
+        match self {
+            Self::Identity => grad,
+            Self::Relu => y.threshold_backward_grad_input(&grad, &grad, 0.0),
+            Self::LeakyRelu => y.leaky_relu_backward_grad_input(&grad, &grad, 0.01, true),
+            Self::Tanh => Tensor::tanh_backward_grad_input(&grad, &grad, y),
         }
     }
 }
@@ -60,6 +75,13 @@ pub struct Tape {
 impl Tape {
     pub fn output(&self) -> &Tensor {
         &self.output
+    }
+
+    /// The pass over rows `start..start + len` of a plain MLP's input (views,
+    /// no copies): a backward pass from it sees only those rows.
+    pub fn rows(&self, start: i64, len: i64) -> Tape {
+        let r = |t: &Tensor| t.narrow(0, start, len);
+        Tape { inputs: self.inputs.iter().map(r).collect(), output: r(&self.output) }
     }
 }
 
@@ -77,23 +99,29 @@ pub enum Need {
 trait Layers {
     fn layer_count(&self) -> usize;
     fn activations(&self) -> (Activation, Activation);
-    /// `x W_l + b_l`.
-    fn affine(&self, l: usize, x: &Tensor) -> Tensor;
+    /// `x W_l` (the bias is added with the activation, [`Activation::apply_biased`]).
+    fn matmul(&self, l: usize, x: &Tensor) -> Tensor;
+    fn bias(&self, l: usize) -> &Tensor;
     /// (dL/dW_l, dL/db_l) from the layer's input and delta.
     fn param_grads(&self, l: usize, x: &Tensor, delta: &Tensor) -> (Tensor, Tensor);
     /// dL/dx_l from the layer's delta.
     fn input_grad(&self, l: usize, delta: &Tensor) -> Tensor;
 }
 
+/// The forward pass, outside autograd (as is the backward pass).
 fn forward_taped(net: &impl Layers, x: &Tensor) -> Tape {
+    tch::no_grad(|| forward_taped_no_grad(net, x))
+}
+
+fn forward_taped_no_grad(net: &impl Layers, x: &Tensor) -> Tape {
     let (hidden, out) = net.activations();
     let last = net.layer_count() - 1;
     let mut inputs = vec![x.shallow_clone()];
     for l in 0..last {
-        let h = hidden.apply(net.affine(l, &inputs[l]));
+        let h = hidden.apply_biased(net.matmul(l, &inputs[l]), net.bias(l));
         inputs.push(h);
     }
-    let output = out.apply(net.affine(last, &inputs[last]));
+    let output = out.apply_biased(net.matmul(last, &inputs[last]), net.bias(last));
     Tape { inputs, output }
 }
 
@@ -101,9 +129,15 @@ fn forward_taped(net: &impl Layers, x: &Tensor) -> Tape {
 /// in creation order (w0, b0, w1, b1, .., as the VarStore lists them), or the
 /// input's gradient.
 fn backprop(net: &impl Layers, tape: &Tape, d_out: &Tensor, need: Need) -> Vec<Tensor> {
+    tch::no_grad(|| backprop_no_grad(net, tape, d_out, need))
+}
+
+fn backprop_no_grad(net: &impl Layers, tape: &Tape, d_out: &Tensor, need: Need) -> Vec<Tensor> {
     let (hidden, out) = net.activations();
     let layers = net.layer_count();
-    let mut delta = out.backward(d_out, &tape.output);
+    // The caller's d_out is not written over.
+    let d_out = if out == Activation::Identity { d_out.shallow_clone() } else { d_out.copy() };
+    let mut delta = out.backward_in_place(d_out, &tape.output);
     let mut grads = Vec::with_capacity(2 * layers);
     for l in (0..layers).rev() {
         if need == Need::Params {
@@ -115,7 +149,7 @@ fn backprop(net: &impl Layers, tape: &Tape, d_out: &Tensor, need: Need) -> Vec<T
                 grads.push(net.input_grad(0, &delta));
             }
         } else {
-            delta = hidden.backward(&net.input_grad(l, &delta), &tape.inputs[l]);
+            delta = hidden.backward_in_place(net.input_grad(l, &delta), &tape.inputs[l]);
         }
     }
     grads.reverse();
@@ -213,9 +247,11 @@ impl Layers for Mlp {
     fn activations(&self) -> (Activation, Activation) {
         (self.hidden, self.out)
     }
-    fn affine(&self, l: usize, x: &Tensor) -> Tensor {
-        let (w, b) = &self.layers[l];
-        b.addmm(x, w)
+    fn matmul(&self, l: usize, x: &Tensor) -> Tensor {
+        x.mm(&self.layers[l].0)
+    }
+    fn bias(&self, l: usize) -> &Tensor {
+        &self.layers[l].1
     }
     fn param_grads(&self, _: usize, x: &Tensor, delta: &Tensor) -> (Tensor, Tensor) {
         (x.tr().mm(delta), delta.sum_dim_intlist(0, false, delta.kind()))
@@ -416,8 +452,11 @@ impl Layers for EnsembleMlp {
     fn activations(&self) -> (Activation, Activation) {
         (self.hidden, self.out)
     }
-    fn affine(&self, l: usize, x: &Tensor) -> Tensor {
-        self.b[l].baddbmm(x, &self.w[l], 1.0, 1.0)
+    fn matmul(&self, l: usize, x: &Tensor) -> Tensor {
+        x.bmm(&self.w[l])
+    }
+    fn bias(&self, l: usize) -> &Tensor {
+        &self.b[l]
     }
     fn param_grads(&self, _: usize, x: &Tensor, delta: &Tensor) -> (Tensor, Tensor) {
         (x.transpose(1, 2).bmm(delta), delta.sum_dim_intlist(1, true, delta.kind()))

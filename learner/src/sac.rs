@@ -258,13 +258,16 @@ impl Sac {
         let b = batch.x.size()[0];
         let device = self.device();
         let alpha = self.alpha();
-        let target_noise = gaussian(rng, &[b, self.act_dim], device);
-        let noise = gaussian(rng, &[b, self.act_dim], device);
+        // Noise for a' at x' (rows 0..B), then for a~ at x (rows B..2B).
+        let noise = gaussian(rng, &[2 * b, self.act_dim], device);
         tch::no_grad(|| {
-            let y = self.td_target(batch, &target_noise, alpha);
+            // The critics' step leaves the actor as it is, so both samples come
+            // from one pass over both inputs.
+            let both = self.sample(&Tensor::cat(&[&batch.next_x, &batch.x], 0), &noise);
+            let y = self.td_target(batch, &both.rows(0, b), alpha);
             let critic = self.critic_grads(batch, &y);
             self.critic_opt.step_with(&critic.grads);
-            let actor = self.actor_grads(&batch.x, &noise, alpha);
+            let actor = self.actor_grads(&batch.x, both.rows(b, b), alpha);
             self.actor_opt.step_with(&actor.grads);
             if self.config.learn_alpha {
                 // L_alpha = -mean log_alpha * (log pi + target_entropy): dL/dlog_alpha = -mean(log pi + target_entropy).
@@ -286,8 +289,7 @@ impl Sac {
     }
 
     /// y = r + gamma * (min_k Q'_k(x', a') - alpha log pi(a'|x')), a' ~ pi(.|x'), `[B]`.
-    fn td_target(&self, batch: &SacBatch, noise: &Tensor, alpha: f64) -> Tensor {
-        let next = self.sample(&batch.next_x, noise);
+    fn td_target(&self, batch: &SacBatch, next: &Sample, alpha: f64) -> Tensor {
         let q = Self::critics(&self.q_target, &batch.next_x, &next.a).output().squeeze_dim(-1);
         td_target(&batch.reward, &q.get(0), &q.get(1), &next.logp, alpha, self.config.gamma)
     }
@@ -306,9 +308,8 @@ impl Sac {
     /// L_pi = mean (alpha log pi(a~|x) - min_k Q_k(x, a~)), a~ = tanh(u),
     /// u = mu + sigma * noise, and its gradient for the actor's parameters,
     /// back through the critics to a~ and through the sample to mu and log sigma.
-    fn actor_grads(&self, x: &Tensor, noise: &Tensor, alpha: f64) -> Step {
+    fn actor_grads(&self, x: &Tensor, s: Sample, alpha: f64) -> Step {
         let b = x.size()[0] as f64;
-        let s = self.sample(x, noise);
         let tape = Self::critics(&self.q, x, &s.a);
         let q = tape.output().squeeze_dim(-1);
         let (q1, q2) = (q.get(0), q.get(1));
@@ -385,6 +386,14 @@ struct Sample {
     tape: Tape,
 }
 
+impl Sample {
+    /// Rows `start..start + len` of a batch's sample.
+    fn rows(&self, start: i64, len: i64) -> Sample {
+        let r = |t: &Tensor| t.narrow(0, start, len);
+        Sample { a: r(&self.a), logp: r(&self.logp), log_std: r(&self.log_std), std_noise: r(&self.std_noise), tape: self.tape.rows(start, len) }
+    }
+}
+
 /// One loss and its gradients, in the order of the network's parameters.
 struct Step {
     grads: Vec<Tensor>,
@@ -452,7 +461,7 @@ mod tests {
             let scale = auto.abs().max().double_value(&[]);
             assert!(scale > 1e-6 && err <= 1e-4 * scale, "{what}: max difference {err} at scale {scale}");
         };
-        let y = tch::no_grad(|| sac.td_target(&batch, &noise, alpha));
+        let y = tch::no_grad(|| sac.td_target(&batch, &sac.sample(&batch.next_x, &noise), alpha));
         let critic = tch::no_grad(|| sac.critic_grads(&batch, &y));
         let q = sac.q.forward_shared(&Tensor::cat(&[&batch.x, &batch.action], -1)).squeeze_dim(-1);
         let l_q = (q.get(0) - &y).square().mean(Kind::Float) + (q.get(1) - &y).square().mean(Kind::Float);
@@ -461,7 +470,7 @@ mod tests {
         for (i, (m, a)) in critic.grads.iter().zip(&auto).enumerate() {
             close(m, a, &format!("dL_Q/dparameter {i}"));
         }
-        let actor = tch::no_grad(|| sac.actor_grads(&batch.x, &noise, alpha));
+        let actor = tch::no_grad(|| sac.actor_grads(&batch.x, sac.sample(&batch.x, &noise), alpha));
         // L_pi the direct way: mean and log sigma from the network, the sample, its log-probability.
         let out = sac.actor.forward(&batch.x);
         let (mean, log_std) = cdp_shared::policy::mean_and_log_std(&out, act, sac.config.log_std_min, sac.config.log_std_max);
