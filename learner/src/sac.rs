@@ -16,6 +16,12 @@
 //!
 //! Episodes end only by time limits, so the target bootstraps through every
 //! step (SPEC 2.1). Gaussian noise comes from the caller's generator.
+//!
+//! The gradients of L_Q, L_pi and L_alpha are written out by hand (the chain
+//! rule beside each line of `critic_grads` and `actor_grads`, the MLPs'
+//! backward passes in `nn`), not taken from autograd: on the CPU autograd's
+//! bookkeeping was a large part of the update (README, SAC benchmark). A unit
+//! test checks them against autograd's gradients of the same losses.
 
 use std::collections::HashMap;
 
@@ -265,13 +271,13 @@ impl Sac {
             // from one pass over both inputs.
             let both = self.sample(&Tensor::cat(&[&batch.next_x, &batch.x], 0), &noise);
             let y = self.td_target(batch, &both.rows(0, b), alpha);
-            let critic = self.critic_grads(batch, &y);
+            let (critic, q) = self.critic_grads(batch, &y);
             self.critic_opt.step_with(&critic.grads);
-            let actor = self.actor_grads(&batch.x, both.rows(b, b), alpha);
+            let (actor, logp) = self.actor_grads(&batch.x, both.rows(b, b), alpha);
             self.actor_opt.step_with(&actor.grads);
             if self.config.learn_alpha {
                 // L_alpha = -mean log_alpha * (log pi + target_entropy): dL/dlog_alpha = -mean(log pi + target_entropy).
-                let g = -(&actor.logp + self.target_entropy).mean(Kind::Float);
+                let g = -(&logp + self.target_entropy).mean(Kind::Float);
                 self.alpha_opt.step_with(&[g.reshape(self.log_alpha.size())]);
             }
             for (t, s) in self.target_pairs.iter_mut() {
@@ -282,8 +288,8 @@ impl Sac {
                 critic_loss: critic.loss.double_value(&[]),
                 actor_loss: actor.loss.double_value(&[]),
                 alpha,
-                q_mean: critic.q.get(0).mean(Kind::Float).double_value(&[]),
-                entropy: -actor.logp.mean(Kind::Float).double_value(&[]),
+                q_mean: q.get(0).mean(Kind::Float).double_value(&[]),
+                entropy: -logp.mean(Kind::Float).double_value(&[]),
             }
         })
     }
@@ -295,20 +301,22 @@ impl Sac {
     }
 
     /// L_Q = sum_k mean (Q_k(x, a) - y)^2 and its gradient for the critics' parameters.
-    fn critic_grads(&self, batch: &SacBatch, y: &Tensor) -> Step {
+    /// Also returns Q_1, Q_2 `[2, B]`.
+    fn critic_grads(&self, batch: &SacBatch, y: &Tensor) -> (Step, Tensor) {
         let b = batch.x.size()[0];
         let tape = Self::critics(&self.q, &batch.x, &batch.action);
         let err = tape.output() - y.reshape([1, b, 1]);
         let loss = err.square().sum(Kind::Float) / b as f64;
         let d_q = err * (2.0 / b as f64); // dL_Q/dQ_k = 2 (Q_k - y) / B
         let grads = self.q.backward(&tape, &d_q, Need::Params);
-        Step { grads, loss, q: tape.output().squeeze_dim(-1), logp: Tensor::new() }
+        (Step { grads, loss }, tape.output().squeeze_dim(-1))
     }
 
     /// L_pi = mean (alpha log pi(a~|x) - min_k Q_k(x, a~)), a~ = tanh(u),
     /// u = mu + sigma * noise, and its gradient for the actor's parameters,
     /// back through the critics to a~ and through the sample to mu and log sigma.
-    fn actor_grads(&self, x: &Tensor, s: Sample, alpha: f64) -> Step {
+    /// Also returns log pi(a~|x) `[B]`.
+    fn actor_grads(&self, x: &Tensor, s: Sample, alpha: f64) -> (Step, Tensor) {
         let b = x.size()[0] as f64;
         let tape = Self::critics(&self.q, x, &s.a);
         let q = tape.output().squeeze_dim(-1);
@@ -330,7 +338,7 @@ impl Sac {
         let (lo, hi) = (self.config.log_std_min, self.config.log_std_max);
         let d_raw = d_log_std * (&s.log_std - lo) * (hi - &s.log_std) / (0.5 * (hi - lo));
         let grads = self.actor.backward(&s.tape, &Tensor::cat(&[d_u, d_raw], -1), Need::Params);
-        Step { grads, loss, q, logp: s.logp }
+        (Step { grads, loss }, s.logp)
     }
 
     /// The actor's shape and flat weights, as actors rebuild it
@@ -398,10 +406,6 @@ impl Sample {
 struct Step {
     grads: Vec<Tensor>,
     loss: Tensor,
-    /// Q_1, Q_2 `[2, B]` as the loss saw them.
-    q: Tensor,
-    /// log pi of the actor's samples (the actor's step only).
-    logp: Tensor,
 }
 
 /// Lets a `&mut dyn RngCore` be used where `impl Rng` is expected.
@@ -462,7 +466,7 @@ mod tests {
             assert!(scale > 1e-6 && err <= 1e-4 * scale, "{what}: max difference {err} at scale {scale}");
         };
         let y = tch::no_grad(|| sac.td_target(&batch, &sac.sample(&batch.next_x, &noise), alpha));
-        let critic = tch::no_grad(|| sac.critic_grads(&batch, &y));
+        let (critic, _) = tch::no_grad(|| sac.critic_grads(&batch, &y));
         let q = sac.q.forward_shared(&Tensor::cat(&[&batch.x, &batch.action], -1)).squeeze_dim(-1);
         let l_q = (q.get(0) - &y).square().mean(Kind::Float) + (q.get(1) - &y).square().mean(Kind::Float);
         close(&critic.loss, &l_q.detach(), "L_Q");
@@ -470,7 +474,7 @@ mod tests {
         for (i, (m, a)) in critic.grads.iter().zip(&auto).enumerate() {
             close(m, a, &format!("dL_Q/dparameter {i}"));
         }
-        let actor = tch::no_grad(|| sac.actor_grads(&batch.x, sac.sample(&batch.x, &noise), alpha));
+        let (actor, actor_logp) = tch::no_grad(|| sac.actor_grads(&batch.x, sac.sample(&batch.x, &noise), alpha));
         // L_pi the direct way: mean and log sigma from the network, the sample, its log-probability.
         let out = sac.actor.forward(&batch.x);
         let (mean, log_std) = cdp_shared::policy::mean_and_log_std(&out, act, sac.config.log_std_min, sac.config.log_std_max);
@@ -481,7 +485,7 @@ mod tests {
         let pq = sac.q.forward_shared(&Tensor::cat(&[&batch.x, &a], -1)).squeeze_dim(-1);
         let l_pi = (&logp * alpha - pq.get(0).minimum(&pq.get(1))).mean(Kind::Float);
         close(&actor.loss, &l_pi.detach(), "L_pi");
-        close(&actor.logp, &logp.detach(), "log pi");
+        close(&actor_logp, &logp.detach(), "log pi");
         let auto = Tensor::run_backward(&[&l_pi], &sac.actor.params(), false, false);
         assert_eq!(actor.grads.len(), auto.len());
         for (i, (m, a)) in actor.grads.iter().zip(&auto).enumerate() {
