@@ -41,11 +41,12 @@ impl Activation {
         }
     }
 
-    /// `self(y + b)` over a fresh `y`, in place: one pass for ReLU (libtorch's
-    /// `_add_relu_`), where an addmm would first copy the bias into its output.
+    /// `self(y + b)` over a fresh `y`, in place: one pass for ReLU on the CPU
+    /// (libtorch's `_add_relu_`, which has no CUDA kernel), where an addmm
+    /// would first copy the bias into its output.
     pub fn apply_biased(self, mut y: Tensor, b: &Tensor) -> Tensor {
         match self {
-            Self::Relu => y.internal_add_relu_(b),
+            Self::Relu if y.device() == tch::Device::Cpu => y.internal_add_relu_(b),
             _ => {
                 let _ = y.g_add_(b);
                 self.apply(y)
