@@ -280,6 +280,33 @@ pub fn table(r: &EvalReport) -> String {
 mod tests {
     use super::*;
 
+    /// Exploration returns of different envs are averaged apart.
+    #[test]
+    fn the_comparison_averages_per_env_and_method() {
+        let run = |env: &str, method: &str, ret: f64| {
+            let eval = EvalReport {
+                method: method.into(),
+                env: env.into(),
+                skills: 10,
+                episodes_per_skill: 1,
+                skill_steps: 0,
+                discrim_acc: 1.0,
+                discrim_acc_all_steps: 1.0,
+                explore_oracle_return: ret,
+                per_skill: Vec::new(),
+                nav2d: None,
+                half_cheetah: None,
+            };
+            (format!("{env}_{method}"), crate::inproc::RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0 })
+        };
+        let runs = [run("nav2d", "cdp", -50.0), run("nav2d", "cdp", -60.0), run("half_cheetah", "cdp", 80.0), run("nav2d", "smm", -140.0)];
+        let text = comparison(&runs);
+        let last = text.lines().last().unwrap();
+        assert!(last.contains("nav2d cdp -55.00 (n=2)"), "{last}");
+        assert!(last.contains("half_cheetah cdp 80.00 (n=1)"), "{last}");
+        assert!(last.contains("nav2d smm -140.00 (n=1)"), "{last}");
+    }
+
     #[test]
     fn separated_subsets_by_hand() {
         // Three points on a line 0.06 apart and one far away: at most 0, 0.12 and the far one.
@@ -290,8 +317,8 @@ mod tests {
     }
 }
 
-/// One line per run, then the exploration return of each method averaged
-/// over its runs: what `cdp-learner report` prints.
+/// One line per run, then the exploration return of each method on each env
+/// averaged over its runs: what `cdp-learner report` prints.
 pub fn comparison(runs: &[(String, crate::inproc::RunSummary)]) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     let mut s = format!(
@@ -315,13 +342,15 @@ pub fn comparison(runs: &[(String, crate::inproc::RunSummary)]) -> String {
             e.explore_oracle_return,
         );
     }
-    let mut methods: Vec<&str> = runs.iter().map(|(_, r)| r.eval.method.as_str()).collect();
-    methods.sort();
-    methods.dedup();
-    s += "mean exploration oracle return by method:";
-    for m in methods {
-        let v: Vec<f64> = runs.iter().filter(|(_, r)| r.eval.method == m).map(|(_, r)| r.eval.explore_oracle_return).collect();
-        s += &format!("  {m} {:.2} (n={})", v.iter().sum::<f64>() / v.len() as f64, v.len());
+    // Returns of different envs are on different scales: one mean per (env, method).
+    let mut groups: Vec<(&str, &str)> = runs.iter().map(|(_, r)| (r.eval.env.as_str(), r.eval.method.as_str())).collect();
+    groups.sort();
+    groups.dedup();
+    s += "mean exploration oracle return by env and method:";
+    for (env, m) in groups {
+        let v: Vec<f64> =
+            runs.iter().filter(|(_, r)| r.eval.env == env && r.eval.method == m).map(|(_, r)| r.eval.explore_oracle_return).collect();
+        s += &format!("  {env} {m} {:.2} (n={})", v.iter().sum::<f64>() / v.len() as f64, v.len());
     }
     s + "\n"
 }
