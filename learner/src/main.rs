@@ -85,7 +85,7 @@ enum Command {
         #[arg(long)]
         write: Option<PathBuf>,
     },
-    /// Compare finished runs: one line per eval.json, and the exploration return by method.
+    /// Compare finished runs: one line per eval.json, and the mean exploration return per env and method.
     Report {
         /// eval.json files written by `train --out`.
         #[arg(required = true)]
