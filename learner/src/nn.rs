@@ -8,8 +8,8 @@
 //! Both kinds of MLP also run a forward pass that keeps what its backward pass
 //! needs ([`Tape`]) and a backward pass written out by hand ([`Mlp::backward`],
 //! [`EnsembleMlp::backward`]): SAC updates its networks that way, without
-//! autograd, whose bookkeeping cost more than a third of the update on the CPU
-//! (the README's SAC benchmark). For layer l with input x_l, weight W_l and
+//! autograd, whose bookkeeping (about 5 us per graph node here) was a large
+//! part of the update on the CPU (the README's SAC benchmark). For layer l with input x_l, weight W_l and
 //! activation g, `y_l = g(x_l W_l + b_l)`, and from delta_l = dL/d(x_l W_l + b_l):
 //!
 //! ```text
@@ -30,8 +30,9 @@ pub enum Activation {
 }
 
 impl Activation {
-    /// The activation of a fresh layer output, in place (autograd allows it:
-    /// no layer's backward pass needs its own output).
+    /// The activation of a fresh layer output, in place. Autograd allows it:
+    /// the matmul or add that made `x` does not keep its output for its own
+    /// backward pass, and these activations' backward passes use their result.
     pub fn apply(self, mut x: Tensor) -> Tensor {
         match self {
             Self::Identity => x,
