@@ -223,11 +223,16 @@ impl Sac {
         self.log_alpha.exp().double_value(&[])
     }
 
+    /// Mean and log standard deviation of u from the actor's output.
+    fn gaussian_params(&self, out: &Tensor) -> (Tensor, Tensor) {
+        cdp_shared::policy::mean_and_log_std(out, self.act_dim, self.config.log_std_min, self.config.log_std_max)
+    }
+
     /// A reparameterised sample `a = tanh(mu + sigma * noise)` with its
     /// log-probability, and what the actor's backward pass needs.
     fn sample(&self, x: &Tensor, noise: &Tensor) -> Sample {
         let tape = self.actor.forward_taped(x);
-        let (mean, log_std) = cdp_shared::policy::mean_and_log_std(tape.output(), self.act_dim, self.config.log_std_min, self.config.log_std_max);
+        let (mean, log_std) = self.gaussian_params(tape.output());
         let std_noise = log_std.exp() * noise;
         let u = mean + &std_noise;
         let log_normal = (noise.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
@@ -240,10 +245,7 @@ impl Sac {
     /// `rng` is None (deterministic evaluation), a sample otherwise.
     pub fn act(&self, x: &Tensor, rng: Option<&mut dyn rand::RngCore>) -> Tensor {
         tch::no_grad(|| match rng {
-            None => {
-                let out = self.actor.forward(x);
-                cdp_shared::policy::mean_and_log_std(&out, self.act_dim, self.config.log_std_min, self.config.log_std_max).0.tanh()
-            }
+            None => self.gaussian_params(&self.actor.forward(x)).0.tanh(),
             Some(rng) => {
                 let noise = gaussian(&mut RngRef(rng), &[x.size()[0], self.act_dim], x.device());
                 self.sample(x, &noise).a
