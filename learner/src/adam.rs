@@ -52,7 +52,8 @@ impl Adam {
     /// One step down the gradient of `loss` with respect to these parameters
     /// only. The gradients are returned by autograd, not accumulated into
     /// `.grad`, so nothing needs zeroing and no other network's gradients
-    /// are computed (the actor's loss never pays for the critics' weight gradients).
+    /// are computed (a loss through a network that is not being trained never
+    /// pays for that network's weight gradients).
     pub fn minimise(&mut self, loss: &Tensor) {
         let grads = Tensor::run_backward(&[loss], &self.params, false, false);
         self.step_with(&grads);
@@ -174,7 +175,7 @@ impl FusedParts {
 fn fused_cpu(parts: &[FusedParts], c: Coeffs) {
     for x in parts.iter() {
         // SAFETY: `FusedParts::of` checked four distinct buffers of n f32 each
-        // (m and v are this optimiser's own, g is autograd's fresh output, p the
+        // (m and v are this optimiser's own, g a freshly computed gradient, p the
         // parameter), and nothing else touches them during the step.
         let (p, m, v, g) = unsafe {
             (
