@@ -3,7 +3,8 @@
 Same networks (2 x hidden ReLU MLPs: actor -> 2 * act_dim, twin Q and targets),
 same tanh-squashed Gaussian with log_std squashed into [-5, 2], same losses and
 order (critic step, actor step, alpha step, Polyak update), Adam (PyTorch's
-default implementation). Reads a JSON object of sizes on stdin, prints one JSON
+default implementation). It does the same work as ours, no more: the actor's
+step computes no gradients of the critics' weights. Reads a JSON object of sizes on stdin, prints one JSON
 object with the timing on stdout.
 """
 import json
@@ -68,12 +69,16 @@ def main():
         opt_q.zero_grad()
         critic_loss.backward()
         opt_q.step()
+        # The actor's step needs gradients through the critics' inputs, not of
+        # their weights (ours computes none): the critics are frozen for it.
+        q.requires_grad_(False)
         new_a, logp = sample(x, torch.randn(b, a))
         xa = torch.cat([x, new_a], -1)
         actor_loss = (alpha * logp - torch.minimum(q[0](xa).squeeze(-1), q[1](xa).squeeze(-1))).mean()
         opt_actor.zero_grad()
         actor_loss.backward()
         opt_actor.step()
+        q.requires_grad_(True)
         alpha_loss = -(log_alpha * (logp.detach() + target_entropy)).mean()
         opt_alpha.zero_grad()
         alpha_loss.backward()

@@ -10,6 +10,8 @@
 //! - [`cdp`]: the learning core: the EDL phases with preference-guided exploration.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
 //! - [`config`]: the run configuration file.
+//! - [`profile`]: where the learner's time goes, per phase and part.
+//! - [`row_cache`]: r_hat and log q per buffer row, computed once per model version.
 //! - [`region`]: the preferred region S_hat (min-max normalised r_hat above beta).
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
@@ -27,10 +29,12 @@ pub mod eval;
 pub mod inproc;
 pub mod journal;
 pub mod nn;
+pub mod profile;
 pub mod region;
 pub mod replay;
 pub mod reward_model;
 pub mod reward_scale;
+pub mod row_cache;
 pub mod sac;
 pub mod serve;
 pub mod vqvae;

@@ -67,6 +67,13 @@ pub struct Replay {
     transitions: u64,
 }
 
+impl ReplayShape {
+    /// Rows the buffer holds: `slots * episode_len` (the range of row indices).
+    pub fn rows(&self) -> usize {
+        self.slots * self.episode_len
+    }
+}
+
 impl Replay {
     pub fn new(shape: ReplayShape) -> Self {
         let rows = shape.slots * shape.episode_len;
@@ -118,7 +125,8 @@ impl Replay {
 
     /// Store one transition. Step 0 of an episode takes a fresh slot (the
     /// oldest); every later step must follow the previous one of its episode.
-    pub fn push(&mut self, tr: &Transition) -> Result<()> {
+    /// Returns the row written (none when the episode's start is gone).
+    pub fn push(&mut self, tr: &Transition) -> Result<Option<usize>> {
         let sh = self.shape;
         let (t, z) = (tr.t as usize, tr.z as usize);
         ensure!(tr.obs.len() == sh.obs_dim && tr.next_obs.len() == sh.obs_dim, "transition observation has {} / {} values, expected {}", tr.obs.len(), tr.next_obs.len(), sh.obs_dim);
@@ -141,7 +149,7 @@ impl Replay {
                     tr.episode, t, z, self.len[s], self.z[s]
                 ),
                 // Its start was overwritten (buffer smaller than the envs in flight) or never seen: drop it.
-                None => return Ok(()),
+                None => return Ok(None),
             }
         };
         let row = slot * sh.episode_len + t;
@@ -151,7 +159,19 @@ impl Replay {
         self.true_reward[row] = tr.reward;
         self.len[slot] = t + 1;
         self.transitions += 1;
-        Ok(())
+        Ok(Some(row))
+    }
+
+    /// Every stored row, slot by slot.
+    pub fn stored_rows(&self) -> Vec<usize> {
+        let l = self.shape.episode_len;
+        (0..self.shape.slots).flat_map(|slot| (0..self.len[slot]).map(move |t| slot * l + t)).collect()
+    }
+
+    /// The skill z of each row in `rows` (`[len]` int64).
+    pub fn skills_at(&self, rows: &[usize], device: Device) -> Tensor {
+        let z: Vec<i64> = rows.iter().map(|&r| self.z[r / self.shape.episode_len] as i64).collect();
+        Tensor::from_slice(&z).to_device(device)
     }
 
     /// The observation s_t of a stored row.

@@ -1,0 +1,478 @@
+//! The learning core of CDP and its baselines: the phases of EDL with the
+//! preference-guided exploration of the paper's Algorithm 1.
+//!
+//! [`Learner`] is driven from outside: the caller feeds it transitions
+//! ([`Learner::observe`]), lets it train ([`Learner::train`]), forwards its
+//! preference queries to a teacher ([`Learner::take_queries`]) and hands the
+//! answers back ([`Learner::answer`]). It never waits for an answer: SAC keeps
+//! updating while queries are out, and a reward round is fitted when all of
+//! its answers are in. The in-process loop ([`crate::inproc`]) and the
+//! learner process both drive it this way.
+//!
+//! Exploration phase (Algorithm 1), every `reward_every` / `discovery_every` env steps:
+//! ```text
+//! (a) queries -> labels -> fit r_hat by Bradley-Terry                   (eqs. 4-5)
+//! (b) S_hat = { s' in buffer : norm(r_hat(s')) > beta }                 (eq. 6)
+//! (c) train q_phi on S_hat, or on f_psi(S_hat)                          (eqs. 2, 13)
+//! (d) SAC on r_z(s') = c_pref r_hat(s') - c_dens log rho(s'|z) + c_div log q(s_hat'|z)   (eq. 12)
+//! ```
+//! Skill-learning phase: a fresh SAC on `r(s', z) = log q(s'|z)` (eq. 3), q frozen.
+//! Every reward is computed from the current models when its batch is sampled.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use cdp_shared::env::EnvSpec;
+use cdp_shared::teacher::Answer;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::checkpoint;
+use crate::config::{DiscriminatorInput, RunConfig};
+use crate::density::Density;
+use crate::profile::{Part, Profile};
+use crate::row_cache::RowCache;
+use crate::region::{preferred_region, Normaliser};
+
+use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef, Transition};
+use crate::reward_scale::RunningScale;
+use crate::reward_model::{FitReport, PreferenceData, RewardModel};
+use crate::sac::{Sac, SacBatch, SacStats};
+use crate::vqvae::{VqReport, VqVae};
+
+pub use cdp_shared::wire::{Phase, Query, Segment};
+
+/// Something the learner did, for logs, progress and the recorder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    QueriesAsked { round: usize, count: usize, at_step: u64 },
+    RewardFitted { round: usize, report: FitReport, labels_used: usize, region_states: usize, region_fraction: f64 },
+    Discovered { report: VqReport, at_step: u64, on: String },
+    PhaseChanged { phase: Phase, at_step: u64 },
+    /// Queries unanswered for `preference.expire_after` env steps, dropped.
+    QueriesExpired { ids: Vec<u64>, at_step: u64 },
+}
+
+/// Counters a progress line shows.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub explore_steps: u64,
+    pub skill_steps: u64,
+    pub updates: u64,
+    pub labels_used: usize,
+    pub pending_queries: usize,
+    pub reward_rounds: usize,
+    pub discovery_rounds: usize,
+    /// Mean true return of the exploration episodes finished so far.
+    pub explore_oracle_return: f64,
+    pub last_sac: SacStats,
+}
+
+/// A query out with a teacher.
+#[derive(Serialize, Deserialize)]
+struct Pending {
+    query: Query,
+    sent: bool,
+}
+
+/// The small state of a [`Learner`]: serialised whole into a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct LearnerState {
+    rng: ChaCha8Rng,
+    phase: Phase,
+    labels_used: usize,
+    pending: Vec<Pending>,
+    answered_unfitted: usize,
+    next_query_id: u64,
+    reward_fitted: bool,
+    disc_fitted: bool,
+    normaliser: Option<Normaliser>,
+    explore_steps: u64,
+    skill_steps: u64,
+    update_debt: f64,
+    next_reward_round: u64,
+    next_discovery_round: u64,
+    discovery_due: bool,
+    reward_rounds: usize,
+    discovery_rounds: usize,
+    /// True return so far of each open exploration episode.
+    open_returns: HashMap<u64, f64>,
+    /// (exploration env step, true return) of each finished exploration episode.
+    explore_returns: Vec<(u64, f64)>,
+    fit_history: Vec<FitReport>,
+    last_sac: SacStats,
+    /// The discriminator is up to date: trained on the current buffer step and r_hat.
+    disc_current_at: Option<u64>,
+    /// Every event so far (survives checkpoints).
+    history: Vec<Event>,
+    /// Running scales of the eq. 12 terms b, a, c (used when `reward.normalise`).
+    term_scales: [RunningScale; 3],
+}
+
+pub struct Learner {
+    config: RunConfig,
+    spec: EnvSpec,
+    device: Device,
+    k: i64,
+    replay: Replay,
+    skill_replay: Replay,
+    explore_sac: Sac,
+    skill_sac: Sac,
+    reward_model: RewardModel,
+    density: Density,
+    disc: VqVae,
+    prefs: PreferenceData,
+    /// r_hat(s') of the exploration buffer's rows, for the current reward model.
+    rhat_rows: RowCache,
+    /// log q(s'|z) of the exploration buffer's rows, for the current discriminator.
+    logq_rows: RowCache,
+    /// log q(s'|z) of the skill buffer's rows (q is frozen in skill learning).
+    skill_logq_rows: RowCache,
+    /// Counters, flags and the generator: what a checkpoint keeps besides tensors.
+    st: LearnerState,
+    events: Vec<Event>,
+    profile: Profile,
+}
+
+/// Slots of a buffer holding `capacity` transitions of `spec`'s episodes.
+fn replay_shape(spec: &EnvSpec, capacity: usize) -> ReplayShape {
+    ReplayShape {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        state_dim: spec.state_dim,
+        episode_len: spec.episode_len,
+        slots: (capacity / spec.episode_len).max(2),
+    }
+}
+
+mod persist;
+mod queries;
+mod record;
+mod rewards;
+mod rounds;
+#[cfg(test)]
+mod tests;
+
+impl Learner {
+    /// Fresh models for `spec`'s shapes on `device`, seeded by `config.seed`.
+    pub fn new(config: RunConfig, spec: EnvSpec, device: Device) -> Result<Self> {
+        config.validate()?;
+        if config.discovery.input == DiscriminatorInput::Prior && spec.prior_index.is_none() {
+            bail!("discovery.input = prior, but env {} has no prior feature", spec.name);
+        }
+        let mut init = ChaCha8Rng::seed_from_u64(config.seed ^ 0x1217_0F1E);
+        let k = config.skills as i64;
+        let (obs, act) = (spec.obs_dim as i64, spec.act_dim as i64);
+        let s = &config.schedule;
+        let explore_capacity = s.replay_capacity.min((s.explore_steps as usize).max(1) + spec.episode_len * s.num_envs);
+        let skill_capacity = s.replay_capacity.min((s.skill_steps as usize).max(1) + spec.episode_len * s.num_envs);
+        let reward_model = RewardModel::new(spec.obs_dim, config.reward_model.clone(), device, &mut init);
+        let disc_dim = match config.discovery.input {
+            DiscriminatorInput::State => obs,
+            DiscriminatorInput::Prior => 1,
+            DiscriminatorInput::PreferredLatent => reward_model.feature_dim(),
+        };
+        Ok(Self {
+            st: LearnerState {
+                rng: ChaCha8Rng::seed_from_u64(config.seed),
+                phase: Phase::Exploration,
+                labels_used: 0,
+                pending: Vec::new(),
+                answered_unfitted: 0,
+                next_query_id: 0,
+                reward_fitted: false,
+                disc_fitted: false,
+                normaliser: None,
+                explore_steps: 0,
+                skill_steps: 0,
+                update_debt: 0.0,
+                next_reward_round: s.reward_from.max(1),
+                next_discovery_round: s.discovery_from.max(1),
+                discovery_due: false,
+                reward_rounds: 0,
+                discovery_rounds: 0,
+                open_returns: HashMap::new(),
+                explore_returns: Vec::new(),
+                fit_history: Vec::new(),
+                last_sac: SacStats::default(),
+                disc_current_at: None,
+                history: Vec::new(),
+                term_scales: Default::default(),
+            },
+            replay: Replay::new(replay_shape(&spec, explore_capacity)),
+            skill_replay: Replay::new(replay_shape(&spec, skill_capacity)),
+            rhat_rows: RowCache::new(replay_shape(&spec, explore_capacity).rows()),
+            logq_rows: RowCache::new(replay_shape(&spec, explore_capacity).rows()),
+            skill_logq_rows: RowCache::new(replay_shape(&spec, skill_capacity).rows()),
+            profile: Profile::default(),
+            explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device, &mut init),
+            skill_sac: Sac::new(obs + k, act, config.skill_sac.clone(), device, &mut init),
+            density: Density::new(obs, k, &config.density, device, &mut init),
+            disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device, &mut init),
+            reward_model,
+            prefs: PreferenceData::default(),
+            events: Vec::new(),
+            k,
+            device,
+            spec,
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &RunConfig {
+        &self.config
+    }
+
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.st.phase
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// A skill drawn uniformly (p(z) uniform), from the learner's generator.
+    pub fn sample_skill(&mut self) -> usize {
+        self.st.rng.random_range(0..self.config.skills)
+    }
+
+    /// `s ++ onehot(z)` for observations `[N, obs_dim]` and skills `[N]`.
+    pub fn policy_input(&self, obs: &Tensor, z: &Tensor) -> Tensor {
+        Tensor::cat(&[obs, &z.one_hot(self.k).to_kind(Kind::Float)], -1)
+    }
+
+    fn input_tensors(&self, obs: &[f32], z: &[usize]) -> Tensor {
+        let n = z.len() as i64;
+        let o = Tensor::from_slice(obs).reshape([n, self.spec.obs_dim as i64]).to_device(self.device);
+        let zt = Tensor::from_slice(&z.iter().map(|&z| z as i64).collect::<Vec<_>>()).to_device(self.device);
+        self.policy_input(&o, &zt)
+    }
+
+    /// Actions for a batch of envs (`obs` flat `N * obs_dim`, one skill each):
+    /// random during the first `random_steps` of exploration, else a sample
+    /// of the current phase's policy; deterministic in evaluation.
+    pub fn act(&mut self, obs: &[f32], z: &[usize]) -> Vec<f32> {
+        let n = z.len();
+        let act_dim = self.spec.act_dim;
+        if self.st.phase == Phase::Exploration && self.st.explore_steps < self.config.schedule.random_steps {
+            return (0..n * act_dim).map(|_| self.st.rng.random_range(-1.0f32..=1.0)).collect();
+        }
+        let x = self.input_tensors(obs, z);
+        let a = match self.st.phase {
+            Phase::Exploration => self.explore_sac.act(&x, Some(&mut self.st.rng)),
+            Phase::SkillLearning => self.skill_sac.act(&x, Some(&mut self.st.rng)),
+            Phase::Evaluation => self.skill_sac.act(&x, None),
+        };
+        Vec::try_from(a.to_device(Device::Cpu).flatten(0, -1)).expect("actions")
+    }
+
+    /// The skill policy's deterministic actions (evaluation).
+    pub fn act_deterministic(&self, obs: &[f32], z: &[usize]) -> Vec<f32> {
+        let x = self.input_tensors(obs, z);
+        Vec::try_from(self.skill_sac.act(&x, None).to_device(Device::Cpu).flatten(0, -1)).expect("actions")
+    }
+
+    /// Store transitions of the current phase.
+    pub fn observe(&mut self, transitions: &[Transition]) -> Result<()> {
+        let start = std::time::Instant::now();
+        let stored = self.store(transitions);
+        self.profile.add(self.st.phase, Part::Intake, start.elapsed().as_secs_f64());
+        stored
+    }
+
+    fn store(&mut self, transitions: &[Transition]) -> Result<()> {
+        let l = self.spec.episode_len;
+        for tr in transitions {
+            match self.st.phase {
+                Phase::Exploration => {
+                    let row = self.replay.push(tr).with_context(|| format!("exploration transition of episode {}", tr.episode))?;
+                    if let Some(row) = row {
+                        self.rhat_rows.forget(row);
+                        self.logq_rows.forget(row);
+                    }
+                    self.st.explore_steps += 1;
+                    let ret = self.st.open_returns.entry(tr.episode).or_insert(0.0);
+                    *ret += f64::from(tr.reward);
+                    if tr.t as usize + 1 == l {
+                        let r = self.st.open_returns.remove(&tr.episode).unwrap_or_default();
+                        self.st.explore_returns.push((self.st.explore_steps, r));
+                    }
+                }
+                Phase::SkillLearning => {
+                    if let Some(row) = self.skill_replay.push(tr).with_context(|| format!("skill transition of episode {}", tr.episode))? {
+                        self.skill_logq_rows.forget(row);
+                    }
+                    self.st.skill_steps += 1;
+                }
+                Phase::Evaluation => {}
+            }
+            self.st.update_debt += self.config.schedule.updates_per_step;
+        }
+        Ok(())
+    }
+
+    /// Store transitions from a stream that can lose batches (or an actor that
+    /// restarted mid-episode): a transition that does not follow its episode's
+    /// stored steps is dropped, never stored out of order. Returns how many were dropped.
+    pub fn observe_lossy(&mut self, transitions: &[Transition]) -> Result<usize> {
+        let mut dropped = 0;
+        for tr in transitions {
+            let follows = match self.st.phase {
+                Phase::Exploration => self.replay.follows(tr),
+                Phase::SkillLearning => self.skill_replay.follows(tr),
+                Phase::Evaluation => return Ok(0),
+            };
+            if follows {
+                self.observe(std::slice::from_ref(tr))?;
+            } else {
+                dropped += 1;
+            }
+        }
+        Ok(dropped)
+    }
+
+    /// Sampled actions come from the uniform distribution, not a policy, until
+    /// `schedule.random_steps` exploration steps are stored.
+    pub fn acting_randomly(&self) -> bool {
+        self.st.phase == Phase::Exploration && self.st.explore_steps < self.config.schedule.random_steps
+    }
+
+    /// The actor network of `phase`'s policy (the skill policy in evaluation), flat for actors.
+    pub fn policy_weights(&self, phase: Phase) -> (cdp_shared::wire::PolicyShape, Vec<f32>) {
+        match phase {
+            Phase::Exploration => self.explore_sac.actor_weights(),
+            Phase::SkillLearning | Phase::Evaluation => self.skill_sac.actor_weights(),
+        }
+    }
+
+    /// Run the updates and rounds that are due; returns what happened.
+    pub fn train(&mut self) -> Result<Vec<Event>> {
+        let bs = self.config.schedule.batch_size;
+        match self.st.phase {
+            Phase::Exploration => {
+                let warm = self.st.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
+                self.due_updates(false, warm)?;
+                self.rounds()?;
+                if self.st.explore_steps >= self.config.schedule.explore_steps && self.st.pending.is_empty() {
+                    self.finish_exploration()?;
+                }
+            }
+            Phase::SkillLearning => {
+                let warm = self.skill_replay.len() >= bs;
+                self.due_updates(true, warm)?;
+                if self.st.skill_steps >= self.config.schedule.skill_steps {
+                    self.set_phase(Phase::Evaluation);
+                }
+            }
+            Phase::Evaluation => self.st.update_debt = 0.0,
+        }
+        let events = std::mem::take(&mut self.events);
+        self.st.history.extend(events.iter().cloned());
+        Ok(events)
+    }
+
+    /// Pay the update debt: one SAC update per unit (once `warm`) on a batch of
+    /// the phase's buffer, its reward computed now (eq. 3 for skills, eq. 12 otherwise).
+    fn due_updates(&mut self, skill: bool, warm: bool) -> Result<()> {
+        let bs = self.config.schedule.batch_size;
+        while self.st.update_debt >= 1.0 {
+            self.st.update_debt -= 1.0;
+            if warm {
+                let phase = self.st.phase;
+                let start = std::time::Instant::now();
+                let buffer = if skill { &self.skill_replay } else { &self.replay };
+                let batch = buffer.sample(&mut self.st.rng, bs, self.device)?;
+                self.profile.add(phase, Part::Sample, start.elapsed().as_secs_f64());
+                let reward = if skill { self.skill_reward(&batch)? } else { self.exploration_reward(&batch)? };
+                let start = std::time::Instant::now();
+                self.st.last_sac = self.sac_step(skill, &batch, reward);
+                self.profile.add(phase, Part::Sac, start.elapsed().as_secs_f64());
+            }
+        }
+        Ok(())
+    }
+
+    fn sac_step(&mut self, skill: bool, batch: &ReplayBatch, reward: Tensor) -> SacStats {
+        let sac_batch = SacBatch {
+            x: self.policy_input(&batch.obs, &batch.z),
+            action: batch.action.shallow_clone(),
+            reward,
+            next_x: self.policy_input(&batch.next_obs, &batch.z),
+        };
+        let sac = if skill { &mut self.skill_sac } else { &mut self.explore_sac };
+        sac.update(&sac_batch, &mut self.st.rng)
+    }
+
+    fn set_phase(&mut self, phase: Phase) {
+        self.st.phase = phase;
+        self.st.update_debt = 0.0;
+        let at_step = self.st.explore_steps + self.st.skill_steps;
+        tracing::info!(?phase, at_step, "phase");
+        self.events.push(Event::PhaseChanged { phase, at_step });
+    }
+
+    /// Which skill each state `[N, obs_dim]` looks like to the discriminator.
+    pub fn classify(&self, states: &Tensor) -> Tensor {
+        self.disc.classify(&self.disc_input(states))
+    }
+
+    /// r_hat normalised as the last region estimate did, for states `[N, obs_dim]`.
+    pub fn normalised_reward(&self, states: &Tensor) -> Option<Tensor> {
+        let norm = self.st.normaliser?;
+        Some(norm.apply(&self.reward_model.reward(states)))
+    }
+
+    /// The discriminator's skill centres in its input space `[K, d]`.
+    pub fn skill_centres(&self) -> Tensor {
+        self.disc.centres()
+    }
+
+    pub fn progress(&self) -> Progress {
+        let n = self.st.explore_returns.len();
+        Progress {
+            explore_steps: self.st.explore_steps,
+            skill_steps: self.st.skill_steps,
+            updates: self.explore_sac.updates() + self.skill_sac.updates(),
+            labels_used: self.st.labels_used,
+            pending_queries: self.st.pending.len(),
+            reward_rounds: self.st.reward_rounds,
+            discovery_rounds: self.st.discovery_rounds,
+            explore_oracle_return: if n > 0 { self.st.explore_returns.iter().map(|r| r.1).sum::<f64>() / n as f64 } else { f64::NAN },
+            last_sac: self.st.last_sac,
+        }
+    }
+
+    /// (env step, true return) of every finished exploration episode.
+    pub fn explore_returns(&self) -> &[(u64, f64)] {
+        &self.st.explore_returns
+    }
+
+    /// Where this learner's time went, per phase and part.
+    pub fn profile(&self) -> &Profile {
+        &self.profile
+    }
+
+    /// Add time the driver spent for this learner (taking batches in,
+    /// publishing its policy) to the current phase's profile.
+    pub fn add_time(&mut self, part: Part, seconds: f64) {
+        self.profile.add(self.st.phase, part, seconds);
+    }
+
+    /// Every event of the run so far, in order (kept across checkpoints).
+    pub fn history(&self) -> &[Event] {
+        &self.st.history
+    }
+
+    /// The reward model's report of every round.
+    pub fn fit_history(&self) -> &[FitReport] {
+        &self.st.fit_history
+    }
+}

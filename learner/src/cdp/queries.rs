@@ -1,0 +1,139 @@
+//! Preference queries: asking them, their expiry, the answers, and what a
+//! restarted learner takes back from its journal.
+
+use super::*;
+
+impl Learner {
+    pub(super) fn ask_queries(&mut self) -> Result<()> {
+        let start = std::time::Instant::now();
+        let asked = self.build_queries();
+        self.profile.add(self.st.phase, Part::Queries, start.elapsed().as_secs_f64());
+        asked
+    }
+
+    fn build_queries(&mut self) -> Result<()> {
+        let p = self.config.preference.clone();
+        let n = p.queries_per_round.min(p.budget - self.st.labels_used - self.st.pending.len());
+        let h = p.segment_len;
+        let pool = match p.selection {
+            crate::reward_model::QuerySelection::Uniform => n,
+            _ => n * p.pool_factor,
+        };
+        let mut pairs = Vec::with_capacity(pool);
+        for _ in 0..pool {
+            match (self.replay.sample_segment(&mut self.st.rng, h), self.replay.sample_segment(&mut self.st.rng, h)) {
+                (Some(a), Some(b)) => pairs.push((a, b)),
+                _ => {
+                    tracing::warn!(segment_len = h, "no stored episode is long enough for a query yet");
+                    return Ok(());
+                }
+            }
+        }
+        let chosen = if pool > n {
+            let stack = |pick: fn(&(SegmentRef, SegmentRef)) -> SegmentRef| {
+                let v: Vec<f32> = pairs.iter().flat_map(|pr| self.replay.segment_obs(pick(pr)).to_vec()).collect();
+                Tensor::from_slice(&v).reshape([pool as i64, h as i64, self.spec.obs_dim as i64]).to_device(self.device)
+            };
+            let (s0, s1) = (stack(|p| p.0), stack(|p| p.1));
+            self.reward_model.select(p.selection, &s0, &s1, n)
+        } else {
+            (0..n).collect()
+        };
+        let segment = |r: &Replay, s: SegmentRef| Segment {
+            obs: r.segment_obs(s).to_vec(),
+            states: r.segment_states(s).to_vec(),
+            true_rewards: r.segment_true_rewards(s).to_vec(),
+        };
+        for i in chosen {
+            let (a, b) = pairs[i];
+            let q = Query { id: self.st.next_query_id, asked_at: self.st.explore_steps, left: segment(&self.replay, a), right: segment(&self.replay, b) };
+            self.st.next_query_id += 1;
+            self.st.pending.push(Pending { query: q, sent: false });
+        }
+        self.st.reward_rounds += 1;
+        self.events.push(Event::QueriesAsked { round: self.st.reward_rounds, count: n, at_step: self.st.explore_steps });
+        Ok(())
+    }
+
+    /// Drop the queries unanswered for `preference.expire_after` env steps.
+    pub(super) fn expire_queries(&mut self) {
+        let after = self.config.preference.expire_after;
+        if after == 0 {
+            return;
+        }
+        let now = self.st.explore_steps;
+        let (expired, kept): (Vec<Pending>, Vec<Pending>) = std::mem::take(&mut self.st.pending).into_iter().partition(|p| now >= p.query.asked_at + after);
+        self.st.pending = kept;
+        if !expired.is_empty() {
+            let ids: Vec<u64> = expired.iter().map(|p| p.query.id).collect();
+            tracing::info!(count = ids.len(), at_step = now, "queries expired unanswered");
+            self.events.push(Event::QueriesExpired { ids, at_step: now });
+        }
+    }
+
+    /// Take back what a served run's journal holds beyond this learner's state
+    /// (a fresh learner, or one restored from an older checkpoint): queries
+    /// asked since become pending again (to be handed out once more), then
+    /// answers and expiries apply as they did. Returns the labels taken.
+    pub fn replay_journal(&mut self, entries: &[crate::journal::Entry]) -> Result<usize> {
+        use crate::journal::Entry;
+        let mut labels = 0;
+        let mut round_at = None; // the step of the last round replayed (one round asks at one step)
+        for entry in entries {
+            match entry {
+                Entry::Asked(q) if q.id >= self.st.next_query_id => {
+                    // The round that asked it ran (a round runs when explore_steps reaches it).
+                    let s = &self.config.schedule;
+                    while self.st.next_reward_round <= q.asked_at && self.st.next_reward_round <= s.explore_steps {
+                        self.st.next_reward_round += s.reward_every;
+                    }
+                    if round_at != Some(q.asked_at) {
+                        round_at = Some(q.asked_at);
+                        self.st.reward_rounds += 1;
+                    }
+                    self.st.next_query_id = q.id + 1;
+                    self.st.pending.push(Pending { query: q.clone(), sent: false });
+                }
+                Entry::Asked(_) => {} // in this state already
+                Entry::Answered { query, answer } => {
+                    if self.st.pending.iter().any(|p| p.query.id == *query) {
+                        self.answer(*query, *answer)?;
+                        labels += 1;
+                    }
+                }
+                Entry::Expired { query } => self.st.pending.retain(|p| p.query.id != *query),
+            }
+        }
+        Ok(labels)
+    }
+
+    /// The queries not yet handed out (each once); they stay pending until answered.
+    pub fn take_queries(&mut self) -> Vec<Query> {
+        self.st.pending.iter_mut().filter(|p| !p.sent).map(|p| {
+            p.sent = true;
+            p.query.clone()
+        }).collect()
+    }
+
+    /// Hand every pending query out again (a labeler restarted and lost them).
+    pub fn resend_pending(&mut self) {
+        self.st.pending.iter_mut().for_each(|p| p.sent = false);
+    }
+
+    /// Queries waiting for an answer.
+    pub fn pending_queries(&self) -> usize {
+        self.st.pending.len()
+    }
+
+    /// Record a teacher's answer. Unknown or already answered ids are an error.
+    pub fn answer(&mut self, id: u64, answer: Answer) -> Result<()> {
+        let pos = self.st.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
+        let q = self.st.pending.remove(pos).query;
+        self.st.labels_used += 1; // skipped answers count against the budget too
+        if let Some(y0) = answer.target() {
+            self.prefs.push(&q.left.obs, &q.right.obs, y0);
+            self.st.answered_unfitted += 1;
+        }
+        Ok(())
+    }
+}

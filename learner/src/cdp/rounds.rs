@@ -1,0 +1,154 @@
+//! The exploration rounds of Algorithm 1: reward fits (a, b), discovery (c),
+//! and the end of exploration.
+
+use super::*;
+
+impl Learner {
+    /// Exploration rounds: ask queries, fit r_hat when a round's answers are in, discover.
+    pub(super) fn rounds(&mut self) -> Result<()> {
+        let s = self.config.schedule.clone();
+        let p = self.config.preference.clone();
+        self.expire_queries();
+        while self.st.explore_steps >= self.st.next_reward_round && self.st.next_reward_round <= s.explore_steps {
+            self.st.next_reward_round += s.reward_every;
+            if self.config.method.uses_preferences() && self.st.labels_used + self.st.pending.len() < p.budget {
+                self.ask_queries()?;
+            }
+        }
+        if self.st.pending.is_empty() && self.st.answered_unfitted > 0 {
+            self.fit_reward()?;
+        }
+        while self.st.explore_steps >= self.st.next_discovery_round && self.st.next_discovery_round <= s.explore_steps {
+            self.st.next_discovery_round += s.discovery_every;
+            self.st.discovery_due = true;
+        }
+        if self.st.discovery_due && self.st.pending.is_empty() && self.config.method.uses_diversity() {
+            if !self.config.method.uses_region() || self.st.reward_fitted {
+                self.discover()?;
+            }
+            self.st.discovery_due = false;
+        }
+        Ok(())
+    }
+
+
+    /// S_hat over the exploration buffer (eq. 6) from the cached r_hat of every
+    /// stored row: the rows in it, the normaliser, and how many rows were judged.
+    fn region_rows(&mut self) -> Result<(Vec<usize>, Normaliser, usize)> {
+        let start = std::time::Instant::now();
+        let rows = self.replay.stored_rows();
+        let r = self.rhat_at(&rows)?;
+        let (region, norm) = preferred_region(&Tensor::from_slice(&r), self.config.preference.beta);
+        if !(norm.min.is_finite() && norm.max.is_finite()) {
+            bail!("r_hat is not finite on the buffer's states after round {} (range {} .. {})", self.st.reward_rounds, norm.min, norm.max);
+        }
+        self.profile.add(self.st.phase, Part::Region, start.elapsed().as_secs_f64());
+        Ok((region.into_iter().map(|i| rows[i]).collect(), norm, rows.len()))
+    }
+
+    /// (a) + (b): fit r_hat on every label so far, then re-estimate S_hat.
+    pub(super) fn fit_reward(&mut self) -> Result<()> {
+        let start = std::time::Instant::now();
+        let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.st.rng)?;
+        self.profile.add(self.st.phase, Part::RewardFit, start.elapsed().as_secs_f64());
+        if !report.loss.is_finite() {
+            bail!("the reward model diverged in round {} (loss {}) on {} labels", self.st.reward_rounds, report.loss, report.labels);
+        }
+        // r_hat changed, and with it f_psi: every cached value built on them is stale.
+        self.rhat_rows.clear();
+        if self.config.discovery.input == DiscriminatorInput::PreferredLatent {
+            self.logq_rows.clear();
+        }
+        self.st.answered_unfitted = 0;
+        self.st.reward_fitted = true;
+        self.st.disc_current_at = None;
+        // f_psi just changed: a discriminator trained on the old features would
+        // score the new ones, so discovery reruns on the recomputed f_psi(S_hat).
+        if self.config.discovery.input == DiscriminatorInput::PreferredLatent && self.st.disc_fitted {
+            self.st.discovery_due = true;
+        }
+        self.st.fit_history.push(report);
+        let (region, norm, judged) = self.region_rows()?;
+        self.st.normaliser = Some(norm);
+        let fraction = region.len() as f64 / judged.max(1) as f64;
+        tracing::info!(round = self.st.reward_rounds, labels = self.st.labels_used, accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
+        self.events.push(Event::RewardFitted {
+            round: self.st.reward_rounds,
+            report,
+            labels_used: self.st.labels_used,
+            region_states: region.len(),
+            region_fraction: fraction,
+        });
+        Ok(())
+    }
+
+    /// (c): train the discriminator on S_hat (cdp) or on every stored state.
+    pub(super) fn discover(&mut self) -> Result<()> {
+        let start = std::time::Instant::now();
+        let discovered = self.train_discriminator();
+        self.profile.add(self.st.phase, Part::Discovery, start.elapsed().as_secs_f64());
+        discovered
+    }
+
+    fn train_discriminator(&mut self) -> Result<()> {
+        let (data, on) = if self.config.method.uses_region() && self.st.reward_fitted {
+            let (rows, norm, _) = self.region_rows()?;
+            self.st.normaliser = Some(norm);
+            if rows.len() < self.config.skills.max(2) {
+                tracing::warn!(states = rows.len(), beta = self.config.preference.beta, "the preferred region holds fewer states than skills; discovery skipped");
+                return Ok(());
+            }
+            (self.replay.next_obs_at(&rows, self.device), "preferred region")
+        } else {
+            (self.replay.all_next_obs(self.device).0, "all states")
+        };
+        let n = data.size()[0];
+        let max = self.config.discovery.max_states as i64;
+        let data = if n > max {
+            let rows: Vec<i64> = (0..max).map(|_| self.st.rng.random_range(0..n)).collect();
+            data.index_select(0, &Tensor::from_slice(&rows).to_device(self.device))
+        } else {
+            data
+        };
+        let x = self.disc_input(&data);
+        let report = self.disc.fit(&x, &mut self.st.rng)?;
+        // q changed: every cached log q is stale (the skill buffer's too, though
+        // it is empty until the discriminator is frozen for skill learning).
+        self.logq_rows.clear();
+        self.skill_logq_rows.clear();
+        self.st.disc_fitted = true;
+        self.st.disc_current_at = Some(self.st.explore_steps);
+        self.st.discovery_rounds += 1;
+        tracing::info!(round = self.st.discovery_rounds, samples = report.samples, codes_used = report.codes_used, on, "discriminator trained");
+        self.events.push(Event::Discovered { report, at_step: self.st.explore_steps, on: on.into() });
+        Ok(())
+    }
+
+    /// End of exploration: a last reward fit and discovery (on S_hat for cdp,
+    /// all states otherwise), then skill learning with q frozen.
+    pub(super) fn finish_exploration(&mut self) -> Result<()> {
+        if self.st.answered_unfitted > 0 {
+            self.fit_reward()?;
+        }
+        if self.config.method.uses_preferences() && !self.st.reward_fitted {
+            bail!(
+                "{:?} explored without a reward model: none of the {} answers was usable (all skipped?); \
+                 a `skip` teacher needs non-negative rewards (Nav2D's gaussian reward, HalfCheetah run)",
+                self.config.method,
+                self.st.labels_used
+            );
+        }
+        // Unless a discovery round just ran on this very buffer and r_hat.
+        if self.st.disc_current_at != Some(self.st.explore_steps) {
+            self.discover()?;
+        }
+        if !self.st.disc_fitted {
+            bail!("no discriminator could be trained at the end of exploration (preferred region too small at beta {})", self.config.preference.beta);
+        }
+        self.set_phase(Phase::SkillLearning);
+        if self.config.schedule.skill_steps == 0 {
+            self.set_phase(Phase::Evaluation);
+        }
+        Ok(())
+    }
+}
