@@ -231,7 +231,7 @@ fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
     let rt = Launched::json(&out, "runtime.json").unwrap();
     assert_eq!(rt["batches_refused"], 2, "{rt}");
     let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
-    assert!(log.contains("refused a transition batch: message of protocol version 1, this build speaks 2"), "{log}");
+    assert!(log.contains(&format!("refused a transition batch: message of protocol version 1, this build speaks {}", cdp_shared::wire::PROTOCOL_VERSION)), "{log}");
     assert!(log.contains("refused a transition batch: message with obs_dim 17, expected 2"), "{log}");
 }
 

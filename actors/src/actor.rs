@@ -250,7 +250,7 @@ impl Actor {
             report: Reporter::new(ipc, &node, &qos, &format!("actor-{}", self.id.actor))?,
         };
         tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");
-        let mut last_status = (Instant::now(), 0u64);
+        let mut last_status = (Instant::now(), 0u64, cdp_shared::runtime::process_cpu_seconds());
         loop {
             if stop_requested() {
                 tracing::info!(actor = self.id.actor, "stop signal: leaving");
@@ -283,10 +283,12 @@ impl Actor {
             let now = Instant::now();
             let dt = now.duration_since(last_status.0).as_secs_f64();
             if dt >= self.settings.runtime.status_every {
+                let cpu = cdp_shared::runtime::process_cpu_seconds();
                 self.stats.env_steps_per_s = (self.stats.env_steps - last_status.1) as f64 / dt;
                 self.stats.blocked_s = std::mem::take(&mut self.blocked);
+                self.stats.cpu_cores = (cpu - last_status.2) / dt;
                 ports.report.status(&Status::Actor(self.stats.clone()))?;
-                last_status = (now, self.stats.env_steps);
+                last_status = (now, self.stats.env_steps, cpu);
             }
         }
     }

@@ -170,20 +170,23 @@ impl Board {
         let phase = l.phase.map_or("starting".to_string(), |p| p.to_string());
         let done = l.explore_steps + l.skill_steps;
         let actor_rate: f64 = self.actors.values().map(|a| a.env_steps_per_s).sum();
+        let actor_cores: f64 = self.actors.values().map(|a| a.cpu_cores).sum();
         let mut s = format!(
-            "[{t:>6.0}s] {phase}: env steps {done}/{} ({:.0}%, {:.0}/s) | updates {} ({:.0}/s) | labels {}/{} ({} pending) | policy v{} lag {:.1} | actors {}/{expected_actors} {:.0} steps/s",
+            "[{t:>6.0}s] {phase}: env steps {done}/{} ({:.0}%, {:.0}/s) | updates {} ({:.0}/s, {} threads) | labels {}/{} ({} pending) | policy v{} lag {:.1} | actors {}/{expected_actors} {:.0} steps/s, {:.2} cores",
             l.total_steps,
             100.0 * done as f64 / l.total_steps.max(1) as f64,
             l.env_steps_per_s,
             l.updates,
             l.updates_per_s,
+            l.threads,
             l.labels_used,
             l.budget,
             l.pending_queries,
             l.policy_version,
             l.policy_lag_mean,
             self.actors.len(),
-            actor_rate
+            actor_rate,
+            actor_cores
         );
         if l.batches_lost + l.batches_refused + l.transitions_dropped > 0 {
             s += &format!(" | lost {} refused {} dropped {}", l.batches_lost, l.batches_refused, l.transitions_dropped);

@@ -154,7 +154,8 @@ pub struct RunConfig {
     pub seed: u64,
     /// auto, cpu, cuda or cuda:N.
     pub device: String,
-    /// libtorch intra-op threads; 0 leaves libtorch's default.
+    /// libtorch intra-op threads; 0: every core in process, and in a served
+    /// run the cores the actors leave, from their measured CPU use (`threads`).
     pub threads: i32,
     pub env: EnvConfig,
     pub schedule: Schedule,

@@ -9,7 +9,15 @@
 //! ```
 //!
 //! It is stepped (one Adam step) on each exploration batch before that
-//! batch's reward is computed, as the reference does.
+//! batch's reward is computed, as the reference does. The step's gradients
+//! are written by hand (like SAC's; checked against autograd in the tests):
+//!
+//! ```text
+//! L        = mean_rows NELBO,  d = x_hat - x,  sd = exp(lv / 2),  B rows
+//! dL/dx_hat = 2 d / B                                   -> decoder backward -> dL/dh
+//! dL/dmu    = dL/dh + mu / B
+//! dL/dlv    = dL/dh * eps * sd / 2 + (e^lv - 1) / (2 B)  (0 where lv is clamped)
+//! ```
 
 use std::collections::HashMap;
 
@@ -20,7 +28,7 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{load_trained, save_trained};
-use crate::nn::{gaussian, Activation, Mlp};
+use crate::nn::{gaussian, Activation, Mlp, Need};
 
 /// The `[density]` table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,9 +128,35 @@ impl Density {
     pub fn step(&mut self, s: &Tensor, z: &Tensor, rng: &mut impl Rng) -> f64 {
         self.observe(s);
         let noise = gaussian(rng, &[s.size()[0], self.latent], s.device());
-        let loss = self.nelbo(s, z, &noise).mean(Kind::Float);
-        self.opt.minimise(&loss);
-        loss.double_value(&[])
+        let (loss, grads) = tch::no_grad(|| self.loss_and_grads(s, z, &noise));
+        self.opt.step_with(&grads);
+        loss
+    }
+
+    /// The batch's mean NELBO and its gradients in the VarStore's order
+    /// (encoder w0, b0, .., then decoder), by hand: the module's formulas.
+    fn loss_and_grads(&self, s: &Tensor, z: &Tensor, noise: &Tensor) -> (f64, Vec<Tensor>) {
+        let (b, l) = (s.size()[0] as f64, self.latent);
+        let x = self.normalise(s);
+        let onehot = z.one_hot(self.codes).to_kind(Kind::Float);
+        let enc = self.enc.forward_taped(&Tensor::cat(&[&x, &onehot], -1));
+        let (mu, raw) = (enc.output().narrow(-1, 0, l), enc.output().narrow(-1, l, l));
+        let logvar = raw.clamp(-10.0, 10.0);
+        let sd = (&logvar * 0.5).exp();
+        let h = &mu + &sd * noise;
+        let dec = self.dec.forward_taped(&Tensor::cat(&[&h, &onehot], -1));
+        let d = dec.output() - &x;
+        let var = sd.square();
+        let kl = (&var + mu.square() - 1.0 - &logvar).sum(Kind::Float) * 0.5;
+        let loss = (d.square().sum(Kind::Float) + kl).double_value(&[]) / b;
+        let mut dec_grads = self.dec.backward(&dec, &(d * (2.0 / b)), Need::ParamsAndInput);
+        let dh = dec_grads.remove(0).narrow(-1, 0, l);
+        let d_mu = &dh + &mu * (1.0 / b);
+        let inside = raw.ge(-10.0).logical_and(&raw.le(10.0)).to_kind(Kind::Float);
+        let d_lv = (&dh * noise * &sd * 0.5 + (var - 1.0) * (0.5 / b)) * inside;
+        let mut grads = self.enc.backward(&enc, &Tensor::cat(&[d_mu, d_lv], -1), Need::Params);
+        grads.extend(dec_grads);
+        (loss, grads)
     }
 
     /// -log rho(s | z) ~ NELBO, `[N]`, no gradients (one posterior sample).
@@ -159,6 +193,36 @@ mod tests {
         let m2: Vec<f32> = Vec::try_from(&d.m2).unwrap();
         assert_eq!(mean, vec![5.0, 6.0]);
         assert!((m2[0] - 40.0).abs() < 1e-4 && (m2[1] - 40.0).abs() < 1e-4, "{m2:?}");
+    }
+
+    /// The hand-written step gradients equal autograd's on the NELBO as
+    /// written in `nelbo`, parameter by parameter in the VarStore's order,
+    /// with some log-variances pushed past the clamp.
+    #[test]
+    fn hand_written_gradients_match_autograd() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut d = Density::new(3, 4, &DensityConfig { hidden: vec![20, 16], latent: 6, lr: 1e-3 }, Device::Cpu, &mut rng);
+        let s = Tensor::randn([32, 3], (Kind::Float, Device::Cpu));
+        let z = Tensor::randint(4, [32], (Kind::Int64, Device::Cpu));
+        d.observe(&s);
+        // Half the log-variance units start at 12, past the clamp at 10.
+        tch::no_grad(|| {
+            let last_bias = d.enc.params().pop().unwrap();
+            let _ = last_bias.narrow(0, 6, 3).fill_(12.0);
+        });
+        let noise = gaussian(&mut rng, &[32, 6], Device::Cpu);
+        let (loss, ours) = tch::no_grad(|| d.loss_and_grads(&s, &z, &noise));
+        let params = d.vs.trainable_variables();
+        let auto_loss = d.nelbo(&s, &z, &noise).mean(Kind::Float);
+        let theirs = Tensor::run_backward(&[&auto_loss], &params, false, false);
+        assert!((loss - auto_loss.double_value(&[])).abs() < 1e-5 * loss.abs().max(1.0), "loss {loss} vs {}", auto_loss.double_value(&[]));
+        assert_eq!(ours.len(), theirs.len());
+        for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+            assert_eq!(a.size(), b.size(), "parameter {i}: the VarStore's order");
+            assert!(a.allclose(b, 1e-4, 1e-6, false), "parameter {i}: max diff {}", (a - b).abs().max().double_value(&[]));
+        }
+        let clamped = theirs[theirs.len() / 2 - 1].narrow(0, 6, 3);
+        assert_eq!(clamped.abs().sum(Kind::Float).double_value(&[]), 0.0, "a clamped unit got a gradient");
     }
 
     /// Trained on skill 0 near (0, 0), the density is higher there than far away.

@@ -16,6 +16,7 @@
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
+//! - [`threads`]: the served learner's libtorch threads, from the actors' CPU use.
 //! - [`vqvae`]: the VQ-VAE skill discriminator q_phi.
 
 pub mod adam;
@@ -37,4 +38,5 @@ pub mod reward_scale;
 pub mod row_cache;
 pub mod sac;
 pub mod serve;
+pub mod threads;
 pub mod vqvae;

@@ -94,6 +94,9 @@ pub enum Need {
     Params,
     /// The input's only (a loss through a network that is not being trained).
     Input,
+    /// Both (a network being trained whose input comes from another one):
+    /// `[dL/dx, w0, b0, w1, b1, ..]`.
+    ParamsAndInput,
 }
 
 /// The layer algebra that [`forward_taped`] and [`backprop`] share between
@@ -142,12 +145,12 @@ fn backprop_no_grad(net: &impl Layers, tape: &Tape, d_out: &Tensor, need: Need) 
     let mut delta = out.backward_in_place(d_out, &tape.output);
     let mut grads = Vec::with_capacity(2 * layers);
     for l in (0..layers).rev() {
-        if need == Need::Params {
+        if need != Need::Input {
             let (w, b) = net.param_grads(l, &tape.inputs[l], &delta);
             grads.extend([b, w]);
         }
         if l == 0 {
-            if need == Need::Input {
+            if need != Need::Params {
                 grads.push(net.input_grad(0, &delta));
             }
         } else {

@@ -6,10 +6,12 @@
 //! so recomputing both for every minibatch repeats the same arithmetic: the
 //! reward ensemble alone costs about a quarter of a SAC update.
 //!
-//! A [`RowCache`] keeps one value per buffer row. A row is computed the first
-//! time it is asked for after its model changed or the row was written; the
-//! learner clears the cache exactly when the model changes ([`RowCache::clear`])
-//! and forgets a row when the buffer writes it ([`RowCache::forget`]).
+//! A [`RowCache`] keeps one value per buffer row. The learner clears it exactly
+//! when the model changes ([`RowCache::clear`], then fills every stored row in
+//! blocks) and forgets a row when the buffer writes it ([`RowCache::forget`]).
+//! A row asked for while not current is computed then, together with the other
+//! rows written since the last computation, so the blocks are full of real
+//! rows: each new row costs its share of one block, not a padded block.
 //!
 //! Cached values are bit for bit what a fresh evaluation gives, which keeps the
 //! relabelling defect (a reward that belongs to an older model or another row)
@@ -51,6 +53,8 @@ pub fn blocked(rows: &[usize], mut eval: impl FnMut(&[usize]) -> Result<Tensor>)
 pub struct RowCache {
     values: Vec<f32>,
     current: Vec<bool>,
+    /// Rows forgotten since the last computation (may repeat, may be current again).
+    written: Vec<usize>,
     /// Rows computed since the cache was made (for the profile and tests).
     computed: u64,
 }
@@ -58,17 +62,19 @@ pub struct RowCache {
 impl RowCache {
     /// A cache for a buffer of `rows` rows, all unknown.
     pub fn new(rows: usize) -> Self {
-        Self { values: vec![0.0; rows], current: vec![false; rows], computed: 0 }
+        Self { values: vec![0.0; rows], current: vec![false; rows], written: Vec::new(), computed: 0 }
     }
 
     /// The model changed: no value is current.
     pub fn clear(&mut self) {
         self.current.fill(false);
+        self.written.clear();
     }
 
     /// The buffer wrote `row`: its value is no longer current.
     pub fn forget(&mut self, row: usize) {
         self.current[row] = false;
+        self.written.push(row);
     }
 
     /// Rows computed so far.
@@ -77,16 +83,32 @@ impl RowCache {
     }
 
     /// The values at `rows` (repeats allowed). Rows not current are computed
-    /// by [`blocked`] with `eval` (each once) and kept.
+    /// by [`blocked`] with `eval` (each once) and kept; with them, rows written
+    /// since, up to the end of the last block.
     pub fn values(&mut self, rows: &[usize], eval: impl FnMut(&[usize]) -> Result<Tensor>) -> Result<Vec<f32>> {
-        let mut missing: Vec<usize> = rows.iter().copied().filter(|&r| !self.current[r]).collect();
+        let mut missing: Vec<usize> = Vec::new();
+        for &row in rows {
+            if !self.current[row] {
+                self.current[row] = true; // taken once, even if asked for twice
+                missing.push(row);
+            }
+        }
         if !missing.is_empty() {
-            missing.sort_unstable();
-            missing.dedup();
-            let fresh = blocked(&missing, eval)?;
-            for (&row, v) in missing.iter().zip(fresh) {
-                self.values[row] = v;
-                self.current[row] = true;
+            // Fill the last block with rows written since (the newest first).
+            let full = missing.len().div_ceil(ROW_BLOCK) * ROW_BLOCK;
+            while missing.len() < full {
+                let Some(row) = self.written.pop() else { break };
+                if !self.current[row] {
+                    self.current[row] = true;
+                    missing.push(row);
+                }
+            }
+            match blocked(&missing, eval) {
+                Ok(fresh) => missing.iter().zip(fresh).for_each(|(&row, v)| self.values[row] = v),
+                Err(e) => {
+                    missing.iter().for_each(|&row| self.current[row] = false);
+                    return Err(e);
+                }
             }
             self.computed += missing.len() as u64;
         }
@@ -140,6 +162,29 @@ mod tests {
             let plain: Vec<f32> = Vec::try_from(eval_on(&net, &data)(&batch).unwrap()).unwrap();
             for (&r, v) in batch.iter().zip(&plain) {
                 assert_eq!(v.to_bits(), reference[r].to_bits(), "row {r} in a plain batch");
+            }
+        }
+    }
+
+    /// Rows written since the last computation fill the block a sampled row
+    /// needs, so a block is computed for 256 real rows, not one and padding.
+    #[test]
+    fn written_rows_fill_the_block_of_a_missing_row() {
+        let (_vs, net) = ensemble(2);
+        let data = Tensor::randn([1000, 2], (Kind::Float, Device::Cpu));
+        let mut cache = RowCache::new(1000);
+        let all: Vec<usize> = (0..1000).collect();
+        cache.values(&all, eval_on(&net, &data)).unwrap();
+        (0..300).for_each(|r| cache.forget(r));
+        cache.values(&[299], eval_on(&net, &data)).unwrap();
+        assert_eq!(cache.computed(), 1000 + 256, "one block of the newest written rows");
+        let current = cache.current.iter().filter(|&&c| c).count();
+        assert_eq!(current, 700 + 256);
+        assert!(cache.current[299] && cache.current[44] && !cache.current[43], "the newest written rows are taken first");
+        let reference = blocked(&all, eval_on(&net, &data)).unwrap();
+        for r in 0..1000 {
+            if cache.current[r] {
+                assert_eq!(cache.values[r].to_bits(), reference[r].to_bits(), "row {r}");
             }
         }
     }

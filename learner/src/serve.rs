@@ -39,7 +39,9 @@ use crate::config::RunConfig;
 use crate::eval::{self, EvalRollouts};
 use crate::inproc::RunSummary;
 use crate::journal::{Entry, Journal};
+use crate::profile::Part;
 use crate::replay::Transition;
+use crate::threads::ThreadPlan;
 
 /// How to serve, besides the configuration.
 #[derive(Debug, Clone)]
@@ -62,6 +64,8 @@ fn version_base(incarnation: u32) -> u64 {
 struct Ports {
     batches: BatchSubscriber,
     labels: MsgSubscriber,
+    /// Every process's status: the actors' CPU use, for the thread choice.
+    statuses: MsgSubscriber,
     policy: PolicyPublisher,
     control: MsgPublisher,
     queries: MsgPublisher,
@@ -147,12 +151,11 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     crate::cpu::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
     let rt = config.runtime.clone();
-    // The actors share this machine: libtorch's default (every core) would
-    // oversubscribe it, and its OpenMP threads then wait on each other.
+    // The actors share this machine: the learner takes the cores they leave,
+    // measured from their CPU use (learner/src/threads.rs).
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = if config.threads > 0 { config.threads } else { cores.saturating_sub(rt.actors).max(1) as i32 };
-    tch::set_num_threads(threads);
-    tracing::info!(threads, cores, actors = rt.actors, "libtorch threads");
+    let mut threads = ThreadPlan::new(config.threads, cores);
+    tracing::info!(threads = threads.threads(), cores, actors = rt.actors, configured = config.threads, "libtorch threads");
     config.schedule.num_envs = rt.actors * rt.envs_per_actor;
     let spec = config.env.spec().context("reading the env's shapes")?;
     let mut learner = Learner::new(config.clone(), spec.clone(), device)?;
@@ -183,6 +186,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let ports = Ports {
         batches: ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?,
         labels: ipc.messages(&node, "labels", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to labels")?,
+        statuses: ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?,
         policy: ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?,
         control: ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?,
         queries: ipc.message_publisher(&ipc.messages(&node, "queries", &qos)?)?,
@@ -203,13 +207,15 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     intake.status.budget = config.preference.budget;
     let mut collector = EvalCollector::new(config.skills, config.schedule.eval_episodes, spec.episode_len);
     let mut last_status = (Instant::now(), 0u64, 0u64); // (time, env steps, updates)
-    let publish = |phase: Phase, learner: &Learner, version: &mut u64| -> Result<()> {
+    let publish = |phase: Phase, learner: &mut Learner, version: &mut u64| -> Result<()> {
+        let start = Instant::now();
         let (shape, weights) = learner.policy_weights(phase);
         *version += 1;
         let header = shape.header(phase, *version, &weights)?;
         let mut sample = ports.policy.loan_slice_uninit(weights.len()).map_err(iox).context("loaning policy weights")?.write_from_slice(&weights);
         *sample.user_header_mut() = header;
         sample.send().map_err(iox).context("publishing policy weights")?;
+        learner.add_time(Part::Publish, start.elapsed().as_secs_f64());
         Ok(())
     };
 
@@ -281,6 +287,14 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             }
         }
 
+        // The actors' CPU use, and the thread choice from it.
+        while let Some(sample) = ports.statuses.receive().map_err(iox).context("receiving status")? {
+            if let Ok(Status::Actor(a)) = wire::decode::<Status>(sample.payload()) {
+                threads.actor_used(a.actor, a.incarnation, a.cpu_cores);
+            }
+        }
+        threads.update();
+
         // Learning.
         for event in learner.train()? {
             tracing::info!(?event, "learner");
@@ -301,13 +315,13 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         if learner.phase() != phase {
             phase = learner.phase();
             tracing::info!(%phase, "phase");
-            publish(phase, &learner, &mut version)?;
+            publish(phase, &mut learner, &mut version)?;
             published = (Some(phase), learner.progress().updates);
             send_control(phase, false)?;
         } else if !learner.acting_randomly() && phase != Phase::Evaluation {
             let updates = learner.progress().updates;
             if published.0 != Some(phase) || updates >= published.1 + rt.policy_every {
-                publish(phase, &learner, &mut version)?;
+                publish(phase, &mut learner, &mut version)?;
                 published = (Some(phase), updates);
             }
         }
@@ -345,6 +359,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             s.explore_oracle_return = p.explore_oracle_return;
             let sac = p.last_sac;
             (s.critic_loss, s.actor_loss, s.alpha, s.q_mean, s.entropy) = (sac.critic_loss, sac.actor_loss, sac.alpha, sac.q_mean, sac.entropy);
+            (s.threads, s.actor_cores) = (threads.threads(), threads.actor_cores(now));
             s.done = false;
             ports.report.status(&Status::Learner(s.clone()))?;
             (intake.lag_sum, intake.lag_n) = (0.0, 0);
@@ -361,7 +376,10 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
             intake.status.done = true;
             let path = options.out_dir.join("runtime.json");
-            std::fs::write(&path, serde_json::to_vec_pretty(&intake.status)?).with_context(|| format!("writing {}", path.display()))?;
+            // The final status, and where the learner's time went (learner/src/profile.rs).
+            let mut runtime = serde_json::to_value(&intake.status)?;
+            runtime["profile"] = learner.profile().to_json();
+            std::fs::write(&path, serde_json::to_vec_pretty(&runtime)?).with_context(|| format!("writing {}", path.display()))?;
             ports.report.status(&Status::Learner(intake.status.clone()))?;
             send_control(phase, true)?;
             // Give subscribers a moment to take the last messages before the node goes.

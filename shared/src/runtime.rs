@@ -197,6 +197,10 @@ pub struct LearnerStatus {
     pub alpha: f64,
     pub q_mean: f64,
     pub entropy: f64,
+    /// libtorch threads the learner computes with now (chosen from the actors' CPU use unless configured).
+    pub threads: i32,
+    /// The actors' CPU use the thread choice saw: cores, summed over actors.
+    pub actor_cores: f64,
     /// The run is over (eval.json written).
     pub done: bool,
 }
@@ -213,6 +217,20 @@ pub struct ActorStatus {
     pub policy_version: u64,
     /// Seconds spent waiting in send (backpressure) since the last status.
     pub blocked_s: f64,
+    /// Cores this process used since the last status: CPU seconds (user +
+    /// system) per second. The learner leaves the actors what they use.
+    pub cpu_cores: f64,
+}
+
+/// CPU seconds (user + system) this process has used so far.
+pub fn process_cpu_seconds() -> f64 {
+    // SAFETY: getrusage writes one rusage struct; RUSAGE_SELF is always valid.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+        return 0.0;
+    }
+    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    seconds(usage.ru_utime) + seconds(usage.ru_stime)
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]

@@ -33,7 +33,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use schemars::JsonSchema;
 
 /// Version of every message layout in this module; bump on any change.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Where a run is; the learner decides, the actors follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
@@ -775,7 +775,7 @@ mod tests {
         assert!(layout.read(&payload, 1).unwrap().obs[0].is_nan());
         assert!(header.check(shape).is_ok());
         let old = BatchHeader { protocol: 0, ..header };
-        assert_eq!(old.check(shape).unwrap_err().to_string(), "message of protocol version 0, this build speaks 2");
+        assert_eq!(old.check(shape).unwrap_err().to_string(), "message of protocol version 0, this build speaks 3");
         let other = BatchShape { obs_dim: 17, ..shape };
         assert_eq!(header.check(other).unwrap_err().to_string(), "message with obs_dim 2, expected 17");
         assert!(layout.read(&payload[1..], 0).unwrap_err().to_string().contains("payload of"));
@@ -790,7 +790,7 @@ mod tests {
         let m = LabelerMsg::Answer { query: 4, answer: crate::teacher::Answer::Equal };
         assert_eq!(decode::<LabelerMsg>(&encode(&m)).unwrap(), m);
         let old = bincode::serde::encode_to_vec(Envelope { protocol: 1, body: &c }, bincode::config::standard()).unwrap();
-        assert_eq!(decode::<Control>(&old).unwrap_err().to_string(), "message of protocol version 1, this build speaks 2");
+        assert_eq!(decode::<Control>(&old).unwrap_err().to_string(), "message of protocol version 1, this build speaks 3");
         assert!(decode::<Query>(&encode(&c)).unwrap_err().to_string().starts_with("undecodable message"));
         let mut long = encode(&c);
         long.push(0);

@@ -44,6 +44,16 @@ impl Learner {
         })
     }
 
+    /// Compute log q of every stored exploration row now (after the discriminator
+    /// or f_psi changed), in full blocks, instead of row by row as they are sampled.
+    pub(super) fn refill_logq(&mut self) -> Result<()> {
+        if self.st.disc_fitted {
+            let rows = self.replay.stored_rows();
+            self.logq_at(&rows, false)?;
+        }
+        Ok(())
+    }
+
     /// log q(s'|z) of every row, computed afresh in blocks, bypassing the
     /// caches (what the cached values must equal; for tests).
     #[cfg(test)]

@@ -58,6 +58,7 @@ impl Learner {
         self.rhat_rows.clear();
         if self.config.discovery.input == DiscriminatorInput::PreferredLatent {
             self.logq_rows.clear();
+            self.refill_logq()?;
         }
         self.st.answered_unfitted = 0;
         self.st.reward_fitted = true;
@@ -117,6 +118,7 @@ impl Learner {
         self.logq_rows.clear();
         self.skill_logq_rows.clear();
         self.st.disc_fitted = true;
+        self.refill_logq()?;
         self.st.disc_current_at = Some(self.st.explore_steps);
         self.st.discovery_rounds += 1;
         tracing::info!(round = self.st.discovery_rounds, samples = report.samples, codes_used = report.codes_used, on, "discriminator trained");

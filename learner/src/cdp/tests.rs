@@ -57,20 +57,19 @@ fn cached_terms_equal_a_fresh_evaluation_bit_for_bit() {
     let mut l = fitted_learner_holding(crate::config::Method::Cdp, 500); // 6 episode slots
     for round in 0..3u64 {
         let (rhat_before, logq_before) = (l.rhat_rows.computed(), l.logq_rows.computed());
-        let mut distinct = std::collections::HashSet::new();
         for _ in 0..5 {
             let batch = l.replay.sample(&mut l.st.rng, 100, Device::Cpu).unwrap();
-            distinct.extend(batch.rows.iter().copied());
             let r: Vec<f32> = Vec::try_from(l.exploration_reward(&batch).unwrap()).unwrap();
             let (rhat, logq) = (l.fresh_rhat(&batch.rows).unwrap(), l.fresh_logq(&batch.rows, false).unwrap());
             assert_eq!(bits(&l.rhat_at(&batch.rows).unwrap()), bits(&rhat), "round {round}: a cached r_hat differs");
             let want = Tensor::zeros([100], (Kind::Float, Device::Cpu)) + Tensor::from_slice(&rhat) * 2.0 + Tensor::from_slice(&logq) * 3.0;
             assert_eq!(bits(&r), bits(&Vec::<f32>::try_from(want).unwrap()), "round {round}: eq. 12 from the caches differs");
         }
-        // The round's region estimate computed r_hat of every row stored then; sampling
-        // computes only the rows written since (none in round 0); log q each sampled row once.
-        assert!(l.rhat_rows.computed() - rhat_before <= if round == 0 { 0 } else { 200 }, "round {round}: r_hat computed again for rows already current");
-        assert_eq!(l.logq_rows.computed() - logq_before, distinct.len() as u64, "round {round}: log q not computed exactly once per row");
+        // The round filled both caches for every row stored then; sampling computes
+        // only rows written since (none in round 0, 200 after).
+        let written = if round == 0 { 0 } else { 200 };
+        assert!(l.rhat_rows.computed() - rhat_before <= written, "round {round}: r_hat computed again for rows already current");
+        assert!(l.logq_rows.computed() - logq_before <= written, "round {round}: log q computed again for rows already current");
         // Both models change; then two new episodes overwrite the two oldest slots' rows.
         l.prefs.push(&[0.1; 20], &[0.9; 20], 1.0);
         l.st.answered_unfitted = 1;
