@@ -7,6 +7,8 @@
 #   deploy/setup.sh --torch-python
 #                             also install that full PyTorch as a Python package (for the
 #                             SAC benchmark's PyTorch-eager baseline); the build stays CPU
+#   deploy/setup.sh --sb3     --torch-python plus Stable-Baselines3 and Gymnasium's MuJoCo
+#                             HalfCheetah-v5 beside it (the end-to-end SAC comparison)
 #
 # Idempotent: every step leaves a stamp keyed by the hash of its inputs and is
 # skipped when the stamp matches, so a second run takes a second or two.
@@ -17,7 +19,7 @@
 set -euo pipefail
 
 usage() {
-    sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'
     cat <<'EOF'
 
 Environment:
@@ -29,10 +31,12 @@ EOF
 
 cuda=0
 torch_python=0
+sb3=0
 for arg in "$@"; do
     case "$arg" in
         --cuda) cuda=1 ;;
         --torch-python) torch_python=1 ;;
+        --sb3) torch_python=1; sb3=1 ;;
         -h|--help) usage; exit 0 ;;
         *) echo "setup.sh: unknown argument '$arg' (try --help)" >&2; exit 2 ;;
     esac
@@ -114,6 +118,16 @@ install_full_torch() {
 if [ "$torch_python" = 1 ]; then
     install_full_torch
     say "PyTorch for Python: $tvenv/bin/python"
+fi
+if [ "$sb3" = 1 ]; then
+    key=$(key_of "$req/torch-cuda.txt" "$req/sb3.txt")
+    if ! stamp_ok sb3 "$key"; then
+        say "installing Stable-Baselines3 and Gymnasium MuJoCo into $tvenv"
+        "$tvenv/bin/python" -m pip install --quiet --disable-pip-version-check \
+            --require-hashes --no-deps -r "$req/sb3.txt"
+        stamp_set sb3 "$key"
+    fi
+    say "Stable-Baselines3: $tvenv/bin/python"
 fi
 if [ "$cuda" = 1 ]; then
     # libtorch is the torch package folder of the full install.

@@ -30,6 +30,11 @@ pub enum Method {
     Smm,
     /// SMM with r_hat as the target density, no region filter (r_hat - log rho).
     SmmPrior,
+    /// Plain SAC on the env's own reward (Nav2D's true reward, HalfCheetah's
+    /// `run` / `run_back`): no preferences, no skills (`skills = 1`), no
+    /// exploration phase; `schedule.skill_steps` steps with the `[skill_sac]`
+    /// settings, then the evaluation. The baseline a user wants beside CDP.
+    Sac,
 }
 
 impl Method {
@@ -46,6 +51,11 @@ impl Method {
     /// Whether discovery is restricted to the preferred region S_hat.
     pub fn uses_region(self) -> bool {
         self == Self::Cdp
+    }
+
+    /// Whether the run explores and discovers skills first (every method but plain SAC).
+    pub fn explores(self) -> bool {
+        self != Self::Sac
     }
 }
 
@@ -339,6 +349,11 @@ impl RunConfig {
         toml::to_string(self).expect("a RunConfig always serialises")
     }
 
+    /// Env steps of the whole run: exploration (for methods that explore) and skill learning.
+    pub fn total_steps(&self) -> u64 {
+        if self.method.explores() { self.schedule.explore_steps + self.schedule.skill_steps } else { self.schedule.skill_steps }
+    }
+
     /// Refuse settings that cannot run, naming the field and the value.
     pub fn validate(&self) -> Result<()> {
         let s = &self.schedule;
@@ -353,10 +368,15 @@ impl RunConfig {
                 c.episode_len
             }
         };
-        let checks: [(bool, String); 12] = [
-            (self.skills >= 2, format!("skills {} must be at least 2", self.skills)),
+        let checks: [(bool, String); 13] = [
+            if self.method.explores() {
+                (self.skills >= 2, format!("skills {} must be at least 2", self.skills))
+            } else {
+                (self.skills == 1, format!("method = \"sac\" trains one policy without skills: set skills = 1 (got {})", self.skills))
+            },
             (s.num_envs >= 1, "schedule.num_envs must be at least 1".into()),
-            (s.explore_steps > 0, "schedule.explore_steps must be positive".into()),
+            (s.explore_steps > 0 || !self.method.explores(), "schedule.explore_steps must be positive".into()),
+            (s.skill_steps > 0 || self.method.explores(), "method = \"sac\" trains for schedule.skill_steps env steps: it must be positive".into()),
             (s.random_steps <= s.explore_steps, format!("schedule.random_steps {} exceeds explore_steps {}", s.random_steps, s.explore_steps)),
             (s.reward_every > 0 && s.discovery_every > 0, "schedule.reward_every and discovery_every must be positive".into()),
             (s.updates_per_step > 0.0 && s.updates_per_step.is_finite(), format!("schedule.updates_per_step {} must be positive", s.updates_per_step)),

@@ -35,6 +35,10 @@ pub struct SkillEval {
     pub in_region: Option<f64>,
     /// HalfCheetah: mean x-velocity over the skill's steps.
     pub mean_x_velocity: Option<f64>,
+    /// Mean true return (the env's reward) of the skill's evaluation episodes.
+    /// Absent in reports of older versions.
+    #[serde(default)]
+    pub mean_return: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,6 +74,10 @@ pub struct EvalReport {
     pub discrim_acc_all_steps: f64,
     /// Mean true return of the exploration episodes.
     pub explore_oracle_return: f64,
+    /// Mean true return of every evaluation episode (the deterministic policy
+    /// on the env's own reward). Absent in reports of older versions.
+    #[serde(default)]
+    pub eval_return: Option<f64>,
     pub per_skill: Vec<SkillEval>,
     pub nav2d: Option<Nav2dMetrics>,
     pub half_cheetah: Option<CheetahMetrics>,
@@ -106,6 +114,8 @@ pub struct EvalRollouts {
     pub next_obs: Vec<f32>,
     /// Full env state after each step, `[episode_len][n][state_dim]`.
     pub states: Vec<f32>,
+    /// The env's reward of each step, `[episode_len][n]`.
+    pub rewards: Vec<f32>,
 }
 
 /// Roll out every skill deterministically in this process and compute the metrics.
@@ -126,14 +136,16 @@ pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts>
     env.reset_all(&mut obs)?;
     let mut visited: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.obs_dim);
     let mut states: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.state_dim);
+    let mut rewards: Vec<f32> = Vec::with_capacity(spec.episode_len * n);
     for _ in 0..spec.episode_len {
         let actions = learner.act_deterministic(&obs, &z);
         env.step(&actions, &mut out).context("evaluation step")?;
         visited.extend_from_slice(&out.next_obs);
         states.extend_from_slice(&out.state);
+        rewards.extend_from_slice(&out.reward);
         obs.copy_from_slice(&out.obs);
     }
-    Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, next_obs: visited, states })
+    Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, next_obs: visited, states, rewards })
 }
 
 /// SPEC section 3's metrics of `rollouts` under the learner's models.
@@ -143,7 +155,10 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     let (k, e) = (config.skills, rollouts.episodes_per_skill);
     let n = k * e;
     ensure!(
-        rollouts.episode_len == spec.episode_len && rollouts.next_obs.len() == n * spec.episode_len * spec.obs_dim && rollouts.states.len() == n * spec.episode_len * spec.state_dim,
+        rollouts.episode_len == spec.episode_len
+            && rollouts.next_obs.len() == n * spec.episode_len * spec.obs_dim
+            && rollouts.states.len() == n * spec.episode_len * spec.state_dim
+            && rollouts.rewards.len() == n * spec.episode_len,
         "evaluation rollouts of {} steps with {} / {} values do not fit {k} skills x {e} episodes of {} steps",
         rollouts.episode_len, rollouts.next_obs.len(), rollouts.states.len(), spec.episode_len
     );
@@ -164,7 +179,8 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         let rows: Vec<usize> = (s * e..(s + 1) * e).collect();
         let centroid: Vec<f64> = (0..d).map(|j| rows.iter().map(|&i| f64::from(last[i * d + j])).sum::<f64>() / e as f64).collect();
         let acc = rows.iter().filter(|&&i| pred[i] == s as i64).count() as f64 / e as f64;
-        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None });
+        let ret = rows.iter().map(|&i| (0..l).map(|t| f64::from(rollouts.rewards[t * n + i])).sum::<f64>()).sum::<f64>() / e as f64;
+        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None, mean_return: Some(ret) });
     }
     let discrim_acc = pred.iter().zip(&z).filter(|(p, z)| **p == **z as i64).count() as f64 / n as f64;
 
@@ -188,7 +204,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
             let (p, r, f1) = region_scores(learner, &task, beta);
             nav2d = Some(Nav2dMetrics {
                 in_region,
-                skill_spread: pair_sum / (k * (k - 1) / 2) as f64,
+                skill_spread: if k > 1 { pair_sum / (k * (k - 1) / 2) as f64 } else { 0.0 },
                 distinct_skills: max_separated(&cents, DISTINCT),
                 true_region_fraction: task.region_area_fraction(beta, 101),
                 region_precision: p,
@@ -222,6 +238,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         discrim_acc,
         discrim_acc_all_steps: all_acc,
         explore_oracle_return: learner.progress().explore_oracle_return,
+        eval_return: Some(per_skill.iter().filter_map(|s| s.mean_return).sum::<f64>() / k as f64),
         per_skill,
         nav2d,
         half_cheetah,
@@ -263,6 +280,9 @@ pub fn table(r: &EvalReport) -> String {
         s += &format!("{:>5} {:>22} {:>12.3} {:>10} {:>10}\n", k.skill, c.join(", "), k.discrim_acc, opt(k.in_region), opt(k.mean_x_velocity));
     }
     s += &format!("discrim_acc {:.3} (final states), {:.3} (all steps); exploration oracle return {:.3}\n", r.discrim_acc, r.discrim_acc_all_steps, r.explore_oracle_return);
+    if let Some(ret) = r.eval_return {
+        s += &format!("evaluation return (the env's reward, mean over every episode) {ret:.3}\n");
+    }
     if let Some(n) = &r.nav2d {
         s += &format!(
             "in_region {:.3} (true region covers {:.3} of the room); skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}\n",
@@ -293,11 +313,12 @@ mod tests {
                 discrim_acc: 1.0,
                 discrim_acc_all_steps: 1.0,
                 explore_oracle_return: ret,
+                eval_return: None,
                 per_skill: Vec::new(),
                 nav2d: None,
                 half_cheetah: None,
             };
-            (format!("{env}_{method}"), crate::inproc::RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0 })
+            (format!("{env}_{method}"), crate::inproc::RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default() })
         };
         let runs = [run("nav2d", "cdp", -50.0), run("nav2d", "cdp", -60.0), run("half_cheetah", "cdp", 80.0), run("nav2d", "smm", -140.0)];
         let text = comparison(&runs);

@@ -33,6 +33,23 @@ pub struct RunSummary {
     pub progress: Progress,
     pub events: Vec<Event>,
     pub wall_seconds: f64,
+    /// (env step, true return) of every finished training episode, per phase:
+    /// the learning curves. Absent in reports of older versions.
+    #[serde(default)]
+    pub returns: TrainingReturns,
+}
+
+/// The true return of each training episode, by the phase's env step at its end.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TrainingReturns {
+    pub exploration: Vec<(u64, f64)>,
+    pub skill_learning: Vec<(u64, f64)>,
+}
+
+impl TrainingReturns {
+    pub fn of(learner: &Learner) -> Self {
+        Self { exploration: learner.explore_returns().to_vec(), skill_learning: learner.skill_returns().to_vec() }
+    }
 }
 
 /// How to run, besides the configuration.
@@ -198,7 +215,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
     }
     let eval = evaluate(&learner, config.seed.wrapping_add(1_000_003))?;
-    let summary = RunSummary { eval, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64() };
+    let summary = RunSummary { eval, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64(), returns: TrainingReturns::of(&learner) };
     if let Some(dir) = &options.out_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("eval.json");

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use cdp_learner::config::RunConfig;
 use cdp_learner::device::{self, DeviceChoice};
+use cdp_learner::cdp::Phase;
 use cdp_learner::{eval, inproc};
 use clap::{Parser, Subcommand};
 
@@ -110,16 +111,17 @@ fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Train { config, out, sets, progress_every, resume } => {
             let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
-            let total = cfg.schedule.explore_steps + cfg.schedule.skill_steps;
+            let total = cfg.total_steps();
             let options = inproc::RunOptions { out_dir: out, progress_every, resume, stop_after_checkpoint_at: None };
             let summary = inproc::run(cfg, &options, |p, phase| {
                 let done = p.explore_steps + p.skill_steps;
                 tracing::info!(
-                    "{phase:?}: env steps {done}/{total} ({:.0}%), updates {}, labels {}, explore oracle return {:.2}, alpha {:.3}, q {:.2}",
+                    "{phase:?}: env steps {done}/{total} ({:.0}%), updates {}, labels {}, {} {:.2}, alpha {:.3}, q {:.2}",
                     100.0 * done as f64 / total.max(1) as f64,
                     p.updates,
                     p.labels_used,
-                    p.explore_oracle_return,
+                    if phase == Phase::Exploration { "explore oracle return" } else { "last 10 episodes' return" },
+                    if phase == Phase::Exploration { p.explore_oracle_return } else { p.skill_return },
                     p.last_sac.alpha,
                     p.last_sac.q_mean
                 );

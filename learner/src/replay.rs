@@ -168,6 +168,12 @@ impl Replay {
         (0..self.shape.slots).flat_map(|slot| (0..self.len[slot]).map(move |t| slot * l + t)).collect()
     }
 
+    /// The env's true reward of each row in `rows` (`[len]`).
+    pub fn true_rewards_at(&self, rows: &[usize], device: Device) -> Tensor {
+        let r: Vec<f32> = rows.iter().map(|&row| self.true_reward[row]).collect();
+        Tensor::from_slice(&r).to_device(device)
+    }
+
     /// The skill z of each row in `rows` (`[len]` int64).
     pub fn skills_at(&self, rows: &[usize], device: Device) -> Tensor {
         let z: Vec<i64> = rows.iter().map(|&r| self.z[r / self.shape.episode_len] as i64).collect();

@@ -76,10 +76,10 @@ struct Ports {
 struct EvalCollector {
     per_skill: usize,
     episode_len: usize,
-    /// Open episodes: (skill, next_obs, states), by episode id.
-    open: HashMap<u64, (usize, Vec<f32>, Vec<f32>)>,
-    /// Finished episodes per skill (at most `per_skill` each).
-    done: Vec<Vec<(Vec<f32>, Vec<f32>)>>,
+    /// Open episodes: (skill, next_obs, states, rewards), by episode id.
+    open: HashMap<u64, (usize, Vec<f32>, Vec<f32>, Vec<f32>)>,
+    /// Finished episodes per skill (at most `per_skill` each): (next_obs, states, rewards).
+    done: Vec<Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>>,
 }
 
 impl EvalCollector {
@@ -92,17 +92,18 @@ impl EvalCollector {
         if z >= self.done.len() || (tr.t == 0) == self.open.contains_key(&tr.episode) {
             return; // a skill we do not know, or an episode we did not see start
         }
-        let e = self.open.entry(tr.episode).or_insert_with(|| (z, Vec::new(), Vec::new()));
+        let e = self.open.entry(tr.episode).or_insert_with(|| (z, Vec::new(), Vec::new(), Vec::new()));
         if e.1.len() != tr.t as usize * tr.next_obs.len() {
             self.open.remove(&tr.episode); // a gap: this episode cannot count
             return;
         }
         e.1.extend_from_slice(tr.next_obs);
         e.2.extend_from_slice(tr.state);
+        e.3.push(tr.reward);
         if tr.t as usize + 1 == self.episode_len {
-            let (z, obs, states) = self.open.remove(&tr.episode).expect("just inserted");
+            let (z, obs, states, rewards) = self.open.remove(&tr.episode).expect("just inserted");
             if self.done[z].len() < self.per_skill {
-                self.done[z].push((obs, states));
+                self.done[z].push((obs, states, rewards));
             }
         }
     }
@@ -118,17 +119,17 @@ impl EvalCollector {
     /// The episodes in [`EvalRollouts`]' `[t][i]` layout, skill-major.
     fn rollouts(&self, obs_dim: usize, state_dim: usize) -> EvalRollouts {
         let l = self.episode_len;
-        let mut next_obs = Vec::new();
-        let mut states = Vec::new();
+        let (mut next_obs, mut states, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
         for t in 0..l {
             for eps in &self.done {
-                for (o, s) in eps {
+                for (o, s, r) in eps {
                     next_obs.extend_from_slice(&o[t * obs_dim..(t + 1) * obs_dim]);
                     states.extend_from_slice(&s[t * state_dim..(t + 1) * state_dim]);
+                    rewards.push(r[t]);
                 }
             }
         }
-        EvalRollouts { episodes_per_skill: self.per_skill, episode_len: l, next_obs, states }
+        EvalRollouts { episodes_per_skill: self.per_skill, episode_len: l, next_obs, states, rewards }
     }
 }
 
@@ -198,7 +199,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     send_control(phase, false)?;
     tracing::info!(run = %options.run_id, actors = rt.actors, envs = config.schedule.num_envs, "learner ready");
 
-    let total_steps = config.schedule.explore_steps + config.schedule.skill_steps;
+    let total_steps = config.total_steps();
     let mut version = version_base(options.incarnation);
     let mut last_checkpoint = learner.progress().explore_steps + learner.progress().skill_steps;
     let mut published = (None::<Phase>, 0u64); // (phase, updates at publish)
@@ -368,7 +369,13 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         if done {
             let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);
             let report = eval::score(&learner, &rollouts)?;
-            let summary = RunSummary { eval: report, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64() };
+            let summary = RunSummary {
+                eval: report,
+                progress: learner.progress(),
+                events: learner.history().to_vec(),
+                wall_seconds: start.elapsed().as_secs_f64(),
+                returns: crate::inproc::TrainingReturns::of(&learner),
+            };
             std::fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
             let path = options.out_dir.join("eval.json");
             let text = serde_json::to_string_pretty(&summary)?;

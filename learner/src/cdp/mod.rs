@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::checkpoint;
-use crate::config::{DiscriminatorInput, RunConfig};
+use crate::config::{DiscriminatorInput, Method, RunConfig};
 use crate::density::Density;
 use crate::profile::{Part, Profile};
 use crate::row_cache::RowCache;
@@ -69,6 +69,9 @@ pub struct Progress {
     pub discovery_rounds: usize,
     /// Mean true return of the exploration episodes finished so far.
     pub explore_oracle_return: f64,
+    /// Mean true return of the last 10 skill-learning episodes (plain SAC's progress).
+    #[serde(default)]
+    pub skill_return: f64,
     pub last_sac: SacStats,
 }
 
@@ -103,6 +106,9 @@ struct LearnerState {
     open_returns: HashMap<u64, f64>,
     /// (exploration env step, true return) of each finished exploration episode.
     explore_returns: Vec<(u64, f64)>,
+    /// (skill-learning env step, true return) of each finished skill-learning episode.
+    #[serde(default)]
+    skill_returns: Vec<(u64, f64)>,
     fit_history: Vec<FitReport>,
     last_sac: SacStats,
     /// The discriminator is up to date: trained on the current buffer step and r_hat.
@@ -179,7 +185,8 @@ impl Learner {
         Ok(Self {
             st: LearnerState {
                 rng: ChaCha8Rng::seed_from_u64(config.seed),
-                phase: Phase::Exploration,
+                // Plain SAC has no exploration phase: it learns its one policy from the start.
+                phase: if config.method.explores() { Phase::Exploration } else { Phase::SkillLearning },
                 labels_used: 0,
                 pending: Vec::new(),
                 answered_unfitted: 0,
@@ -197,6 +204,7 @@ impl Learner {
                 discovery_rounds: 0,
                 open_returns: HashMap::new(),
                 explore_returns: Vec::new(),
+                skill_returns: Vec::new(),
                 fit_history: Vec::new(),
                 last_sac: SacStats::default(),
                 disc_current_at: None,
@@ -291,7 +299,7 @@ impl Learner {
     fn store(&mut self, transitions: &[Transition]) -> Result<()> {
         let l = self.spec.episode_len;
         for tr in transitions {
-            match self.st.phase {
+            let step = match self.st.phase {
                 Phase::Exploration => {
                     let row = self.replay.push(tr).with_context(|| format!("exploration transition of episode {}", tr.episode))?;
                     if let Some(row) = row {
@@ -299,20 +307,24 @@ impl Learner {
                         self.logq_rows.forget(row);
                     }
                     self.st.explore_steps += 1;
-                    let ret = self.st.open_returns.entry(tr.episode).or_insert(0.0);
-                    *ret += f64::from(tr.reward);
-                    if tr.t as usize + 1 == l {
-                        let r = self.st.open_returns.remove(&tr.episode).unwrap_or_default();
-                        self.st.explore_returns.push((self.st.explore_steps, r));
-                    }
+                    self.st.explore_steps
                 }
                 Phase::SkillLearning => {
                     if let Some(row) = self.skill_replay.push(tr).with_context(|| format!("skill transition of episode {}", tr.episode))? {
                         self.skill_logq_rows.forget(row);
                     }
                     self.st.skill_steps += 1;
+                    self.st.skill_steps
                 }
-                Phase::Evaluation => {}
+                Phase::Evaluation => continue,
+            };
+            // The episode's true return (the env's reward: only teachers and reports read it).
+            let ret = self.st.open_returns.entry(tr.episode).or_insert(0.0);
+            *ret += f64::from(tr.reward);
+            if tr.t as usize + 1 == l {
+                let r = self.st.open_returns.remove(&tr.episode).unwrap_or_default();
+                let returns = if self.st.phase == Phase::Exploration { &mut self.st.explore_returns } else { &mut self.st.skill_returns };
+                returns.push((step, r));
             }
             self.st.update_debt += self.config.schedule.updates_per_step;
         }
@@ -391,7 +403,11 @@ impl Learner {
                 let buffer = if skill { &self.skill_replay } else { &self.replay };
                 let batch = buffer.sample(&mut self.st.rng, bs, self.device)?;
                 self.profile.add(phase, Part::Sample, start.elapsed().as_secs_f64());
-                let reward = if skill { self.skill_reward(&batch)? } else { self.exploration_reward(&batch)? };
+                let reward = match (skill, self.config.method) {
+                    (true, Method::Sac) => self.env_reward(&batch),
+                    (true, _) => self.skill_reward(&batch)?,
+                    (false, _) => self.exploration_reward(&batch)?,
+                };
                 let start = std::time::Instant::now();
                 self.st.last_sac = self.sac_step(skill, &batch, reward);
                 self.profile.add(phase, Part::Sac, start.elapsed().as_secs_f64());
@@ -446,6 +462,10 @@ impl Learner {
             reward_rounds: self.st.reward_rounds,
             discovery_rounds: self.st.discovery_rounds,
             explore_oracle_return: if n > 0 { self.st.explore_returns.iter().map(|r| r.1).sum::<f64>() / n as f64 } else { f64::NAN },
+            skill_return: {
+                let last = &self.st.skill_returns[self.st.skill_returns.len().saturating_sub(10)..];
+                if last.is_empty() { f64::NAN } else { last.iter().map(|r| r.1).sum::<f64>() / last.len() as f64 }
+            },
             last_sac: self.st.last_sac,
         }
     }
@@ -453,6 +473,12 @@ impl Learner {
     /// (env step, true return) of every finished exploration episode.
     pub fn explore_returns(&self) -> &[(u64, f64)] {
         &self.st.explore_returns
+    }
+
+    /// (skill-learning env step, true return) of every finished skill-learning episode:
+    /// plain SAC's learning curve.
+    pub fn skill_returns(&self) -> &[(u64, f64)] {
+        &self.st.skill_returns
     }
 
     /// Where this learner's time went, per phase and part.

@@ -108,6 +108,11 @@ impl Learner {
         Ok(r)
     }
 
+    /// Plain SAC's reward: the env's own, as stored with each transition of the skill buffer.
+    pub fn env_reward(&self, batch: &ReplayBatch) -> Tensor {
+        self.skill_replay.true_rewards_at(&batch.rows, self.device)
+    }
+
     /// The skill-learning reward `log q(s'|z)` (eq. 3) for a batch of the skill buffer.
     pub fn skill_reward(&mut self, batch: &ReplayBatch) -> Result<Tensor> {
         let start = std::time::Instant::now();

@@ -235,3 +235,36 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
     assert_eq!((twice.st.labels_used, twice.pending_queries()), (labels + 3, qs.len() - 4));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Plain SAC has no exploration phase, learns on the env's own reward of
+/// each sampled row, and keeps every episode's return for its learning curve.
+#[test]
+fn plain_sac_trains_on_the_envs_reward_from_the_start() {
+    use crate::config::Method;
+    let mut c = RunConfig::defaults(EnvConfig::Nav2d(Nav2dConfig::default()));
+    c.method = Method::Sac;
+    let err = format!("{:#}", c.validate().unwrap_err());
+    assert!(err.contains("set skills = 1"), "{err}");
+    c.skills = 1;
+    let env = cdp_shared::env::Nav2d::new(Nav2dConfig::default(), 1).unwrap();
+    let mut l = Learner::new(c, env.spec().clone(), Device::Cpu).unwrap();
+    assert_eq!(l.phase(), Phase::SkillLearning);
+    for e in 0..3u64 {
+        let mut s = [0.0f32, 0.0];
+        for t in 0..100 {
+            let a = [0.5, (t % 5) as f32 / 5.0 - 0.4];
+            let n = [(s[0] + 0.05 * a[0]).clamp(-1.0, 1.0), (s[1] + 0.05 * a[1]).clamp(-1.0, 1.0)];
+            let tr = Transition { episode: e, t: t as u32, z: 0, obs: &s, action: &a, next_obs: &n, state: &n, reward: -n[0] - n[1] };
+            l.observe(&[tr]).unwrap();
+            s = n;
+        }
+    }
+    let batch = l.skill_replay.sample(&mut l.st.rng, 64, Device::Cpu).unwrap();
+    let want = -(batch.next_obs.select(1, 0) + batch.next_obs.select(1, 1));
+    assert!(l.env_reward(&batch).allclose(&want, 1e-6, 1e-6, false));
+    assert_eq!(l.skill_returns().len(), 3);
+    assert_eq!(l.progress().skill_steps, 300);
+    l.train().unwrap();
+    assert!(l.progress().updates > 0, "SAC did not update in its only phase");
+    assert!(l.replay.is_empty(), "plain SAC stored exploration transitions");
+}
