@@ -72,20 +72,21 @@ impl Alone {
         start.elapsed().as_secs_f64() / n as f64
     }
 
-    /// (exploration, skill learning) seconds per update, the better of `rounds` windows each.
-    fn measure(&mut self, n: usize, rounds: usize, density: bool) -> (f64, f64) {
-        let mut best = (f64::INFINITY, f64::INFINITY);
-        for _ in 0..rounds {
-            best.0 = best.0.min(self.explore_seconds(n, density));
-            best.1 = best.1.min(self.sac.seconds_per_update(n));
-        }
-        best
-    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 /// What the loop measured.
 struct Run {
     learner: Learner,
+    /// Seconds per update of the phase's updates alone, one figure per window
+    /// interleaved with the learner's steps (same minutes, same machine state).
+    alone: [Vec<f64>; 2],
+    /// Seconds of the SAC update's matmuls alone, per interleaved window.
+    limit: Vec<f64>,
     /// Seconds of the learner's step (observe + train + publish) per phase.
     step_seconds: [f64; 2],
     env_steps: [u64; 2],
@@ -93,8 +94,15 @@ struct Run {
     eval_seconds: f64,
 }
 
-fn drive(config: RunConfig) -> Result<Run> {
+/// Env steps between interleaved windows of the updates alone.
+const WINDOW_EVERY: u64 = 500;
+
+fn drive(config: RunConfig, alone: &mut Alone, quick: bool) -> Result<Run> {
+    let density = config.reward.c_dens != 0.0;
     let spec = config.env.spec().context("reading the env's shapes")?;
+    let mm = update_matmuls(spec.obs_dim as i64 + config.skills as i64, spec.act_dim as i64);
+    let (mut windows, mut limit): ([Vec<f64>; 2], Vec<f64>) = ([Vec::new(), Vec::new()], Vec::new());
+    let reps = if quick { 5 } else { 20 };
     let mut learner = Learner::new(config.clone(), spec, Device::Cpu)?;
     let mut rollout = Rollout::new(&config)?;
     let mut teacher = Teacher::new(config.teacher.clone());
@@ -127,6 +135,13 @@ fn drive(config: RunConfig) -> Result<Run> {
         }
         step_seconds[i] += start.elapsed().as_secs_f64() + intake;
         env_steps[i] += n;
+        // The same phase's updates alone, now and then (outside the learner's timing).
+        if env_steps[i] % WINDOW_EVERY < n && learner.progress().updates > 0 {
+            windows[i].push(if i == 0 { alone.explore_seconds(reps, density) } else { alone.sac.seconds_per_update(reps) });
+            if limit.len() < windows.iter().map(Vec::len).sum::<usize>() / 4 + 1 {
+                limit.push(matmul_seconds(&mm, if quick { 3 } else { 10 }));
+            }
+        }
         if learner.phase() == Phase::SkillLearning && phase == Phase::Exploration {
             rollout.restart(&mut learner)?;
         }
@@ -134,7 +149,7 @@ fn drive(config: RunConfig) -> Result<Run> {
     let start = Instant::now();
     let report = cdp_learner::eval::evaluate(&learner, config.seed.wrapping_add(1_000_003))?;
     std::hint::black_box(&report);
-    Ok(Run { learner, step_seconds, env_steps, acting_seconds: acting, eval_seconds: start.elapsed().as_secs_f64() })
+    Ok(Run { learner, alone: windows, limit, step_seconds, env_steps, acting_seconds: acting, eval_seconds: start.elapsed().as_secs_f64() })
 }
 
 fn main() -> Result<()> {
@@ -169,13 +184,10 @@ fn main() -> Result<()> {
     println!("  schedule: explore {} steps (random {}; reward and discovery rounds every {}), skills {} steps", s.explore_steps, s.random_steps, s.reward_every, s.skill_steps);
 
     let mut alone = Alone::new(&config, spec.obs_dim as i64, spec.act_dim as i64);
-    let reps = if quick { 20 } else { 200 };
     let density = config.reward.c_dens != 0.0;
-    let before = alone.measure(reps, 2, density);
-    let run = drive(config.clone())?;
-    let after = alone.measure(reps, 2, density);
-    // The better of the measurements before and after the run: the baseline at its best.
-    let (explore, sac) = (before.0.min(after.0), before.1.min(after.1));
+    let run = drive(config.clone(), &mut alone, quick)?;
+    // Medians of the windows interleaved with the run: the baseline under the machine's same minutes.
+    let (explore, sac) = (median(run.alone[0].clone()), median(run.alone[1].clone()));
     let p = run.learner.profile();
 
     println!("  {:<15} {:>16} {:>22} {:>8}", "phase", "learner steps/s", "its updates alone /s", "ratio");
@@ -188,10 +200,12 @@ fn main() -> Result<()> {
         println!("  {name:<15} {ours:>16.1} {theirs:>22.1} {:>7.2}x  (goal >= 0.8x)", ours / theirs);
     }
     println!(
-        "  alone, on fixed batches: SAC update {:.2} ms; exploration's {} {:.2} ms (best of windows before and after the run)",
+        "  alone, on fixed batches: SAC update {:.2} ms; exploration's {} {:.2} ms (medians of {} and {} windows interleaved with the run)",
         sac * 1e3,
         if density { "density step + -log rho + SAC update" } else { "SAC update" },
-        explore * 1e3
+        explore * 1e3,
+        run.alone[1].len(),
+        run.alone[0].len()
     );
 
     println!("  profile, ms per env step (rounds amortised over the phase's steps):");
@@ -213,14 +227,13 @@ fn main() -> Result<()> {
         run.eval_seconds
     );
 
-    let in_dim = spec.obs_dim as i64 + config.skills as i64;
-    // The limit is the matmuls at their best: the fastest of several windows.
-    let mm = update_matmuls(in_dim, spec.act_dim as i64);
-    let limit = (0..if quick { 2 } else { 7 }).map(|_| matmul_seconds(&mm, if quick { 5 } else { 50 })).fold(f64::INFINITY, f64::min);
+    // The limit is the matmuls at their best: the fastest of the interleaved windows.
+    let limit = run.limit.iter().copied().fold(f64::INFINITY, f64::min);
     let updates = (full.schedule.explore_steps.saturating_sub(full.schedule.random_steps) + full.schedule.skill_steps) as f64 * full.schedule.updates_per_step;
     println!(
-        "  SAC floor: the update's matmuls alone {:.2} ms (ours {:.2} ms alone, {:.0}% of the limit); the configured schedule's {:.0} updates x {:.2} ms = {:.0} s",
+        "  SAC floor: the update's matmuls alone {:.2} ms (fastest of {} windows; ours {:.2} ms alone, {:.0}% of the limit); the configured schedule's {:.0} updates x {:.2} ms = {:.0} s",
         limit * 1e3,
+        run.limit.len(),
         sac * 1e3,
         100.0 * limit / sac,
         updates,

@@ -220,6 +220,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         Ok(())
     };
 
+    let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
     loop {
         if stop_requested() {
             send_control(phase, true)?;
@@ -393,8 +394,6 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             std::thread::sleep(Duration::from_millis(200));
             return Ok(summary);
         }
-        if received == 0 {
-            std::thread::sleep(Duration::from_micros(500));
-        }
+        idle.turn(received > 0);
     }
 }

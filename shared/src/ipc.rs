@@ -230,6 +230,13 @@ impl RunIpc {
             .initial_max_slice_len(qos.batch_words)
             .max_loaned_samples(2)
             .backpressure_strategy(strategy)
+            // A blocked actor waits for the learner by sleeping. iceoryx2's own wait
+            // first spins through thousands of sched_yield calls, and on a machine
+            // the learner's threads keep busy every yield takes a time slice from them.
+            .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
+                std::thread::sleep(if info.retries < 20 { Duration::from_micros(100) } else { Duration::from_millis(1) });
+                iceoryx2::port::BackpressureAction::Retry
+            })
             .create()
             .map_err(iox)
             .context("creating the transitions publisher")

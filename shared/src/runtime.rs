@@ -222,6 +222,40 @@ pub struct ActorStatus {
     pub cpu_cores: f64,
 }
 
+/// How long a polling loop sleeps after a turn that found nothing to do:
+/// from [`IdleBackoff::MIN`], doubling while it stays idle up to a cap, and
+/// back to the minimum as soon as work arrives. An idle process then wakes a
+/// few hundred times a second instead of two thousand, which on a machine
+/// the learner's threads keep busy is time given back to them.
+#[derive(Debug, Clone)]
+pub struct IdleBackoff {
+    next: std::time::Duration,
+    max: std::time::Duration,
+}
+
+impl IdleBackoff {
+    pub const MIN: std::time::Duration = std::time::Duration::from_micros(500);
+
+    pub fn new(max: std::time::Duration) -> Self {
+        Self { next: Self::MIN, max: max.max(Self::MIN) }
+    }
+
+    /// The sleep the next idle turn takes.
+    pub fn next(&self) -> std::time::Duration {
+        self.next
+    }
+
+    /// End a loop turn: sleep if it did no work.
+    pub fn turn(&mut self, worked: bool) {
+        if worked {
+            self.next = Self::MIN;
+        } else {
+            std::thread::sleep(self.next);
+            self.next = (self.next * 2).min(self.max);
+        }
+    }
+}
+
 /// CPU seconds (user + system) this process has used so far.
 pub fn process_cpu_seconds() -> f64 {
     // SAFETY: getrusage writes one rusage struct; RUSAGE_SELF is always valid.
@@ -316,4 +350,25 @@ pub fn install_stop_signals() {
 /// A stop signal arrived.
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::IdleBackoff;
+    use std::time::Duration;
+
+    #[test]
+    fn idle_turns_sleep_longer_up_to_the_cap_and_work_resets() {
+        let mut b = IdleBackoff::new(Duration::from_millis(2));
+        let seen: Vec<Duration> = (0..4)
+            .map(|_| {
+                let d = b.next();
+                b.turn(false);
+                d
+            })
+            .collect();
+        assert_eq!(seen, [500, 1000, 2000, 2000].map(Duration::from_micros));
+        b.turn(true);
+        assert_eq!(b.next(), IdleBackoff::MIN);
+    }
 }

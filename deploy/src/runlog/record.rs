@@ -108,6 +108,9 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let (mut last_flush, mut last_status) = (Instant::now(), Instant::now() - status_every);
     let (mut period_messages, mut period_bytes) = (0u64, 0u64);
     let mut stop_at: Option<Instant> = None;
+    // Idle, the recorder wakes every few ms, not every 0.5 ms (the queues hold
+    // runtime.queue_batches batches per actor, far more than a few ms of a run).
+    let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(4));
     loop {
         let before = (log.messages(), log.data_bytes());
         while let Some(s) = transitions.receive().map_err(iox).context("receiving transitions")? {
@@ -195,9 +198,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
         if ending {
             break;
         }
-        if msgs == 0 {
-            std::thread::sleep(Duration::from_micros(500));
-        }
+        idle.turn(msgs > 0);
     }
     if let Some(record) = keeper.pending.take() {
         log.write(Topic::PolicyWeights, now_ns(), &record)?;
