@@ -20,6 +20,8 @@ cargo test --release --workspace
 cargo bench --profile release -p cdp-shared --bench envs -- --quick
 # The PyTorch-eager column of the SAC benchmark appears after `deploy/setup.sh --torch-python`.
 cargo bench --profile release -p cdp-learner --bench sac -- --quick
+# The whole learner step per phase against the updates that phase must make, alone.
+cargo bench --profile release -p cdp-learner --bench step -- --quick
 # iceoryx2 against memcpy, 1/2/4 actor processes against one process, the learner and the recorder beside actors.
 cargo bench --profile release -p cdp-tests --bench runtime -- --quick
 # The web labeler: an answer on the page to the learner.

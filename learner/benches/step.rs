@@ -59,10 +59,14 @@ impl Alone {
     }
 
     /// Seconds per exploration step alone: the density's step and -log rho,
-    /// then a SAC update, interleaved as the learner runs them.
+    /// then a SAC update, interleaved as the learner runs them (after a few
+    /// untimed ones: the learner's work just left the caches cold).
     fn explore_seconds(&mut self, n: usize, density: bool) -> f64 {
-        let start = Instant::now();
-        for _ in 0..n {
+        let mut start = Instant::now();
+        for i in 0..n + WARM {
+            if i == WARM {
+                start = Instant::now();
+            }
             if density {
                 self.density.step(&self.obs, &self.z, &mut self.rng);
                 let _ = self.density.neg_log_density(&self.obs, &self.z, &mut self.rng);
@@ -96,13 +100,15 @@ struct Run {
 
 /// Env steps between interleaved windows of the updates alone.
 const WINDOW_EVERY: u64 = 500;
+/// Untimed updates that start each window alone.
+const WARM: usize = 5;
 
 fn drive(config: RunConfig, alone: &mut Alone, quick: bool) -> Result<Run> {
     let density = config.reward.c_dens != 0.0;
     let spec = config.env.spec().context("reading the env's shapes")?;
     let mm = update_matmuls(spec.obs_dim as i64 + config.skills as i64, spec.act_dim as i64);
     let (mut windows, mut limit): ([Vec<f64>; 2], Vec<f64>) = ([Vec::new(), Vec::new()], Vec::new());
-    let reps = if quick { 5 } else { 20 };
+    let reps = if quick { 5 } else { 30 };
     let mut learner = Learner::new(config.clone(), spec, Device::Cpu)?;
     let mut rollout = Rollout::new(&config)?;
     let mut teacher = Teacher::new(config.teacher.clone());
@@ -137,7 +143,12 @@ fn drive(config: RunConfig, alone: &mut Alone, quick: bool) -> Result<Run> {
         env_steps[i] += n;
         // The same phase's updates alone, now and then (outside the learner's timing).
         if env_steps[i] % WINDOW_EVERY < n && learner.progress().updates > 0 {
-            windows[i].push(if i == 0 { alone.explore_seconds(reps, density) } else { alone.sac.seconds_per_update(reps) });
+            windows[i].push(if i == 0 {
+                alone.explore_seconds(reps, density)
+            } else {
+                alone.sac.seconds_per_update(WARM);
+                alone.sac.seconds_per_update(reps)
+            });
             if limit.len() < windows.iter().map(Vec::len).sum::<usize>() / 4 + 1 {
                 limit.push(matmul_seconds(&mm, if quick { 3 } else { 10 }));
             }
