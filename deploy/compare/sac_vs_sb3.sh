@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # Plain SAC, ours against Stable-Baselines3, on HalfCheetah-v5's own reward:
 # same networks (2 x 300), batch 256, one update per env step, the same torch
-# threads, the same number of env steps; then both learning curves and speeds.
+# threads, the same float32 matmul precision, the same number of env steps;
+# then both learning curves and speeds.
 #
-#   bash deploy/compare/sac_vs_sb3.sh [STEPS [SEED [THREADS]]]   (default 100000 0 2)
+#   bash deploy/compare/sac_vs_sb3.sh [STEPS [SEED [THREADS [MATMUL]]]]   (default 100000 0 2 auto)
+#
+# MATMUL: fp32, bf16 (matmul inputs in bfloat16 on both sides; needs a CPU with
+# AMX-BF16 or AVX512-BF16) or auto (bf16 where the CPU has it, as our `matmul = "auto"`).
 #
 # Ours: `cdp-learner train --config configs/half_cheetah_sac.toml` (one
 # process: env, learner, evaluation). Theirs: deploy/compare/sb3_sac.py.
@@ -15,17 +19,21 @@ cd "$repo"
 steps=${1:-100000}
 seed=${2:-0}
 threads=${3:-2}
+matmul=${4:-auto}
+if [ "$matmul" = auto ]; then
+    if grep -qwE 'amx_bf16|avx512_bf16' /proc/cpuinfo; then matmul=bf16; else matmul=fp32; fi
+fi
 out=runs/sac_vs_sb3
 bash deploy/setup.sh --sb3
 cargo build --release -p cdp-learner --bins
 bin="$(bash deploy/bin-dir.sh)"
 python="${CDP_CACHE:-$HOME/.cache/cdp}/venv-torch-cuda/bin/python"
 mkdir -p "$out"
-echo "[compare] ours: $steps env steps of SAC, seed $seed, $threads threads" >&2
+echo "[compare] ours: $steps env steps of SAC, seed $seed, $threads threads, $matmul matmuls" >&2
 "$bin/cdp-learner" train --config configs/half_cheetah_sac.toml --out "$out/ours" \
-    --set schedule.skill_steps="$steps" --set seed="$seed" --set threads="$threads" >"$out/ours.txt"
+    --set schedule.skill_steps="$steps" --set seed="$seed" --set threads="$threads" --set matmul="\"$matmul\"" >"$out/ours.txt"
 echo "[compare] Stable-Baselines3: the same" >&2
-"$python" deploy/compare/sb3_sac.py --steps "$steps" --seed "$seed" --threads "$threads" >"$out/sb3.json"
+"$python" deploy/compare/sb3_sac.py --steps "$steps" --seed "$seed" --threads "$threads" --matmul "$matmul" >"$out/sb3.json"
 "$python" - "$out/ours/eval.json" "$out/sb3.json" <<'PY'
 import json, sys
 ours, sb3 = json.load(open(sys.argv[1])), json.load(open(sys.argv[2]))

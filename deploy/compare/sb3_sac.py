@@ -45,9 +45,12 @@ def main():
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--matmul", choices=["fp32", "bf16"], default="fp32",
+                    help="float32 matmul precision on the CPU, as ours: bf16 = oneDNN takes the inputs in bfloat16")
     a = ap.parse_args()
     torch.set_flush_denormal(True)  # as ours (learner/src/cpu.rs)
     torch.set_num_threads(a.threads)
+    torch.backends.mkldnn.matmul.fp32_precision = "bf16" if a.matmul == "bf16" else "ieee"
     env = gym.make("HalfCheetah-v5")
     model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000, learning_starts=256, batch_size=256,
                 tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto_1.0",
@@ -69,7 +72,7 @@ def main():
             done = term or trunc
         evals.append(total)
     print(json.dumps({"steps": a.steps, "seconds": seconds, "env_steps_per_second": a.steps / seconds, "threads": torch.get_num_threads(),
-                      "seed": a.seed, "returns": curve.returns, "eval_return": sum(evals) / len(evals), "eval_returns": evals,
+                      "matmul": a.matmul, "seed": a.seed, "returns": curve.returns, "eval_return": sum(evals) / len(evals), "eval_returns": evals,
                       "sb3": __import__("stable_baselines3").__version__, "torch": torch.__version__}))
 
 

@@ -78,6 +78,26 @@ pub(crate) fn describe(status: ExitStatus) -> String {
     }
 }
 
+/// The niceness every process but the learner runs at. The learner is the
+/// run's bottleneck, two OpenMP threads meeting at a barrier after each
+/// kernel: a wake-up of another process that preempts one of them stalls
+/// both. At +10 the scheduler weighs a helper at a tenth of the learner,
+/// so its wake-ups rarely preempt; a helper that needs a core (MuJoCo actors)
+/// still gets every core the learner leaves (`learner/src/threads.rs`).
+pub(crate) const HELPER_NICE: libc::c_int = 10;
+
+/// Raise `pid`'s niceness by `by` (best effort: a failure is logged, the run goes on).
+fn lower_priority(pid: u32, by: libc::c_int) {
+    // SAFETY: getpriority/setpriority(2) on a pid we just started; no memory is shared.
+    let rc = unsafe {
+        let now = libc::getpriority(libc::PRIO_PROCESS, pid as libc::id_t);
+        libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, (now + by).min(19))
+    };
+    if rc != 0 {
+        tracing::warn!(pid, error = %std::io::Error::last_os_error(), "could not lower the priority of a helper process");
+    }
+}
+
 impl Proc {
     /// A process `name` (its log is OUT/logs/NAME.log) running `binary args`, not started yet.
     pub(crate) fn new(name: String, binary: &'static str, args: Vec<String>, restartable: bool) -> Self {
@@ -106,6 +126,9 @@ impl Proc {
             .process_group(0)
             .spawn()
             .with_context(|| format!("starting {}", self.name))?;
+        if self.binary != "cdp-learner" {
+            lower_priority(child.id(), HELPER_NICE);
+        }
         tracing::debug!(name = %self.name, pid = child.id(), "started");
         self.pids.push(child.id());
         self.child = Some(child);
@@ -172,13 +195,14 @@ impl Board {
         let actor_rate: f64 = self.actors.values().map(|a| a.env_steps_per_s).sum();
         let actor_cores: f64 = self.actors.values().map(|a| a.cpu_cores).sum();
         let mut s = format!(
-            "[{t:>6.0}s] {phase}: env steps {done}/{} ({:.0}%, {:.0}/s) | updates {} ({:.0}/s, {} threads) | labels {}/{} ({} pending) | policy v{} lag {:.1} | actors {}/{expected_actors} {:.0} steps/s, {:.2} cores",
+            "[{t:>6.0}s] {phase}: env steps {done}/{} ({:.0}%, {:.0}/s) | updates {} ({:.0}/s, {} threads, {}) | labels {}/{} ({} pending) | policy v{} lag {:.1} | actors {}/{expected_actors} {:.0} steps/s, {:.2} cores",
             l.total_steps,
             100.0 * done as f64 / l.total_steps.max(1) as f64,
             l.env_steps_per_s,
             l.updates,
             l.updates_per_s,
             l.threads,
+            l.matmul,
             l.labels_used,
             l.budget,
             l.pending_queries,

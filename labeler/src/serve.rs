@@ -98,6 +98,9 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     let mut seen: HashSet<u64> = HashSet::new();
     let mut given: HashMap<u64, Answer> = HashMap::new();
     let mut last_status = Instant::now();
+    // Idle, it wakes every 8 ms at most: an answer waits that long at worst,
+    // and the learner's threads lose fewer time slices to it.
+    let mut backoff = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(8));
     loop {
         if stop_requested() {
             tracing::info!("stop signal: leaving");
@@ -142,6 +145,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
             }
         }
         for (query, answer) in answerer.answers() {
+            idle = false;
             ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Answer { query, answer })).with_context(|| format!("sending the answer to query {query}"))?;
             given.insert(query, answer);
             status.answered += 1;
@@ -151,8 +155,6 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
             report.status(&Status::Labeler(status.clone()))?;
             last_status = Instant::now();
         }
-        if idle {
-            std::thread::sleep(Duration::from_millis(2));
-        }
+        backoff.turn(!idle);
     }
 }

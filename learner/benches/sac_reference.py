@@ -30,6 +30,8 @@ def main():
     # As the Rust side (learner/src/cpu.rs): subnormals to zero, before the thread pool starts.
     torch.set_flush_denormal(True)
     torch.set_num_threads(cfg["threads"])
+    # The same float32 matmul precision as the Rust side ("bf16": oneDNN takes the inputs in bfloat16).
+    torch.backends.mkldnn.matmul.fp32_precision = "bf16" if cfg.get("matmul") == "bf16" else "ieee"
     torch.manual_seed(0)
     i, a, hidden, b = cfg["in_dim"], cfg["act_dim"], cfg["hidden"], cfg["batch"]
     actor = mlp(i, hidden, 2 * a)

@@ -183,11 +183,14 @@ fn main() -> Result<()> {
     let spec = config.env.spec()?;
     let s = &config.schedule;
     let threads = tch::get_num_threads();
+    // The run's matmul precision for the learner and its baseline alike.
+    let bf16 = cdp_learner::cpu::apply_matmul(config.matmul, tch::Device::Cpu)?;
     println!(
-        "Learner step benchmark: {} ({}), {} threads, batch {}, {} envs{}",
+        "Learner step benchmark: {} ({}), {} threads, {} matmuls, batch {}, {} envs{}",
         spec.name,
         path.rsplit('/').next().unwrap_or(&path),
         threads,
+        if bf16 { "bf16" } else { "fp32" },
         s.batch_size,
         s.num_envs,
         if quick { " (--quick: a smoke run, figures indicative only)" } else { "" }

@@ -18,6 +18,22 @@ use crate::reward_model::{QuerySelection, RewardModelConfig};
 use crate::sac::SacConfig;
 use crate::vqvae::VqVaeConfig;
 
+/// The precision of libtorch's float32 matmuls on the CPU (`crate::cpu`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MatmulPrecision {
+    /// bf16 where the CPU multiplies bfloat16 in hardware (AMX-BF16,
+    /// AVX512-BF16), fp32 elsewhere and on CUDA.
+    #[default]
+    Auto,
+    /// Full float32 products.
+    Fp32,
+    /// Inputs of every matmul rounded to bfloat16 (8-bit mantissa), products
+    /// summed in float32; weights, gradients and all else stay float32.
+    /// Needs the hardware above.
+    Bf16,
+}
+
 /// Which method of the paper's section 5 to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -167,6 +183,9 @@ pub struct RunConfig {
     /// libtorch intra-op threads; 0: every core in process, and in a served
     /// run the cores the actors leave, from their measured CPU use (`threads`).
     pub threads: i32,
+    /// Precision of float32 matmuls on the CPU: auto, fp32 or bf16.
+    #[serde(default)]
+    pub matmul: MatmulPrecision,
     pub env: EnvConfig,
     pub schedule: Schedule,
     pub preference: PreferenceConfig,
@@ -194,6 +213,7 @@ struct RunFile {
     seed: Option<u64>,
     device: Option<String>,
     threads: Option<i32>,
+    matmul: Option<MatmulPrecision>,
     env: Option<EnvConfig>,
     schedule: Option<toml::Table>,
     preference: Option<toml::Table>,
@@ -268,6 +288,7 @@ impl RunConfig {
             seed: 0,
             device: "auto".into(),
             threads: 0,
+            matmul: MatmulPrecision::Auto,
             schedule: Schedule::for_env(&env),
             env,
             preference: PreferenceConfig::default(),
@@ -294,6 +315,7 @@ impl RunConfig {
             seed: file.seed.unwrap_or(d.seed),
             device: file.device.unwrap_or(d.device),
             threads: file.threads.unwrap_or(d.threads),
+            matmul: file.matmul.unwrap_or(d.matmul),
             schedule: overlay(d.schedule, file.schedule, "schedule")?,
             preference: overlay(d.preference, file.preference, "preference")?,
             reward: overlay(d.reward, file.reward, "reward")?,

@@ -11,6 +11,11 @@
 //!    environment (pthread_create(3)), so setting them on the main thread
 //!    before libtorch starts its thread pool covers every worker.
 //! 2. glibc malloc settings for libtorch's traffic of short-lived large tensors.
+//! 3. The run's `matmul` setting ([`apply_matmul`]): on a CPU that multiplies
+//!    bfloat16 in hardware, float32 matmuls may take their inputs in bfloat16
+//!    through oneDNN (AMX tiles here) and sum in float32. Measured here
+//!    (docs/performance.md): a SAC update of batch 256, 2 x 300 in about
+//!    two thirds of its float32 time. Everything else stays float32.
 //!
 //! libtorch's CPU allocator is plain `malloc`. A SAC update creates and frees
 //! hundreds of tensors of 0.3-0.6 MB; with glibc's defaults many of them are
@@ -18,6 +23,47 @@
 //! update pays page faults and page zeroing. Raising the mmap and trim
 //! thresholds keeps that memory in the heap for reuse: measured here, a SAC
 //! update went from 8.0 ms to 5.8 ms (see README).
+
+/// Whether this CPU multiplies bfloat16 in hardware (AMX-BF16 or
+/// AVX512-BF16), which is what oneDNN needs to take float32 matmuls in
+/// bfloat16 ([`set_matmul_bf16`]). From `/proc/cpuinfo`; false elsewhere.
+pub fn has_bf16_matmul() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+        info.lines().find(|l| l.starts_with("flags")).is_some_and(|l| l.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16"))
+    })
+}
+
+extern "C" {
+    /// `cpp/matmul_precision.cpp`: 1 on success.
+    fn cdp_set_cpu_matmul_bf16(on: i32) -> i32;
+}
+
+/// Let (or stop) libtorch run float32 matmuls on the CPU (mm, addmm, bmm,
+/// baddbmm) through oneDNN in bfloat16: inputs rounded to bfloat16's 8-bit
+/// mantissa, products accumulated in float32, results float32, as
+/// `torch.backends.mkldnn.matmul.fp32_precision = "bf16"` does in PyTorch.
+/// Weights, gradients, optimiser state and every other op stay float32.
+/// Process-wide; returns false if libtorch refused.
+pub fn set_matmul_bf16(on: bool) -> bool {
+    // SAFETY: the shim only writes a field of libtorch's global context and catches every exception.
+    unsafe { cdp_set_cpu_matmul_bf16(i32::from(on)) == 1 }
+}
+
+/// Apply the run's `matmul` setting for `device`; returns whether float32
+/// matmuls now run in bfloat16 on the CPU. `bf16` without the hardware is an
+/// error that names the setting.
+pub fn apply_matmul(choice: crate::config::MatmulPrecision, device: tch::Device) -> anyhow::Result<bool> {
+    use crate::config::MatmulPrecision::*;
+    let hardware = has_bf16_matmul();
+    let on = match choice {
+        Fp32 => false,
+        Auto => hardware && device == tch::Device::Cpu,
+        Bf16 if !hardware => anyhow::bail!("matmul = \"bf16\" needs a CPU that multiplies bfloat16 in hardware (AMX-BF16 or AVX512-BF16) and this one does not; use \"auto\" or \"fp32\""),
+        Bf16 => true,
+    };
+    anyhow::ensure!(set_matmul_bf16(on), "libtorch refused to set the float32 matmul precision to {}", if on { "bf16" } else { "fp32" });
+    Ok(on)
+}
 
 /// Largest mmap threshold glibc accepts on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX).
 const MMAP_THRESHOLD: i32 = 32 << 20;

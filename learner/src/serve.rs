@@ -151,6 +151,8 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let start = Instant::now();
     crate::cpu::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
+    let bf16 = crate::cpu::apply_matmul(config.matmul, device)?;
+    tracing::info!(setting = ?config.matmul, bf16, "float32 matmuls on the CPU");
     let rt = config.runtime.clone();
     // The actors share this machine: the learner takes the cores they leave,
     // measured from their CPU use (learner/src/threads.rs).
@@ -206,6 +208,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let mut intake = Intake::default();
     intake.status.total_steps = total_steps;
     intake.status.budget = config.preference.budget;
+    intake.status.matmul = if bf16 { "bf16" } else { "fp32" }.into();
     let mut collector = EvalCollector::new(config.skills, config.schedule.eval_episodes, spec.episode_len);
     let mut last_status = (Instant::now(), 0u64, 0u64); // (time, env steps, updates)
     let publish = |phase: Phase, learner: &mut Learner, version: &mut u64| -> Result<()> {

@@ -234,7 +234,7 @@ impl RunIpc {
             // first spins through thousands of sched_yield calls, and on a machine
             // the learner's threads keep busy every yield takes a time slice from them.
             .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
-                std::thread::sleep(if info.retries < 20 { Duration::from_micros(100) } else { Duration::from_millis(1) });
+                std::thread::sleep(blocked_send_sleep(info.retries));
                 iceoryx2::port::BackpressureAction::Retry
             })
             .create()
@@ -309,4 +309,14 @@ pub fn wait_for(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
         std::thread::sleep(Duration::from_millis(1));
     }
     f()
+}
+
+/// How long a blocked actor sleeps before its `retries`-th retry: 100 us,
+/// doubling up to 8 ms. The learner frees one batch's slot per actor every
+/// few tens of ms and the queue holds `runtime.queue_batches` of them, so a
+/// longer sleep costs no throughput, and each wake-up is a time slice taken
+/// from the learner's threads (about 130 wake-ups a second per blocked actor
+/// instead of 1 000).
+pub fn blocked_send_sleep(retries: u64) -> Duration {
+    Duration::from_micros(100u64 << retries.min(7)).min(Duration::from_millis(8))
 }

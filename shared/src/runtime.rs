@@ -201,6 +201,9 @@ pub struct LearnerStatus {
     pub threads: i32,
     /// The actors' CPU use the thread choice saw: cores, summed over actors.
     pub actor_cores: f64,
+    /// Precision of the learner's float32 matmuls on the CPU, "fp32" or
+    /// "bf16" (inputs rounded to bfloat16): the run's `matmul` setting, resolved.
+    pub matmul: String,
     /// The run is over (eval.json written).
     pub done: bool,
 }
