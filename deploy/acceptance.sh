@@ -3,7 +3,7 @@
 #
 #   bash deploy/acceptance.sh [nav2d|exploration|half_cheetah|all] [JOBS]
 #
-#   nav2d         cdp and edl on Nav2D, goal top right, beta 0.75, SPEC 1.1 schedule
+#   nav2d         cdp and edl on Nav2D, goal top right, beta 0.75, the reference schedule
 #   exploration   cdp, smm_prior, smm exploration phases on Nav2D, seeds 0 1 2
 #   half_cheetah  cdp on run_back, beta 0.5, discriminator on the velocity prior,
 #                 the preferred latent f_psi, and the raw state (configs/half_cheetah.toml)

@@ -4,7 +4,7 @@
 #
 #   bash deploy/run.sh [cdp run options...]
 #
-# Defaults: configs/nav2d.toml (SPEC 1.1 settings, goal top right, beta 0.75,
+# Defaults: configs/nav2d.toml (the reference settings, goal top right, beta 0.75,
 # K = 10), output in runs/nav2d/ (eval.json, runtime.json, processes.json,
 # config.toml, logs/). Options after the script name go to `cdp run` and
 # override these (try --help), e.g. --actors 4 or --set seed=3.

@@ -1,4 +1,4 @@
-//! The web labeler in a real browser (issue 6): headless Debian chromium,
+//! The web labeler in a real browser: headless Debian chromium,
 //! driven over WebDriver by chromedriver (deploy/browser.sh installs both).
 //! A whole Nav2D smoke run and a HalfCheetah smoke run are answered on the
 //! page by clicks and keys only; the learners get exactly those labels; the

@@ -1,4 +1,4 @@
-//! The human labeler (issue 6) as a person's browser meets it, over HTTP:
+//! The human labeler as a person's browser meets it, over HTTP:
 //! a whole run answered on the page, through an expired query and a learner
 //! killed mid-run, and exactly the answers given reach the learner and the
 //! run log. (tests/browser.rs drives the same page in a real browser.)

@@ -1,4 +1,4 @@
-//! Run logs (issue 5): every `cdp run` leaves a run.mcap that the official
+//! Run logs: every `cdp run` leaves a run.mcap that the official
 //! PyPI reader accepts and `cdp inspect` summarises; a recorder killed with
 //! SIGKILL leaves a log still read up to its last flush; bad files get clear
 //! errors.

@@ -1,5 +1,5 @@
 //! The multi-process runtime as a user runs it (`cdp run`): the smoke test
-//! and the faults of issue 4, each on a real launcher, learner, labeler and
+//! and the faults a run must survive, each on a real launcher, learner, labeler and
 //! actor processes talking over iceoryx2.
 
 use std::time::Duration;

@@ -18,7 +18,7 @@ use clap::{Parser, Subcommand};
     version,
     about = "The cdp labeler process: answers preference queries as a simulated teacher or through a person's web page.",
     long_about = "The cdp labeler process: answers a run's preference queries as a simulated teacher \
-                  (oracle, stochastic, myopic, skip, equal, mistake; SPEC 1.3), or with --human on a web \
+                  (oracle, stochastic, myopic, skip, equal, mistake: B-Pref's scripted teachers), or with --human on a web \
                   page where a person compares the two segments of each query."
 )]
 struct Cli {

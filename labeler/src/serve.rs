@@ -11,7 +11,7 @@
 //! until the learner says stop (or SIGINT / SIGTERM).
 //! ```
 //!
-//! The labeler knows queries and answers. The simulated teachers of SPEC 1.3
+//! The labeler knows queries and answers. The simulated teachers (B-Pref's)
 //! are one [`Answerer`]; the human web page is another.
 
 use std::collections::{HashMap, HashSet, VecDeque};

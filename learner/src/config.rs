@@ -1,5 +1,5 @@
 //! The run configuration: one TOML file, every field documented, defaults as
-//! SPEC 1.1, unknown fields rejected, impossible values refused by
+//! the paper's reference settings, unknown fields rejected, impossible values refused by
 //! [`RunConfig::validate`] with the field named.
 //!
 //! Ready configs: `configs/nav2d.toml`, `configs/half_cheetah.toml` (and the
@@ -242,7 +242,7 @@ fn overlay<T: Serialize + for<'de> Deserialize<'de>>(base: T, table: Option<toml
 }
 
 impl Schedule {
-    /// SPEC 1.1's schedule for an env.
+    /// The reference schedule for an env.
     pub fn for_env(env: &EnvConfig) -> Self {
         match env {
             EnvConfig::Nav2d(_) => Self {
@@ -280,7 +280,7 @@ impl Default for PreferenceConfig {
 }
 
 impl RunConfig {
-    /// Defaults for `env`, as SPEC 1.1.
+    /// The reference defaults for `env`.
     pub fn defaults(env: EnvConfig) -> Self {
         Self {
             method: Method::Cdp,

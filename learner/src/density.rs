@@ -1,5 +1,5 @@
 //! The SMM density model rho(s | z): a conditional VAE whose negative ELBO
-//! stands in for -log rho (SMM, Lee et al. 2019; SPEC 1.1).
+//! stands in for -log rho (SMM, Lee et al. 2019).
 //!
 //! ```text
 //! x      = norm(s)                     running mean / std of every state it was stepped on

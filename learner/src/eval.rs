@@ -1,4 +1,4 @@
-//! Evaluation: deterministic rollouts of every skill and SPEC section 3's metrics.
+//! Evaluation: deterministic rollouts of every skill and the metrics below.
 //!
 //! Each skill z runs `eval_episodes` episodes with `a = tanh(mu(s, z))`, all
 //! in one batch of `K * eval_episodes` envs. Then, from those rollouts:
@@ -148,7 +148,7 @@ pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts>
     Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, next_obs: visited, states, rewards })
 }
 
-/// SPEC section 3's metrics of `rollouts` under the learner's models.
+/// The metrics of `rollouts` under the learner's models.
 pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     let config = learner.config();
     let spec = learner.spec().clone();

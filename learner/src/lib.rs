@@ -2,7 +2,7 @@
 //!
 //! - [`density`]: the SMM density rho(s | z), a conditional VAE.
 //! - [`device`]: which libtorch device to compute on.
-//! - [`eval`]: deterministic skill rollouts and the metrics of SPEC 3.
+//! - [`eval`]: deterministic skill rollouts and its metrics.
 //! - [`inproc`]: the in-process loop (env batch, learner, simulated teacher in one thread).
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.

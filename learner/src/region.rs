@@ -1,4 +1,4 @@
-//! The preferred region S_hat (paper eq. 6; SPEC 1, step b; the issue calls it eq. 8).
+//! The preferred region S_hat (paper eq. 6).
 //!
 //! ```text
 //! norm(r) = (r - min_B r_hat) / (max_B r_hat - min_B r_hat)      min-max over the buffer's states

@@ -9,7 +9,7 @@
 //! Rewards are not stored. The learner computes every batch's reward from the
 //! current models when it samples the batch (paper eq. 12 or 3), so a reward
 //! can never be stale or belong to another row: the reference code's
-//! relabelling defect (SPEC 1.2) has nowhere to live. What is stored besides
+//! relabelling defect (rewards stored at collection time, stale once the models change) has nowhere to live. What is stored besides
 //! the transition is the env's true reward and full state, which only the
 //! teachers and the metrics read.
 

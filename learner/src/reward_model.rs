@@ -1,6 +1,5 @@
 //! The preference reward model r_hat_psi: an ensemble fitted by Bradley-Terry
-//! on pairs of state segments (paper section 3.3, eqs. 4-5; the issue calls
-//! them 6-7), its query selection, and the preferred latent representation
+//! on pairs of state segments (paper section 3.3, eqs. 4-5), its query selection, and the preferred latent representation
 //! f_psi (paper eq. 13).
 //!
 //! ```text

@@ -2,7 +2,7 @@
 //!
 //! The input of every network is `x = s ++ onehot(z)` (the caller builds it).
 //! Twin Q networks with Polyak-averaged targets, a tanh-squashed Gaussian
-//! actor and a learnable temperature alpha, as SPEC 1.1:
+//! actor and a learnable temperature alpha:
 //!
 //! ```text
 //! u ~ N(mu(x), sigma(x)),  a = tanh(u)                   log sigma in [log_std_min, log_std_max]
@@ -15,7 +15,7 @@
 //! ```
 //!
 //! Episodes end only by time limits, so the target bootstraps through every
-//! step (SPEC 2.1). Gaussian noise comes from the caller's generator.
+//! step. Gaussian noise comes from the caller's generator.
 //!
 //! The gradients of L_Q, L_pi and L_alpha are written out by hand (the chain
 //! rule beside each line of `critic_grads` and `actor_grads`, the MLPs'
@@ -57,7 +57,7 @@ pub struct SacConfig {
 }
 
 impl SacConfig {
-    /// The skill-learning SAC of SPEC 1.1.
+    /// The skill-learning SAC of the reference settings.
     pub fn skills() -> Self {
         Self {
             hidden: vec![300, 300],
@@ -71,7 +71,7 @@ impl SacConfig {
         }
     }
 
-    /// The exploration (SMM) SAC of SPEC 1.1.
+    /// The exploration (SMM) SAC of the reference settings.
     pub fn exploration() -> Self {
         Self { lr: 3e-3, tau: 0.01, alpha_init: 0.2, ..Self::skills() }
     }

@@ -6,7 +6,7 @@
 //! k     = argmin_k || z_e - e_k ||^2               nearest of K codes
 //! z_q   = z_e + sg[e_k - z_e]                      straight-through estimator
 //! L     = || x_n - dec(z_q) ||^2 + || sg[z_e] - e_k ||^2 + beta || z_e - sg[e_k] ||^2     (eq. 2)
-//! log q(x | z) = -|| x_n - dec(e_z) ||^2          fixed-variance Gaussian decoder (SPEC 1.1)
+//! log q(x | z) = -|| x_n - dec(e_z) ||^2          fixed-variance Gaussian decoder
 //! ```
 //!
 //! Codes that no sample picked during a chunk of iterations are restarted at a

@@ -1,4 +1,4 @@
-//! Simulated teachers (B-Pref, Lee et al. 2021; SPEC 1.3): scripted stand-ins
+//! Simulated teachers (B-Pref, Lee et al. 2021): scripted stand-ins
 //! for a person answering "which of these two segments is better?".
 //!
 //! Each sees the env's true reward of both segments (never the learner's

@@ -1,4 +1,4 @@
-//! Web labeler latency (issue 6): from a person's answer (the page's POST
+//! Web labeler latency: from a person's answer (the page's POST
 //! /api/answer returning) to the learner receiving it over iceoryx2.
 //!
 //! The bench plays the learner: it starts `cdp-labeler run --human` on a

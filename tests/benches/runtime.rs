@@ -1,4 +1,4 @@
-//! Runtime benchmarks, side by side in one run (issue 4):
+//! Runtime benchmarks, side by side in one run:
 //!
 //! 1. transition-batch throughput and one-way latency over iceoryx2 (a
 //!    publisher thread and a subscriber thread, the shared-memory path the
@@ -8,7 +8,7 @@
 //!    the same work (env step + the same policy forward, no IPC);
 //! 3. SAC updates/s (batch 256, 2 x 300) while 2 actors run, against the
 //!    updates alone;
-//! 4. the recorder (`cdp record`, issue 5) beside 1, 2 and 4 actors: the
+//! 4. the recorder (`cdp record`) beside 1, 2 and 4 actors: the
 //!    transition stream's rate with it against without it, and what it
 //!    writes (messages/s, MB/s before compression, batches missed).
 //!

@@ -194,7 +194,7 @@ impl Topic {
 const EVALUATION_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "cdp.Evaluation",
-  "description": "The run's eval.json: eval (SPEC section 3's metrics, per skill), progress, events, wall_seconds.",
+  "description": "The run's eval.json: eval (the metrics of learner/src/eval.rs, per skill), progress, events, wall_seconds.",
   "type": "object",
   "properties": {"eval": {"type": "object"}, "progress": {"type": "object"}, "events": {"type": "array"}, "wall_seconds": {"type": "number"}}
 }"#;

@@ -1,4 +1,4 @@
-//! HalfCheetah through MuJoCo, step for step as Gymnasium's HalfCheetah-v5 (SPEC 2.2).
+//! HalfCheetah through MuJoCo, step for step as Gymnasium's HalfCheetah-v5.
 //!
 //! Model: Gymnasium's `half_cheetah.xml` (taken from the gymnasium wheel by
 //! `deploy/setup.sh`), timestep 0.01, `frame_skip` 5, so dt = 0.05 s.

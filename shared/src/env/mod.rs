@@ -115,9 +115,9 @@ pub trait VecEnv: Send {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "name", rename_all = "snake_case", deny_unknown_fields)]
 pub enum EnvConfig {
-    /// The 2-D navigation room of SPEC 2.1.
+    /// The 2-D navigation room of the paper's section 5.
     Nav2d(Nav2dConfig),
-    /// MuJoCo HalfCheetah as Gymnasium's HalfCheetah-v5 (SPEC 2.2).
+    /// MuJoCo HalfCheetah as Gymnasium's HalfCheetah-v5.
     HalfCheetah(HalfCheetahConfig),
 }
 

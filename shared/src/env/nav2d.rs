@@ -1,4 +1,4 @@
-//! Nav2D: the 2-D navigation room of SPEC 2.1 (the paper's section 5 setting).
+//! Nav2D: the 2-D navigation room of the paper's section 5.
 //!
 //! State s = (x, y) in the room [-1, 1]^2, bounded by walls; every episode
 //! starts at (0, 0). Action a in [-1, 1]^2 moves the agent deterministically:
