@@ -775,7 +775,7 @@ mod tests {
         assert!(layout.read(&payload, 1).unwrap().obs[0].is_nan());
         assert!(header.check(shape).is_ok());
         let old = BatchHeader { protocol: 0, ..header };
-        assert_eq!(old.check(shape).unwrap_err().to_string(), "message of protocol version 0, this build speaks 3");
+        assert_eq!(old.check(shape).unwrap_err().to_string(), format!("message of protocol version 0, this build speaks {PROTOCOL_VERSION}"));
         let other = BatchShape { obs_dim: 17, ..shape };
         assert_eq!(header.check(other).unwrap_err().to_string(), "message with obs_dim 2, expected 17");
         assert!(layout.read(&payload[1..], 0).unwrap_err().to_string().contains("payload of"));
@@ -790,7 +790,7 @@ mod tests {
         let m = LabelerMsg::Answer { query: 4, answer: crate::teacher::Answer::Equal };
         assert_eq!(decode::<LabelerMsg>(&encode(&m)).unwrap(), m);
         let old = bincode::serde::encode_to_vec(Envelope { protocol: 1, body: &c }, bincode::config::standard()).unwrap();
-        assert_eq!(decode::<Control>(&old).unwrap_err().to_string(), "message of protocol version 1, this build speaks 3");
+        assert_eq!(decode::<Control>(&old).unwrap_err().to_string(), format!("message of protocol version 1, this build speaks {PROTOCOL_VERSION}"));
         assert!(decode::<Query>(&encode(&c)).unwrap_err().to_string().starts_with("undecodable message"));
         let mut long = encode(&c);
         long.push(0);
