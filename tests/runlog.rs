@@ -132,9 +132,13 @@ const FIGURES: [&str; 5] = ["skills.png", "preferred_region.png", "discriminator
 /// flush, no more than runtime.record_flush_every before the kill.
 #[test]
 fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
-    let run = launch("runlog-kill", SMOKE, &["--set", "schedule.explore_steps=8000", "--set", "schedule.skill_steps=3000"]).unwrap();
+    let run = launch("runlog-kill", SMOKE, &["--set", "schedule.explore_steps=20000", "--set", "schedule.skill_steps=3000"]).unwrap();
     let mut watch = StatusWatch::new(&run.run_id).unwrap();
     watch.until(Duration::from_secs(60), |l| l.explore_steps > 2500).unwrap();
+    // The reward rounds at 500-2000 steps are in the log once one flush interval
+    // (runtime.record_flush_every, 2 s) has passed since: a fast learner gets
+    // from the rounds to here in less than that.
+    std::thread::sleep(Duration::from_millis(2500));
     let pid = run.pid_of("recorder", Duration::from_secs(5)).unwrap();
     signal(pid, libc::SIGKILL);
     let killed_at = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64;
