@@ -78,12 +78,14 @@ pub(crate) fn describe(status: ExitStatus) -> String {
     }
 }
 
-/// The niceness every process but the learner runs at. The learner is the
-/// run's bottleneck, two OpenMP threads meeting at a barrier after each
-/// kernel: a wake-up of another process that preempts one of them stalls
-/// both. At +10 the scheduler weighs a helper at a tenth of the learner,
-/// so its wake-ups rarely preempt; a helper that needs a core (MuJoCo actors)
-/// still gets every core the learner leaves (`learner/src/threads.rs`).
+/// The niceness of the actors and the recorder. The learner is the run's
+/// bottleneck, two OpenMP threads meeting at a barrier after each kernel: a
+/// wake-up of another process that preempts one of them stalls both. At +10
+/// the scheduler weighs a helper at a tenth of the learner, so its wake-ups
+/// rarely preempt; a helper that needs a core (MuJoCo actors) still gets
+/// every core the learner leaves (`learner/src/threads.rs`). The labeler
+/// keeps the learner's priority: it serves a person, wakes rarely, and must
+/// be up before the first queries can expire.
 pub(crate) const HELPER_NICE: libc::c_int = 10;
 
 /// Raise `pid`'s niceness by `by` (best effort: a failure is logged, the run goes on).
@@ -126,7 +128,7 @@ impl Proc {
             .process_group(0)
             .spawn()
             .with_context(|| format!("starting {}", self.name))?;
-        if self.binary != "cdp-learner" {
+        if matches!(self.binary, "cdp-actor" | "cdp") {
             lower_priority(child.id(), HELPER_NICE);
         }
         tracing::debug!(name = %self.name, pid = child.id(), "started");
