@@ -4,7 +4,7 @@
 //! ```text
 //! cdp-learner resolve  -> OUT/config.toml (the whole configuration, checked)
 //! start  cdp record -> OUT/run.mcap (runtime.record), and wait until it listens
-//! start  cdp-learner serve, cdp-labeler run (and wait until it listens), cdp-actor run x N   (logs in OUT/logs/)
+//! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
 //! loop:  status stream -> one progress line every few seconds
 //!        a process fails -> restart it (runtime.max_restarts); a learner with
 //!                           --restart: its checkpoint and query journal, no label lost
@@ -229,63 +229,46 @@ impl Board {
         s
     }
 
-    /// Take one status message; returns which kind of process sent it.
-    fn take(&mut self, bytes: &[u8]) -> Option<Sender> {
+    /// Take one status message; returns whether it was the recorder's.
+    fn take(&mut self, bytes: &[u8]) -> bool {
         match wire::decode::<Status>(bytes) {
-            Ok(Status::Learner(l)) => {
-                self.learner = Some(l);
-                Some(Sender::Learner)
-            }
+            Ok(Status::Learner(l)) => self.learner = Some(l),
             Ok(Status::Actor(a)) => {
                 self.actors.insert(a.actor, a);
-                Some(Sender::Actor)
             }
             Ok(Status::Labeler(l)) => {
                 if !l.url.is_empty() && self.labeler.as_ref().is_none_or(|old| old.url != l.url) {
                     eprintln!("answer the preference queries at {}", l.url);
                 }
                 self.labeler = Some(l);
-                Some(Sender::Labeler)
             }
             Ok(Status::Recorder(r)) => {
                 self.recorder = Some(r);
-                Some(Sender::Recorder)
+                return true;
             }
-            Err(e) => {
-                tracing::warn!("unreadable status message: {e}");
-                None
-            }
+            Err(e) => tracing::warn!("unreadable status message: {e}"),
         }
+        false
     }
 }
 
-/// Which kind of process a status message came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Sender {
-    Learner,
-    Actor,
-    Labeler,
-    Recorder,
-}
-
-/// Start `p` and wait for its first status: the recorder, so no stream's
-/// first messages go unrecorded; the labeler, so the learner asks no query
-/// (and lets none expire) before it is listening.
-fn start_and_wait(p: &mut Proc, sender: Sender, out: &Path, status: &cdp_shared::ipc::MsgSubscriber, board: &mut Board) -> Result<()> {
+/// Start the recorder and wait until it listens (its first status), so no
+/// stream's first messages go unrecorded.
+fn start_recorder(p: &mut Proc, out: &Path, status: &cdp_shared::ipc::MsgSubscriber, board: &mut Board) -> Result<()> {
     p.start(out)?;
     let start = Instant::now();
     loop {
         while let Some(sample) = status.receive().map_err(cdp_shared::ipc::iox).context("receiving status")? {
-            if board.take(sample.payload()) == Some(sender) {
+            if board.take(sample.payload()) {
                 return Ok(());
             }
         }
         if let Some(exit) = p.poll()? {
-            bail!("the {} failed to start ({}); the end of {}:\n{}", p.name, describe(exit), p.log_path(out).display(), p.log_tail(out, 15));
+            bail!("the recorder failed to start ({}); the end of {}:\n{}", describe(exit), p.log_path(out).display(), p.log_tail(out, 15));
         }
         if start.elapsed() > Duration::from_secs(30) || stop_requested() {
             p.signal(libc::SIGKILL);
-            bail!("the {} did not start listening within 30 s; see {}", p.name, p.log_path(out).display());
+            bail!("the recorder did not start listening within 30 s; see {}", p.log_path(out).display());
         }
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -368,7 +351,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if settings.runtime.record {
         let log = out.join("run.mcap");
         let mut recorder = proc("recorder".into(), "cdp", [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), false);
-        start_and_wait(&mut recorder, Sender::Recorder, &out, &status, &mut board)?;
+        start_recorder(&mut recorder, &out, &status, &mut board)?;
         procs.push(recorder);
     }
     let first = procs.len();
@@ -378,14 +361,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         labeler_args.extend(["--human".into(), "--bind".into(), bind.clone()]);
     }
     procs.push(proc("labeler".into(), "cdp-labeler", labeler_args, true));
-    procs[first].start(&out)?;
-    // The learner steps only on the actors' transitions: with the labeler
-    // listening before they start, no query goes out unseen.
-    start_and_wait(&mut procs[first + 1], Sender::Labeler, &out, &status, &mut board)?;
     for a in 0..settings.runtime.actors {
-        let mut actor = proc(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true);
-        actor.start(&out)?;
-        procs.push(actor);
+        procs.push(proc(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true));
+    }
+    for p in procs[first..].iter_mut() {
+        p.start(&out)?;
     }
     tracing::info!(run = %run_id, actors = settings.runtime.actors, out = %out.display(), "run started; logs in {}", out.join("logs").display());
 

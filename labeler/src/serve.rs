@@ -97,9 +97,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     tracing::info!(%kind, "labeler ready");
     let mut seen: HashSet<u64> = HashSet::new();
     let mut given: HashMap<u64, Answer> = HashMap::new();
-    // The first status goes out at once: the launcher waits for it before it starts the actors.
-    let every = Duration::from_secs_f64(settings.runtime.status_every);
-    let mut last_status = Instant::now().checked_sub(every).unwrap_or_else(Instant::now);
+    let mut last_status = Instant::now();
     // Idle, it wakes every 8 ms at most: an answer waits that long at worst,
     // and the learner's threads lose fewer time slices to it.
     let mut backoff = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(8));
