@@ -50,8 +50,8 @@ pub fn set_matmul_bf16(on: bool) -> bool {
 }
 
 /// Apply the run's `matmul` setting for `device`; returns whether float32
-/// matmuls now run in bfloat16 on the CPU. `bf16` without the hardware is an
-/// error that names the setting.
+/// matmuls now run in bfloat16 on the CPU (and logs it). `bf16` without the
+/// hardware is an error that names the setting.
 pub fn apply_matmul(choice: crate::config::MatmulPrecision, device: tch::Device) -> anyhow::Result<bool> {
     use crate::config::MatmulPrecision::*;
     let hardware = has_bf16_matmul();
@@ -62,6 +62,7 @@ pub fn apply_matmul(choice: crate::config::MatmulPrecision, device: tch::Device)
         Bf16 => true,
     };
     anyhow::ensure!(set_matmul_bf16(on), "libtorch refused to set the float32 matmul precision to {}", if on { "bf16" } else { "fp32" });
+    tracing::info!(setting = ?choice, bf16 = on, "float32 matmuls on the CPU");
     Ok(on)
 }
 

@@ -160,8 +160,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
     let start = Instant::now();
     crate::cpu::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
-    let bf16 = crate::cpu::apply_matmul(config.matmul, device)?;
-    tracing::info!(setting = ?config.matmul, bf16, "float32 matmuls on the CPU");
+    crate::cpu::apply_matmul(config.matmul, device)?;
     if config.threads > 0 {
         tch::set_num_threads(config.threads);
     }

@@ -152,7 +152,6 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     crate::cpu::tune_for_tensors();
     let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
     let bf16 = crate::cpu::apply_matmul(config.matmul, device)?;
-    tracing::info!(setting = ?config.matmul, bf16, "float32 matmuls on the CPU");
     let rt = config.runtime.clone();
     // The actors share this machine: the learner takes the cores they leave,
     // measured from their CPU use (learner/src/threads.rs).
