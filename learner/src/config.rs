@@ -14,6 +14,7 @@ use cdp_shared::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::density::DensityConfig;
+use crate::region::{RegionReference, RegionRule};
 use crate::reward_model::{QuerySelection, RewardModelConfig};
 use crate::sac::SacConfig;
 use crate::vqvae::VqVaeConfig;
@@ -38,13 +39,19 @@ pub enum MatmulPrecision {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
-    /// Preference-guided exploration and discovery in the preferred region (eq. 12).
+    /// Preference-guided exploration and discovery in the preferred region:
+    /// r = r_hat(s') - log rho(s'|z) + log q(s_hat'|z) (eq. 12), q trained on S_hat.
     Cdp,
-    /// EDL: SMM exploration without preferences, VQ-VAE on all states.
+    /// EDL: SMM exploration without preferences, r = -log rho(s'|z) + log q(s'|z),
+    /// q (the VQ-VAE) trained on every visited state; then skill learning.
     Edl,
-    /// SMM exploration only (-log rho).
+    /// SMM (the paper's section 5.2 baseline, "SMM as described in EDL"): the
+    /// uniform target density p*, so r = -log rho(s'|z) + log q(s'|z) with q
+    /// trained on every visited state: the same exploration as `edl`, the
+    /// name the exploration comparison reports it under.
     Smm,
-    /// SMM with r_hat as the target density, no region filter (r_hat - log rho).
+    /// SMM+prior (section 4.1): r_hat as the target density, no region filter:
+    /// r = r_hat(s') - log rho(s'|z) + log q(s'|z), q trained on every visited state.
     SmmPrior,
     /// Plain SAC on the env's own reward (Nav2D's true reward, HalfCheetah's
     /// `run` / `run_back`): no preferences, no skills (`skills = 1`), no
@@ -59,9 +66,10 @@ impl Method {
         matches!(self, Self::Cdp | Self::SmmPrior)
     }
 
-    /// Whether exploration rewards skills for being distinguishable (term c of eq. 12).
+    /// Whether exploration rewards skills for being distinguishable (term c of
+    /// eq. 12, SMM's log q(z|s) - log p(z)): every exploring method.
     pub fn uses_diversity(self) -> bool {
-        matches!(self, Self::Cdp | Self::Edl)
+        self.explores()
     }
 
     /// Whether discovery is restricted to the preferred region S_hat.
@@ -126,6 +134,14 @@ pub struct Schedule {
 pub struct PreferenceConfig {
     /// beta of eq. 6: S_hat = states whose normalised r_hat exceeds it.
     pub beta: f64,
+    /// How beta reads r_hat (`region.rs`): quantile (S_hat = the states ranked
+    /// in the top 1 - beta of the reference states, on any reward shape) or
+    /// min_max (the paper's eq. 6).
+    pub region: RegionRule,
+    /// The reference states of the normalisation: auto (uniform where the
+    /// env has an observation box, Nav2D; the buffer otherwise), buffer (the
+    /// paper's) or uniform.
+    pub reference: RegionReference,
     /// Steps per query segment.
     pub segment_len: usize,
     /// Queries asked per reward round.
@@ -275,7 +291,17 @@ impl Schedule {
 
 impl Default for PreferenceConfig {
     fn default() -> Self {
-        Self { beta: 0.75, segment_len: 50, queries_per_round: 128, budget: 1400, selection: QuerySelection::Uniform, pool_factor: 10, expire_after: 0 }
+        Self {
+            beta: 0.75,
+            region: RegionRule::Quantile,
+            reference: RegionReference::Auto,
+            segment_len: 50,
+            queries_per_round: 128,
+            budget: 1400,
+            selection: QuerySelection::Uniform,
+            pool_factor: 10,
+            expire_after: 0,
+        }
     }
 }
 

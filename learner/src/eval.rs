@@ -4,17 +4,23 @@
 //! in one batch of `K * eval_episodes` envs. Then, from those rollouts:
 //!
 //! - Nav2D: `in_region` (fraction of final states in the true preferred region
-//!   at beta), `skill_spread` (mean pairwise distance of the skills' final-state
+//!   at beta, read by the run's `preference.region` rule over the whole room:
+//!   `cdp_shared::env::Nav2dTask::region`), `skill_spread` (mean pairwise distance of the skills' final-state
 //!   centroids), `distinct_skills` (the most skills whose centroids are pairwise
 //!   more than 0.1 apart), region precision / recall / F1 of S_hat against the
 //!   true region on a 101 x 101 grid, and the true region's area fraction.
 //! - HalfCheetah: per-skill mean x-velocity, `velocity_var` (variance across
-//!   skills of the per-step x-velocity, averaged over steps), and the fraction
-//!   of skills moving backwards.
+//!   skills of the per-step x-velocity, averaged over steps), the skills
+//!   moving backwards, forwards and in the task's direction (mean |v_x| of at
+//!   least 0.05 m/s; slower skills stand still), and `distinct_speeds` (the
+//!   most skills whose mean x-velocities are pairwise more than 0.3 m/s apart:
+//!   skills a person watching can tell apart by speed, where `discrim_acc`
+//!   also counts differences of posture).
 //! - Both: `discrim_acc`, the accuracy of argmax_z q(s|z) on the skills' final
 //!   states (and on every visited state, `discrim_acc_all_steps`).
 
 use anyhow::{ensure, Context, Result};
+use cdp_shared::env::nav2d::{TrueRegion, REGION_GRID};
 use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -23,6 +29,10 @@ use crate::cdp::Learner;
 
 /// Centroids at least this far apart count as distinct skills.
 const DISTINCT: f64 = 0.1;
+/// HalfCheetah: a skill whose mean |x-velocity| is below this stands still (m/s).
+pub const STANDING: f64 = 0.05;
+/// HalfCheetah: mean x-velocities more than this apart are distinct speeds (m/s).
+pub const DISTINCT_SPEED: f64 = 0.3;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SkillEval {
@@ -57,7 +67,17 @@ pub struct Nav2dMetrics {
 pub struct CheetahMetrics {
     pub velocity_var: f64,
     pub backwards_fraction: f64,
+    /// Skills with mean x-velocity below -0.05 m/s.
     pub skills_backwards: usize,
+    /// Skills with mean x-velocity above 0.05 m/s (absent in older reports).
+    #[serde(default)]
+    pub skills_forwards: Option<usize>,
+    /// The task's direction: `skills_forwards` for `run`, `skills_backwards` for `run_back`.
+    #[serde(default)]
+    pub skills_preferred_direction: Option<usize>,
+    /// The most skills whose mean x-velocities are pairwise more than 0.3 m/s apart.
+    #[serde(default)]
+    pub distinct_speeds: Option<usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -81,6 +101,22 @@ pub struct EvalReport {
     pub per_skill: Vec<SkillEval>,
     pub nav2d: Option<Nav2dMetrics>,
     pub half_cheetah: Option<CheetahMetrics>,
+}
+
+/// The most of `speeds` that are pairwise more than `d` apart: in one
+/// dimension, taking each value that clears the last one taken, in sorted
+/// order, is optimal.
+pub fn distinct_speeds(speeds: &[f64], d: f64) -> usize {
+    let mut sorted = speeds.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let mut last = f64::NEG_INFINITY;
+    let mut count = 0;
+    for v in sorted {
+        if v - last > d {
+            (last, count) = (v, count + 1);
+        }
+    }
+    count
 }
 
 /// The most points of `c` that are pairwise more than `d` apart (exact for K <= 16).
@@ -187,10 +223,9 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     let (mut nav2d, mut half_cheetah) = (None, None);
     match &config.env {
         EnvConfig::Nav2d(c) => {
-            let task = c.task();
-            let beta = config.preference.beta;
+            let region = c.task().region(config.preference.beta, config.preference.region);
             for s in per_skill.iter_mut() {
-                let inside = (s.skill * e..(s.skill + 1) * e).filter(|&i| task.in_region(f64::from(last[i * d]), f64::from(last[i * d + 1]), beta)).count();
+                let inside = (s.skill * e..(s.skill + 1) * e).filter(|&i| region.contains(f64::from(last[i * d]), f64::from(last[i * d + 1]))).count();
                 s.in_region = Some(inside as f64 / e as f64);
             }
             let in_region = per_skill.iter().filter_map(|s| s.in_region).sum::<f64>() / k as f64;
@@ -201,18 +236,18 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
                     pair_sum += cents[i].iter().zip(&cents[j]).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
                 }
             }
-            let (p, r, f1) = region_scores(learner, &task, beta);
+            let (p, r, f1) = region_scores(learner, &region, config.preference.beta);
             nav2d = Some(Nav2dMetrics {
                 in_region,
                 skill_spread: if k > 1 { pair_sum / (k * (k - 1) / 2) as f64 } else { 0.0 },
                 distinct_skills: max_separated(&cents, DISTINCT),
-                true_region_fraction: task.region_area_fraction(beta, 101),
+                true_region_fraction: region.area_fraction(REGION_GRID),
                 region_precision: p,
                 region_recall: r,
                 region_f1: f1,
             });
         }
-        EnvConfig::HalfCheetah(_) => {
+        EnvConfig::HalfCheetah(c) => {
             let sd = spec.state_dim;
             let vx = |t: usize, i: usize| f64::from(states[(t * n + i) * sd + cdp_shared::env::half_cheetah::STATE_VX]);
             for s in per_skill.iter_mut() {
@@ -225,8 +260,17 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
                 let mu = means.iter().sum::<f64>() / k as f64;
                 var_sum += means.iter().map(|m| (m - mu) * (m - mu)).sum::<f64>() / k as f64;
             }
-            let back = per_skill.iter().filter(|s| s.mean_x_velocity.unwrap_or(0.0) < 0.0).count();
-            half_cheetah = Some(CheetahMetrics { velocity_var: var_sum / l as f64, backwards_fraction: back as f64 / k as f64, skills_backwards: back });
+            let speeds: Vec<f64> = per_skill.iter().filter_map(|s| s.mean_x_velocity).collect();
+            let back = speeds.iter().filter(|&&v| v < -STANDING).count();
+            let fwd = speeds.iter().filter(|&&v| v > STANDING).count();
+            half_cheetah = Some(CheetahMetrics {
+                velocity_var: var_sum / l as f64,
+                backwards_fraction: back as f64 / k as f64,
+                skills_backwards: back,
+                skills_forwards: Some(fwd),
+                skills_preferred_direction: Some(if c.task.direction() > 0.0 { fwd } else { back }),
+                distinct_speeds: Some(distinct_speeds(&speeds, DISTINCT_SPEED)),
+            });
         }
     }
     Ok(EvalReport {
@@ -246,13 +290,13 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
 }
 
 /// Precision, recall and F1 of the estimated region against the true one on a 101 x 101 grid.
-fn region_scores(learner: &Learner, task: &Nav2dTask, beta: f64) -> (Option<f64>, Option<f64>, Option<f64>) {
-    let grid: Vec<(f64, f64)> = Nav2dTask::grid(101).collect();
+fn region_scores(learner: &Learner, truth: &TrueRegion, beta: f64) -> (Option<f64>, Option<f64>, Option<f64>) {
+    let grid: Vec<(f64, f64)> = Nav2dTask::grid(REGION_GRID).collect();
     let flat: Vec<f32> = grid.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect();
     let pts = Tensor::from_slice(&flat).reshape([grid.len() as i64, 2]).to_device(learner.device());
     let Some(norm) = learner.normalised_reward(&pts) else { return (None, None, None) };
     let predicted: Vec<bool> = Vec::try_from(norm.gt(beta).to_device(Device::Cpu)).expect("mask");
-    let truth: Vec<bool> = grid.iter().map(|&(x, y)| task.in_region(x, y, beta)).collect();
+    let truth: Vec<bool> = grid.iter().map(|&(x, y)| truth.contains(x, y)).collect();
     let tp = predicted.iter().zip(&truth).filter(|(p, t)| **p && **t).count() as f64;
     let pp = predicted.iter().filter(|p| **p).count() as f64;
     let tt = truth.iter().filter(|t| **t).count() as f64;
@@ -284,14 +328,26 @@ pub fn table(r: &EvalReport) -> String {
         s += &format!("evaluation return (the env's reward, mean over every episode) {ret:.3}\n");
     }
     if let Some(n) = &r.nav2d {
+        let inside = r.per_skill.iter().filter(|k| k.in_region == Some(1.0)).count();
         s += &format!(
-            "in_region {:.3} (true region covers {:.3} of the room); skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}\n",
-            n.in_region, n.true_region_fraction, n.skill_spread, n.distinct_skills
+            "in_region {:.3}: {inside} of {} skills end in the true region, which covers {:.3} of the room \
+             (Nav2D's start, dynamics and evaluation policy are deterministic: a skill's episodes are identical)\n",
+            n.in_region, r.skills, n.true_region_fraction
         );
+        s += &format!("skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}\n", n.skill_spread, n.distinct_skills);
         s += &format!("region precision {} recall {} F1 {}\n", opt(n.region_precision), opt(n.region_recall), opt(n.region_f1));
     }
     if let Some(c) = &r.half_cheetah {
-        s += &format!("velocity_var {:.3}; skills moving backwards {} of {} ({:.2})\n", c.velocity_var, c.skills_backwards, r.skills, c.backwards_fraction);
+        let opt_n = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
+        s += &format!(
+            "velocity_var {:.3}; of {} skills: {} backwards, {} forwards (|v_x| > {STANDING} m/s), {} in the task's direction; distinct speeds (> {DISTINCT_SPEED} m/s apart) {}\n",
+            c.velocity_var,
+            r.skills,
+            c.skills_backwards,
+            opt_n(c.skills_forwards),
+            opt_n(c.skills_preferred_direction),
+            opt_n(c.distinct_speeds)
+        );
     }
     s
 }
@@ -329,6 +385,17 @@ mod tests {
     }
 
     #[test]
+    fn distinct_speeds_by_hand() {
+        // -2.47 twice counts once; -2.0 is 0.47 from it; -1.8 is only 0.2 from -2.0;
+        // 0.0 and 0.31 clear each other.
+        assert_eq!(distinct_speeds(&[-2.47, 0.0, -2.47, -2.0, -1.8, 0.31], DISTINCT_SPEED), 4);
+        assert_eq!(distinct_speeds(&[1.0; 5], DISTINCT_SPEED), 1);
+        assert_eq!(distinct_speeds(&[], DISTINCT_SPEED), 0);
+        // Exactly 0.3 apart is not more than 0.3 apart.
+        assert_eq!(distinct_speeds(&[0.0, 0.25, 0.5], 0.25), 2);
+    }
+
+    #[test]
     fn separated_subsets_by_hand() {
         // Three points on a line 0.06 apart and one far away: at most 0, 0.12 and the far one.
         let c = vec![vec![0.0, 0.0], vec![0.06, 0.0], vec![0.12, 0.0], vec![1.0, 1.0]];
@@ -344,7 +411,7 @@ pub fn comparison(runs: &[(String, crate::inproc::RunSummary)]) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     let mut s = format!(
         "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}\n",
-        "run", "method", "env", "seed?", "in_region", "discrim", "distinct", "F1", "backwards", "explore R"
+        "run", "method", "env", "seed?", "in_region", "discrim", "distinct", "F1", "direction", "explore R"
     );
     for (name, r) in runs {
         let e = &r.eval;
@@ -357,9 +424,9 @@ pub fn comparison(runs: &[(String, crate::inproc::RunSummary)]) -> String {
             seed,
             opt(e.nav2d.as_ref().map(|n| n.in_region)),
             e.discrim_acc,
-            e.nav2d.as_ref().map_or("-".into(), |n| n.distinct_skills.to_string()),
+            e.nav2d.as_ref().map(|n| n.distinct_skills).or(e.half_cheetah.as_ref().and_then(|c| c.distinct_speeds)).map_or("-".into(), |d| d.to_string()),
             opt(e.nav2d.as_ref().and_then(|n| n.region_f1)),
-            e.half_cheetah.as_ref().map_or("-".into(), |c| format!("{}/{}", c.skills_backwards, e.skills)),
+            e.half_cheetah.as_ref().map_or("-".into(), |c| format!("{}/{}", c.skills_preferred_direction.unwrap_or(c.skills_backwards), e.skills)),
             e.explore_oracle_return,
         );
     }

@@ -4,6 +4,8 @@
 //!   [`env::VecEnv`], driven with flat `f32` buffers, and their configuration
 //!   ([`env::EnvConfig`], the `[env]` table of a run's config file).
 //! - [`assets`]: where run-time files such as `half_cheetah.xml` live.
+//! - [`region`]: how beta reads a reward (quantile or min-max), for the
+//!   learner's S_hat, the true region of the metrics and the figures.
 //! - [`teacher`]: the simulated teachers (oracle, stochastic, myopic, skip, equal, mistake).
 //! - [`wire`]: the protocol version, the binary layout of transition batches
 //!   and policy weights, and the small messages (control, queries, labels, status).
@@ -33,6 +35,7 @@ pub mod ipc;
 pub mod logging;
 #[cfg(feature = "policy")]
 pub mod policy;
+pub mod region;
 pub mod runtime;
 pub mod teacher;
 pub mod wire;

@@ -33,7 +33,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use schemars::JsonSchema;
 
 /// Version of every message layout in this module; bump on any change.
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 
 /// Where a run is; the learner decides, the actors follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
@@ -650,6 +650,10 @@ pub struct DiscoveryRound {
     pub on: String,
 }
 
+fn min_max() -> crate::region::RegionRule {
+    crate::region::RegionRule::MinMax
+}
+
 /// States of the buffer as the learner sees them after a round: the
 /// normalised r_hat of each (S_hat is those above `beta`) and the skill the
 /// discriminator assigns it (empty before the first discovery).
@@ -659,10 +663,13 @@ pub struct RegionSnapshot {
     /// After which round: "reward" or "discovery".
     pub after: String,
     pub beta: f64,
+    /// How beta reads the reward (logs of older versions: min-max).
+    #[serde(default = "min_max")]
+    pub region: crate::region::RegionRule,
     pub obs_dim: u32,
     /// `n * obs_dim` observations s' (evenly spaced over the buffer).
     pub obs: Vec<f32>,
-    /// `n` values of r_hat min-max normalised over the buffer (empty before the first fit).
+    /// `n` values of r_hat normalised as the learner's region estimate did (empty before the first fit).
     pub reward: Vec<f32>,
     /// `n` skills argmax_z q(s|z) (empty before the first discovery).
     pub skill: Vec<u32>,

@@ -21,6 +21,7 @@ use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context, Result};
 use cdp_shared::env::{half_cheetah::STATE_VX, EnvConfig, EnvSpec};
+use cdp_shared::region::RegionRule;
 use cdp_shared::runtime::ProcessSettings;
 use cdp_shared::wire::{BatchHeader, LogRecord, Phase, RegionSnapshot, RewardRound};
 use plotters::coord::Shift;
@@ -176,18 +177,18 @@ fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
 }
 
 /// The room's chart, with the true preferred region shaded (Nav2D).
-fn room<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, data: &Data, beta: f64) -> Result<Chart<'a, 'b>> {
+fn room<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, data: &Data, beta: f64, rule: RegionRule) -> Result<Chart<'a, 'b>> {
     let r = cdp_shared::env::nav2d::ROOM;
     let mut chart = chart(area, title, -r..r, -r..r, ("x", "y"), false)?;
     if let EnvConfig::Nav2d(c) = &data.env {
-        let task = c.task();
+        let region = c.task().region(beta, rule);
         let n = 60;
         let step = 2.0 * r / n as f64;
         let cells = (0..n * n).filter_map(|k| {
             let (x, y) = (-r + (k % n) as f64 * step, -r + (k / n) as f64 * step);
-            task.in_region(x + step / 2.0, y + step / 2.0, beta).then(|| Rectangle::new([(x, y), (x + step, y + step)], RGBColor(222, 240, 222).filled()))
+            region.contains(x + step / 2.0, y + step / 2.0).then(|| Rectangle::new([(x, y), (x + step, y + step)], RGBColor(222, 240, 222).filled()))
         });
-        chart.draw_series(cells).map_err(err)?.label(format!("true preferred region (beta {beta})")).legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], RGBColor(200, 230, 200).filled()));
+        chart.draw_series(cells).map_err(err)?.label(format!("true preferred region (beta {beta}, {})", rule_name(rule))).legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], RGBColor(200, 230, 200).filled()));
     }
     Ok(chart)
 }
@@ -216,8 +217,16 @@ fn legend<'b: 'a, 'a>(chart: &mut Chart<'a, 'b>, pos: SeriesLabelPosition) -> Re
     chart.configure_series_labels().label_font(("sans-serif", 15)).background_style(WHITE.mix(0.85)).border_style(BLACK).position(pos).draw().map_err(err)
 }
 
-fn beta_of(data: &Data) -> f64 {
-    data.region.as_ref().or(data.assignment.as_ref()).map_or(0.75, |s| s.beta)
+fn rule_name(rule: RegionRule) -> &'static str {
+    match rule {
+        RegionRule::Quantile => "quantile",
+        RegionRule::MinMax => "min-max",
+    }
+}
+
+/// beta and the rule that reads it, from the last region snapshot.
+fn beta_of(data: &Data) -> (f64, RegionRule) {
+    data.region.as_ref().or(data.assignment.as_ref()).map_or((0.75, RegionRule::default()), |s| (s.beta, s.region))
 }
 
 fn skills(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<bool> {
@@ -226,7 +235,8 @@ fn skills(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<bool>
     }
     match &data.env {
         EnvConfig::Nav2d(_) => {
-            let mut chart = room(area, &format!("{} skills: evaluation trajectories", data.skills), data, beta_of(data))?;
+            let (beta, rule) = beta_of(data);
+            let mut chart = room(area, &format!("{} skills: evaluation trajectories", data.skills), data, beta, rule)?;
             let mut labelled = std::collections::HashSet::new();
             for ep in data.eval.values() {
                 let pts: Vec<(f64, f64)> = ep.states.iter().map(|s| (f64::from(s[0]), f64::from(s[1]))).collect();
@@ -296,12 +306,12 @@ fn velocity_chart<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title
 fn region(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<bool> {
     let Some(snap) = &data.region else { return Ok(false) };
     let pts = points(snap, data)?;
-    let title = format!("estimated preferred region S_hat at step {} (r_hat > {})", snap.at_step, snap.beta);
+    let title = format!("estimated preferred region S_hat at step {} (norm r_hat > {}, {})", snap.at_step, snap.beta, rule_name(snap.region));
     let inside = |r: f32| f64::from(r) > snap.beta;
     let style = |r: f32| if inside(r) { RGBColor(200, 40, 40).filled() } else { RGBColor(170, 170, 170).filled() };
     let mut chart = match data.env {
-        EnvConfig::Nav2d(_) => room(area, &title, data, snap.beta)?,
-        EnvConfig::HalfCheetah(_) => velocity_chart(area, &title, &pts, "r_hat, min-max normalised", -0.05..1.05)?,
+        EnvConfig::Nav2d(_) => room(area, &title, data, snap.beta, snap.region)?,
+        EnvConfig::HalfCheetah(_) => velocity_chart(area, &title, &pts, &format!("r_hat, normalised ({})", rule_name(snap.region)), -0.05..1.05)?,
     };
     let dots = pts.iter().zip(&snap.reward).map(|(&p, &r)| Circle::new(p, if inside(r) { 3 } else { 2 }, style(r)));
     chart.draw_series(dots).map_err(err)?;
@@ -320,7 +330,7 @@ fn assignment(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<b
     };
     let title = format!("skills the discriminator assigns to buffer states (step {})", snap.at_step);
     let mut chart = match data.env {
-        EnvConfig::Nav2d(_) => room(area, &title, data, snap.beta)?,
+        EnvConfig::Nav2d(_) => room(area, &title, data, snap.beta, snap.region)?,
         EnvConfig::HalfCheetah(_) => velocity_chart(area, &title, &pts, "skill", -0.5..(data.skills as f64 - 0.5))?,
     };
     chart.draw_series(pts.iter().zip(&snap.skill).map(|(&p, &z)| Circle::new(p, 2, colour(z).mix(0.6).filled()))).map_err(err)?;

@@ -35,7 +35,10 @@ use crate::config::{DiscriminatorInput, Method, RunConfig};
 use crate::density::Density;
 use crate::profile::{Part, Profile};
 use crate::row_cache::RowCache;
-use crate::region::{preferred_region, Normaliser};
+use crate::region::{preferred_region, uniform_states, Normaliser, RegionReference};
+
+/// Uniform reference states of the preferred region, where the env has an observation box.
+const REFERENCE_STATES: usize = 4096;
 
 use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef, Transition};
 use crate::reward_scale::RunningScale;
@@ -138,6 +141,9 @@ pub struct Learner {
     logq_rows: RowCache,
     /// log q(s'|z) of the skill buffer's rows (q is frozen in skill learning).
     skill_logq_rows: RowCache,
+    /// The uniform reference states of the preferred region `[M, obs_dim]`
+    /// (`preference.reference`), drawn once from the run's seed; `None`: the buffer's.
+    reference_states: Option<Tensor>,
     /// Counters, flags and the generator: what a checkpoint keeps besides tensors.
     st: LearnerState,
     events: Vec<Event>,
@@ -177,6 +183,18 @@ impl Learner {
         let explore_capacity = s.replay_capacity.min((s.explore_steps as usize).max(1) + spec.episode_len * s.num_envs);
         let skill_capacity = s.replay_capacity.min((s.skill_steps as usize).max(1) + spec.episode_len * s.num_envs);
         let reward_model = RewardModel::new(spec.obs_dim, config.reward_model.clone(), device, &mut init);
+        let reference_states = match (config.preference.reference, &spec.obs_box) {
+            (RegionReference::Buffer, _) | (RegionReference::Auto, None) => None,
+            (RegionReference::Auto | RegionReference::Uniform, Some(bounds)) => {
+                // A generator of its own, so that the reference leaves every other draw unchanged.
+                let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EF_E7E7);
+                let states = uniform_states(bounds, REFERENCE_STATES, &mut rng);
+                Some(Tensor::from_slice(&states).reshape([REFERENCE_STATES as i64, obs]).to_device(device))
+            }
+            (RegionReference::Uniform, None) => {
+                bail!("preference.reference = uniform, but env {} has no observation box to draw uniform states from (use buffer or auto)", spec.name)
+            }
+        };
         let disc_dim = match config.discovery.input {
             DiscriminatorInput::State => obs,
             DiscriminatorInput::Prior => 1,
@@ -222,6 +240,7 @@ impl Learner {
             density: Density::new(obs, k, &config.density, device, &mut init),
             disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device, &mut init),
             reward_model,
+            reference_states,
             prefs: PreferenceData::default(),
             events: Vec::new(),
             k,
@@ -442,7 +461,7 @@ impl Learner {
 
     /// r_hat normalised as the last region estimate did, for states `[N, obs_dim]`.
     pub fn normalised_reward(&self, states: &Tensor) -> Option<Tensor> {
-        let norm = self.st.normaliser?;
+        let norm = self.st.normaliser.as_ref()?;
         Some(norm.apply(&self.reward_model.reward(states)))
     }
 

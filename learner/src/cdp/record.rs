@@ -26,6 +26,7 @@ impl Learner {
             at_step: self.st.explore_steps,
             after: after.to_string(),
             beta: self.config.preference.beta,
+            region: self.config.preference.region,
             obs_dim: self.spec.obs_dim as u32,
             obs: to_f32(picked)?,
             reward,

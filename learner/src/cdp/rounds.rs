@@ -33,14 +33,21 @@ impl Learner {
 
 
     /// S_hat over the exploration buffer (eq. 6) from the cached r_hat of every
-    /// stored row: the rows in it, the normaliser, and how many rows were judged.
+    /// stored row, normalised over the reference states (`region.rs`): the
+    /// rows in it, the normaliser, and how many rows were judged.
     fn region_rows(&mut self) -> Result<(Vec<usize>, Normaliser, usize)> {
         let start = std::time::Instant::now();
         let rows = self.replay.stored_rows();
-        let r = self.rhat_at(&rows)?;
-        let (region, norm) = preferred_region(&Tensor::from_slice(&r), self.config.preference.beta);
-        if !(norm.min.is_finite() && norm.max.is_finite()) {
-            bail!("r_hat is not finite on the buffer's states after round {} (range {} .. {})", self.st.reward_rounds, norm.min, norm.max);
+        let r = Tensor::from_slice(&self.rhat_at(&rows)?);
+        let reference = match &self.reference_states {
+            Some(states) => self.reward_model.reward(states).to_device(Device::Cpu),
+            None => r.shallow_clone(),
+        };
+        let p = &self.config.preference;
+        let (region, norm) = preferred_region(&r, &reference, p.region, p.beta);
+        if !norm.is_finite() {
+            let (lo, hi) = norm.range();
+            bail!("r_hat is not finite on the reference states after round {} (range {lo} .. {hi})", self.st.reward_rounds);
         }
         self.profile.add(self.st.phase, Part::Region, start.elapsed().as_secs_f64());
         Ok((region.into_iter().map(|i| rows[i]).collect(), norm, rows.len()))

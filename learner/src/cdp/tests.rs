@@ -27,6 +27,8 @@ fn fitted_learner_holding(method: crate::config::Method, explore_steps: u64) -> 
     c.reward_model.max_epochs = 5;
     c.discriminator.iterations = 20;
     c.preference.segment_len = 10;
+    // The walk covers a corner of the room: normalise over its own states, so that S_hat is not empty.
+    c.preference.reference = crate::region::RegionReference::Buffer;
     c.reward = crate::config::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0, normalise: false };
     let env = cdp_shared::env::Nav2d::new(Nav2dConfig::default(), 1).unwrap();
     let mut l = Learner::new(c, env.spec().clone(), Device::Cpu).unwrap();
@@ -132,15 +134,21 @@ fn normalised_terms_are_divided_by_their_running_std() {
 #[test]
 fn methods_compose_the_terms_of_eq_12() {
     use crate::config::Method;
-    for (method, pref, div) in [(Method::Cdp, true, true), (Method::Edl, false, true), (Method::SmmPrior, true, false), (Method::Smm, false, false)] {
+    for (method, pref, div) in [(Method::Cdp, true, true), (Method::Edl, false, true), (Method::SmmPrior, true, true), (Method::Smm, false, true)] {
         let mut l = fitted_learner(method);
+        // Every exploring method trains q: cdp on S_hat, the others on every visited state.
+        let on = match l.events.last() {
+            Some(Event::Discovered { on, .. }) => on.clone(),
+            other => panic!("{method:?}: the last event is {other:?}, not a discovery"),
+        };
+        assert_eq!(on, if method == Method::Cdp { "preferred region" } else { "all states" }, "{method:?}");
         let batch = l.replay.sample(&mut l.st.rng, 32, Device::Cpu).unwrap();
         let r = l.exploration_reward(&batch).unwrap();
         let mut expect = Tensor::zeros([32], (Kind::Float, Device::Cpu));
         if pref {
             expect += l.reward_model.reward(&batch.next_obs) * 2.0;
         }
-        if div && l.st.disc_fitted {
+        if div {
             expect += l.disc.log_q(&batch.next_obs, &batch.z) * 3.0;
         }
         assert!(r.allclose(&expect, 1e-5, 1e-5, false), "{method:?}");

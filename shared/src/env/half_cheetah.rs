@@ -40,7 +40,8 @@ pub enum HalfCheetahTask {
 }
 
 impl HalfCheetahTask {
-    fn direction(self) -> f64 {
+    /// +1 for `run`, -1 for `run_back`: the sign of the x-velocity the task rewards.
+    pub fn direction(self) -> f64 {
         match self {
             Self::Run => 1.0,
             Self::RunBack => -1.0,
@@ -180,6 +181,7 @@ impl HalfCheetah {
             episode_len: config.episode_len,
             dt,
             prior_index: Some(NQ - 1),
+            obs_box: None,
         };
         let envs = (0..num_envs)
             .map(|i| {

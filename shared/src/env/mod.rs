@@ -46,6 +46,12 @@ pub struct EnvSpec {
     /// Index into the observation of the hand-written prior feature f(s) of
     /// the "manual prior" baseline (HalfCheetah: root x velocity), if any.
     pub prior_index: Option<usize>,
+    /// The box, one (low, high) per observation component, that the env's
+    /// states fill: every point in it is a state the agent can reach (Nav2D's
+    /// room). `None` where no such box is known (HalfCheetah). The preferred
+    /// region's uniform reference states are drawn from it.
+    #[serde(default)]
+    pub obs_box: Option<Vec<(f64, f64)>>,
 }
 
 /// Output buffers of one [`VecEnv::step`], owned by the caller and reused.
@@ -218,7 +224,7 @@ mod tests {
     use super::*;
 
     fn spec() -> EnvSpec {
-        EnvSpec { name: "t".into(), obs_dim: 2, act_dim: 2, state_dim: 2, episode_len: 3, dt: 1.0, prior_index: None }
+        EnvSpec { name: "t".into(), obs_dim: 2, act_dim: 2, state_dim: 2, episode_len: 3, dt: 1.0, prior_index: None, obs_box: None }
     }
 
     #[test]

@@ -11,10 +11,13 @@
 //! true reward, seen only by the oracle teacher and the metrics, is
 //! `-||s' - g||` (`distance`) or `exp(-||s' - g||^2 / (2 sigma^2))`
 //! (`gaussian`), with goal g = (0.75, 0.75) by default. The *true preferred
-//! region* at beta is the set of states whose true reward, min-max normalised
-//! over the whole room, exceeds beta ([`Nav2dTask::in_region`]).
+//! region* at beta is the set of states whose true reward, normalised over
+//! the whole room by the run's [`RegionRule`] (min-max, or the fraction of
+//! the room with a lower reward), exceeds beta ([`Nav2dTask::region`]).
 
 use serde::{Deserialize, Serialize};
+
+use crate::region::RegionRule;
 
 use super::{check_len, check_step_batch, clip_actions, EnvError, EnvSpec, StepBatch, VecEnv};
 
@@ -115,9 +118,25 @@ impl Nav2dTask {
         (self.reward(x, y) - lo) / (hi - lo)
     }
 
-    /// Whether (x, y) lies in the true preferred region at `beta`.
-    pub fn in_region(&self, x: f64, y: f64, beta: f64) -> bool {
-        self.normalised(x, y) > beta
+    /// The true preferred region at `beta` read by `rule`, over the room.
+    /// Both reward shapes fall with the distance to the goal, so either rule
+    /// gives a disc around the goal (clipped by the walls): the states whose
+    /// true reward exceeds a threshold.
+    pub fn region(&self, beta: f64, rule: RegionRule) -> TrueRegion {
+        let threshold = match rule {
+            RegionRule::MinMax => {
+                let (lo, hi) = self.reward_range();
+                lo + beta * (hi - lo)
+            }
+            RegionRule::Quantile => {
+                // norm(r) = |{g in grid : r(g) < r}| / n > beta  <=>  r > the grid's
+                // reward at rank floor(beta n), counted from the lowest.
+                let mut r: Vec<f64> = Self::grid(REGION_GRID).map(|(x, y)| self.reward(x, y)).collect();
+                r.sort_by(f64::total_cmp);
+                r[((beta * r.len() as f64).floor() as usize).min(r.len() - 1)]
+            }
+        };
+        TrueRegion { task: *self, threshold }
     }
 
     /// The points of an `n x n` grid over the room, row-major from (-1, -1),
@@ -126,10 +145,29 @@ impl Nav2dTask {
         let step = if n > 1 { 2.0 * ROOM / (n - 1) as f64 } else { 0.0 };
         (0..n * n).map(move |k| (-ROOM + (k % n) as f64 * step, -ROOM + (k / n) as f64 * step))
     }
+}
 
-    /// Fraction of the room (on the `n x n` grid) inside the true region at `beta`.
-    pub fn region_area_fraction(&self, beta: f64, n: usize) -> f64 {
-        let inside = Self::grid(n).filter(|&(x, y)| self.in_region(x, y, beta)).count();
+/// Points per side of the grid that stands for the whole room: the reference
+/// of the quantile rule's true region, and where region precision and recall
+/// are measured.
+pub const REGION_GRID: usize = 101;
+
+/// The true preferred region: the states whose true reward exceeds `threshold`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrueRegion {
+    pub task: Nav2dTask,
+    pub threshold: f64,
+}
+
+impl TrueRegion {
+    /// Whether (x, y) lies in the region.
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        self.task.reward(x, y) > self.threshold
+    }
+
+    /// Fraction of the room (on the `n x n` grid) inside the region.
+    pub fn area_fraction(&self, n: usize) -> f64 {
+        let inside = Nav2dTask::grid(n).filter(|&(x, y)| self.contains(x, y)).count();
         inside as f64 / (n * n) as f64
     }
 }
@@ -157,6 +195,7 @@ impl Nav2d {
             episode_len: config.episode_len,
             dt: 1.0,
             prior_index: None,
+            obs_box: Some(vec![(-ROOM, ROOM); 2]),
         };
         Ok(Self { task: config.task(), config, spec, pos: vec![0.0; 2 * num_envs], t: vec![0; num_envs], clipped: Vec::new() })
     }
@@ -261,18 +300,37 @@ mod tests {
     }
 
     #[test]
-    fn true_region_is_a_disc_around_the_goal() {
+    fn min_max_true_region_is_a_disc_around_the_goal() {
         let task = Nav2dConfig::default().task();
+        let region = task.region(0.75, RegionRule::MinMax);
         // norm > 0.75 <=> distance < 0.25 * 1.75 * sqrt(2) = 0.6187.
         let radius = 0.25 * (1.75f64).hypot(1.75);
-        assert!(task.in_region(0.75, 0.75, 0.75));
-        assert!(task.in_region(0.75 - radius + 1e-3, 0.75, 0.75));
-        assert!(!task.in_region(0.75 - radius - 1e-3, 0.75, 0.75));
-        assert!(!task.in_region(0.0, 0.0, 0.75), "the start lies outside the preferred region");
+        assert!(region.contains(0.75, 0.75));
+        assert!(region.contains(0.75 - radius + 1e-3, 0.75));
+        assert!(!region.contains(0.75 - radius - 1e-3, 0.75));
+        assert!(!region.contains(0.0, 0.0), "the start lies outside the preferred region");
         // The area: a disc of that radius clipped by the walls at x = 1 and y = 1.
-        let frac = task.region_area_fraction(0.75, 101);
+        let frac = region.area_fraction(101);
         assert!(frac > 0.15 && frac < 0.25, "{frac}");
-        assert!(task.region_area_fraction(0.0, 101) > 0.99);
+        assert!(task.region(0.0, RegionRule::MinMax).area_fraction(101) > 0.99);
+        // The gaussian bump is narrow: at the same beta its min-max region is far smaller.
+        let gauss = Nav2dConfig { reward: Nav2dRewardShape::Gaussian, ..Default::default() }.task();
+        assert!(gauss.region(0.75, RegionRule::MinMax).area_fraction(101) < 0.05);
+    }
+
+    #[test]
+    fn quantile_true_region_covers_one_minus_beta_of_the_room_on_either_shape() {
+        for goal in [[0.75, 0.75], [-0.5, 0.3], [0.0, 0.0]] {
+            for beta in [0.5, 0.75, 0.9] {
+                let d = Nav2dConfig { goal, ..Default::default() }.task().region(beta, RegionRule::Quantile);
+                let g = Nav2dConfig { goal, reward: Nav2dRewardShape::Gaussian, ..Default::default() }.task().region(beta, RegionRule::Quantile);
+                let (fd, fg) = (d.area_fraction(REGION_GRID), g.area_fraction(REGION_GRID));
+                assert!((fd - (1.0 - beta)).abs() < 0.005 && (fg - (1.0 - beta)).abs() < 0.005, "goal {goal:?} beta {beta}: {fd} {fg}");
+                // The same states: both shapes order the room by the distance to the goal.
+                let same = Nav2dTask::grid(REGION_GRID).filter(|&(x, y)| d.contains(x, y) == g.contains(x, y)).count();
+                assert!(same as f64 > 0.995 * (REGION_GRID * REGION_GRID) as f64, "goal {goal:?} beta {beta}: {same}");
+            }
+        }
     }
 
     #[test]
