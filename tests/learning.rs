@@ -22,20 +22,35 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-#[test]
-fn cdp_concentrates_skills_in_the_preferred_region_and_edl_does_not() {
-    let cdp = train(ci_config(), &RunOptions::default()).unwrap().eval;
-    let mut edl_config = ci_config();
+/// CDP against EDL on one task: CDP's skills end in the true preferred region
+/// (read by the config's rule) and EDL's spread over the room.
+fn cdp_beats_edl(config: RunConfig, task: &str) {
+    let cdp = train(config.clone(), &RunOptions::default()).unwrap().eval;
+    let mut edl_config = config;
     edl_config.method = Method::Edl;
     let edl = train(edl_config, &RunOptions::default()).unwrap().eval;
     let (c, e) = (cdp.nav2d.as_ref().unwrap(), edl.nav2d.as_ref().unwrap());
-    println!("cdp: in_region {:.3}, F1 {:?}; edl: in_region {:.3}; true region {:.3}", c.in_region, c.region_f1, e.in_region, c.true_region_fraction);
-    assert!(c.in_region >= 0.5, "CDP skills should end in the preferred region: {:.3}", c.in_region);
-    assert!(e.in_region <= 0.3, "EDL skills should spread over the room: {:.3}", e.in_region);
-    assert!(c.in_region >= e.in_region + 0.3);
-    assert!(c.region_f1.unwrap() >= 0.5, "S_hat should overlap the true region: {:?}", c.region_f1);
-    assert!(c.distinct_skills >= 5, "skills should not collapse: {}", c.distinct_skills);
-    assert!(cdp.explore_oracle_return > edl.explore_oracle_return, "guided exploration earns more oracle return");
+    println!("{task}: cdp: in_region {:.3}, F1 {:?}, distinct {}; edl: in_region {:.3}; true region {:.3}", c.in_region, c.region_f1, c.distinct_skills, e.in_region, c.true_region_fraction);
+    assert!(c.in_region >= 0.5, "{task}: CDP skills should end in the preferred region: {:.3}", c.in_region);
+    assert!(c.in_region >= e.in_region + 0.3, "{task}: CDP {:.3} should clear EDL {:.3} by 0.3", c.in_region, e.in_region);
+    assert!(c.region_f1.unwrap() >= 0.5, "{task}: S_hat should overlap the true region: {:?}", c.region_f1);
+    assert!(c.distinct_skills >= 5, "{task}: skills should not collapse: {}", c.distinct_skills);
+    assert!(cdp.explore_oracle_return > edl.explore_oracle_return, "{task}: guided exploration earns more oracle return");
+}
+
+#[test]
+fn cdp_concentrates_skills_in_the_preferred_region_and_edl_does_not() {
+    cdp_beats_edl(ci_config(), "the CI config");
+}
+
+/// The same claim where no config ships: the gaussian reward around a goal
+/// at the left, and another beta.
+#[test]
+fn cdp_beats_edl_at_another_goal_reward_shape_and_beta() {
+    let c = ci_config()
+        .with_overrides(&["env.reward=\"gaussian\"".into(), "env.goal=[-0.6, 0.4]".into(), "preference.beta=0.6".into()])
+        .unwrap();
+    cdp_beats_edl(c, "gaussian at (-0.6, 0.4), beta 0.6");
 }
 
 /// A shorter schedule for the exactness tests.

@@ -181,6 +181,10 @@ pub struct DiscoveryConfig {
     pub input: DiscriminatorInput,
     /// The largest number of states one discovery round draws from.
     pub max_states: usize,
+    /// Draw the round's states evenly over where they lie in the
+    /// discriminator's input rather than as often as exploration visited each
+    /// place (`balance.rs`), so that the K codes cover the whole region.
+    pub balance: bool,
 }
 
 /// A whole run. Every table may be left out to take its defaults; the
@@ -319,7 +323,7 @@ impl RunConfig {
             env,
             preference: PreferenceConfig::default(),
             reward: RewardCoefficients { c_pref: 1.0, c_dens: 1.0, c_div: 1.0, normalise: false },
-            discovery: DiscoveryConfig { input: DiscriminatorInput::State, max_states: 100_000 },
+            discovery: DiscoveryConfig { input: DiscriminatorInput::State, max_states: 100_000, balance: false },
             reward_model: RewardModelConfig::default(),
             discriminator: VqVaeConfig::default(),
             density: DensityConfig::default(),

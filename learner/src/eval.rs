@@ -61,6 +61,11 @@ pub struct Nav2dMetrics {
     pub region_precision: Option<f64>,
     pub region_recall: Option<f64>,
     pub region_f1: Option<f64>,
+    /// Spearman's rank correlation of r_hat with the true reward over the
+    /// grid: how well r_hat orders the room (1: as the true reward does),
+    /// whatever its shape. Absent without a reward model and in older reports.
+    #[serde(default)]
+    pub reward_rank_correlation: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -237,6 +242,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
                 }
             }
             let (p, r, f1) = region_scores(learner, &region, config.preference.beta);
+            let rank = reward_rank_correlation(learner, &c.task());
             nav2d = Some(Nav2dMetrics {
                 in_region,
                 skill_spread: if k > 1 { pair_sum / (k * (k - 1) / 2) as f64 } else { 0.0 },
@@ -245,6 +251,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
                 region_precision: p,
                 region_recall: r,
                 region_f1: f1,
+                reward_rank_correlation: rank,
             });
         }
         EnvConfig::HalfCheetah(c) => {
@@ -306,6 +313,47 @@ fn region_scores(learner: &Learner, truth: &TrueRegion, beta: f64) -> (Option<f6
     (Some(precision), Some(recall), Some(f1))
 }
 
+/// Spearman's rank correlation of r_hat with the true reward on the grid.
+fn reward_rank_correlation(learner: &Learner, task: &Nav2dTask) -> Option<f64> {
+    let grid: Vec<(f64, f64)> = Nav2dTask::grid(REGION_GRID).collect();
+    let flat: Vec<f32> = grid.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect();
+    let pts = Tensor::from_slice(&flat).reshape([grid.len() as i64, 2]).to_device(learner.device());
+    let rhat: Vec<f64> = Vec::try_from(learner.rhat(&pts)?.to_device(Device::Cpu).to_kind(Kind::Double)).ok()?;
+    let truth: Vec<f64> = grid.iter().map(|&(x, y)| task.reward(x, y)).collect();
+    Some(pearson(&ranks(&rhat), &ranks(&truth)))
+}
+
+/// The rank of each value (ties share their mean rank).
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut r = vec![0.0; v.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i;
+        while j + 1 < order.len() && v[order[j + 1]] == v[order[i]] {
+            j += 1;
+        }
+        for &k in &order[i..=j] {
+            r[k] = (i + j) as f64 / 2.0;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+fn pearson(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let (va, vb): (f64, f64) = (a.iter().map(|x| (x - ma).powi(2)).sum(), b.iter().map(|y| (y - mb).powi(2)).sum());
+    if va <= 0.0 || vb <= 0.0 {
+        0.0
+    } else {
+        cov / (va * vb).sqrt()
+    }
+}
+
 /// The report as a human-readable table.
 pub fn table(r: &EvalReport) -> String {
     let mut s = format!(
@@ -335,7 +383,13 @@ pub fn table(r: &EvalReport) -> String {
             n.in_region, r.skills, n.true_region_fraction
         );
         s += &format!("skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}\n", n.skill_spread, n.distinct_skills);
-        s += &format!("region precision {} recall {} F1 {}\n", opt(n.region_precision), opt(n.region_recall), opt(n.region_f1));
+        s += &format!(
+            "region precision {} recall {} F1 {}; r_hat's rank correlation with the true reward over the room {}\n",
+            opt(n.region_precision),
+            opt(n.region_recall),
+            opt(n.region_f1),
+            opt(n.reward_rank_correlation)
+        );
     }
     if let Some(c) = &r.half_cheetah {
         let opt_n = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
@@ -382,6 +436,17 @@ mod tests {
         assert!(last.contains("nav2d cdp -55.00 (n=2)"), "{last}");
         assert!(last.contains("half_cheetah cdp 80.00 (n=1)"), "{last}");
         assert!(last.contains("nav2d smm -140.00 (n=1)"), "{last}");
+    }
+
+    #[test]
+    fn rank_correlation_by_hand() {
+        assert_eq!(ranks(&[3.0, 1.0, 2.0, 2.0]), vec![3.0, 0.0, 1.5, 1.5]);
+        // Any increasing transform keeps the ranks: a perfect rank correlation.
+        let x = [0.1, 0.5, 0.2, 0.9, 0.3];
+        let y: Vec<f64> = x.iter().map(|v: &f64| (20.0 * v).exp()).collect();
+        assert!((pearson(&ranks(&x), &ranks(&y)) - 1.0).abs() < 1e-12);
+        let rev: Vec<f64> = x.iter().map(|v| -v).collect();
+        assert!((pearson(&ranks(&x), &ranks(&rev)) + 1.0).abs() < 1e-12);
     }
 
     #[test]

@@ -6,13 +6,14 @@
 //! - [`inproc`]: the in-process loop (env batch, learner, simulated teacher in one thread).
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
+//! - [`balance`]: discovery's balanced draws of states (`discovery.balance`).
 //! - [`cpu`]: process-wide CPU settings for libtorch (subnormals flushed to zero, glibc malloc tuned).
 //! - [`cdp`]: the learning core: the EDL phases with preference-guided exploration.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
 //! - [`config`]: the run configuration file.
 //! - [`profile`]: where the learner's time goes, per phase and part.
 //! - [`row_cache`]: r_hat and log q per buffer row, computed once per model version.
-//! - [`region`]: the preferred region S_hat (min-max normalised r_hat above beta).
+//! - [`region`]: the preferred region S_hat (r_hat normalised over reference states, above beta).
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
@@ -20,6 +21,7 @@
 //! - [`vqvae`]: the VQ-VAE skill discriminator q_phi.
 
 pub mod adam;
+pub mod balance;
 pub mod cpu;
 pub mod checkpoint;
 pub mod cdp;

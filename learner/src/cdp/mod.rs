@@ -459,6 +459,11 @@ impl Learner {
         self.disc.classify(&self.disc_input(states))
     }
 
+    /// r_hat of states `[N, obs_dim]`, once a reward model was fitted.
+    pub fn rhat(&self, states: &Tensor) -> Option<Tensor> {
+        self.st.reward_fitted.then(|| self.reward_model.reward(states))
+    }
+
     /// r_hat normalised as the last region estimate did, for states `[N, obs_dim]`.
     pub fn normalised_reward(&self, states: &Tensor) -> Option<Tensor> {
         let norm = self.st.normaliser.as_ref()?;

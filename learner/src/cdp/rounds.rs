@@ -112,13 +112,16 @@ impl Learner {
         };
         let n = data.size()[0];
         let max = self.config.discovery.max_states as i64;
-        let data = if n > max {
+        let x = if self.config.discovery.balance {
+            let x = self.disc_input(&data);
+            let rows = crate::balance::balanced_rows(&x, n.min(max) as usize, &mut self.st.rng);
+            x.index_select(0, &Tensor::from_slice(&rows).to_device(self.device))
+        } else if n > max {
             let rows: Vec<i64> = (0..max).map(|_| self.st.rng.random_range(0..n)).collect();
-            data.index_select(0, &Tensor::from_slice(&rows).to_device(self.device))
+            self.disc_input(&data.index_select(0, &Tensor::from_slice(&rows).to_device(self.device)))
         } else {
-            data
+            self.disc_input(&data)
         };
-        let x = self.disc_input(&data);
         let report = self.disc.fit(&x, &mut self.st.rng)?;
         // q changed: every cached log q is stale (the skill buffer's too, though
         // it is empty until the discriminator is frozen for skill learning).
