@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # The learning core's acceptance experiments (oracle teacher, K = 10), then a summary table.
 #
-#   bash deploy/acceptance.sh [nav2d|exploration|half_cheetah|all] [JOBS]
+#   bash deploy/acceptance.sh [nav2d|exploration|half_cheetah|generalise|cheetah_tasks|all] [JOBS]
 #
-#   nav2d         cdp and edl on Nav2D, goal top right, beta 0.75, the reference schedule
-#   exploration   cdp, smm_prior, smm exploration phases on Nav2D, seeds 0 1 2
-#   half_cheetah  cdp on run_back, beta 0.5, discriminator on the velocity prior,
-#                 the preferred latent f_psi, and the raw state (configs/half_cheetah.toml)
+#   nav2d          cdp and edl on Nav2D, goal top right, beta 0.75, the reference schedule
+#   exploration    cdp, smm_prior, smm exploration phases on Nav2D, seeds 0 1 2
+#   half_cheetah   cdp on run_back, beta 0.5, discriminator on the velocity prior,
+#                  the preferred latent f_psi, and the raw state (configs/half_cheetah.toml)
+#   generalise     cdp on Nav2D beyond the shipped config: both reward shapes, goals
+#                  (0.75, 0.75) and (-0.5, 0.5), beta 0.5 and 0.8, seeds 0 1 2 (every
+#                  case's seed 0 first); 50k exploration + 50k skill-learning steps
+#   cheetah_tasks  cdp on HalfCheetah run and run_back with one config
+#                  (configs/half_cheetah.toml), seeds 0 1 2
 #
 # JOBS runs go side by side (default 2), one libtorch thread each. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
@@ -43,6 +48,24 @@ list() {
     if [ "$which" = half_cheetah ] || [ "$which" = all ]; then
         for input in prior preferred_latent state; do
             echo "cheetah_$input $h $every --set discovery.input=$input"
+        done
+    fi
+    if [ "$which" = generalise ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for shape in distance gaussian; do
+                for goal in "0.75,0.75" "-0.5,0.5"; do
+                    for beta in 0.5 0.8; do
+                        echo "gen_${shape}_g${goal/,/_}_b${beta}_s$seed $c $every --set seed=$seed --set schedule.skill_steps=50000 --set env.reward=$shape --set env.goal=[$goal] --set preference.beta=$beta"
+                    done
+                done
+            done
+        done
+    fi
+    if [ "$which" = cheetah_tasks ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for task in run run_back; do
+                echo "cheetah_${task}_s$seed $h $every --set seed=$seed --set env.task=$task"
+            done
         done
     fi
 }

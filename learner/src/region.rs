@@ -17,7 +17,7 @@
 //! (`preference.reference`).
 //!
 //! Why the choice matters. Labels from a rational teacher tell only which of
-//! two segments has the larger return; r_hat fitted to them by eq. 7 orders
+//! two segments has the larger return; r_hat fitted to them by eqs. 4-5 orders
 //! states as the true reward does, but its shape is free: where the true
 //! reward is flat (far from a gaussian bump) r_hat still spreads the states
 //! apart, so `min_max` of r_hat puts far more states above beta than
