@@ -79,6 +79,10 @@ fn the_same_seed_gives_the_same_run() {
 fn a_resumed_run_continues_exactly() {
     let whole_dir = scratch("whole");
     let whole = train(short_config(), &RunOptions { out_dir: Some(whole_dir.clone()), ..Default::default() }).unwrap();
+    // eval.json carries the resolved configuration it ran with.
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(whole_dir.join("eval.json")).unwrap()).unwrap();
+    let recorded = RunConfig::from_toml(report["config"].as_str().expect("eval.json has config"), "eval.json").unwrap();
+    assert_eq!(recorded, short_config());
     let dir = scratch("resume");
     let stopped = train(short_config(), &RunOptions { out_dir: Some(dir.clone()), stop_after_checkpoint_at: Some(2000), ..Default::default() });
     assert!(stopped.is_none(), "the first leg stops at its checkpoint");

@@ -428,7 +428,7 @@ mod tests {
                 nav2d: None,
                 half_cheetah: None,
             };
-            (format!("{env}_{method}"), crate::inproc::RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default() })
+            (format!("{env}_{method}"), crate::inproc::RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None })
         };
         let runs = [run("nav2d", "cdp", -50.0), run("nav2d", "cdp", -60.0), run("half_cheetah", "cdp", 80.0), run("nav2d", "smm", -140.0)];
         let text = comparison(&runs);

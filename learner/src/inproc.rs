@@ -37,6 +37,25 @@ pub struct RunSummary {
     /// the learning curves. Absent in reports of older versions.
     #[serde(default)]
     pub returns: TrainingReturns,
+    /// The resolved configuration the run trained with, every field explicit
+    /// (TOML, the text `cdp-learner resolve` writes: save it to rerun). Absent
+    /// in reports of older versions.
+    #[serde(default)]
+    pub config: Option<String>,
+}
+
+impl RunSummary {
+    /// The report of `learner`'s finished run, evaluated as `eval`, started at `start`.
+    pub fn of(learner: &Learner, eval: EvalReport, start: Instant) -> Self {
+        Self {
+            eval,
+            progress: learner.progress(),
+            events: learner.history().to_vec(),
+            wall_seconds: start.elapsed().as_secs_f64(),
+            returns: TrainingReturns::of(learner),
+            config: Some(learner.config().to_toml()),
+        }
+    }
 }
 
 /// The true return of each training episode, by the phase's env step at its end.
@@ -216,7 +235,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
     }
     let eval = evaluate(&learner, config.seed.wrapping_add(1_000_003))?;
-    let summary = RunSummary { eval, progress: learner.progress(), events: learner.history().to_vec(), wall_seconds: start.elapsed().as_secs_f64(), returns: TrainingReturns::of(&learner) };
+    let summary = RunSummary::of(&learner, eval, start);
     if let Some(dir) = &options.out_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join("eval.json");

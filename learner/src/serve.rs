@@ -372,13 +372,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         if done {
             let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);
             let report = eval::score(&learner, &rollouts)?;
-            let summary = RunSummary {
-                eval: report,
-                progress: learner.progress(),
-                events: learner.history().to_vec(),
-                wall_seconds: start.elapsed().as_secs_f64(),
-                returns: crate::inproc::TrainingReturns::of(&learner),
-            };
+            let summary = RunSummary::of(&learner, report, start);
             std::fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
             let path = options.out_dir.join("eval.json");
             let text = serde_json::to_string_pretty(&summary)?;
