@@ -420,7 +420,8 @@ impl RunConfig {
                 c.episode_len
             }
         };
-        let checks: [(bool, String); 13] = [
+        let prefs = self.method.uses_preferences();
+        let checks: [(bool, String); 16] = [
             if self.method.explores() {
                 (self.skills >= 2, format!("skills {} must be at least 2", self.skills))
             } else {
@@ -438,6 +439,12 @@ impl RunConfig {
             (p.segment_len >= 1 && p.segment_len <= episode_len, format!("preference.segment_len {} must lie in 1..={episode_len} (the episode length)", p.segment_len)),
             (p.queries_per_round >= 1 && p.pool_factor >= 1, "preference.queries_per_round and pool_factor must be at least 1".into()),
             (s.eval_episodes >= 1, "schedule.eval_episodes must be at least 1".into()),
+            (self.threads >= 0, format!("threads {} must be 0 (every core the run leaves) or a positive count", self.threads)),
+            (p.budget >= 1 || !prefs, format!("preference.budget 0: method {:?} learns r_hat from labels and needs at least 1", self.method)),
+            (
+                s.reward_from <= s.explore_steps || !prefs,
+                format!("schedule.reward_from {} comes after the exploration's {} steps: method {:?} would never ask a query", s.reward_from, s.explore_steps, self.method),
+            ),
         ];
         for (ok, message) in checks {
             if !ok {
@@ -555,5 +562,13 @@ mod tests {
         assert!(e.contains("goal"), "{e}");
         let e = err("device = \"tpu\"\n");
         assert!(e.contains("tpu"), "{e}");
+        let e = err("threads = -4\n");
+        assert!(e.contains("threads -4"), "{e}");
+        let e = err("[preference]\nbudget = 0\n");
+        assert!(e.contains("preference.budget 0"), "{e}");
+        let e = err("[schedule]\nreward_from = 60000\n");
+        assert!(e.contains("schedule.reward_from 60000"), "{e}");
+        // Methods without labels need neither.
+        RunConfig::from_toml("method = \"edl\"\n[preference]\nbudget = 0\n", "ok.toml").unwrap();
     }
 }

@@ -298,9 +298,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
 
 /// Precision, recall and F1 of the estimated region against the true one on a 101 x 101 grid.
 fn region_scores(learner: &Learner, truth: &TrueRegion, beta: f64) -> (Option<f64>, Option<f64>, Option<f64>) {
-    let grid: Vec<(f64, f64)> = Nav2dTask::grid(REGION_GRID).collect();
-    let flat: Vec<f32> = grid.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect();
-    let pts = Tensor::from_slice(&flat).reshape([grid.len() as i64, 2]).to_device(learner.device());
+    let (grid, pts) = room_grid(learner);
     let Some(norm) = learner.normalised_reward(&pts) else { return (None, None, None) };
     let predicted: Vec<bool> = Vec::try_from(norm.gt(beta).to_device(Device::Cpu)).expect("mask");
     let truth: Vec<bool> = grid.iter().map(|&(x, y)| truth.contains(x, y)).collect();
@@ -313,11 +311,17 @@ fn region_scores(learner: &Learner, truth: &TrueRegion, beta: f64) -> (Option<f6
     (Some(precision), Some(recall), Some(f1))
 }
 
-/// Spearman's rank correlation of r_hat with the true reward on the grid.
-fn reward_rank_correlation(learner: &Learner, task: &Nav2dTask) -> Option<f64> {
+/// The room's grid points, and as a tensor `[n, 2]` on the learner's device.
+fn room_grid(learner: &Learner) -> (Vec<(f64, f64)>, Tensor) {
     let grid: Vec<(f64, f64)> = Nav2dTask::grid(REGION_GRID).collect();
     let flat: Vec<f32> = grid.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect();
     let pts = Tensor::from_slice(&flat).reshape([grid.len() as i64, 2]).to_device(learner.device());
+    (grid, pts)
+}
+
+/// Spearman's rank correlation of r_hat with the true reward on the grid.
+fn reward_rank_correlation(learner: &Learner, task: &Nav2dTask) -> Option<f64> {
+    let (grid, pts) = room_grid(learner);
     let rhat: Vec<f64> = Vec::try_from(learner.rhat(&pts)?.to_device(Device::Cpu).to_kind(Kind::Double)).ok()?;
     let truth: Vec<f64> = grid.iter().map(|&(x, y)| task.reward(x, y)).collect();
     Some(pearson(&ranks(&rhat), &ranks(&truth)))

@@ -23,6 +23,7 @@ fn fitted_learner_holding(method: crate::config::Method, explore_steps: u64) -> 
     c.method = method;
     c.schedule.explore_steps = explore_steps;
     c.schedule.random_steps = c.schedule.random_steps.min(explore_steps);
+    c.schedule.reward_from = c.schedule.reward_from.min(explore_steps);
     c.reward_model.hidden = vec![16];
     c.reward_model.max_epochs = 5;
     c.discriminator.iterations = 20;
