@@ -36,15 +36,14 @@ use crate::density::Density;
 use crate::profile::{Part, Profile};
 use crate::row_cache::RowCache;
 use crate::region::{preferred_region, uniform_states, Normaliser, RegionReference};
-
-/// Uniform reference states of the preferred region, where the env has an observation box.
-const REFERENCE_STATES: usize = 4096;
-
 use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef, Transition};
 use crate::reward_scale::RunningScale;
 use crate::reward_model::{FitReport, PreferenceData, RewardModel};
 use crate::sac::{Sac, SacBatch, SacStats};
 use crate::vqvae::{VqReport, VqVae};
+
+/// Uniform reference states of the preferred region, where the env has an observation box.
+const REFERENCE_STATES: usize = 4096;
 
 pub use cdp_shared::wire::{Phase, Query, Segment};
 
