@@ -16,7 +16,9 @@
 # JOBS runs go side by side (default 2), one libtorch thread each. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
 # skipped and an interrupted one resumes from its checkpoint, so the script
-# can be stopped and started again. The summary is `cdp-learner report`.
+# can be stopped and started again. Each finished run's report is also copied
+# to docs/results/acceptance/NAME.json (to be committed). The summary is
+# `cdp-learner report`.
 set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
@@ -83,7 +85,9 @@ run_one() {
     echo "[acceptance] $name: starting ${resume[*]}" >&2
     mkdir -p "$dir"
     if "$bin/cdp-learner" train --config "$config" "$@" --out "$dir" "${resume[@]}" --progress-every 60 >"$dir/table.txt" 2>"$dir/log.txt"; then
-        echo "[acceptance] $name: finished" >&2
+        mkdir -p docs/results/acceptance
+        cp "$dir/eval.json" "docs/results/acceptance/$name.json"
+        echo "[acceptance] $name: finished (docs/results/acceptance/$name.json)" >&2
     else
         echo "[acceptance] $name: FAILED (see $dir/log.txt)" >&2
         return 1
