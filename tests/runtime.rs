@@ -218,10 +218,22 @@ fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
     let n = settings.runtime.batch_transitions() as u32;
     let old = BatchHeader { protocol: 1, ..BatchHeader::new(9, 0, 0, n, shape, Phase::Exploration) };
     let wide = BatchHeader::new(9, 1, 0, n, BatchShape { obs_dim: 17, ..shape }, Phase::Exploration);
-    for header in [old, wide] {
-        let mut sample = publisher.loan_slice_uninit(words).unwrap().write_from_fn(|_| 0.0);
-        *sample.user_header_mut() = header;
-        sample.send().unwrap();
+    // A publisher that has just joined may send before the learner's
+    // subscriber has mapped its memory; what matters is that every batch
+    // that does arrive is refused, so each is sent until the status counts it.
+    let mut sent = 0u64;
+    for (i, header) in [old, wide].into_iter().enumerate() {
+        let start = std::time::Instant::now();
+        loop {
+            let mut sample = publisher.loan_slice_uninit(words).unwrap().write_from_fn(|_| 0.0);
+            *sample.user_header_mut() = header;
+            sample.send().unwrap();
+            sent += 1;
+            if watch.until(Duration::from_secs(3), |l| l.batches_refused > i as u64).is_ok() {
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(40), "no rogue batch was refused in 40 s ({sent} sent): {:?}", watch.learner);
+        }
     }
     let out = run.out.clone();
     let (ok, _, stderr) = run.finish().unwrap();
@@ -229,7 +241,8 @@ fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
     drop(node);
     assert!(ok, "{stderr}");
     let rt = Launched::json(&out, "runtime.json").unwrap();
-    assert_eq!(rt["batches_refused"], 2, "{rt}");
+    let refused = rt["batches_refused"].as_u64().unwrap();
+    assert!((2..=sent).contains(&refused), "{refused} refused of {sent} rogue batches sent: {rt}");
     let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
     assert!(log.contains(&format!("refused a transition batch: message of protocol version 1, this build speaks {}", cdp_shared::wire::PROTOCOL_VERSION)), "{log}");
     assert!(log.contains("refused a transition batch: message with obs_dim 17, expected 2"), "{log}");
