@@ -49,6 +49,13 @@ pub struct SkillEval {
     /// Absent in reports of older versions.
     #[serde(default)]
     pub mean_return: Option<f64>,
+    /// Where the discriminator puts the skill (its decoded centre, eq. 3), in
+    /// the units of what it sees: the state, or the prior feature (HalfCheetah:
+    /// the x-velocity the skill is rewarded for). Absent for the
+    /// preferred-latent input, whose units mean nothing outside the model, and
+    /// in reports of older versions.
+    #[serde(default)]
+    pub target: Option<Vec<f64>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -215,13 +222,18 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     let all_z = z_t.repeat([l as i64]);
     let all_acc = learner.classify(&all_t).eq_tensor(&all_z).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
 
+    let targets: Option<Vec<f64>> = learner.skill_targets().map(|t| Vec::try_from(t.to_device(Device::Cpu).to_kind(Kind::Double).flatten(0, -1))).transpose()?;
     let mut per_skill = Vec::with_capacity(k);
     for s in 0..k {
         let rows: Vec<usize> = (s * e..(s + 1) * e).collect();
         let centroid: Vec<f64> = (0..d).map(|j| rows.iter().map(|&i| f64::from(last[i * d + j])).sum::<f64>() / e as f64).collect();
         let acc = rows.iter().filter(|&&i| pred[i] == s as i64).count() as f64 / e as f64;
         let ret = rows.iter().map(|&i| (0..l).map(|t| f64::from(rollouts.rewards[t * n + i])).sum::<f64>()).sum::<f64>() / e as f64;
-        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None, mean_return: Some(ret) });
+        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None, mean_return: Some(ret), target: None });
+        if let Some(t) = &targets {
+            let w = t.len() / k;
+            per_skill[s].target = Some(t[s * w..(s + 1) * w].to_vec());
+        }
     }
     let discrim_acc = pred.iter().zip(&z).filter(|(p, z)| **p == **z as i64).count() as f64 / n as f64;
 
@@ -369,11 +381,20 @@ pub fn table(r: &EvalReport) -> String {
         r.skill_steps,
         if r.skill_steps == 0 { " (untrained skill policy: exploration-only run)" } else { "" }
     );
-    s += &format!("{:>5} {:>22} {:>12} {:>10} {:>10}\n", "skill", "final centroid", "discrim acc", "in region", "mean v_x");
+    s += &format!("{:>5} {:>22} {:>22} {:>12} {:>10} {:>10}\n", "skill", "final centroid", "discriminator centre", "discrim acc", "in region", "mean v_x");
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    let first_two = |v: &[f64]| v.iter().take(2).map(|v| format!("{v:+.3}")).collect::<Vec<_>>().join(", ");
     for k in &r.per_skill {
-        let c: Vec<String> = k.final_centroid.iter().take(2).map(|v| format!("{v:+.3}")).collect();
-        s += &format!("{:>5} {:>22} {:>12.3} {:>10} {:>10}\n", k.skill, c.join(", "), k.discrim_acc, opt(k.in_region), opt(k.mean_x_velocity));
+        let target = k.target.as_deref().map_or("-".to_string(), first_two);
+        s += &format!(
+            "{:>5} {:>22} {:>22} {:>12.3} {:>10} {:>10}\n",
+            k.skill,
+            first_two(&k.final_centroid),
+            target,
+            k.discrim_acc,
+            opt(k.in_region),
+            opt(k.mean_x_velocity)
+        );
     }
     s += &format!("discrim_acc {:.3} (final states), {:.3} (all steps); exploration oracle return {:.3}\n", r.discrim_acc, r.discrim_acc_all_steps, r.explore_oracle_return);
     if let Some(ret) = r.eval_return {

@@ -458,6 +458,13 @@ impl Learner {
         self.disc.classify(&self.disc_input(states))
     }
 
+    /// Each skill's decoded discriminator centre `[K, d]` in the units of the
+    /// discriminator's input, once it was trained; none for the preferred-latent
+    /// input (its units are the reward model's features).
+    pub fn skill_targets(&self) -> Option<Tensor> {
+        (self.st.disc_fitted && self.config.discovery.input != DiscriminatorInput::PreferredLatent).then(|| self.disc.centres())
+    }
+
     /// r_hat of states `[N, obs_dim]`, once a reward model was fitted.
     pub fn rhat(&self, states: &Tensor) -> Option<Tensor> {
         self.st.reward_fitted.then(|| self.reward_model.reward(states))

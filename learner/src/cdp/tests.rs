@@ -163,6 +163,28 @@ fn methods_compose_the_terms_of_eq_12() {
     assert!(l.skill_reward(&batch).unwrap().allclose(&l.disc.log_q(&batch.next_obs, &batch.z), 1e-6, 1e-6, false));
 }
 
+/// A skill's reported target is where its eq. 3 reward peaks: in the
+/// discriminator's input units, log q(target_z | z) = 0 (its maximum), and the
+/// discriminator assigns each target to its own skill.
+#[test]
+fn skill_targets_are_where_each_skills_reward_peaks() {
+    // EDL's q sees all four walks; trained long enough to tell them apart.
+    let mut l = fitted_learner(crate::config::Method::Edl);
+    l.config.discriminator.iterations = 400;
+    l.discover().unwrap();
+    let targets = l.skill_targets().expect("the discriminator was trained");
+    let k = l.config().skills as i64;
+    assert_eq!(targets.size(), [k, 2]);
+    let z = Tensor::arange(k, (Kind::Int64, Device::Cpu));
+    let at_own = l.disc.log_q(&targets, &z);
+    assert!(at_own.abs().max().double_value(&[]) < 1e-4, "log q at the targets: {at_own}");
+    let assigned: Vec<i64> = Vec::try_from(l.classify(&targets)).unwrap();
+    let distinct = (0..k).filter(|&i| (0..k).all(|j| j == i || !targets.get(i).allclose(&targets.get(j), 1e-4, 1e-4, false))).count() as i64;
+    let own = assigned.iter().enumerate().filter(|&(i, &a)| a == i as i64).count() as i64;
+    assert!(own >= distinct, "targets assigned {assigned:?}; {distinct} distinct targets");
+    assert!(distinct >= 2, "the walk's four skills collapsed to one target: {targets}");
+}
+
 #[test]
 fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
     let mut l = fitted_learner(crate::config::Method::Cdp);
