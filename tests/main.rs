@@ -8,3 +8,4 @@ mod runtime;
 mod runlog;
 mod labeler;
 mod browser;
+mod hosts;

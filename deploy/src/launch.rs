@@ -162,6 +162,28 @@ impl Proc {
         Ok(status)
     }
 
+    /// After a failed `exit`: start it again if it may be restarted and has
+    /// restarts left, else the error that ends the run (naming its log).
+    pub(crate) fn restart_or_fail(&mut self, exit: ExitStatus, max_restarts: usize, out: &Path) -> Result<()> {
+        if self.restartable && self.restarts < max_restarts {
+            self.restarts += 1;
+            tracing::warn!(name = %self.name, how = %describe(exit), restart = self.restarts, "a process ended early; restarting it");
+            return self.start(out);
+        }
+        bail!(
+            "{} ended ({}) and was restarted {} times already; the end of {}:\n{}",
+            self.name,
+            describe(exit),
+            self.restarts,
+            self.log_path(out).display(),
+            self.log_tail(out, 15)
+        )
+    }
+
+    pub(crate) fn name(&self) -> &str {
+        &self.name
+    }
+
     /// What the last incarnation printed on stdout (the learner's table).
     pub(crate) fn stdout(&self) -> &str {
         &self.stdout
@@ -274,6 +296,20 @@ fn start_recorder(p: &mut Proc, out: &Path, status: &cdp_shared::ipc::MsgSubscri
     }
 }
 
+/// The labeler process; `human`: served on the web page at this address.
+pub(crate) fn labeler_proc(common: &dyn Fn(&[&str]) -> Vec<String>, human: Option<&str>) -> Proc {
+    let mut args = common(&["run"]);
+    if let Some(bind) = human {
+        args.extend(["--human".into(), "--bind".into(), bind.to_string()]);
+    }
+    Proc::new("labeler".into(), "cdp-labeler", args, true)
+}
+
+/// Actor process `a`.
+pub(crate) fn actor_proc(common: &dyn Fn(&[&str]) -> Vec<String>, a: usize) -> Proc {
+    Proc::new(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true)
+}
+
 pub(crate) fn default_run_id() -> String {
     let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
     format!("run-{secs}-{}", std::process::id())
@@ -355,14 +391,17 @@ pub fn run(args: RunArgs) -> Result<()> {
         procs.push(recorder);
     }
     let first = procs.len();
-    procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
-    let mut labeler_args = common(&["run"]);
-    if let Some(bind) = &args.human {
-        labeler_args.extend(["--human".into(), "--bind".into(), bind.clone()]);
+    let net = &settings.network;
+    if net.enabled() {
+        // Across hosts: the hub's bridge, before the processes whose streams it carries.
+        procs.push(proc("bridge".into(), "cdp", [common(&["bridge", "--side", "hub"]), vec!["--host".into(), crate::bridge::host_name()]].concat(), true));
     }
-    procs.push(proc("labeler".into(), "cdp-labeler", labeler_args, true));
-    for a in 0..settings.runtime.actors {
-        procs.push(proc(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true));
+    procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
+    if !net.remote_labeler {
+        procs.push(labeler_proc(&common, args.human.as_deref()));
+    }
+    for a in (0..settings.runtime.actors).filter(|a| !net.remote_actors.contains(a)) {
+        procs.push(actor_proc(&common, a));
     }
     for p in procs[first..].iter_mut() {
         p.start(&out)?;
@@ -395,19 +434,8 @@ pub fn run(args: RunArgs) -> Result<()> {
                 tracing::info!(name = %p.name, "finished");
                 continue;
             }
-            if p.restartable && p.restarts < settings.runtime.max_restarts {
-                p.restarts += 1;
-                tracing::warn!(name = %p.name, how = %describe(exit), restart = p.restarts, "a process ended early; restarting it");
-                p.start(&out)?;
-            } else {
-                outcome = Some(Err(anyhow::anyhow!(
-                    "{} ended ({}) and was restarted {} times already; the end of {}:\n{}",
-                    p.name,
-                    describe(exit),
-                    p.restarts,
-                    p.log_path(&out).display(),
-                    p.log_tail(&out, 15)
-                )));
+            if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {
+                outcome = Some(Err(e));
                 break;
             }
         }

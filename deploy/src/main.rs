@@ -8,7 +8,12 @@
 //! - `cdp inspect run.mcap`: what a run log holds.
 //! - `cdp plot run.mcap --out DIR`: the paper's figures from a run log.
 //! - `cdp replay run.mcap`: a new learner trained offline from a run log.
+//! - `cdp join --config FILE --run-id ID`: this host's actors or labeler in a
+//!   run whose learner runs on another host (`join.rs`); `cdp bridge` carries
+//!   the streams between hosts over Zenoh (`bridge.rs`).
 
+mod bridge;
+mod join;
 mod launch;
 mod procs;
 mod runlog;
@@ -138,6 +143,65 @@ enum Command {
         #[arg(long, value_enum, default_value = "max")]
         speed: runlog::replay::Speed,
     },
+    /// Take part in a run whose learner runs on another host: this host's actors and/or labeler.
+    ///
+    /// Every host uses the same configuration file, with a [network] table
+    /// naming the learner's host (network.hub) and which parts run elsewhere
+    /// (network.remote_actors, network.remote_labeler), and the same --run-id
+    /// as `cdp run` there. Starts the bridge to the hub (it refuses a hub of
+    /// another configuration, run or cdp version, naming the difference),
+    /// then the actors and the labeler, restarts what fails, and ends when
+    /// the learner says stop. Logs in OUT/logs/.
+    Join {
+        /// The run configuration: the same file (and --set) as on the learner's host.
+        #[arg(long)]
+        config: PathBuf,
+        /// The run's id, as given to `cdp run --run-id` on the learner's host.
+        #[arg(long)]
+        run_id: String,
+        /// Output folder (config.toml and the logs of this host's processes).
+        #[arg(long, default_value = "runs/join")]
+        out: PathBuf,
+        /// Override a config field, TOML value (repeatable), as on the learner's host.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Actor ids to run here, e.g. 2,3 (each must be in network.remote_actors);
+        /// default all of network.remote_actors, unless only --labeler is given.
+        #[arg(long, value_delimiter = ',')]
+        actors: Option<Vec<usize>>,
+        /// Run the labeler here (network.remote_labeler must be true); the
+        /// default when no --actors are named and network.remote_labeler is true.
+        #[arg(long)]
+        labeler: bool,
+        /// With --labeler: who answers, the config's [teacher] or a person on the web page.
+        #[arg(long, value_enum, default_value = "teacher")]
+        labeler_kind: LabelerKind,
+        /// With --labeler-kind human: where the page is served.
+        #[arg(long, default_value = "127.0.0.1:8765")]
+        labeler_bind: String,
+    },
+    /// Carry a run's streams between hosts over Zenoh (`cdp run` and `cdp join` start this).
+    ///
+    /// On the learner's host (--side hub) it listens at network.listen (or
+    /// network.hub); elsewhere (--side spoke) it connects to network.hub.
+    /// Transitions, labels, status and events go to the hub; policy, control
+    /// and queries come from it. Lossless under backpressure = "block";
+    /// authenticated by network.user and the password; stops shortly after
+    /// the learner's stop, or on SIGTERM / Ctrl-C.
+    Bridge {
+        /// The run configuration (OUT/config.toml of `cdp run` / `cdp join`).
+        #[arg(long)]
+        config: PathBuf,
+        /// The run to bridge.
+        #[arg(long)]
+        run_id: String,
+        /// hub (the learner's host) or spoke (any other).
+        #[arg(long, value_enum)]
+        side: bridge::Side,
+        /// This host's name in the other hosts' logs.
+        #[arg(long, default_value_t = bridge::host_name())]
+        host: String,
+    },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
     /// Starts `cdp-actor random` for each env named by --env (default: all),
@@ -176,6 +240,11 @@ fn run() -> Result<()> {
             let human = (labeler == LabelerKind::Human).then_some(labeler_bind);
             launch::run(launch::RunArgs { config, actors: actors.map(|a| a as usize), out, run_id, sets, progress_every, human })
         }
+        Command::Join { config, run_id, out, sets, actors, labeler, labeler_kind, labeler_bind } => {
+            let human = (labeler_kind == LabelerKind::Human).then_some(labeler_bind);
+            join::run(join::JoinArgs { config, run_id, out, sets, actors, labeler, human })
+        }
+        Command::Bridge { config, run_id, side, host } => bridge::serve(bridge::BridgeArgs { config, run_id, side, host }),
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
         Command::Plot { log, out } => {
             for p in runlog::plot::plot(&log, &out)? {

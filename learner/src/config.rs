@@ -222,6 +222,8 @@ pub struct RunConfig {
     pub teacher: TeacherConfig,
     /// Processes and queues of a multi-process run (`cdp run`); unused in process.
     pub runtime: RuntimeConfig,
+    /// `[network]`: the run across hosts (`cdp run` on the learner's host, `cdp join` on the others).
+    pub network: cdp_shared::network::NetworkConfig,
 }
 
 /// The same structure with every field optional: what a file may say.
@@ -246,6 +248,7 @@ struct RunFile {
     skill_sac: Option<toml::Table>,
     teacher: Option<TeacherConfig>,
     runtime: Option<toml::Table>,
+    network: Option<toml::Table>,
 }
 
 /// Overlay the keys of `table` on `base` (unknown keys rejected by T's serde).
@@ -331,6 +334,7 @@ impl RunConfig {
             skill_sac: SacConfig::skills(),
             teacher: TeacherConfig::default(),
             runtime: RuntimeConfig::default(),
+            network: Default::default(),
         }
     }
 
@@ -357,6 +361,7 @@ impl RunConfig {
             skill_sac: overlay(d.skill_sac, file.skill_sac, "skill_sac")?,
             teacher: file.teacher.unwrap_or(d.teacher),
             runtime: overlay(d.runtime, file.runtime, "runtime")?,
+            network: overlay(d.network, file.network, "network")?,
             env: d.env,
         };
         config.validate().with_context(|| format!("in the run configuration {source}"))?;
@@ -470,6 +475,7 @@ impl RunConfig {
         self.skill_sac.validate("skill_sac").map_err(anyhow::Error::msg)?;
         self.teacher.validate().map_err(anyhow::Error::msg)?;
         self.runtime.validate()?;
+        self.network.validate(self.runtime.actors)?;
         Ok(())
     }
 }

@@ -12,6 +12,7 @@
 //! - [`ipc`]: the run's iceoryx2 services, named, sized and opened in one place.
 //! - [`runtime`]: the `[runtime]` table, the config tables every process reads,
 //!   status messages and the stop signal of a multi-process run.
+//! - [`network`]: the `[network]` table: one run across several hosts.
 //! - [`logging`]: the `tracing` set-up every binary calls first.
 //!
 //! ```no_run
@@ -33,6 +34,7 @@ pub mod assets;
 pub mod env;
 pub mod ipc;
 pub mod logging;
+pub mod network;
 #[cfg(feature = "policy")]
 pub mod policy;
 pub mod region;

@@ -116,6 +116,8 @@ pub struct ProcessSettings {
     pub runtime: RuntimeConfig,
     #[serde(default)]
     pub teacher: TeacherConfig,
+    #[serde(default)]
+    pub network: crate::network::NetworkConfig,
 }
 
 fn default_env() -> EnvConfig {
@@ -136,9 +138,10 @@ impl ProcessSettings {
     /// The same from a configuration's text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
         let table: toml::Table = toml::from_str(text).with_context(|| format!("parsing the run configuration {origin}"))?;
-        let keep: toml::Table = table.into_iter().filter(|(k, _)| ["env", "skills", "seed", "runtime", "teacher"].contains(&k.as_str())).collect();
+        let keep: toml::Table = table.into_iter().filter(|(k, _)| ["env", "skills", "seed", "runtime", "teacher", "network"].contains(&k.as_str())).collect();
         let s: Self = keep.try_into().with_context(|| format!("in the run configuration {origin}"))?;
         s.runtime.validate().with_context(|| format!("in the run configuration {origin}"))?;
+        s.network.validate(s.runtime.actors).with_context(|| format!("in the run configuration {origin}"))?;
         if s.skills == 0 {
             bail!("skills must be at least 1 (in {origin})");
         }

@@ -1,0 +1,144 @@
+//! `cdp join`: this host's part of a run whose learner runs elsewhere.
+//!
+//! ```text
+//! cdp-learner resolve -> OUT/config.toml (must equal the hub's: the bridge checks)
+//! start  cdp bridge --side spoke, and wait until it has joined the hub
+//! start  cdp-actor run for each actor id of this host, cdp-labeler run if asked
+//! loop:  a process fails -> restart it (runtime.max_restarts)
+//!        every actor and the labeler finished (the learner said stop) -> stop the bridge, exit 0
+//!        Ctrl-C -> SIGTERM to all
+//! ```
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use cdp_shared::ipc::RunIpc;
+use cdp_shared::runtime::{stop_requested, ProcessSettings};
+
+use crate::launch::{self, actor_proc, labeler_proc, stop_all, Proc};
+
+/// What `cdp join` was asked.
+#[derive(Debug, Clone)]
+pub struct JoinArgs {
+    pub config: PathBuf,
+    pub run_id: String,
+    pub out: PathBuf,
+    pub sets: Vec<String>,
+    /// Actor ids to run here; `None`: those of `network.remote_actors`
+    /// (unless only the labeler was asked for).
+    pub actors: Option<Vec<usize>>,
+    /// Run the labeler here; default `network.remote_labeler` when no actors were named.
+    pub labeler: bool,
+    /// The labeler serves a person on the web page at this address.
+    pub human: Option<String>,
+}
+
+/// Which actor ids and whether the labeler run on this host.
+fn parts(args: &JoinArgs, settings: &ProcessSettings) -> Result<(Vec<usize>, bool)> {
+    let net = &settings.network;
+    let (actors, labeler) = match (&args.actors, args.labeler) {
+        (Some(a), l) => (a.clone(), l),
+        (None, true) => (vec![], true),
+        (None, false) => (net.remote_actors.clone(), net.remote_labeler),
+    };
+    for a in &actors {
+        if !net.remote_actors.contains(a) {
+            bail!(
+                "actor {a} is not in network.remote_actors {:?}: the learner's host runs it itself (the same file must list it there on every host)",
+                net.remote_actors
+            );
+        }
+    }
+    if labeler && !net.remote_labeler {
+        bail!("--labeler, but network.remote_labeler is false: the learner's host runs the labeler itself");
+    }
+    if actors.is_empty() && !labeler {
+        bail!("nothing to run here: network.remote_actors is empty and network.remote_labeler is false (or name --actors / --labeler)");
+    }
+    Ok((actors, labeler))
+}
+
+pub fn run(args: JoinArgs) -> Result<()> {
+    cdp_shared::runtime::install_stop_signals();
+    let started = Instant::now();
+    let out = args.out.clone();
+    std::fs::create_dir_all(out.join("logs")).map_err(|e| anyhow::anyhow!("creating {}: {e}", out.join("logs").display()))?;
+    let config = launch::resolve_config(&args.config, &args.sets, &out)?;
+    let settings = ProcessSettings::from_file(&config)?;
+    if !settings.network.enabled() {
+        bail!("{} has no [network] hub: nothing to join (set network.hub to the learner's host, tcp/HOST:PORT)", args.config.display());
+    }
+    cdp_shared::ipc::check_run_id(&args.run_id)?;
+    let (actors, labeler) = parts(&args, &settings)?;
+    let common = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), args.run_id.clone()]);
+        v
+    };
+    let host = crate::bridge::host_name();
+    let mut procs = vec![Proc::new("bridge".into(), "cdp", [common(&["bridge", "--side", "spoke"]), vec!["--host".into(), host.clone()]].concat(), true)];
+    procs[0].start(&out)?;
+    wait_for_bridge(&mut procs[0], &args.run_id, &out, settings.network.host_timeout)?;
+    if labeler {
+        procs.push(labeler_proc(&common, args.human.as_deref()));
+    }
+    for &a in &actors {
+        procs.push(actor_proc(&common, a));
+    }
+    for p in procs[1..].iter_mut() {
+        p.start(&out)?;
+    }
+    tracing::info!(run = %args.run_id, host = %host, hub = %settings.network.hub, ?actors, labeler, "joined; logs in {}", out.join("logs").display());
+
+    let result = loop {
+        if stop_requested() {
+            break Err(anyhow::anyhow!("interrupted"));
+        }
+        let mut failure = None;
+        for p in procs.iter_mut() {
+            let Some(exit) = p.poll()? else { continue };
+            if exit.success() {
+                tracing::info!(name = %p.name(), "finished");
+            } else if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {
+                failure = Some(e);
+                break;
+            }
+        }
+        if let Some(e) = failure {
+            break Err(e);
+        }
+        // The learner's stop reached every process of this host.
+        if procs[1..].iter().all(|p| !p.running()) {
+            break Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    stop_all(&mut procs, Duration::from_secs(3))?;
+    result?;
+    tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
+    Ok(())
+}
+
+/// Wait until the bridge has checked the hub and opened this host's services
+/// (its node appears), so the processes started next find them.
+fn wait_for_bridge(bridge: &mut Proc, run_id: &str, out: &std::path::Path, host_timeout: f64) -> Result<()> {
+    let ipc = RunIpc::new(run_id)?;
+    let start = Instant::now();
+    loop {
+        if ipc.live_nodes()?.iter().any(|(name, _)| name == "bridge-spoke") {
+            return Ok(());
+        }
+        if let Some(exit) = bridge.poll()? {
+            bail!("the bridge could not join the hub ({}); the end of {}:\n{}", launch::describe(exit), bridge.log_path(out).display(), bridge.log_tail(out, 15));
+        }
+        if stop_requested() {
+            bail!("interrupted while joining");
+        }
+        if start.elapsed().as_secs_f64() > host_timeout + 30.0 {
+            bridge.signal(libc::SIGKILL);
+            bail!("the bridge did not join the hub within {:.0} s; see {}", host_timeout + 30.0, bridge.log_path(out).display());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}

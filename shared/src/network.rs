@@ -1,0 +1,185 @@
+//! `[network]`: one run across several hosts.
+//!
+//! The learner's host (the hub: learner, recorder, launcher) runs `cdp run`;
+//! every other host (a spoke: some actors, or the labeler) runs `cdp join`
+//! with the same configuration file and run id. On each host a bridge process
+//! carries the run's streams over Zenoh (`deploy/src/bridge.rs`); locally
+//! everything stays iceoryx2 shared memory. Left empty (`hub = ""`), a run
+//! stays on one host and no bridge starts.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    /// The hub's Zenoh endpoint, `tcp/HOST:PORT`, that the other hosts
+    /// connect to; "" keeps the run on one host.
+    pub hub: String,
+    /// Where the hub listens, if not on `hub` itself (e.g. "tcp/0.0.0.0:7447").
+    pub listen: String,
+    /// Actor ids that run on other hosts: `cdp run` does not start them, `cdp join` does.
+    pub remote_actors: Vec<usize>,
+    /// The labeler runs on another host (`cdp join --labeler`).
+    pub remote_labeler: bool,
+    /// The user name every host presents (Zenoh user/password authentication).
+    pub user: String,
+    /// A file holding the password (its first line), the same on every host;
+    /// "" reads the environment variable CDP_NETWORK_PASSWORD instead. Required
+    /// unless every endpoint is on loopback: a hub reachable from other
+    /// machines refuses peers without it.
+    pub password_file: String,
+    /// Seconds a joining host waits for the hub to answer before it gives up.
+    pub host_timeout: f64,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        Self { hub: String::new(), listen: String::new(), remote_actors: vec![], remote_labeler: false, user: "cdp".into(), password_file: String::new(), host_timeout: 30.0 }
+    }
+}
+
+/// The environment variable that holds the password when `password_file` is "".
+pub const PASSWORD_ENV: &str = "CDP_NETWORK_PASSWORD";
+
+impl NetworkConfig {
+    /// Does the run span hosts?
+    pub fn enabled(&self) -> bool {
+        !self.hub.is_empty()
+    }
+
+    /// Where the hub listens.
+    pub fn listen_endpoint(&self) -> &str {
+        if self.listen.is_empty() { &self.hub } else { &self.listen }
+    }
+
+    pub fn validate(&self, actors: usize) -> Result<()> {
+        if !self.enabled() {
+            if !self.listen.is_empty() || !self.remote_actors.is_empty() || self.remote_labeler {
+                bail!("network.listen, network.remote_actors and network.remote_labeler need network.hub (the learner's host, tcp/HOST:PORT)");
+            }
+            return Ok(());
+        }
+        for (name, e) in [("hub", &self.hub), ("listen", &self.listen)] {
+            if !e.is_empty() {
+                endpoint_host(e).with_context(|| format!("network.{name} = {e:?}"))?;
+            }
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for &a in &self.remote_actors {
+            if a >= actors {
+                bail!("network.remote_actors names actor {a}, but the run has {actors} (runtime.actors; ids 0..{actors})");
+            }
+            if !seen.insert(a) {
+                bail!("network.remote_actors names actor {a} twice");
+            }
+        }
+        if self.user.is_empty() || self.user.contains(':') {
+            bail!("network.user = {:?} must be a non-empty name without ':'", self.user);
+        }
+        if !(self.host_timeout.is_finite() && self.host_timeout > 0.0) {
+            bail!("network.host_timeout = {} must be a positive number of seconds", self.host_timeout);
+        }
+        Ok(())
+    }
+
+    /// Is every endpoint on loopback (so that no other machine can reach the hub)?
+    pub fn loopback_only(&self) -> bool {
+        [self.hub.as_str(), self.listen.as_str()].iter().filter(|e| !e.is_empty()).all(|e| endpoint_host(e).is_ok_and(is_loopback))
+    }
+
+    /// The shared password: from `password_file`, else from CDP_NETWORK_PASSWORD;
+    /// `None` when neither gives one. A run reachable from other machines
+    /// refuses to start without one.
+    pub fn password(&self) -> Result<Option<String>> {
+        let password = if self.password_file.is_empty() {
+            std::env::var(PASSWORD_ENV).ok()
+        } else {
+            let path = PathBuf::from(&self.password_file);
+            let text = std::fs::read_to_string(&path).with_context(|| format!("reading the password file {} (network.password_file)", path.display()))?;
+            text.lines().next().map(str::to_string)
+        };
+        let password = password.filter(|p| !p.is_empty());
+        if password.is_none() && !self.loopback_only() {
+            bail!(
+                "network.hub {:?} is reachable from other machines, and no password was given: \
+                 set network.password_file (a file whose first line is the password, the same on every host) or {PASSWORD_ENV}",
+                self.listen_endpoint()
+            );
+        }
+        Ok(password)
+    }
+}
+
+/// The host part of a Zenoh TCP endpoint `tcp/HOST:PORT` (IPv6 in brackets).
+pub fn endpoint_host(endpoint: &str) -> Result<&str> {
+    let rest = endpoint.strip_prefix("tcp/").with_context(|| "a Zenoh endpoint must read tcp/HOST:PORT")?;
+    let (host, port) = rest.rsplit_once(':').with_context(|| "a Zenoh endpoint must read tcp/HOST:PORT (no port given)")?;
+    port.parse::<u16>().with_context(|| format!("port {port:?} is not a number in 0..65535"))?;
+    let host = host.strip_prefix('[').and_then(|h| h.strip_suffix(']')).unwrap_or(host);
+    if host.is_empty() {
+        bail!("a Zenoh endpoint must read tcp/HOST:PORT (no host given)");
+    }
+    Ok(host)
+}
+
+/// 127.0.0.0/8, ::1 and localhost.
+fn is_loopback(host: &str) -> bool {
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn net(hub: &str) -> NetworkConfig {
+        NetworkConfig { hub: hub.into(), ..Default::default() }
+    }
+
+    #[test]
+    fn endpoints_are_checked_and_loopback_is_recognised() {
+        assert_eq!(endpoint_host("tcp/10.0.0.2:7447").unwrap(), "10.0.0.2");
+        assert_eq!(endpoint_host("tcp/[::1]:7447").unwrap(), "::1");
+        for bad in ["10.0.0.2:7447", "tcp/10.0.0.2", "tcp/:7447", "tcp/h:port", "udp/h:1"] {
+            assert!(endpoint_host(bad).is_err(), "{bad}");
+        }
+        assert!(net("tcp/127.0.0.5:7447").loopback_only());
+        assert!(net("tcp/[::1]:7447").loopback_only());
+        assert!(!net("tcp/10.0.0.2:7447").loopback_only());
+        let wide = NetworkConfig { listen: "tcp/0.0.0.0:7447".into(), ..net("tcp/127.0.0.1:7447") };
+        assert!(!wide.loopback_only(), "listening on every address is not loopback");
+    }
+
+    #[test]
+    fn a_reachable_hub_without_a_password_is_refused() {
+        let dir = std::env::temp_dir().join(format!("cdp-net-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("password");
+        std::fs::write(&file, "s3cret\n").unwrap();
+        let with_file = NetworkConfig { password_file: file.display().to_string(), ..net("tcp/10.0.0.2:7447") };
+        assert_eq!(with_file.password().unwrap().as_deref(), Some("s3cret"));
+        // Without a file the environment decides; this test's process does not set it.
+        if std::env::var(PASSWORD_ENV).is_err() {
+            let e = format!("{:#}", net("tcp/10.0.0.2:7447").password().unwrap_err());
+            assert!(e.contains("reachable from other machines") && e.contains(PASSWORD_ENV), "{e}");
+            assert_eq!(net("tcp/127.0.0.1:7447").password().unwrap(), None);
+        }
+        let missing = NetworkConfig { password_file: dir.join("nope").display().to_string(), ..net("tcp/10.0.0.2:7447") };
+        assert!(format!("{:#}", missing.password().unwrap_err()).contains("network.password_file"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn remote_parts_need_a_hub_and_name_real_actors() {
+        assert!(NetworkConfig::default().validate(2).is_ok());
+        let e = NetworkConfig { remote_actors: vec![1], ..Default::default() }.validate(2).unwrap_err().to_string();
+        assert!(e.contains("need network.hub"), "{e}");
+        let e = NetworkConfig { remote_actors: vec![2], ..net("tcp/127.0.0.1:7447") }.validate(2).unwrap_err().to_string();
+        assert!(e.contains("actor 2") && e.contains("runtime.actors"), "{e}");
+        let e = NetworkConfig { remote_actors: vec![1, 1], ..net("tcp/127.0.0.1:7447") }.validate(2).unwrap_err().to_string();
+        assert!(e.contains("twice"), "{e}");
+        assert!(NetworkConfig { hub: "tcp/x".into(), ..Default::default() }.validate(2).is_err());
+    }
+}

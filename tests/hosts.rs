@@ -1,0 +1,181 @@
+//! A run across hosts: three network namespaces ("hosts") joined by a bridge
+//! device in the learner's, each process tree with its own /dev/shm and
+//! /tmp/cdp_iox2, so the hosts share no memory and talk only over the
+//! namespaces' own addresses. Needs root (CI runs the tests as root).
+//!
+//! ```text
+//! hub      10.201.0.1   cdp run   (learner, recorder, bridge)
+//! actors   10.201.0.2   cdp join --actors 0,1
+//! labeler  10.201.0.3   cdp join --labeler
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+
+use cdp_tests::{bin, config_file, run_bin, scratch, Launched};
+
+/// The hosts of one test: created at once, removed on drop (also on failure),
+/// with every process still inside them killed first.
+struct Hosts {
+    names: Vec<String>,
+}
+
+fn ip(args: &[&str]) -> Result<()> {
+    let out = Command::new("ip").args(args).output().context("running ip (iproute2)")?;
+    if !out.status.success() {
+        bail!("ip {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim());
+    }
+    Ok(())
+}
+
+impl Hosts {
+    /// `hub` plus `spokes`, each spoke on a veth pair to the hub's bridge
+    /// device; addresses 10.201.0.1 (hub), .2, .3, ... in spoke order.
+    fn new(tag: &str, spokes: &[&str]) -> Result<Self> {
+        if unsafe { libc::geteuid() } != 0 {
+            bail!("the across-hosts test makes network namespaces and needs root (CI runs the tests as root)");
+        }
+        let ns = |h: &str| format!("cdp{}{tag}{h}", std::process::id());
+        let hub = ns("hub");
+        let mut hosts = Self { names: vec![hub.clone()] };
+        ip(&["netns", "add", &hub])?;
+        ip(&["-n", &hub, "link", "set", "lo", "up"])?;
+        ip(&["-n", &hub, "link", "add", "br0", "type", "bridge"])?;
+        ip(&["-n", &hub, "addr", "add", "10.201.0.1/24", "dev", "br0"])?;
+        ip(&["-n", &hub, "link", "set", "br0", "up"])?;
+        for (i, s) in spokes.iter().enumerate() {
+            let name = ns(s);
+            ip(&["netns", "add", &name])?;
+            hosts.names.push(name.clone());
+            let (here, there) = (format!("h{i}"), format!("s{i}"));
+            ip(&["link", "add", &here, "netns", &hub, "type", "veth", "peer", "name", &there, "netns", &name])?;
+            ip(&["-n", &hub, "link", "set", &here, "master", "br0", "up"])?;
+            ip(&["-n", &name, "link", "set", "lo", "up"])?;
+            ip(&["-n", &name, "addr", "add", &format!("10.201.0.{}/24", i + 2), "dev", &there])?;
+            ip(&["-n", &name, "link", "set", &there, "up"])?;
+        }
+        Ok(hosts)
+    }
+
+    /// Start `binary args` on host `i` (0 the hub) in a mount namespace of its
+    /// own, with private /dev/shm and /tmp/cdp_iox2; stdout and stderr to `log`.
+    fn spawn(&self, i: usize, log: &Path, binary: &Path, args: &[String]) -> Result<Child> {
+        let script = "mount -t tmpfs cdp-shm /dev/shm && mkdir -p /tmp/cdp_iox2 && mount -t tmpfs cdp-iox2 /tmp/cdp_iox2 && exec \"$@\"";
+        let out = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        Command::new("ip")
+            .args(["netns", "exec", &self.names[i], "unshare", "--mount", "--propagation", "private", "sh", "-c", script, "sh"])
+            .arg(binary)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out.try_clone()?)
+            .stderr(out)
+            .spawn()
+            .with_context(|| format!("starting {} in {}", binary.display(), self.names[i]))
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        for n in &self.names {
+            if let Ok(out) = Command::new("ip").args(["netns", "pids", n]).output() {
+                for pid in String::from_utf8_lossy(&out.stdout).split_whitespace().filter_map(|p| p.parse::<i32>().ok()) {
+                    // SAFETY: kill(2) of a process inside a namespace this test made.
+                    unsafe {
+                        libc::kill(pid, libc::SIGKILL);
+                    }
+                }
+            }
+            let _ = Command::new("ip").args(["netns", "del", n]).status();
+        }
+    }
+}
+
+/// Wait for `child` at most `timeout`: its exit success.
+fn wait(child: &mut Child, timeout: Duration, what: &str, log: &Path) -> Result<bool> {
+    let start = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait()? {
+            return Ok(s.success());
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            bail!("{what} did not end within {timeout:?}; its output:\n{}", tail(log, 40));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
+/// The smoke config with a [network] table: every actor and the labeler remote.
+fn networked_config(dir: &Path, password_file: &Path) -> Result<PathBuf> {
+    let base = std::fs::read_to_string(config_file("nav2d_smoke.toml"))?;
+    let text = format!(
+        "{base}\n[network]\nhub = \"tcp/10.201.0.1:7447\"\nremote_actors = [0, 1]\nremote_labeler = true\npassword_file = \"{}\"\nhost_timeout = 60.0\n",
+        password_file.display()
+    );
+    let path = dir.join("config.toml");
+    std::fs::write(&path, text)?;
+    Ok(path)
+}
+
+/// Actors and the labeler on two other hosts: the smoke run completes, the
+/// hub's log holds the remote actors' transitions and the remote labeler's
+/// answers; an actor on a host without a bridge reaches nothing.
+#[test]
+fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
+    let dir = scratch("hosts");
+    let hosts = Hosts::new("a", &["act", "lab"]).unwrap();
+    let password = dir.join("password");
+    std::fs::write(&password, "correct horse\n").unwrap();
+    let config = networked_config(&dir, &password).unwrap();
+    let run_id = format!("hosts-{}", std::process::id());
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let common = |out: &str| s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()]);
+    let cdp = bin("cdp").unwrap();
+
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[s(&["run", "--progress-every", "2"]), common("hub")].concat()).unwrap();
+    // An actor alone on the actors' network, in memory of its own, with no bridge: incarnation 7 marks it.
+    let lone_log = dir.join("lone.txt");
+    let lone_args = s(&["run", "--config", &config.display().to_string(), "--run-id", &run_id, "--actor", "0", "--incarnation", "7"]);
+    let mut lone = hosts.spawn(1, &lone_log, &bin("cdp-actor").unwrap(), &lone_args).unwrap();
+    let act_log = dir.join("actors.txt");
+    let mut actors = hosts.spawn(1, &act_log, &cdp, &[s(&["join", "--actors", "0,1"]), common("act")].concat()).unwrap();
+    let lab_log = dir.join("labeler.txt");
+    let mut labeler = hosts.spawn(2, &lab_log, &cdp, &[s(&["join", "--labeler"]), common("lab")].concat()).unwrap();
+
+    let ok = wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap();
+    assert!(ok, "the hub's run failed:\n{}", tail(&hub_log, 40));
+    for (child, what, log) in [(&mut actors, "the actors' host", &act_log), (&mut labeler, "the labeler's host", &lab_log)] {
+        assert!(wait(child, Duration::from_secs(30), what, log).unwrap(), "{what} failed:\n{}", tail(log, 40));
+    }
+    let _ = lone.kill();
+    let _ = lone.wait();
+
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    let seen: Vec<(u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap())).collect();
+    for id in [0, 1] {
+        assert!(seen.iter().any(|&(a, _)| a == id), "no batch of remote actor {id} reached the learner: {rt}");
+    }
+    assert!(!seen.iter().any(|&(_, inc)| inc == 7), "the actor on a host without a bridge reached the learner: {rt}");
+    assert_eq!(rt["batches_lost"], 0, "block backpressure lost batches across hosts: {rt}");
+    assert!(rt["labels_used"].as_u64().unwrap() > 0, "no answer of the remote labeler arrived: {rt}");
+    // The hub's recorder logged the remote actors' transitions and the remote labeler's answers.
+    let (ok, report, err) = run_bin("cdp", &["inspect", "--json", &dir.join("hub/run.mcap").display().to_string()]).unwrap();
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&report).unwrap();
+    let count = |topic: &str| report["channels"].as_array().unwrap().iter().find(|c| c["topic"] == topic).and_then(|c| c["messages"].as_u64()).unwrap_or(0);
+    assert!(count("/transitions") > 0 && count("/labels") > 0 && count("/status/actor") > 0, "{report}");
+    let hub_text = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap_or_default();
+    assert!(hub_text.contains("a host joined the run"), "{hub_text}");
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(&dir);
+}
