@@ -114,16 +114,34 @@ fn tail(path: &Path, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
-/// The smoke config with a [network] table: every actor and the labeler remote.
-fn networked_config(dir: &Path, password_file: &Path) -> Result<PathBuf> {
+/// The smoke config with a [network] table naming `remote` (the body of
+/// the table after `hub`), written as `dir/NAME`.
+fn networked_config(dir: &Path, name: &str, remote: &str, password_file: &Path, extra: &str) -> Result<PathBuf> {
     let base = std::fs::read_to_string(config_file("nav2d_smoke.toml"))?;
     let text = format!(
-        "{base}\n[network]\nhub = \"tcp/10.201.0.1:7447\"\nremote_actors = [0, 1]\nremote_labeler = true\npassword_file = \"{}\"\nhost_timeout = 60.0\n",
+        "{base}\n{extra}\n[network]\nhub = \"tcp/10.201.0.1:7447\"\n{remote}\npassword_file = \"{}\"\nhost_timeout = 15.0\n",
         password_file.display()
     );
-    let path = dir.join("config.toml");
+    let path = dir.join(name);
     std::fs::write(&path, text)?;
     Ok(path)
+}
+
+/// Poll `log` until `pred` holds for one of its lines, at most `timeout`.
+fn wait_for_line(log: &Path, timeout: Duration, pred: impl Fn(&str) -> bool) -> Result<()> {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if std::fs::read_to_string(log).unwrap_or_default().lines().any(&pred) {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    bail!("no such line in {} within {timeout:?}; its end:\n{}", log.display(), tail(log, 20))
+}
+
+/// The env steps of the newest progress line of a `cdp run`.
+fn env_steps(line: &str) -> Option<u64> {
+    line.split("env steps ").nth(1)?.split('/').next()?.parse().ok()
 }
 
 /// Actors and the labeler on two other hosts: the smoke run completes, the
@@ -135,7 +153,7 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let hosts = Hosts::new("a", &["act", "lab"]).unwrap();
     let password = dir.join("password");
     std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, &password).unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [0, 1]\nremote_labeler = true", &password, "").unwrap();
     let run_id = format!("hosts-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let common = |out: &str| s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()]);
@@ -176,6 +194,69 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     assert!(count("/transitions") > 0 && count("/labels") > 0 && count("/status/actor") > 0, "{report}");
     let hub_text = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap_or_default();
     assert!(hub_text.contains("a host joined the run"), "{hub_text}");
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A 10 s partition of the actors' link mid-run heals without a restart and
+/// the run completes; a host with the wrong password, and one of another
+/// run, are refused, each with its reason.
+#[test]
+fn a_partition_heals_and_strangers_are_refused() {
+    let dir = scratch("partition");
+    let hosts = Hosts::new("p", &["act", "bad"]).unwrap();
+    let password = dir.join("password");
+    std::fs::write(&password, "correct horse\n").unwrap();
+    let wrong = dir.join("wrong");
+    std::fs::write(&wrong, "battery staple\n").unwrap();
+    let remote = "remote_actors = [1]";
+    // A sender blocked by the cut gives up after 8 s; the link is redialled once it is back.
+    let remote = format!("{remote}\nblock_timeout = 8.0");
+    let config = networked_config(&dir, "config.toml", &remote, &password, "").unwrap();
+    let bad_config = networked_config(&dir, "bad.toml", &remote, &wrong, "").unwrap();
+    let run_id = format!("part-{}", std::process::id());
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let args = |cmd: &[&str], config: &Path, run: &str, out: &str| {
+        [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", run, "--out", &dir.join(out).display().to_string()])].concat()
+    };
+    // Long enough that the run outlasts the partition (the hub's own actor goes on meanwhile).
+    let longer = ["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000"];
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &config, &run_id, "hub"), s(&longer)].concat()).unwrap();
+    let act_log = dir.join("actors.txt");
+    let mut actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join"], &config, &run_id, "act"), s(&longer)].concat()).unwrap();
+
+    // Strangers: the right run with the wrong password; the right password for another run.
+    let intruder_log = dir.join("intruder.txt");
+    let mut intruder = hosts.spawn(2, &intruder_log, &cdp, &[args(&["join"], &bad_config, &run_id, "intruder"), s(&longer)].concat()).unwrap();
+    let other_log = dir.join("other.txt");
+    let other_run = format!("other-{}", std::process::id());
+    let mut other = hosts.spawn(2, &other_log, &cdp, &[args(&["join"], &config, &other_run, "other"), s(&longer)].concat()).unwrap();
+
+    // Once the remote actor reports, cut its link for 12 s (past Zenoh's 10 s lease: the hub sees it leave).
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
+    ip(&["-n", &hosts.names[1], "link", "set", "s0", "down"]).unwrap();
+    std::thread::sleep(Duration::from_secs(12));
+    ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
+
+    assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete after the partition:\n{}", tail(&hub_log, 30));
+    assert!(wait(&mut actors, Duration::from_secs(30), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
+    for (child, log, what) in [(&mut intruder, &intruder_log, "the wrong password"), (&mut other, &other_log, "another run")] {
+        assert!(!wait(child, Duration::from_secs(60), what, log).unwrap(), "a host with {what} joined:\n{}", tail(log, 20));
+        let text = std::fs::read_to_string(log).unwrap();
+        assert!(text.contains("no hub of this run"), "{what}: {}", tail(log, 20));
+    }
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    let seen: Vec<(u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
+    assert!(seen.iter().any(|&(a, n)| a == 1 && n > 0), "{rt}");
+    // What the partition cost is counted, never silently taken as whole episodes.
+    let lost = rt["batches_lost"].as_u64().unwrap();
+    let stale = rt["batches_stale"].as_u64().unwrap();
+    eprintln!("partition: {lost} batches lost, {stale} stale");
+    let bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap();
+    assert!(bridge.contains("a host left the run") && bridge.matches("a host joined the run").count() >= 2, "the partition was not seen and healed:\n{bridge}");
+    assert!(bridge.contains(&format!("refused a spoke of run \"{other_run}\"")), "{bridge}");
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -35,6 +35,8 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -122,22 +124,24 @@ impl Keys {
         format!("cdp/{}/v{PROTOCOL_VERSION}/config", self.run)
     }
 
-    /// A host's liveliness token.
-    fn host(&self, side: Side, name: &str) -> String {
-        format!("cdp/{}/v{PROTOCOL_VERSION}/host/{}/{name}", self.run, side.name())
+    /// A host's liveliness token `kind`: `knock` from the moment it connects
+    /// (so that a hub of another run or version can name it), `host` once its
+    /// streams are ready (a join: the hub repeats the newest policy and control).
+    fn token(&self, kind: &str, side: Side, name: &str) -> String {
+        format!("cdp/{}/v{PROTOCOL_VERSION}/{kind}/{}/{name}", self.run, side.name())
     }
 
-    /// Every host token of every run and version (to name the foreign ones).
-    fn any_host() -> &'static str {
-        "cdp/*/*/host/*/*"
+    /// Every token of every run and version.
+    fn any_token() -> &'static str {
+        "cdp/*/*/*/*/*"
     }
 }
 
-/// A host token's parts: (run, version, side, name).
-fn parse_host(key: &str) -> Option<(&str, &str, &str, &str)> {
+/// A token's parts: (run, version, kind, side, name).
+fn parse_token(key: &str) -> Option<(&str, &str, &str, &str, &str)> {
     let mut p = key.split('/');
     match (p.next(), p.next(), p.next(), p.next(), p.next(), p.next(), p.next()) {
-        (Some("cdp"), Some(run), Some(v), Some("host"), Some(side), Some(name), None) => Some((run, v, side, name)),
+        (Some("cdp"), Some(run), Some(v), Some(kind @ ("knock" | "host")), Some(side), Some(name), None) => Some((run, v, kind, side, name)),
         _ => None,
     }
 }
@@ -165,10 +169,11 @@ fn open_session(net: &NetworkConfig, side: Side, password: Option<&str>, diction
     }
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
     set(&mut c, "scouting/gossip/enabled", "false".into())?;
-    // A blocked publisher waits for its peer as long as it takes (a learner in
-    // a long round): closing the link would lose what is queued. (A day, in
-    // microseconds; zenoh's "forever", -1, overflows its clock.)
-    set(&mut c, "transport/link/tx/queue/congestion_control/block/wait_before_close", "86400000000".into())?;
+    // A blocked publisher waits for its peer up to network.block_timeout (a
+    // learner in a long round), then the link closes and the spoke redials: a
+    // sender blocked on a link that broke under it would otherwise wait for
+    // ever. (In microseconds; zenoh's "forever", -1, overflows its clock.)
+    set(&mut c, "transport/link/tx/queue/congestion_control/block/wait_before_close", format!("{}", (net.block_timeout * 1e6) as u64))?;
     if let Some(password) = password {
         write_private(dictionary, &format!("{}:{password}\n", net.user))?;
         set(&mut c, "transport/auth/usrpwd/user", serde_json::to_string(&net.user)?)?;
@@ -216,23 +221,27 @@ struct Out {
     remote: zenoh::pubsub::Publisher<'static>,
     /// The newest message, for hosts that join later (policy, control).
     newest: Option<Vec<u8>>,
-    sent: u64,
-    /// The learner's last word passed.
-    stopped: bool,
+    /// `Shared::joins` when the newest was last repeated.
+    joins_seen: u64,
 }
 
 struct In {
     stream: Stream,
     remote: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     local: Incoming,
-    received: u64,
-    /// The learner's last word passed.
-    stopped: bool,
 }
 
 impl Out {
-    /// Forward what waits locally, at most [`TURN`] messages.
-    fn pump(&mut self) -> Result<usize> {
+    /// Forward what waits locally, at most [`TURN`] messages; repeat the
+    /// newest first if a host joined since.
+    fn pump(&mut self, shared: &Shared) -> Result<usize> {
+        let joins = shared.joins.load(Ordering::SeqCst);
+        if joins != self.joins_seen {
+            self.joins_seen = joins;
+            if let Some(bytes) = &self.newest {
+                self.remote.put(bytes.clone()).wait().map_err(|e| anyhow!("repeating {} over Zenoh: {e}", self.stream.name()))?;
+            }
+        }
         let mut n = 0;
         while n < TURN {
             let bytes = match &self.local {
@@ -244,26 +253,19 @@ impl Out {
             if self.stream.newest_matters() {
                 self.newest = Some(bytes.clone());
             }
-            self.stopped |= says_stop(self.stream, &bytes);
+            if says_stop(self.stream, &bytes) {
+                shared.stop.store(true, Ordering::SeqCst);
+            }
             self.remote.put(bytes).wait().map_err(|e| anyhow!("sending {} over Zenoh: {e}", self.stream.name()))?;
-            self.sent += 1;
             n += 1;
         }
         Ok(n)
     }
-
-    /// Send the newest message again (a host joined).
-    fn repeat_newest(&mut self) -> Result<()> {
-        if let Some(bytes) = &self.newest {
-            self.remote.put(bytes.clone()).wait().map_err(|e| anyhow!("repeating {} over Zenoh: {e}", self.stream.name()))?;
-        }
-        Ok(())
-    }
 }
 
 impl In {
-    /// Publish locally what arrived.
-    fn pump(&mut self) -> Result<usize> {
+    /// Publish locally what arrived, at most [`TURN`] messages.
+    fn pump(&mut self, shared: &Shared) -> Result<usize> {
         // A process that subscribed since gets the service's history (the
         // newest policy and control) only when its publisher connects to it.
         let connected = match &self.local {
@@ -277,7 +279,9 @@ impl In {
             let Some(sample) = self.remote.try_recv().map_err(|e| anyhow!("receiving {} from Zenoh: {e}", self.stream.name()))? else { break };
             let bytes = sample.payload().to_bytes();
             let what = || format!("a {} message from another host", self.stream.name());
-            self.stopped |= says_stop(self.stream, &bytes);
+            if says_stop(self.stream, &bytes) {
+                shared.stop.store(true, Ordering::SeqCst);
+            }
             match &self.local {
                 Incoming::Batches(p) => {
                     let (h, words) = BatchHeader::split_record(&bytes).with_context(what)?;
@@ -293,12 +297,15 @@ impl In {
                 }
                 Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).with_context(what)?,
             }
-            self.received += 1;
             n += 1;
         }
         Ok(n)
     }
 }
+
+/// The exit status of a spoke's bridge whose hub stayed away longer than
+/// `network.host_timeout`: `cdp join` then stops this host's processes.
+pub const HUB_GONE: i32 = 3;
 
 /// Messages one stream moves per loop turn at most, so that a stream in
 /// flood (transitions) never starves the others (queries, control).
@@ -306,6 +313,79 @@ const TURN: usize = 64;
 
 /// How long a bridge keeps carrying after the learner's stop.
 const LINGER: Duration = Duration::from_secs(2);
+
+/// What the stream threads and the main loop share.
+#[derive(Default)]
+struct Shared {
+    /// Hosts joined so far: a change makes policy and control repeat their newest.
+    joins: AtomicU64,
+    /// The learner's stop passed (on control).
+    stop: AtomicBool,
+    /// The main loop is ending: threads leave.
+    done: AtomicBool,
+    /// A spoke: the hub's link is down. What leaves this host waits in the
+    /// local queues meanwhile (actors block) instead of being sent into the void.
+    hub_away: AtomicBool,
+    /// Messages carried, per stream (in `Stream::ALL` order).
+    moved: [AtomicU64; 7],
+    /// The first error of a thread after start-up.
+    failure: Mutex<Option<anyhow::Error>>,
+}
+
+impl Shared {
+    fn fail(&self, e: anyhow::Error) {
+        self.failure.lock().expect("not poisoned").get_or_insert(e);
+    }
+
+    fn traffic(&self) -> String {
+        Stream::ALL.iter().zip(&self.moved).map(|(s, n)| format!("{} {}", s.name(), n.load(Ordering::Relaxed))).collect::<Vec<_>>().join(", ")
+    }
+}
+
+/// One stream's thread: open its local end and its Zenoh end, say ready,
+/// then carry messages until the main loop ends.
+fn carry(stream: Stream, side: Side, run: &str, settings: &ProcessSettings, session: &zenoh::Session, shared: &Shared, ready: &std::sync::mpsc::Sender<Result<()>>) -> Result<()> {
+    let ipc = RunIpc::new(run)?;
+    let node = ipc.node(&format!("bridge-{}-{}", side.name(), stream.name()))?;
+    let spec = settings.env.spec().context("the run's env shapes")?;
+    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
+    let qos = settings.runtime.qos(words, 1 << 16);
+    let key = Keys::new(run).stream(stream);
+    let index = Stream::ALL.iter().position(|s| *s == stream).expect("a stream of ALL");
+    let leaves = stream.from_hub() == (side == Side::Hub);
+    let mut pump: Box<dyn FnMut() -> Result<usize>> = if leaves {
+        let local = match stream {
+            Stream::Transitions => Outgoing::Batches(ipc.transitions(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
+            Stream::Policy => Outgoing::Policy(ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
+            s => Outgoing::Messages(ipc.messages(&node, s.name(), &qos)?.subscriber_builder().create().map_err(iox)?),
+        };
+        let congestion = if stream == Stream::Transitions && qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest {
+            CongestionControl::Drop
+        } else {
+            CongestionControl::Block
+        };
+        let remote = session.declare_publisher(key.clone()).congestion_control(congestion).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
+        let mut out = Out { stream, local, remote, newest: None, joins_seen: 0 };
+        Box::new(move || if shared.hub_away.load(Ordering::SeqCst) { Ok(0) } else { out.pump(shared) })
+    } else {
+        let local = match stream {
+            Stream::Transitions => Incoming::Batches(ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?),
+            Stream::Policy => Incoming::Policy(ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?),
+            s => Incoming::Messages(ipc.message_publisher(&ipc.messages(&node, s.name(), &qos)?)?),
+        };
+        let remote = session.declare_subscriber(key.clone()).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {key}: {e}"))?;
+        let mut into = In { stream, remote, local };
+        Box::new(move || into.pump(shared))
+    };
+    let _ = ready.send(Ok(()));
+    let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
+    while !shared.done.load(Ordering::SeqCst) {
+        let n = pump()?;
+        shared.moved[index].fetch_add(n as u64, Ordering::Relaxed);
+        idle.turn(n > 0);
+    }
+    Ok(())
+}
 
 /// What `cdp bridge` was asked.
 #[derive(Debug, Clone)]
@@ -342,52 +422,48 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     let _ = std::fs::remove_dir_all(dictionary.parent().expect("a file in a folder"));
     let session = session?;
     let keys = Keys::new(&args.run_id);
+    // This host knocks first: a hub of another run or version names it in its log.
+    let _knock = session
+        .liveliness()
+        .declare_token(keys.token("knock", args.side, &args.host))
+        .wait()
+        .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
     if args.side == Side::Spoke {
         check_hub_config(&session, &keys, &text, net)?;
     }
 
-    // Our own services first, with the run's sizes and protocol attribute.
-    let ipc = RunIpc::new(&args.run_id)?;
-    let node = ipc.node(&format!("bridge-{}", args.side.name()))?;
-    let spec = settings.env.spec().context("the run's env shapes")?;
-    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
-    let qos = settings.runtime.qos(words, 1 << 16);
-    let mut outs = Vec::new();
-    let mut ins = Vec::new();
+    // One thread per stream, so that a publisher blocked by backpressure
+    // (transitions) never holds up another stream (control, queries). Each
+    // opens its own local end first, with the run's sizes and protocol attribute.
+    let shared = Arc::new(Shared::default());
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
+    let mut threads = Vec::new();
     for stream in Stream::ALL {
-        let leaves = stream.from_hub() == (args.side == Side::Hub);
-        let key = keys.stream(stream);
-        if leaves {
-            let local = match stream {
-                Stream::Transitions => Outgoing::Batches(ipc.transitions(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
-                Stream::Policy => Outgoing::Policy(ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
-                s => Outgoing::Messages(ipc.messages(&node, s.name(), &qos)?.subscriber_builder().create().map_err(iox)?),
-            };
-            let congestion = if stream == Stream::Transitions && qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest {
-                CongestionControl::Drop
-            } else {
-                CongestionControl::Block
-            };
-            let remote = session
-                .declare_publisher(key.clone())
-                .congestion_control(congestion)
-                .wait()
-                .map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-            outs.push(Out { stream, local, remote, newest: None, sent: 0, stopped: false });
-        } else {
-            let local = match stream {
-                Stream::Transitions => Incoming::Batches(ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?),
-                Stream::Policy => Incoming::Policy(ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?),
-                s => Incoming::Messages(ipc.message_publisher(&ipc.messages(&node, s.name(), &qos)?)?),
-            };
-            let remote = session
-                .declare_subscriber(key.clone())
-                .with(FifoChannel::new(256))
-                .wait()
-                .map_err(|e| anyhow!("declaring the Zenoh subscriber {key}: {e}"))?;
-            ins.push(In { stream, remote, local, received: 0, stopped: false });
-        }
+        let (session, settings, shared, ready, run, side) = (session.clone(), settings.clone(), shared.clone(), ready_tx.clone(), args.run_id.clone(), args.side);
+        let thread = std::thread::Builder::new().name(format!("bridge-{}", stream.name())).spawn(move || {
+            let result = carry(stream, side, &run, &settings, &session, &shared, &ready);
+            if let Err(e) = result {
+                let e = e.context(format!("carrying {}", stream.name()));
+                // Before it was ready the error goes to the start-up; later, to the main loop.
+                if let Err(std::sync::mpsc::SendError(Err(e))) = ready.send(Err(e)) {
+                    shared.fail(e);
+                }
+            }
+        });
+        threads.push(thread.context("starting a bridge thread")?);
     }
+    drop(ready_tx);
+    for _ in Stream::ALL {
+        ready_rx.recv().context("a bridge thread ended while starting")??;
+    }
+    // Every local end is open: the node that tells `cdp join` the bridge is up.
+    let ipc = RunIpc::new(&args.run_id)?;
+    let _node = ipc.node(&format!("bridge-{}", args.side.name()))?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.token("host", args.side, &args.host))
+        .wait()
+        .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
 
     // The hub answers with its configuration; a spoke compares it with its own.
     let _config_queryable = match args.side {
@@ -408,43 +484,41 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     };
     let hosts = session
         .liveliness()
-        .declare_subscriber(Keys::any_host())
+        .declare_subscriber(Keys::any_token())
         .history(true)
         .with(FifoChannel::new(256))
         .wait()
         .map_err(|e| anyhow!("watching the hosts' liveliness: {e}"))?;
-    let _token = session
-        .liveliness()
-        .declare_token(keys.host(args.side, &args.host))
-        .wait()
-        .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
     tracing::info!(run = %args.run_id, side = args.side.name(), host = %args.host, endpoint = %if args.side == Side::Hub { net.listen_endpoint() } else { &net.hub }, "bridge up");
 
     let mut joined: BTreeMap<String, Instant> = BTreeMap::new();
-    let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
-    let mut last_report = Instant::now();
     let mut stop_seen: Option<Instant> = None;
-    while !stop_requested() {
+    // A spoke: since when the hub's token is gone.
+    let mut hub_away: Option<Instant> = None;
+    let mut last_report = Instant::now();
+    let result = loop {
+        if last_report.elapsed() > Duration::from_secs(10) {
+            tracing::info!(hosts = joined.len(), traffic = %shared.traffic(), "bridge traffic (messages carried)");
+            last_report = Instant::now();
+        }
+        if stop_requested() {
+            break Ok(());
+        }
+        if let Some(e) = shared.failure.lock().expect("not poisoned").take() {
+            break Err(e);
+        }
         // The run is over: carry the last statuses for a moment, then end.
         if stop_seen.is_some_and(|t| t.elapsed() > LINGER) {
-            break;
+            break Ok(());
         }
-        if stop_seen.is_none() && (outs.iter().any(|o| o.stopped) || ins.iter().any(|i| i.stopped)) {
+        if stop_seen.is_none() && shared.stop.load(Ordering::SeqCst) {
             stop_seen = Some(Instant::now());
         }
-        let mut moved = 0;
-        for o in outs.iter_mut() {
-            moved += o.pump()?;
-        }
-        for i in ins.iter_mut() {
-            moved += i.pump()?;
-        }
         while let Some(s) = hosts.try_recv().map_err(|e| anyhow!("host liveliness: {e}"))? {
-            moved += 1;
             let key = s.key_expr().as_str().to_string();
-            let Some((run, version, side, name)) = parse_host(&key) else { continue };
+            let Some((run, version, kind, side, name)) = parse_token(&key) else { continue };
             if run != args.run_id || version != format!("v{PROTOCOL_VERSION}") {
-                if s.kind() == SampleKind::Put {
+                if s.kind() == SampleKind::Put && kind == "knock" {
                     tracing::error!(
                         host = name,
                         "refused a {side} of run {run:?} protocol {version}: this bridge serves run {:?} protocol v{PROTOCOL_VERSION}; nothing of it crosses",
@@ -453,17 +527,19 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
                 }
                 continue;
             }
-            if side == args.side.name() && name == args.host {
+            if kind != "host" || (side == args.side.name() && name == args.host) {
                 continue;
+            }
+            if side == Side::Hub.name() {
+                hub_away = (s.kind() == SampleKind::Delete).then(Instant::now);
+                shared.hub_away.store(hub_away.is_some(), Ordering::SeqCst);
             }
             match s.kind() {
                 SampleKind::Put => {
                     tracing::info!(host = name, side, "a host joined the run");
                     joined.insert(key, Instant::now());
                     // History does not cross hosts: the newcomer gets the newest policy and control now.
-                    for o in outs.iter_mut() {
-                        o.repeat_newest()?;
-                    }
+                    shared.joins.fetch_add(1, Ordering::SeqCst);
                 }
                 SampleKind::Delete => {
                     tracing::warn!(host = name, side, "a host left the run (or its link is down)");
@@ -471,16 +547,26 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
                 }
             }
         }
-        if last_report.elapsed() > Duration::from_secs(10) {
-            let sent: Vec<String> = outs.iter().map(|o| format!("{} {}", o.stream.name(), o.sent)).collect();
-            let received: Vec<String> = ins.iter().map(|i| format!("{} {}", i.stream.name(), i.received)).collect();
-            tracing::info!(hosts = joined.len(), sent = %sent.join(", "), received = %received.join(", "), "bridge traffic");
-            last_report = Instant::now();
+        if let Some(t) = hub_away.filter(|t| t.elapsed().as_secs_f64() > net.host_timeout) {
+            tracing::error!(hub = %net.hub, seconds = t.elapsed().as_secs_f64(), "the hub has been unreachable longer than network.host_timeout: giving up");
+            std::process::exit(HUB_GONE);
         }
-        idle.turn(moved > 0);
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    shared.done.store(true, Ordering::SeqCst);
+    // A thread blocked on a peer that is gone would hold the exit: give them a moment, then leave without them.
+    let deadline = Instant::now() + Duration::from_secs(1);
+    while Instant::now() < deadline && !threads.iter().all(|t| t.is_finished()) {
+        std::thread::sleep(Duration::from_millis(20));
     }
-    tracing::info!("bridge stopped");
-    Ok(())
+    tracing::info!(traffic = %shared.traffic(), hosts = joined.len(), "bridge stopped");
+    if threads.iter().all(|t| t.is_finished()) {
+        result
+    } else {
+        result?;
+        // SAFETY-free shortcut: the process ends here, blocked threads with it.
+        std::process::exit(0);
+    }
 }
 
 /// A spoke joins only a hub that runs the same configuration (same protocol
@@ -532,8 +618,10 @@ mod tests {
     #[test]
     fn host_tokens_name_run_version_side_and_host() {
         let k = Keys::new("r1");
-        assert_eq!(parse_host(&k.host(Side::Spoke, "box")), Some(("r1", &*format!("v{PROTOCOL_VERSION}"), "spoke", "box")));
-        assert_eq!(parse_host("cdp/r1/v5/transitions"), None);
+        assert_eq!(parse_token(&k.token("host", Side::Spoke, "box")), Some(("r1", &*format!("v{PROTOCOL_VERSION}"), "host", "spoke", "box")));
+        assert_eq!(parse_token(&k.token("knock", Side::Hub, "b")).map(|t| t.2), Some("knock"));
+        assert_eq!(parse_token("cdp/r1/v5/transitions"), None);
+        assert_eq!(parse_token("cdp/r1/v5/other/spoke/box"), None);
     }
 
     /// What the processes of a spoke write goes up; what the learner writes comes down.

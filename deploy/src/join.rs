@@ -100,6 +100,15 @@ pub fn run(args: JoinArgs) -> Result<()> {
             let Some(exit) = p.poll()? else { continue };
             if exit.success() {
                 tracing::info!(name = %p.name(), "finished");
+            } else if p.name() == "bridge" && exit.code() == Some(crate::bridge::HUB_GONE) {
+                failure = Some(anyhow::anyhow!(
+                    "the hub {} stayed unreachable longer than network.host_timeout ({} s); this host's processes are stopped. The end of {}:\n{}",
+                    settings.network.hub,
+                    settings.network.host_timeout,
+                    p.log_path(&out).display(),
+                    p.log_tail(&out, 10)
+                ));
+                break;
             } else if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {
                 failure = Some(e);
                 break;

@@ -33,11 +33,16 @@ pub struct NetworkConfig {
     pub password_file: String,
     /// Seconds a joining host waits for the hub to answer before it gives up.
     pub host_timeout: f64,
+    /// Seconds a blocked sender waits for its peer to take a message before
+    /// the link is closed and redialled (what was in flight is then lost and
+    /// counted). Longer than the learner's longest pause; it is also how long
+    /// a broken link can go unnoticed.
+    pub block_timeout: f64,
 }
 
 impl Default for NetworkConfig {
     fn default() -> Self {
-        Self { hub: String::new(), listen: String::new(), remote_actors: vec![], remote_labeler: false, user: "cdp".into(), password_file: String::new(), host_timeout: 30.0 }
+        Self { hub: String::new(), listen: String::new(), remote_actors: vec![], remote_labeler: false, user: "cdp".into(), password_file: String::new(), host_timeout: 30.0, block_timeout: 30.0 }
     }
 }
 
@@ -79,8 +84,10 @@ impl NetworkConfig {
         if self.user.is_empty() || self.user.contains(':') {
             bail!("network.user = {:?} must be a non-empty name without ':'", self.user);
         }
-        if !(self.host_timeout.is_finite() && self.host_timeout > 0.0) {
-            bail!("network.host_timeout = {} must be a positive number of seconds", self.host_timeout);
+        for (name, v) in [("host_timeout", self.host_timeout), ("block_timeout", self.block_timeout)] {
+            if !(v.is_finite() && v > 0.0 && v <= 86400.0) {
+                bail!("network.{name} = {v} must be a number of seconds in (0, 86400]");
+            }
         }
         Ok(())
     }
