@@ -116,10 +116,10 @@ fn tail(path: &Path, lines: usize) -> String {
 
 /// The smoke config with a [network] table naming `remote` (the body of
 /// the table after `hub`), written as `dir/NAME`.
-fn networked_config(dir: &Path, name: &str, remote: &str, password_file: &Path, extra: &str) -> Result<PathBuf> {
+fn networked_config(dir: &Path, name: &str, remote: &str, password_file: &Path) -> Result<PathBuf> {
     let base = std::fs::read_to_string(config_file("nav2d_smoke.toml"))?;
     let text = format!(
-        "{base}\n{extra}\n[network]\nhub = \"tcp/10.201.0.1:7447\"\n{remote}\npassword_file = \"{}\"\nhost_timeout = 15.0\n",
+        "{base}\n[network]\nhub = \"tcp/10.201.0.1:7447\"\n{remote}\npassword_file = \"{}\"\nhost_timeout = 15.0\n",
         password_file.display()
     );
     let path = dir.join(name);
@@ -153,7 +153,7 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let hosts = Hosts::new("a", &["act", "lab"]).unwrap();
     let password = dir.join("password");
     std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [0, 1]\nremote_labeler = true", &password, "").unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [0, 1]\nremote_labeler = true", &password).unwrap();
     let run_id = format!("hosts-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let common = |out: &str| s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()]);
@@ -212,8 +212,8 @@ fn a_partition_heals_and_strangers_are_refused() {
     let remote = "remote_actors = [1]";
     // A sender blocked by the cut gives up after 8 s; the link is redialled once it is back.
     let remote = format!("{remote}\nblock_timeout = 8.0");
-    let config = networked_config(&dir, "config.toml", &remote, &password, "").unwrap();
-    let bad_config = networked_config(&dir, "bad.toml", &remote, &wrong, "").unwrap();
+    let config = networked_config(&dir, "config.toml", &remote, &password).unwrap();
+    let bad_config = networked_config(&dir, "bad.toml", &remote, &wrong).unwrap();
     let run_id = format!("part-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let args = |cmd: &[&str], config: &Path, run: &str, out: &str| {

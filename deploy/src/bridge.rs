@@ -40,10 +40,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use cdp_shared::ipc::{iox, MsgPublisher, MsgSubscriber, RunIpc, UpdateConnections};
+use cdp_shared::ipc::{iox, MsgPublisher, MsgSubscriber, Qos, RunIpc, UpdateConnections};
 use cdp_shared::network::NetworkConfig;
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
-use cdp_shared::wire::{BatchHeader, BatchLayout, LogRecord, PolicyHeader, PROTOCOL_VERSION};
+use cdp_shared::wire::{BatchLayout, LogRecord, PROTOCOL_VERSION};
 use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
@@ -283,18 +283,8 @@ impl In {
                 shared.stop.store(true, Ordering::SeqCst);
             }
             match &self.local {
-                Incoming::Batches(p) => {
-                    let (h, words) = BatchHeader::split_record(&bytes).with_context(what)?;
-                    let mut m = p.loan_slice_uninit(words.len()).map_err(iox).with_context(what)?.write_from_slice(&words);
-                    *m.user_header_mut() = h;
-                    m.send().map_err(iox).with_context(what)?;
-                }
-                Incoming::Policy(p) => {
-                    let (h, words) = PolicyHeader::split_record(&bytes).with_context(what)?;
-                    let mut m = p.loan_slice_uninit(words.len()).map_err(iox).with_context(what)?.write_from_slice(&words);
-                    *m.user_header_mut() = h;
-                    m.send().map_err(iox).with_context(what)?;
-                }
+                Incoming::Batches(p) => send_record(p, &bytes).with_context(what)?,
+                Incoming::Policy(p) => send_record(p, &bytes).with_context(what)?,
                 Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).with_context(what)?,
             }
             n += 1;
@@ -306,6 +296,18 @@ impl In {
 /// The exit status of a spoke's bridge whose hub stayed away longer than
 /// `network.host_timeout`: `cdp join` then stops this host's processes.
 pub const HUB_GONE: i32 = 3;
+
+/// Publish a header record and its `[f32]` payload (`wire::LogRecord`) locally.
+fn send_record<H: LogRecord + Default + std::fmt::Debug + cdp_shared::ipc::ZeroCopySend>(
+    publisher: &cdp_shared::ipc::Publisher<cdp_shared::ipc::Service, [f32], H>,
+    bytes: &[u8],
+) -> Result<()> {
+    let (h, words) = H::split_record(bytes)?;
+    let mut m = publisher.loan_slice_uninit(words.len()).map_err(iox)?.write_from_slice(&words);
+    *m.user_header_mut() = h;
+    m.send().map_err(iox)?;
+    Ok(())
+}
 
 /// Messages one stream moves per loop turn at most, so that a stream in
 /// flood (transitions) never starves the others (queries, control).
@@ -344,12 +346,9 @@ impl Shared {
 
 /// One stream's thread: open its local end and its Zenoh end, say ready,
 /// then carry messages until the main loop ends.
-fn carry(stream: Stream, side: Side, run: &str, settings: &ProcessSettings, session: &zenoh::Session, shared: &Shared, ready: &std::sync::mpsc::Sender<Result<()>>) -> Result<()> {
+fn carry(stream: Stream, side: Side, run: &str, qos: Qos, session: &zenoh::Session, shared: &Shared, ready: &std::sync::mpsc::Sender<Result<()>>) -> Result<()> {
     let ipc = RunIpc::new(run)?;
     let node = ipc.node(&format!("bridge-{}-{}", side.name(), stream.name()))?;
-    let spec = settings.env.spec().context("the run's env shapes")?;
-    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
-    let qos = settings.runtime.qos(words, 1 << 16);
     let key = Keys::new(run).stream(stream);
     let index = Stream::ALL.iter().position(|s| *s == stream).expect("a stream of ALL");
     let leaves = stream.from_hub() == (side == Side::Hub);
@@ -437,11 +436,14 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     // opens its own local end first, with the run's sizes and protocol attribute.
     let shared = Arc::new(Shared::default());
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
+    let spec = settings.env.spec().context("the run's env shapes")?;
+    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
+    let qos = settings.runtime.qos(words, 1 << 16);
     let mut threads = Vec::new();
     for stream in Stream::ALL {
-        let (session, settings, shared, ready, run, side) = (session.clone(), settings.clone(), shared.clone(), ready_tx.clone(), args.run_id.clone(), args.side);
+        let (session, shared, ready, run, side) = (session.clone(), shared.clone(), ready_tx.clone(), args.run_id.clone(), args.side);
         let thread = std::thread::Builder::new().name(format!("bridge-{}", stream.name())).spawn(move || {
-            let result = carry(stream, side, &run, &settings, &session, &shared, &ready);
+            let result = carry(stream, side, &run, qos, &session, &shared, &ready);
             if let Err(e) = result {
                 let e = e.context(format!("carrying {}", stream.name()));
                 // Before it was ready the error goes to the start-up; later, to the main loop.
@@ -564,7 +566,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         result
     } else {
         result?;
-        // SAFETY-free shortcut: the process ends here, blocked threads with it.
+        // A thread still blocked on a peer that is gone: end the process without it.
         std::process::exit(0);
     }
 }

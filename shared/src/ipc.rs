@@ -25,10 +25,11 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use iceoryx2::node::NodeView;
-use iceoryx2::port::publisher::Publisher;
+pub use iceoryx2::port::publisher::Publisher;
 pub use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+pub use iceoryx2::prelude::ZeroCopySend;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSub;
 use serde::{Deserialize, Serialize};
