@@ -233,6 +233,10 @@ fn a_partition_heals_and_strangers_are_refused() {
     let other_log = dir.join("other.txt");
     let other_run = format!("other-{}", std::process::id());
     let mut other = hosts.spawn(2, &other_log, &cdp, &[args(&["join"], &config, &other_run, "other"), s(&longer)].concat()).unwrap();
+    // A bridge of another protocol version (protocol 0 never shipped), for the right run and password.
+    let old_log = dir.join("old.txt");
+    let old_args = s(&["bridge", "--side", "spoke", "--protocol", "0", "--host", "old-peer", "--config", &config.display().to_string(), "--run-id", &run_id]);
+    let mut old = hosts.spawn(2, &old_log, &cdp, &old_args).unwrap();
 
     // Once the remote actor reports, cut its link for 12 s (past Zenoh's 10 s lease: the hub sees it leave).
     wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
@@ -242,11 +246,12 @@ fn a_partition_heals_and_strangers_are_refused() {
 
     assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete after the partition:\n{}", tail(&hub_log, 30));
     assert!(wait(&mut actors, Duration::from_secs(30), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
-    for (child, log, what) in [(&mut intruder, &intruder_log, "the wrong password"), (&mut other, &other_log, "another run")] {
+    for (child, log, what) in [(&mut intruder, &intruder_log, "the wrong password"), (&mut other, &other_log, "another run"), (&mut old, &old_log, "another protocol")] {
         assert!(!wait(child, Duration::from_secs(60), what, log).unwrap(), "a host with {what} joined:\n{}", tail(log, 20));
         let text = std::fs::read_to_string(log).unwrap();
         assert!(text.contains("no hub of this run"), "{what}: {}", tail(log, 20));
     }
+    assert!(std::fs::read_to_string(&old_log).unwrap().contains("(protocol v0)"), "{}", tail(&old_log, 10));
     let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
     let seen: Vec<(u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
     assert!(seen.iter().any(|&(a, n)| a == 1 && n > 0), "{rt}");
@@ -257,6 +262,56 @@ fn a_partition_heals_and_strangers_are_refused() {
     let bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap();
     assert!(bridge.contains("a host left the run") && bridge.matches("a host joined the run").count() >= 2, "the partition was not seen and healed:\n{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{other_run}\"")), "{bridge}");
+    assert!(bridge.contains(&format!("refused a spoke of run \"{run_id}\" protocol v0")), "{bridge}");
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A host that dies mid-run: the hub hears nothing from its actor for
+/// network.host_timeout + 15 s, runs that actor itself (its next
+/// incarnation), and the run completes.
+#[test]
+fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
+    let dir = scratch("takeover");
+    let hosts = Hosts::new("t", &["act"]).unwrap();
+    let password = dir.join("password");
+    std::fs::write(&password, "correct horse\n").unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [1]", &password).unwrap();
+    // host_timeout 8 s: the actor is taken over after 23 s of silence.
+    let text = std::fs::read_to_string(&config).unwrap().replace("host_timeout = 15.0", "host_timeout = 8.0");
+    std::fs::write(&config, text).unwrap();
+    let run_id = format!("take-{}", std::process::id());
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    // Long enough to outlast the silence (the hub's own actor goes on meanwhile).
+    let longer = s(&["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000"]);
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let act_log = dir.join("actors.txt");
+    let _actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join"], "act"), longer].concat()).unwrap();
+
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
+    // The actors' host dies: every process in it, at once.
+    let out = Command::new("ip").args(["netns", "pids", &hosts.names[1]]).output().unwrap();
+    for pid in String::from_utf8_lossy(&out.stdout).split_whitespace().filter_map(|p| p.parse::<i32>().ok()) {
+        // SAFETY: kill(2) of a process inside a namespace this test made.
+        unsafe {
+            libc::kill(pid, libc::SIGKILL);
+        }
+    }
+
+    assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete without its host:\n{}", tail(&hub_log, 30));
+    let text = std::fs::read_to_string(&hub_log).unwrap();
+    assert!(text.contains("running the actor on this host"), "{}", tail(&hub_log, 30));
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    let seen: Vec<(u64, u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
+    assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 0 && n > 0), "no batch of remote actor 1 before its host died: {rt}");
+    assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 1 && n > 0), "no batch of the taken-over actor 1 (incarnation 1): {rt}");
+    let procs = Launched::json(&dir.join("hub"), "processes.json").unwrap();
+    let taken: Vec<&serde_json::Value> = procs.as_array().unwrap().iter().filter(|p| p["taken_over"] == true).collect();
+    assert_eq!(taken.len(), 1, "{procs}");
+    assert_eq!(taken[0]["name"], "actor-1", "{procs}");
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }

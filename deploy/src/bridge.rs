@@ -43,7 +43,9 @@ use anyhow::{anyhow, bail, Context, Result};
 use cdp_shared::ipc::{iox, MsgPublisher, MsgSubscriber, Qos, RunIpc, UpdateConnections};
 use cdp_shared::network::NetworkConfig;
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
-use cdp_shared::wire::{BatchLayout, LogRecord, PROTOCOL_VERSION};
+use cdp_shared::wire::{BatchLayout, LogRecord};
+#[cfg(test)]
+use cdp_shared::wire::PROTOCOL_VERSION;
 use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
@@ -105,30 +107,34 @@ impl Stream {
     }
 }
 
-/// The Zenoh keys of one run and protocol version.
+/// The Zenoh keys of one run and protocol version: `cdp/RUN/vP/...`. This
+/// layout is the one thing every version keeps, so that a hub can name a
+/// peer of another version or run.
+#[derive(Clone)]
 pub(crate) struct Keys {
     run: String,
+    version: u32,
 }
 
 impl Keys {
-    pub(crate) fn new(run: &str) -> Self {
-        Self { run: run.to_string() }
+    pub(crate) fn new(run: &str, version: u32) -> Self {
+        Self { run: run.to_string(), version }
     }
 
     fn stream(&self, s: Stream) -> String {
-        format!("cdp/{}/v{PROTOCOL_VERSION}/{}", self.run, s.name())
+        format!("cdp/{}/v{}/{}", self.run, self.version, s.name())
     }
 
     /// The hub answers queries here with its resolved configuration.
     fn config(&self) -> String {
-        format!("cdp/{}/v{PROTOCOL_VERSION}/config", self.run)
+        format!("cdp/{}/v{}/config", self.run, self.version)
     }
 
     /// A host's liveliness token `kind`: `knock` from the moment it connects
     /// (so that a hub of another run or version can name it), `host` once its
     /// streams are ready (a join: the hub repeats the newest policy and control).
     fn token(&self, kind: &str, side: Side, name: &str) -> String {
-        format!("cdp/{}/v{PROTOCOL_VERSION}/{kind}/{}/{name}", self.run, side.name())
+        format!("cdp/{}/v{}/{kind}/{}/{name}", self.run, self.version, side.name())
     }
 
     /// Every token of every run and version.
@@ -346,10 +352,10 @@ impl Shared {
 
 /// One stream's thread: open its local end and its Zenoh end, say ready,
 /// then carry messages until the main loop ends.
-fn carry(stream: Stream, side: Side, run: &str, qos: Qos, session: &zenoh::Session, shared: &Shared, ready: &std::sync::mpsc::Sender<Result<()>>) -> Result<()> {
-    let ipc = RunIpc::new(run)?;
+fn carry(stream: Stream, side: Side, keys: &Keys, qos: Qos, session: &zenoh::Session, shared: &Shared, ready: &std::sync::mpsc::Sender<Result<()>>) -> Result<()> {
+    let ipc = RunIpc::new(&keys.run)?;
     let node = ipc.node(&format!("bridge-{}-{}", side.name(), stream.name()))?;
-    let key = Keys::new(run).stream(stream);
+    let key = keys.stream(stream);
     let index = Stream::ALL.iter().position(|s| *s == stream).expect("a stream of ALL");
     let leaves = stream.from_hub() == (side == Side::Hub);
     let mut pump: Box<dyn FnMut() -> Result<usize>> = if leaves {
@@ -394,6 +400,9 @@ pub struct BridgeArgs {
     pub side: Side,
     /// This host's name in the other hosts' logs.
     pub host: String,
+    /// The protocol version it speaks: PROTOCOL_VERSION, except where a test
+    /// plays a peer of another version.
+    pub protocol: u32,
 }
 
 /// This machine's host name and the launcher's pid (for the logs of the
@@ -420,7 +429,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     let session = open_session(net, args.side, password.as_deref(), &dictionary);
     let _ = std::fs::remove_dir_all(dictionary.parent().expect("a file in a folder"));
     let session = session?;
-    let keys = Keys::new(&args.run_id);
+    let keys = Keys::new(&args.run_id, args.protocol);
     // This host knocks first: a hub of another run or version names it in its log.
     let _knock = session
         .liveliness()
@@ -441,9 +450,9 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     let qos = settings.runtime.qos(words, 1 << 16);
     let mut threads = Vec::new();
     for stream in Stream::ALL {
-        let (session, shared, ready, run, side) = (session.clone(), shared.clone(), ready_tx.clone(), args.run_id.clone(), args.side);
+        let (session, shared, ready, keys, side) = (session.clone(), shared.clone(), ready_tx.clone(), keys.clone(), args.side);
         let thread = std::thread::Builder::new().name(format!("bridge-{}", stream.name())).spawn(move || {
-            let result = carry(stream, side, &run, qos, &session, &shared, &ready);
+            let result = carry(stream, side, &keys, qos, &session, &shared, &ready);
             if let Err(e) = result {
                 let e = e.context(format!("carrying {}", stream.name()));
                 // Before it was ready the error goes to the start-up; later, to the main loop.
@@ -519,12 +528,13 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         while let Some(s) = hosts.try_recv().map_err(|e| anyhow!("host liveliness: {e}"))? {
             let key = s.key_expr().as_str().to_string();
             let Some((run, version, kind, side, name)) = parse_token(&key) else { continue };
-            if run != args.run_id || version != format!("v{PROTOCOL_VERSION}") {
+            if run != args.run_id || version != format!("v{}", args.protocol) {
                 if s.kind() == SampleKind::Put && kind == "knock" {
                     tracing::error!(
                         host = name,
-                        "refused a {side} of run {run:?} protocol {version}: this bridge serves run {:?} protocol v{PROTOCOL_VERSION}; nothing of it crosses",
-                        args.run_id
+                        "refused a {side} of run {run:?} protocol {version}: this bridge serves run {:?} protocol v{}; nothing of it crosses",
+                        args.run_id,
+                        args.protocol
                     );
                 }
                 continue;
@@ -591,8 +601,9 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
         }
         if start.elapsed().as_secs_f64() > net.host_timeout {
             bail!(
-                "no hub of this run (protocol v{PROTOCOL_VERSION}) answered at {} within {} s (network.host_timeout): is `cdp run` up there, \
+                "no hub of this run (protocol v{}) answered at {} within {} s (network.host_timeout): is `cdp run` up there, \
                  with the same --run-id, password and cdp version?",
+                keys.version,
                 net.hub,
                 net.host_timeout
             );
@@ -619,7 +630,7 @@ mod tests {
 
     #[test]
     fn host_tokens_name_run_version_side_and_host() {
-        let k = Keys::new("r1");
+        let k = Keys::new("r1", PROTOCOL_VERSION);
         assert_eq!(parse_token(&k.token("host", Side::Spoke, "box")), Some(("r1", &*format!("v{PROTOCOL_VERSION}"), "host", "spoke", "box")));
         assert_eq!(parse_token(&k.token("knock", Side::Hub, "b")).map(|t| t.2), Some("knock"));
         assert_eq!(parse_token("cdp/r1/v5/transitions"), None);

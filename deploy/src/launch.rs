@@ -8,6 +8,8 @@
 //! loop:  status stream -> one progress line every few seconds
 //!        a process fails -> restart it (runtime.max_restarts); a learner with
 //!                           --restart: its checkpoint and query journal, no label lost
+//!        a remote actor silent > network.host_timeout + 15 s (its host is gone)
+//!                        -> run that actor here; a silent remote labeler is reported
 //!        the learner exits 0 -> the others stop on its word; print its table
 //!        restarts used up    -> stop the others; the error names the process and its log
 //!        Ctrl-C              -> SIGTERM to all, SIGKILL after a grace period
@@ -67,6 +69,17 @@ pub(crate) struct Proc {
     /// What the last incarnation printed on stdout (the learner's table).
     #[serde(skip)]
     stdout: String,
+    /// Its first incarnation number (an actor taken over from a silent host
+    /// counts on from the incarnations that host ran).
+    #[serde(skip_serializing_if = "is_zero")]
+    first_incarnation: u32,
+    /// Started here in place of a host that went silent (`network.host_timeout`).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    taken_over: bool,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 pub(crate) fn describe(status: ExitStatus) -> String {
@@ -103,7 +116,20 @@ fn lower_priority(pid: u32, by: libc::c_int) {
 impl Proc {
     /// A process `name` (its log is OUT/logs/NAME.log) running `binary args`, not started yet.
     pub(crate) fn new(name: String, binary: &'static str, args: Vec<String>, restartable: bool) -> Self {
-        Self { name, child: None, pids: vec![], restarts: 0, exits: vec![], last_status: None, args, binary, restartable, stdout: String::new() }
+        Self {
+            name,
+            child: None,
+            pids: vec![],
+            restarts: 0,
+            exits: vec![],
+            last_status: None,
+            args,
+            binary,
+            restartable,
+            stdout: String::new(),
+            first_incarnation: 0,
+            taken_over: false,
+        }
     }
 
     pub(crate) fn log_path(&self, out: &Path) -> PathBuf {
@@ -114,7 +140,7 @@ impl Proc {
         let log = File::options().create(true).append(true).open(self.log_path(out)).with_context(|| format!("opening {}", self.log_path(out).display()))?;
         let mut args = self.args.clone();
         if self.binary == "cdp-actor" {
-            args.extend(["--incarnation".into(), self.restarts.to_string()]);
+            args.extend(["--incarnation".into(), (self.first_incarnation as usize + self.restarts).to_string()]);
         }
         if self.binary == "cdp-learner" && self.restarts > 0 {
             // Continue from its checkpoint and query journal (learner/src/serve.rs).
@@ -208,6 +234,8 @@ struct Board {
     actors: std::collections::BTreeMap<u32, ActorStatus>,
     labeler: Option<LabelerStatus>,
     recorder: Option<RecorderStatus>,
+    /// When each actor's (by id) and the labeler's (`None`) newest status came.
+    heard: std::collections::BTreeMap<Option<u32>, Instant>,
 }
 
 impl Board {
@@ -256,9 +284,11 @@ impl Board {
         match wire::decode::<Status>(bytes) {
             Ok(Status::Learner(l)) => self.learner = Some(l),
             Ok(Status::Actor(a)) => {
+                self.heard.insert(Some(a.actor), Instant::now());
                 self.actors.insert(a.actor, a);
             }
             Ok(Status::Labeler(l)) => {
+                self.heard.insert(None, Instant::now());
                 if !l.url.is_empty() && self.labeler.as_ref().is_none_or(|old| old.url != l.url) {
                     eprintln!("answer the preference queries at {}", l.url);
                 }
@@ -273,6 +303,72 @@ impl Board {
         false
     }
 }
+
+/// The parts of a run on other hosts, watched through their status messages.
+/// An actor whose host has gone silent is started here in its place, so the
+/// run completes; a silent labeler is reported (it may be a person on a web
+/// page, which is not ours to replace: `cdp join --labeler` anywhere takes up
+/// its queries).
+struct Remote {
+    actors: Vec<usize>,
+    labeler: bool,
+    /// Silence after which a host counts as gone: `network.host_timeout` plus
+    /// the slack for the host's own `cdp join` to give up on the hub first
+    /// (it waits host_timeout once Zenoh's 10 s lease has seen the link
+    /// down), so that the same actor never runs twice.
+    gone_after: Duration,
+    taken: std::collections::BTreeSet<usize>,
+    labeler_reported: bool,
+}
+
+impl Remote {
+    fn new(net: &cdp_shared::network::NetworkConfig) -> Self {
+        Self {
+            actors: net.remote_actors.clone(),
+            labeler: net.remote_labeler,
+            gone_after: Duration::from_secs_f64(net.host_timeout + TAKEOVER_SLACK_S),
+            taken: Default::default(),
+            labeler_reported: false,
+        }
+    }
+
+    /// Start here every remote actor heard from once and silent since
+    /// `gone_after`; report a labeler silent as long.
+    fn take_over_silent(&mut self, board: &Board, common: &dyn Fn(&[&str]) -> Vec<String>, procs: &mut Vec<Proc>, out: &Path) -> Result<()> {
+        for &a in &self.actors {
+            let silent = board.heard.get(&Some(a as u32)).map(Instant::elapsed);
+            if self.taken.contains(&a) || silent.is_none_or(|s| s < self.gone_after) {
+                continue;
+            }
+            let last = board.actors.get(&(a as u32)).map_or(0, |s| s.incarnation);
+            tracing::warn!(
+                actor = a,
+                silent_s = silent.unwrap_or_default().as_secs_f64(),
+                last_incarnation = last,
+                "a remote actor's host has been silent longer than network.host_timeout: running the actor on this host from now on"
+            );
+            let mut p = actor_proc(common, a);
+            p.first_incarnation = last + 1;
+            p.taken_over = true;
+            p.start(out)?;
+            procs.push(p);
+            self.taken.insert(a);
+        }
+        let labeler_silent = board.heard.get(&None).map(Instant::elapsed);
+        if self.labeler && !self.labeler_reported && labeler_silent.is_some_and(|s| s >= self.gone_after) {
+            tracing::error!(
+                silent_s = labeler_silent.unwrap_or_default().as_secs_f64(),
+                "the remote labeler's host has been silent longer than network.host_timeout: its queries wait \
+                 (and expire after preference.expire_after); start `cdp join --labeler` on any host to answer them"
+            );
+            self.labeler_reported = true;
+        }
+        Ok(())
+    }
+}
+
+/// Seconds added to `network.host_timeout` before a silent host's actors are taken over.
+const TAKEOVER_SLACK_S: f64 = 15.0;
 
 /// Start the recorder and wait until it listens (its first status), so no
 /// stream's first messages go unrecorded.
@@ -407,6 +503,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         p.start(&out)?;
     }
     tracing::info!(run = %run_id, actors = settings.runtime.actors, out = %out.display(), "run started; logs in {}", out.join("logs").display());
+    let mut remote = Remote::new(net);
 
     let mut last_line = Instant::now();
     let result = loop {
@@ -441,6 +538,9 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
         if let Some(o) = outcome {
             break o;
+        }
+        if let Err(e) = remote.take_over_silent(&board, &common, &mut procs, &out) {
+            break Err(e);
         }
         std::thread::sleep(Duration::from_millis(50));
     };

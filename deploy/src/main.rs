@@ -201,6 +201,10 @@ enum Command {
         /// This host's name in the other hosts' logs.
         #[arg(long, default_value_t = bridge::host_name())]
         host: String,
+        /// Speak another protocol version (for tests of the refusal of
+        /// peers of other versions).
+        #[arg(long, hide = true, default_value_t = cdp_shared::wire::PROTOCOL_VERSION)]
+        protocol: u32,
     },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
@@ -244,7 +248,7 @@ fn run() -> Result<()> {
             let human = (labeler_kind == LabelerKind::Human).then_some(labeler_bind);
             join::run(join::JoinArgs { config, run_id, out, sets, actors, labeler, human })
         }
-        Command::Bridge { config, run_id, side, host } => bridge::serve(bridge::BridgeArgs { config, run_id, side, host }),
+        Command::Bridge { config, run_id, side, host, protocol } => bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol }),
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
         Command::Plot { log, out } => {
             for p in runlog::plot::plot(&log, &out)? {

@@ -32,6 +32,9 @@ pub struct NetworkConfig {
     /// machines refuses peers without it.
     pub password_file: String,
     /// Seconds a joining host waits for the hub to answer before it gives up.
+    /// The hub, in turn, runs a remote actor itself once it has heard nothing
+    /// from it for host_timeout + 15 s (by then that host's `cdp join` has
+    /// given up on the hub, so one actor never runs twice).
     pub host_timeout: f64,
     /// Seconds a blocked sender waits for its peer to take a message before
     /// the link is closed and redialled (what was in flight is then lost and
