@@ -26,3 +26,5 @@ cargo bench --profile release -p cdp-learner --bench step -- --quick
 cargo bench --profile release -p cdp-tests --bench runtime -- --quick
 # The web labeler: an answer on the page to the learner.
 cargo bench --profile release -p cdp-tests --bench labeler -- --quick
+# Shared memory against the Zenoh bridge to another "host" (a private mount namespace, loopback TCP).
+cargo bench --profile release -p cdp-tests --bench hosts -- --quick

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
-use cdp_tests::{bin, config_file, run_bin, scratch, Launched};
+use cdp_tests::{bin, config_file, private_memory, run_bin, scratch, Launched};
 
 /// The hosts of one test: created at once, removed on drop (also on failure),
 /// with every process still inside them killed first.
@@ -63,12 +63,8 @@ impl Hosts {
     /// Start `binary args` on host `i` (0 the hub) in a mount namespace of its
     /// own, with private /dev/shm and /tmp/cdp_iox2; stdout and stderr to `log`.
     fn spawn(&self, i: usize, log: &Path, binary: &Path, args: &[String]) -> Result<Child> {
-        let script = "mount -t tmpfs cdp-shm /dev/shm && mkdir -p /tmp/cdp_iox2 && mount -t tmpfs cdp-iox2 /tmp/cdp_iox2 && exec \"$@\"";
         let out = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-        Command::new("ip")
-            .args(["netns", "exec", &self.names[i], "unshare", "--mount", "--propagation", "private", "sh", "-c", script, "sh"])
-            .arg(binary)
-            .args(args)
+        private_memory(&["ip", "netns", "exec", &self.names[i]], binary, args)
             .stdin(Stdio::null())
             .stdout(out.try_clone()?)
             .stderr(out)

@@ -55,6 +55,19 @@ pub fn bin(name: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// `prefix binary args` in a mount namespace of its own with private, empty
+/// /dev/shm and /tmp/cdp_iox2: a process tree that shares no memory with
+/// this one, as on another host (needs root). `prefix` runs first, e.g.
+/// `ip netns exec NS` for a network namespace too.
+pub fn private_memory(prefix: &[&str], binary: &std::path::Path, args: &[String]) -> Command {
+    let script = "mount -t tmpfs cdp-shm /dev/shm && mkdir -p /tmp/cdp_iox2 && mount -t tmpfs cdp-iox2 /tmp/cdp_iox2 && exec \"$@\"";
+    let mut all: Vec<&str> = prefix.to_vec();
+    all.extend(["unshare", "--mount", "--propagation", "private", "sh", "-c", script, "sh"]);
+    let mut cmd = Command::new(all[0]);
+    cmd.args(&all[1..]).arg(binary).args(args);
+    cmd
+}
+
 /// Run a workspace binary with `args` and return (success, stdout, stderr).
 pub fn run_bin(name: &str, args: &[&str]) -> Result<(bool, String, String)> {
     let out = Command::new(bin(name)?)

@@ -590,8 +590,8 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
         while let Ok(reply) = replies.recv() {
             if let Ok(sample) = reply.result() {
                 let theirs = sample.payload().try_to_string().map_err(|e| anyhow!("the hub's configuration is not text: {e}"))?;
-                if theirs != ours {
-                    bail!("the hub runs another configuration than this host: {}", first_difference(&theirs, ours));
+                if let Some(difference) = first_difference(&theirs, ours) {
+                    bail!("the hub runs another configuration than this host: {difference}");
                 }
                 return Ok(());
             }
@@ -612,16 +612,20 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
     }
 }
 
-/// The first line where two configurations differ.
-fn first_difference(hub: &str, here: &str) -> String {
-    let (h, o): (Vec<&str>, Vec<&str>) = (hub.lines().collect(), here.lines().collect());
-    for i in 0..h.len().max(o.len()) {
+/// A resolved configuration's settings: its lines without comments and
+/// blank lines (the header names the file it was resolved from, which may
+/// lie in another folder on every host).
+fn settings_lines(text: &str) -> Vec<&str> {
+    text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).collect()
+}
+
+/// The first setting where two configurations differ, `None` if they agree.
+fn first_difference(hub: &str, here: &str) -> Option<String> {
+    let (h, o) = (settings_lines(hub), settings_lines(here));
+    (0..h.len().max(o.len())).find_map(|i| {
         let (a, b) = (h.get(i).copied().unwrap_or("<end>"), o.get(i).copied().unwrap_or("<end>"));
-        if a != b {
-            return format!("line {}: hub {a:?}, here {b:?}", i + 1);
-        }
-    }
-    "they differ".into()
+        (a != b).then(|| format!("hub {a:?}, here {b:?} (setting line {})", i + 1))
+    })
 }
 
 #[cfg(test)]
@@ -647,8 +651,10 @@ mod tests {
     }
 
     #[test]
-    fn differences_are_named_by_line() {
-        assert_eq!(first_difference("a\nb\n", "a\nc\n"), "line 2: hub \"b\", here \"c\"");
-        assert_eq!(first_difference("a", "a\nx"), "line 2: hub \"<end>\", here \"x\"");
+    fn differences_are_named_by_setting_and_comments_do_not_count() {
+        assert_eq!(first_difference("a = 1\nb = 2\n", "a = 1\nb = 3\n").as_deref(), Some("hub \"b = 2\", here \"b = 3\" (setting line 2)"));
+        assert_eq!(first_difference("a = 1", "a = 1\nx = 0").as_deref(), Some("hub \"<end>\", here \"x = 0\" (setting line 2)"));
+        // Resolved from files in other folders on each host: the same settings.
+        assert_eq!(first_difference("# resolved from /a/c.toml\na = 1\n", "# resolved from /home/b/c.toml\n\na = 1\n"), None);
     }
 }

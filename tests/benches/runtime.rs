@@ -16,33 +16,23 @@
 //! Needs the workspace binaries (`cargo build --release --workspace`).
 //! Figures only; nothing here asserts on time.
 
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use cdp_learner::sac::{Sac, SacBatch, SacConfig};
 use cdp_shared::env::{EnvConfig, StepBatch};
-use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
-use iceoryx2::prelude::PortFactory;
+use cdp_shared::ipc::{iox, RunIpc, UpdateConnections};
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::RuntimeConfig;
-use cdp_shared::wire::{self, BatchHeader, BatchLayout, BatchShape, Control, Phase, PolicyShape};
+use cdp_shared::wire::{BatchHeader, BatchLayout, BatchShape, Phase};
+use iceoryx2::prelude::PortFactory;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Tensor};
 
+mod common;
+use common::{actors_steps_per_s, monotonic_ns, percentile, random_policy};
 
-fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes into the timespec we pass.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p).round() as usize]
-}
 
 /// 1. Batches of `transitions` HalfCheetah transitions: iceoryx2 vs memcpy.
 fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
@@ -155,149 +145,6 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
     Ok(())
 }
 
-/// A throwaway run's config for the actors.
-fn actor_config(dir: &std::path::Path, env: &str, actors: usize, envs: usize) -> Result<std::path::PathBuf> {
-    let path = dir.join(format!("bench-{env}-{actors}.toml"));
-    std::fs::write(
-        &path,
-        format!("skills = 10\nseed = 1\n[env]\nname = \"{env}\"\n[runtime]\nactors = {actors}\nenvs_per_actor = {envs}\nbatch_steps = 10\nqueue_batches = 8\nstatus_every = 0.5\n"),
-    )?;
-    Ok(path)
-}
-
-fn random_policy(in_dim: usize, act: usize, rng: &mut ChaCha8Rng) -> (PolicyShape, Vec<f32>) {
-    let shape = PolicyShape { dims: vec![in_dim, 300, 300, 2 * act], act_dim: act, log_std_min: -5.0, log_std_max: 2.0 };
-    let w = (0..shape.words()).map(|_| rng.random_range(-0.05f32..0.05)).collect();
-    (shape, w)
-}
-
-/// What the recorder reported while the actors ran.
-#[derive(Default)]
-struct Recorded {
-    messages_per_s: f64,
-    mb_per_s: f64,
-    batches_missed: u64,
-}
-
-/// 2. Env steps/s the learner receives from `actors` actor processes over
-/// `secs`, with a recorder writing every stream to `record` if given.
-fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, record: Option<&std::path::Path>) -> Result<(f64, Recorded)> {
-    let dir = std::env::temp_dir();
-    let config = actor_config(&dir, env, actors, envs)?;
-    let run = format!("bench-{env}-{actors}-{}", std::process::id());
-    let ipc = RunIpc::new(&run)?;
-    let node = ipc.node("bench-learner")?;
-    let spec = EnvConfig::by_name(env)?.spec()?;
-    let rt = cdp_shared::runtime::ProcessSettings::from_file(&config)?.runtime;
-    let layout = BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
-    let (shape, weights) = random_policy(spec.obs_dim + 10, spec.act_dim, &mut ChaCha8Rng::seed_from_u64(3));
-    let qos = rt.qos(layout.words(), weights.len());
-    let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox)?;
-    let control = ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?;
-    let policy = ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?;
-    let mut sample = policy.loan_slice_uninit(weights.len()).map_err(iox)?.write_from_slice(&weights);
-    *sample.user_header_mut() = shape.header(Phase::Exploration, 1, &weights)?;
-    sample.send().map_err(iox)?;
-    let go = Control { phase: Phase::Exploration, stop: false, eval_seed: 0 };
-    ipc::send_bytes(&control, &wire::encode(&go))?;
-    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox)?;
-    let mut recorder = match record {
-        Some(path) => {
-            let child = Command::new(cdp_tests::bin("cdp")?)
-                .args(["record", "--config"])
-                .arg(&config)
-                .args(["--run-id", &run, "--out"])
-                .arg(path)
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .context("starting cdp record")?;
-            if !ipc::wait_for(Duration::from_secs(10), || ipc.live_nodes().is_ok_and(|n| n.iter().any(|(name, _)| name == "recorder"))) {
-                anyhow::bail!("the recorder did not start");
-            }
-            Some(child)
-        }
-        None => None,
-    };
-    let bin = cdp_tests::bin("cdp-actor")?;
-    let mut children: Vec<Child> = (0..actors)
-        .map(|a| {
-            Command::new(&bin)
-                .args(["run", "--config"])
-                .arg(&config)
-                .args(["--run-id", &run, "--actor", &a.to_string()])
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .context("starting cdp-actor")
-        })
-        .collect::<Result<_>>()?;
-    // Warm up until every actor acts with the policy, then count.
-    let mut seen = std::collections::HashSet::new();
-    let count = |seen: &mut std::collections::HashSet<u32>| -> Result<u64> {
-        control.update_connections().map_err(iox)?;
-        policy.update_connections().map_err(iox)?;
-        let mut n = 0;
-        while let Some(s) = sub.receive().map_err(iox)? {
-            if s.user_header().policy_version == 1 {
-                seen.insert(s.user_header().actor);
-                n += u64::from(s.user_header().count);
-            }
-        }
-        Ok(n)
-    };
-    let warm = Instant::now();
-    while seen.len() < actors && warm.elapsed() < Duration::from_secs(30) {
-        count(&mut seen)?;
-        std::thread::sleep(Duration::from_micros(200));
-    }
-    while status.receive().map_err(iox)?.is_some() {}
-    let t0 = Instant::now();
-    let mut steps = 0;
-    let mut periods = Vec::new();
-    while t0.elapsed().as_secs_f64() < secs {
-        steps += count(&mut seen)?;
-        while let Some(m) = status.receive().map_err(iox)? {
-            if let Ok(cdp_shared::runtime::Status::Recorder(r)) = wire::decode(m.payload()) {
-                periods.push((Instant::now(), r));
-            }
-        }
-        std::thread::sleep(Duration::from_micros(200));
-    }
-    let rate = steps as f64 / t0.elapsed().as_secs_f64();
-    // From the recorder's running totals between its first and last status in the window.
-    let recorded = match (periods.first(), periods.last()) {
-        (Some((t0, a)), Some((t1, b))) if t1 > t0 => {
-            let dt = t1.duration_since(*t0).as_secs_f64();
-            Recorded { messages_per_s: (b.messages - a.messages) as f64 / dt, mb_per_s: (b.data_bytes - a.data_bytes) as f64 / dt / 1e6, batches_missed: b.batches_missed }
-        }
-        _ => Recorded::default(),
-    };
-    ipc::send_bytes(&control, &wire::encode(&Control { stop: true, ..go }))?;
-    let stop_at = Instant::now();
-    for c in children.iter_mut() {
-        while c.try_wait()?.is_none() {
-            control.update_connections().map_err(iox)?;
-            if stop_at.elapsed() > Duration::from_secs(5) {
-                c.kill()?;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-    if let Some(r) = recorder.as_mut() {
-        // It finishes the log a second after the stop.
-        let stop_at = Instant::now();
-        while r.try_wait()?.is_none() {
-            if stop_at.elapsed() > Duration::from_secs(10) {
-                r.kill()?;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-    let _ = std::fs::remove_file(config);
-    Ok((rate, recorded))
-}
-
 /// 2 (baseline). The same work in one process: `envs` envs stepped with the same policy forward.
 fn single_process_steps_per_s(env: &str, envs: usize, secs: f64) -> Result<f64> {
     let mut e = EnvConfig::by_name(env)?.build(envs, 1)?;
@@ -359,7 +206,7 @@ fn main() -> Result<()> {
         let base = single_process_steps_per_s(env, 1, secs)?;
         let mut line = format!("{env}: single-process loop (1 env, policy forward) {base:.0} steps/s");
         for actors in [1, 2, 4] {
-            let (rate, _) = actors_steps_per_s(env, actors, 1, secs, None)?;
+            let (rate, _) = actors_steps_per_s(env, actors, 1, secs, None, None)?;
             line += &format!(" | {actors} actor(s) {rate:.0} steps/s ({:.2}x)", rate / base);
         }
         println!("{line}");
@@ -371,8 +218,8 @@ fn main() -> Result<()> {
         let spec = EnvConfig::by_name(env)?.spec()?;
         let bytes_per_step = 4.0 * (4 + 2 * spec.obs_dim + spec.act_dim + spec.state_dim + 1) as f64;
         for actors in [1, 2, 4] {
-            let (plain, _) = actors_steps_per_s(env, actors, 1, secs, None)?;
-            let (with, rec) = actors_steps_per_s(env, actors, 1, secs, Some(&log))?;
+            let (plain, _) = actors_steps_per_s(env, actors, 1, secs, None, None)?;
+            let (with, rec) = actors_steps_per_s(env, actors, 1, secs, Some(&log), None)?;
             println!(
                 "recorder, {env}, {actors} actor(s): transitions {with:.0} steps/s = {:.1} MB/s with it, {plain:.0} without ({:.2}x); it wrote {:.0} messages/s, {:.1} MB/s ({:.2}x the transition stream), batches missed {}",
                 with * bytes_per_step / 1e6,
@@ -388,7 +235,7 @@ fn main() -> Result<()> {
 
     let alone = sac_updates_per_s(secs);
     // Two HalfCheetah actors stepping as fast as they can while the updates run.
-    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0, None).map(|r| r.0));
+    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0, None, None).map(|r| r.0));
     std::thread::sleep(Duration::from_secs(2));
     let with_actors = sac_updates_per_s(secs);
     let actor_rate = handle.join().expect("actor thread")?;
