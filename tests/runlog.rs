@@ -5,7 +5,7 @@
 
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use cdp_tests::{bin, config_file, launch, run_bin, run_python_json, scratch, signal, Launched, StatusWatch};
 use serde_json::{json, Value};
@@ -31,6 +31,10 @@ const TOPICS: [&str; 14] = [
 
 fn official_reader(path: &Path, seeking: bool) -> Value {
     run_python_json("python/read_run_log.py", &json!({"path": path, "seeking": seeking})).unwrap()
+}
+
+fn official_reader_segments(paths: &[&Path]) -> Value {
+    run_python_json("python/read_run_log.py", &json!({"paths": paths, "seeking": false})).unwrap()
 }
 
 fn inspect_json(path: &Path) -> (bool, Value, String) {
@@ -127,54 +131,56 @@ fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
 
 const FIGURES: [&str; 5] = ["skills.png", "preferred_region.png", "discriminator.png", "exploration.png", "reward_accuracy.png"];
 
-/// A recorder killed with SIGKILL mid-run: the run stops naming it, and the
-/// log reads (ours and the official streaming reader alike) up to its last
-/// flush, no more than runtime.record_flush_every before the kill.
+/// A recorder killed with SIGKILL mid-run is restarted: the log continues in
+/// a next segment (run.1.mcap), the run completes, and every reader (ours
+/// and the official streaming reader alike) takes the segments as one log,
+/// missing at most what the dead recorder had not flushed and the restart.
 #[test]
-fn a_killed_recorder_leaves_a_log_read_up_to_its_last_flush() {
+fn a_killed_recorder_is_restarted_and_the_log_continues_in_a_next_segment() {
     let run = launch("runlog-kill", SMOKE, &["--set", "schedule.explore_steps=20000", "--set", "schedule.skill_steps=3000"]).unwrap();
     let mut watch = StatusWatch::new(&run.run_id).unwrap();
     watch.until(Duration::from_secs(60), |l| l.explore_steps > 2500).unwrap();
-    // The reward rounds at 500-2000 steps are in the log once one flush interval
-    // (runtime.record_flush_every, 2 s) has passed since: a fast learner gets
-    // from the rounds to here in less than that.
-    std::thread::sleep(Duration::from_millis(2500));
     let pid = run.pid_of("recorder", Duration::from_secs(5)).unwrap();
     signal(pid, libc::SIGKILL);
-    let killed_at = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64;
     let out = run.out.clone();
-    let (ok, _, stderr) = run.finish().unwrap();
-    assert!(!ok, "the run went on without its recorder");
-    assert!(stderr.contains("recorder ended (signal 9)"), "{stderr}");
+    let (ok, stdout, stderr) = run.finish().unwrap();
+    assert!(ok, "the run did not complete after its recorder was killed:\n{stderr}");
+    assert!(stdout.contains("evaluation: cdp on nav2d"), "{stdout}");
+    let procs = Launched::json(&out, "processes.json").unwrap();
+    let recorder = procs.as_array().unwrap().iter().find(|p| p["name"] == "recorder").unwrap();
+    assert_eq!(recorder["exits"], json!(["signal 9", "exit 0"]), "{recorder}");
 
     let log = out.join("run.mcap");
+    let next = out.join("run.1.mcap");
+    assert!(next.exists(), "no second segment");
     let (ok, inspect, stderr) = inspect_json(&log);
     assert!(ok, "{stderr}");
-    assert_eq!(inspect["complete"], false);
-    assert!(inspect["warning"].as_str().unwrap().contains("ends inside a record"), "{inspect}");
+    assert_eq!(inspect["segments"], 2, "{inspect}");
+    assert_eq!(inspect["complete"], true, "the last segment was not finished: {inspect}");
+    assert!(inspect["segment_notes"][0].as_str().unwrap().contains("continues in the next segment"), "{inspect}");
+    assert!(inspect["evaluation"]["discrim_acc"].is_number(), "the log did not reach the evaluation: {inspect}");
     let counts = counts_of(&inspect);
-    assert!(counts["/transitions"].as_u64().unwrap() >= 100, "{counts:?}");
-    let lost_ns = killed_at.saturating_sub(inspect["end_ns"].as_u64().unwrap());
-    assert!(lost_ns < 3_500_000_000, "the log ends {:.1} s before the kill (flush every 2 s)", lost_ns as f64 / 1e9);
-
-    let py = official_reader(&log, false);
+    let py = official_reader_segments(&[&log, &next]);
     assert_eq!(Value::Object(counts), py["counts"], "ours and the official reader read different messages");
-    // The figures of what was recorded: exploration and rounds, no evaluation yet.
-    let plots = out.join("plots-after-kill");
+    assert!(py["ended_early"].is_null(), "{}", py["ended_early"]);
+    // Per actor at most one gap, the batches the dead recorder held unflushed
+    // (runtime.record_flush_every, 2 s) and those of the restart.
+    for (actor, a) in py["actors"].as_object().unwrap() {
+        let gaps = a["gaps"].as_array().unwrap();
+        assert!(gaps.len() <= 1, "actor {actor}: {gaps:?}");
+        for g in gaps {
+            let seconds = g["seconds"].as_f64().unwrap();
+            assert!(seconds < 2.0 + 8.0, "actor {actor}: a gap of {seconds:.1} s in the log: {g}");
+        }
+    }
+    // The figures of the whole log, evaluation included.
+    let plots = out.join("plots-again");
     let (ok, listed, stderr) = run_bin("cdp", &["plot", log.to_str().unwrap(), "--out", plots.to_str().unwrap()]).unwrap();
-    assert!(ok, "{stderr}");
-    assert!(listed.contains("exploration.png") && listed.contains("reward_accuracy.png") && !listed.contains("skills.png"), "{listed}");
-    assert!(stderr.contains("ends inside a record"), "cdp plot did not say the log was cut: {stderr}");
-    // And a learner trains from what it holds, on a schedule that fits it.
+    assert!(ok && listed.contains("skills.png") && listed.contains("exploration.png"), "{listed}\n{stderr}");
+    // And a learner trains from both segments.
     let again = out.join("replayed");
-    let recorded_steps = 10 * counts_of(&inspect)["/transitions"].as_u64().unwrap();
-    let fits = (recorded_steps * 8 / 10 / 100 * 100).clamp(1000, 2000);
-    let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", again.to_str().unwrap(), "--set", &format!("schedule.explore_steps={fits}"), "--set", "schedule.skill_steps=0"]).unwrap();
+    let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", again.to_str().unwrap(), "--set", "schedule.explore_steps=2000", "--set", "schedule.skill_steps=0"]).unwrap();
     assert!(ok && table.contains("evaluation: cdp on nav2d"), "{stderr}");
-    // More than the log holds: refused once the learner has taken every step, naming why.
-    let (ok, _, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", out.join("too-long").to_str().unwrap(), "--set", "schedule.skill_steps=0"]).unwrap();
-    assert!(!ok && stderr.contains("the log ran out before the learner's schedule did"), "{stderr}");
-    assert!(py["actors"].as_object().unwrap().values().all(|a| a["contiguous"] == true), "{}", py["actors"]);
 }
 
 /// `cdp record` alone (no run around it) writes a finished log on SIGTERM;

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::RuntimeConfig;
-use cdp_shared::wire::{BatchHeader, BatchShape, Phase};
+use cdp_shared::wire::{BatchHeader, BatchLayout, BatchShape, Phase, TransitionRef};
 use cdp_tests::{launch, signal, Launched, StatusWatch};
 
 const SMOKE: &str = "nav2d_smoke.toml";
@@ -21,14 +21,38 @@ fn proc_named<'a>(procs: &'a serde_json::Value, name: &str) -> &'a serde_json::V
     procs.as_array().unwrap().iter().find(|p| p["name"] == name).unwrap_or_else(|| panic!("no process {name} in {procs}"))
 }
 
+/// What run `run_id` has left in /tmp/cdp_iox2 and /dev/shm.
+fn run_files(run_id: &str) -> Vec<String> {
+    let mut left: Vec<String> = std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n.starts_with(&format!("cdp_{run_id}_"))).collect();
+    let root = format!("/tmp/cdp_iox2/{run_id}");
+    if std::path::Path::new(&root).exists() {
+        left.push(root);
+    }
+    left
+}
+
+/// A child whose command line is refused (an unparsable --labeler-bind) ends
+/// the run at once, not after its restarts, and the run leaves nothing behind.
+#[test]
+fn a_usage_error_of_a_child_ends_the_run_at_once() {
+    let run = launch("usage", SMOKE, &["--labeler", "human", "--labeler-bind", "not-an-address"]).unwrap();
+    let (out, run_id) = (run.out.clone(), run.run_id.clone());
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(!ok, "the run went on with a labeler that cannot start");
+    assert!(stderr.contains("labeler refused its command line") && stderr.contains("not restarted"), "{stderr}");
+    assert_eq!(proc_named(&processes(&out), "labeler")["restarts"], 0);
+    assert_eq!(run_files(&run_id), Vec::<String>::new(), "the refused run left its iceoryx2 files behind");
+}
+
 /// The whole system on a tiny Nav2D schedule: every process ran and ended
 /// cleanly, labels flowed, the evaluation produced metrics.
 #[test]
 fn smoke_run_every_process_labels_flow_and_the_evaluation_has_metrics() {
     let run = launch("smoke", SMOKE, &[]).unwrap();
-    let out = run.out.clone();
+    let (out, run_id) = (run.out.clone(), run.run_id.clone());
     let (ok, stdout, stderr) = run.finish().unwrap();
     assert!(ok, "cdp run failed:\n{stderr}");
+    assert_eq!(run_files(&run_id), Vec::<String>::new(), "the finished run left its iceoryx2 files behind");
     assert!(stdout.contains("evaluation: cdp on nav2d"), "{stdout}");
     assert!(stderr.contains("labels 64/64"), "the progress line never showed the whole budget used:\n{stderr}");
 
@@ -111,6 +135,22 @@ fn a_stalled_then_killed_labeler_leaves_queries_pending_and_its_successor_answer
     // only the successor's Hello (and the learner sending them again) can have answered them.
     let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
     assert!(log.contains("a labeler started; sending the pending queries again"), "{log}");
+}
+
+/// A learner stopped with SIGSTOP shows as stalled on the progress line (not
+/// as a frozen line), and once continued the run completes.
+#[test]
+fn a_stopped_learner_shows_as_stalled_and_the_run_completes_once_continued() {
+    let run = launch("stall", SMOKE, &LONGER).unwrap();
+    let mut watch = StatusWatch::new(&run.run_id).unwrap();
+    watch.until(Duration::from_secs(60), |l| l.explore_steps > 500).unwrap();
+    let pid = run.pid_of("learner", Duration::from_secs(30)).unwrap();
+    signal(pid, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(20));
+    signal(pid, libc::SIGCONT);
+    let (ok, _, stderr) = run.finish().unwrap();
+    assert!(ok, "{stderr}");
+    assert!(stderr.contains("STALLED? no word from the learner"), "the progress line did not show the stall:\n{stderr}");
 }
 
 /// What a crashed run left in shared memory does not block a new run of the
@@ -201,51 +241,76 @@ fn a_stream_made_by_another_protocol_version_is_refused_at_open() {
     assert!(err.contains("IncompatibleAttributes") && err.contains("another cdp version") && err.contains("queries"), "{err}");
 }
 
-/// Batches of another protocol version or of the wrong shape reach a
-/// running learner and are refused, each with its reason in the log.
+/// Every kind of malformed batch reaches a running learner and is refused
+/// and counted by its reason, each cause logged once; the run finishes.
 #[test]
-fn batches_of_another_protocol_or_shape_are_refused_by_a_running_learner() {
+fn malformed_batches_are_refused_by_a_running_learner_which_finishes() {
     let run = launch("refuse", SMOKE, &LONGER).unwrap();
     let mut watch = StatusWatch::new(&run.run_id).unwrap();
     watch.until(Duration::from_secs(60), |l| l.explore_steps > 500).unwrap();
     let ipc = RunIpc::new(&run.run_id).unwrap();
     let node = ipc.node("rogue").unwrap();
     let settings = cdp_shared::runtime::ProcessSettings::from_file(&run.out.join("config.toml")).unwrap();
-    let shape = BatchShape { obs_dim: 2, act_dim: 2, state_dim: 2 };
-    let words = cdp_shared::wire::BatchLayout { count: settings.runtime.batch_transitions(), obs: 2, act: 2, state: 2 }.words();
+    let spec = settings.env.spec().unwrap();
+    let shape = BatchShape::of(&spec, settings.skills);
+    let n = settings.runtime.batch_transitions();
+    let layout = BatchLayout { count: n, obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let words = layout.words();
     let qos = settings.runtime.qos(words, 0);
     let publisher = ipc.batch_publisher(&ipc.transitions(&node, &qos).unwrap(), &qos).unwrap();
-    let n = settings.runtime.batch_transitions() as u32;
-    let old = BatchHeader { protocol: 1, ..BatchHeader::new(9, 0, 0, n, shape, Phase::Exploration) };
-    let wide = BatchHeader::new(9, 1, 0, n, BatchShape { obs_dim: 17, ..shape }, Phase::Exploration);
+    // A payload of n transitions at step t of skill z.
+    let rows = |t: u32, z: u32| {
+        let (o, a, st) = (vec![0.0; spec.obs_dim], vec![0.0; spec.act_dim], vec![0.0; spec.state_dim]);
+        let tr = TransitionRef { episode: 1 << 50, t, z, obs: &o, action: &a, next_obs: &o, state: &st, reward: 0.0 };
+        let mut payload = vec![0.0; words];
+        layout.write(&mut payload, std::iter::repeat_n(tr, n)).unwrap();
+        payload
+    };
+    let header = |seq: u64| BatchHeader::new(9, seq, 0, n as u32, shape, Phase::Exploration);
+    let good = rows(0, 0);
+    let rogues: Vec<(&str, BatchHeader, Vec<f32>)> = vec![
+        ("protocol", BatchHeader { protocol: 1, ..header(0) }, good.clone()),
+        ("obs_dim", BatchHeader { obs_dim: 17, ..header(0) }, good.clone()),
+        ("skills", BatchHeader { skills: settings.skills as u32 + 5, ..header(0) }, good.clone()),
+        ("length", header(0), good[..words - 1].to_vec()),
+        ("t", header(0), rows(spec.episode_len as u32, 0)),
+        ("z", header(0), rows(0, settings.skills as u32)),
+    ];
     // A publisher that has just joined may send before the learner's
     // subscriber has mapped its memory; what matters is that every batch
     // that does arrive is refused, so each is sent until the status counts it.
     let mut sent = 0u64;
-    for (i, header) in [old, wide].into_iter().enumerate() {
+    for (i, (reason, header, payload)) in rogues.iter().enumerate() {
         let start = std::time::Instant::now();
         loop {
-            let mut sample = publisher.loan_slice_uninit(words).unwrap().write_from_fn(|_| 0.0);
-            *sample.user_header_mut() = header;
+            let mut sample = publisher.loan_slice_uninit(payload.len()).unwrap().write_from_slice(payload);
+            *sample.user_header_mut() = *header;
             sample.send().unwrap();
             sent += 1;
             if watch.until(Duration::from_secs(3), |l| l.batches_refused > i as u64).is_ok() {
                 break;
             }
-            assert!(start.elapsed() < Duration::from_secs(40), "no rogue batch was refused in 40 s ({sent} sent): {:?}", watch.learner);
+            assert!(start.elapsed() < Duration::from_secs(40), "no rogue batch ({reason}) was refused in 40 s ({sent} sent): {:?}", watch.learner);
         }
     }
     let out = run.out.clone();
     let (ok, _, stderr) = run.finish().unwrap();
     drop(publisher); // only now: a publisher's undelivered samples go with it
     drop(node);
-    assert!(ok, "{stderr}");
+    assert!(ok, "the learner did not finish its run: {stderr}");
     let rt = Launched::json(&out, "runtime.json").unwrap();
     let refused = rt["batches_refused"].as_u64().unwrap();
-    assert!((2..=sent).contains(&refused), "{refused} refused of {sent} rogue batches sent: {rt}");
+    assert!((rogues.len() as u64..=sent).contains(&refused), "{refused} refused of {sent} rogue batches sent: {rt}");
+    let by: std::collections::BTreeMap<String, u64> = serde_json::from_value(rt["batches_refused_by"].clone()).map(|v: Vec<(String, u64)>| v.into_iter().collect()).unwrap();
     let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
-    assert!(log.contains(&format!("refused a transition batch: message of protocol version 1, this build speaks {}", cdp_shared::wire::PROTOCOL_VERSION)), "{log}");
-    assert!(log.contains("refused a transition batch: message with obs_dim 17, expected 2"), "{log}");
+    for (reason, ..) in &rogues {
+        assert!(by.get(*reason).is_some_and(|&n| n >= 1), "no refusal counted for {reason}: {rt}");
+        let lines = log.lines().filter(|l| l.contains(&format!("refused a transition batch ({reason})"))).count();
+        assert_eq!(lines, 1, "the cause {reason} was logged {lines} times, not once:\n{log}");
+    }
+    assert!(log.contains(&format!("message of protocol version 1, this build speaks {}", cdp_shared::wire::PROTOCOL_VERSION)), "{log}");
+    assert!(log.contains("message with obs_dim 17, expected 2"), "{log}");
+    assert!(log.contains(&format!("the run has K = {}", settings.skills)), "{log}");
 }
 
 /// With `backpressure = "drop_oldest"` actors never wait: a learner slower

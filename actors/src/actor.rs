@@ -90,7 +90,7 @@ impl Actor {
         let seed = settings.seed ^ (u64::from(id.actor) << 32 | u64::from(id.incarnation)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
         let envs = Envs::new(&settings.env, n, seed)?;
         let spec = envs.env.spec();
-        let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
+        let shape = BatchShape::of(spec, settings.skills);
         let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
         let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
         Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats, blocked: 0.0, settings })

@@ -4,6 +4,7 @@
 //! ```text
 //! cdp-learner resolve  -> OUT/config.toml (the whole configuration, checked)
 //! start  cdp record -> OUT/run.mcap (runtime.record), and wait until it listens
+//!        (restarted, it continues the log in OUT/run.1.mcap, run.2.mcap, ...)
 //! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
 //! loop:  status stream -> one progress line every few seconds
 //!        a process fails -> restart it (runtime.max_restarts); a learner with
@@ -47,6 +48,9 @@ pub struct RunArgs {
     /// `Some(bind)`: a person answers on the web labeler served there.
     pub human: Option<String>,
 }
+
+/// The exit status of a process whose command line was refused (clap's).
+const USAGE_ERROR: i32 = 2;
 
 /// One child process and its history.
 #[derive(Debug, Serialize)]
@@ -142,6 +146,10 @@ impl Proc {
         if self.binary == "cdp-actor" {
             args.extend(["--incarnation".into(), (self.first_incarnation as usize + self.restarts).to_string()]);
         }
+        if self.name == "recorder" && self.restarts > 0 {
+            // The log continues in its next segment (run.N.mcap); readers take them as one.
+            args.extend(["--segment".into(), self.restarts.to_string()]);
+        }
         if self.binary == "cdp-learner" && self.restarts > 0 {
             // Continue from its checkpoint and query journal (learner/src/serve.rs).
             args.extend(["--restart".into(), "--incarnation".into(), self.restarts.to_string()]);
@@ -191,6 +199,15 @@ impl Proc {
     /// After a failed `exit`: start it again if it may be restarted and has
     /// restarts left, else the error that ends the run (naming its log).
     pub(crate) fn restart_or_fail(&mut self, exit: ExitStatus, max_restarts: usize, out: &Path) -> Result<()> {
+        if exit.code() == Some(USAGE_ERROR) {
+            bail!(
+                "{} refused its command line ({}): a usage error, not restarted (it would fail the same way); the end of {}:\n{}",
+                self.name,
+                describe(exit),
+                self.log_path(out).display(),
+                self.log_tail(out, 15)
+            );
+        }
         if self.restartable && self.restarts < max_restarts {
             self.restarts += 1;
             tracing::warn!(name = %self.name, how = %describe(exit), restart = self.restarts, "a process ended early; restarting it");
@@ -236,7 +253,12 @@ struct Board {
     recorder: Option<RecorderStatus>,
     /// When each actor's (by id) and the labeler's (`None`) newest status came.
     heard: std::collections::BTreeMap<Option<u32>, Instant>,
+    /// When the learner's newest status came.
+    learner_heard: Option<Instant>,
 }
+
+/// Seconds without a learner status after which the progress line says so.
+const STALL_AFTER_S: f64 = 15.0;
 
 impl Board {
     fn line(&self, started: Instant, expected_actors: usize) -> String {
@@ -270,6 +292,9 @@ impl Board {
         if l.eval_needed > 0 && l.eval_episodes > 0 {
             s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);
         }
+        if let Some(silent) = self.learner_heard.map(|t| t.elapsed().as_secs_f64()).filter(|&t| t > STALL_AFTER_S) {
+            s += &format!(" | STALLED? no word from the learner for {silent:.0} s (stopped, or blocked: see logs/learner.log)");
+        }
         if let Some(r) = &self.recorder {
             s += &format!(" | log {:.1} MB", r.file_bytes as f64 / 1e6);
             if r.batches_missed > 0 {
@@ -282,7 +307,10 @@ impl Board {
     /// Take one status message; returns whether it was the recorder's.
     fn take(&mut self, bytes: &[u8]) -> bool {
         match wire::decode::<Status>(bytes) {
-            Ok(Status::Learner(l)) => self.learner = Some(l),
+            Ok(Status::Learner(l)) => {
+                self.learner_heard = Some(Instant::now());
+                self.learner = Some(l);
+            }
             Ok(Status::Actor(a)) => {
                 self.heard.insert(Some(a.actor), Instant::now());
                 self.actors.insert(a.actor, a);
@@ -428,6 +456,15 @@ pub fn resolve_config(config: &Path, sets: &[String], out: &Path) -> Result<Path
     Ok(path)
 }
 
+/// Every process of the run has ended: remove its iceoryx2 files from this machine.
+pub(crate) fn remove_run_files(ipc: RunIpc) {
+    let run = ipc.run().to_string();
+    match ipc.remove_run_files() {
+        Ok(n) => tracing::debug!(run, removed = n, "removed the run's iceoryx2 files"),
+        Err(e) => tracing::warn!(run, "could not remove the run's iceoryx2 files: {e:#}"),
+    }
+}
+
 /// Stop every child still running: SIGTERM, then SIGKILL after `grace`.
 pub(crate) fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
     for p in procs.iter() {
@@ -482,7 +519,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let mut procs = Vec::new();
     if settings.runtime.record {
         let log = out.join("run.mcap");
-        let mut recorder = proc("recorder".into(), "cdp", [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), false);
+        let mut recorder = proc("recorder".into(), "cdp", [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), true);
         start_recorder(&mut recorder, &out, &status, &mut board)?;
         procs.push(recorder);
     }
@@ -564,6 +601,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     let record = out.join("processes.json");
     std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
+    drop((status, node));
+    remove_run_files(ipc);
     let table = result?;
     eprintln!("{}", board.line(started, settings.runtime.actors));
     if settings.runtime.record {

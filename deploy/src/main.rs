@@ -88,6 +88,11 @@ enum Command {
         /// The log to write (replaced if it exists).
         #[arg(long, default_value = "run.mcap")]
         out: PathBuf,
+        /// Continue the log in its segment N (`run.N.mcap` beside OUT): what
+        /// `cdp run` asks of a recorder it restarts. Every reader takes the
+        /// segments as one log. 0 (default) starts a new log at OUT.
+        #[arg(long, default_value_t = 0)]
+        segment: u32,
     },
     /// What a run log holds: channels with counts and rates, time range, configuration, final figures.
     ///
@@ -257,7 +262,7 @@ fn run() -> Result<()> {
             Ok(())
         }
         Command::Replay { log, config, sets, out, speed } => runlog::replay::run(runlog::replay::ReplayArgs { log, config, sets, out, speed }),
-        Command::Record { config, run_id, out } => runlog::record::run(runlog::record::RecordArgs { config, run_id, out }),
+        Command::Record { config, run_id, out, segment } => runlog::record::run(runlog::record::RecordArgs { config, run_id, out, segment }),
         Command::Inspect { log, config, json } => {
             let report = runlog::inspect::report(&log)?;
             if json {

@@ -6,8 +6,9 @@
 //!                    buttons and keys (left / right / equal / skip), budget, queue, reward accuracy
 //! GET  /api/state    JSON: pending queries with their segments' states, answered, budget, rounds
 //! POST /api/answer   {"query": ID, "answer": "left" | "right" | "equal" | "skip"}
-//!                    200 taken | 400 malformed | 404 no such query | 409 answered already
+//!                    200 taken | 400 malformed (an array too) | 404 no such query | 409 answered already
 //!                    | 410 expired (the learner stopped waiting for it)
+//!                    | 413 a body over 64 KB | 408 a body not sent within 5 s
 //! ```
 //!
 //! The server runs on its own tokio runtime; the labeler loop (`serve.rs`)
@@ -128,6 +129,7 @@ impl Web {
             .route("/", get(page))
             .route("/api/state", get(state))
             .route("/api/answer", post(answer))
+            .layer(middleware::from_fn(read_body))
             .layer(middleware::from_fn_with_state(app.clone(), check_token))
             .with_state(app);
         runtime.spawn(async move {
@@ -238,6 +240,28 @@ async fn check_token(State(app): State<App>, UrlQuery(param): UrlQuery<TokenPara
     }
 }
 
+/// The largest request body the API takes (an answer is a few dozen bytes).
+const BODY_LIMIT: usize = 64 * 1024;
+/// How long a client may take to send the body it announced.
+const BODY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Read a request's whole body first, within [`BODY_LIMIT`] and
+/// [`BODY_TIMEOUT`]: a declared length over the limit gets 413 at once, a
+/// body that does not arrive in time 408, so no client holds the server.
+async fn read_body(request: Request, next: Next) -> Response {
+    let declared = request.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > BODY_LIMIT as u64) {
+        return refuse(StatusCode::PAYLOAD_TOO_LARGE, format!("a body of {} bytes; the API takes at most {BODY_LIMIT}", declared.unwrap_or(0)));
+    }
+    let (parts, body) = request.into_parts();
+    let bytes = match tokio::time::timeout(BODY_TIMEOUT, axum::body::to_bytes(body, BODY_LIMIT)).await {
+        Ok(Ok(bytes)) => bytes,
+        Ok(Err(e)) => return refuse(StatusCode::PAYLOAD_TOO_LARGE, format!("the body could not be read within {BODY_LIMIT} bytes: {e}")),
+        Err(_) => return refuse(StatusCode::REQUEST_TIMEOUT, format!("the body did not arrive within {} s", BODY_TIMEOUT.as_secs())),
+    };
+    next.run(Request::from_parts(parts, axum::body::Body::from(bytes))).await
+}
+
 async fn page() -> Html<&'static str> {
     Html(PAGE)
 }
@@ -289,6 +313,17 @@ async fn state(State(app): State<App>) -> Response {
     Json(body).into_response()
 }
 
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Array(_) => "array",
+        serde_json::Value::String(_) => "string",
+        serde_json::Value::Number(_) => "number",
+        serde_json::Value::Bool(_) => "boolean",
+        serde_json::Value::Null => "null",
+        serde_json::Value::Object(_) => "object",
+    }
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct AnswerBody {
@@ -296,10 +331,17 @@ struct AnswerBody {
     answer: Answer,
 }
 
-async fn answer(State(app): State<App>, body: Result<Json<AnswerBody>, axum::extract::rejection::JsonRejection>) -> Response {
-    let Json(body) = match body {
+async fn answer(State(app): State<App>, body: Result<Json<serde_json::Value>, axum::extract::rejection::JsonRejection>) -> Response {
+    const SEND: &str = "send {\"query\": ID, \"answer\": \"left\" | \"right\" | \"equal\" | \"skip\"}";
+    // Only the documented object: serde would also take a struct as an array ([15, "skip"]).
+    let body = match body {
+        Ok(Json(v @ serde_json::Value::Object(_))) => serde_json::from_value::<AnswerBody>(v),
+        Ok(Json(other)) => return refuse(StatusCode::BAD_REQUEST, format!("a JSON {}, not an object; {SEND}", json_kind(&other))),
+        Err(e) => return refuse(StatusCode::BAD_REQUEST, format!("{e}; {SEND}")),
+    };
+    let body = match body {
         Ok(b) => b,
-        Err(e) => return refuse(StatusCode::BAD_REQUEST, format!("{e}; send {{\"query\": ID, \"answer\": \"left\" | \"right\" | \"equal\" | \"skip\"}}")),
+        Err(e) => return refuse(StatusCode::BAD_REQUEST, format!("{e}; {SEND}")),
     };
     let mut b = app.board();
     if let Some(previous) = b.answered.get(&body.query) {
@@ -363,6 +405,8 @@ mod tests {
             ("{\"query\": 7}", 400, "answer"),
             ("{\"query\": 7, \"answer\": \"maybe\"}", 400, "unknown variant"),
             ("not json", 400, "send {"),
+            // serde's sequence form of a struct: not the documented object, and no label spent.
+            ("[7, \"skip\"]", 400, "not an object"),
             ("{\"query\": 99, \"answer\": \"left\"}", 404, "no pending query 99"),
         ] {
             let (got, text) = http(web.addr(), "POST", "/api/answer", body, None);
@@ -371,6 +415,21 @@ mod tests {
         }
         assert!(web.answers().is_empty(), "a refused answer reached the learner");
         assert_eq!(web.waiting(), 2);
+
+        // A body declared far larger than sent: 413 at once, not a hung connection.
+        let mut s = std::net::TcpStream::connect(web.addr()).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_secs(20))).unwrap();
+        write!(s, "POST /api/answer HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 10000000000\r\n\r\n{{\"query\": 7, \"answer\": \"left\"}}").unwrap();
+        let mut reply = [0u8; 12];
+        s.read_exact(&mut reply).unwrap();
+        assert_eq!(&reply[9..12], b"413", "{}", String::from_utf8_lossy(&reply));
+        // A short declared length whose body never comes: 408 after the read timeout.
+        let mut s = std::net::TcpStream::connect(web.addr()).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_secs(20))).unwrap();
+        write!(s, "POST /api/answer HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 40\r\n\r\n{{\"query\"").unwrap();
+        s.read_exact(&mut reply).unwrap();
+        assert_eq!(&reply[9..12], b"408", "{}", String::from_utf8_lossy(&reply));
+        assert_eq!(web.waiting(), 2, "a refused request took a query");
 
         assert_eq!(http(web.addr(), "POST", "/api/answer", "{\"query\": 8, \"answer\": \"right\"}", None).0, 200);
         let (code, text) = http(web.addr(), "POST", "/api/answer", "{\"query\": 8, \"answer\": \"left\"}", None);

@@ -476,8 +476,68 @@ impl RunConfig {
         self.teacher.validate().map_err(anyhow::Error::msg)?;
         self.runtime.validate()?;
         self.network.validate(self.runtime.actors)?;
+        self.check_memory(machine_memory_bytes())
+    }
+
+    /// Refuse sizes this machine (`available` bytes) cannot hold, naming the
+    /// field that asks the most, before anything is allocated. An estimate
+    /// of the largest allocations (the replay buffers, the networks with
+    /// their gradients and Adam moments, the discriminator's states), in
+    /// floating point so that no size overflows.
+    pub fn check_memory(&self, available: f64) -> Result<()> {
+        let spec = self.env.spec()?;
+        let (s, k) = (&self.schedule, self.skills as f64);
+        let (obs, act, state) = (spec.obs_dim as f64, spec.act_dim as f64, spec.state_dim as f64);
+        let per_env_episodes = (spec.episode_len * s.num_envs) as f64;
+        let replay = |steps: u64| (s.replay_capacity as f64).min(steps as f64 + per_env_episodes);
+        // A row: s, s', a, the state, reward, episode, t, z and a spare word or two.
+        let row = 4.0 * (2.0 * obs + act + state + 8.0);
+        // Weights, gradients and two Adam moments: 4 copies of 4 bytes per parameter.
+        let net = |input: f64, hidden: &[i64], output: f64| {
+            let mut dims = vec![input];
+            dims.extend(hidden.iter().map(|&h| h as f64));
+            dims.push(output);
+            16.0 * dims.windows(2).map(|w| (w[0] + 1.0) * w[1]).sum::<f64>()
+        };
+        let sac = |c: &crate::sac::SacConfig, input: f64| net(input, &c.hidden, 2.0 * act) + 4.0 * net(input + act, &c.hidden, 1.0);
+        let needs = [
+            ("the replay buffers (schedule.replay_capacity, at most the phase's steps)", (replay(s.explore_steps) + replay(s.skill_steps)) * row),
+            ("explore_sac.hidden", sac(&self.explore_sac, obs)),
+            ("skill_sac.hidden", sac(&self.skill_sac, obs + k)),
+            ("reward_model.hidden", self.reward_model.ensemble as f64 * net(obs + act, &self.reward_model.hidden, 1.0)),
+            ("discriminator.hidden", 2.0 * net(state.max(obs), &self.discriminator.hidden, self.discriminator.code_dim as f64)),
+            ("density.hidden", 2.0 * net(state.max(obs), &self.density.hidden, 2.0 * self.density.latent as f64)),
+            ("discovery.max_states", 4.0 * state.max(obs) * self.discovery.max_states as f64),
+        ];
+        let total: f64 = needs.iter().map(|n| n.1).sum();
+        if total > available {
+            let (field, most) = needs.iter().copied().fold(("", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            bail!(
+                "this configuration needs about {} of memory, {} of it for {field}; this machine has {}: make it smaller",
+                human_bytes(total),
+                human_bytes(most),
+                human_bytes(available)
+            );
+        }
         Ok(())
     }
+}
+
+/// This machine's memory in bytes (MemTotal; a generous guess if unreadable).
+fn machine_memory_bytes() -> f64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| m.lines().find_map(|l| l.strip_prefix("MemTotal:").and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())))
+        .map_or(1e15, |kb| kb * 1024.0)
+}
+
+fn human_bytes(b: f64) -> String {
+    let units = ["B", "KB", "MB", "GB", "TB", "PB", "EB"];
+    let i = ((b.max(1.0).log10() / 3.0).floor() as usize).min(units.len() - 1);
+    if b >= 1e21 {
+        return format!("{b:.1e} bytes");
+    }
+    format!("{:.1} {}", b / 10f64.powi(3 * i as i32), units[i])
 }
 
 /// The fields in which two configurations differ, one `field: a -> b` per line.
@@ -519,6 +579,26 @@ mod tests {
         assert!(e.contains("no field 'schedule.explor'") && e.contains("explore_steps"), "{e}");
         let e = format!("{:#}", c.with_overrides(&["preference.beta=2".into()]).unwrap_err());
         assert!(e.contains("beta 2"), "{e}");
+    }
+
+    #[test]
+    fn sizes_this_machine_cannot_hold_are_refused_naming_the_field() {
+        let c = |text: &str| RunConfig::from_toml(text, "t").unwrap_or_else(|e| panic!("{e:#}"));
+        // The shipped sizes fit in 4 GB, HalfCheetah's full schedule too.
+        c("").check_memory(4e9).unwrap();
+        c("[env]\nname = \"half_cheetah\"\n").check_memory(4e9).unwrap();
+        // Refused when read (against this machine's memory), naming the field.
+        let refused = |text: &str, field: &str| {
+            let e = format!("{:#}", RunConfig::from_toml(text, "t").unwrap_err());
+            assert!(e.contains(field) && e.contains("of memory") && e.contains("this machine has"), "{text}: {e}");
+        };
+        refused("[schedule]\nexplore_steps = 1000000000000\nreplay_capacity = 1000000000000\n", "replay_capacity");
+        refused("[schedule]\nskill_steps = 9223372036854775807\nreplay_capacity = 9223372036854775807\n", "replay_capacity");
+        refused("[density]\nhidden = [9223372036854775807]\n", "density.hidden");
+        refused("[skill_sac]\nhidden = [1000000, 1000000]\n", "skill_sac.hidden");
+        refused("[reward_model]\nensemble = 1000000\n", "reward_model.hidden");
+        // A capacity beyond the run's steps costs nothing: the buffers hold at most the phase's steps.
+        c("[schedule]\nreplay_capacity = 1000000000000\n").check_memory(4e9).unwrap();
     }
 
     #[test]

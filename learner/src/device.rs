@@ -89,6 +89,15 @@ pub struct DeviceReport {
 }
 
 /// Probe libtorch and run one small computation on `choice`'s device.
+/// Set up libtorch for a run of `config`: CPU tuning, the device it names
+/// (refused if absent), and its matmul precision; returns (device, bf16 inputs).
+pub fn prepare(config: &crate::config::RunConfig) -> Result<(Device, bool)> {
+    crate::cpu::tune_for_tensors();
+    let device = config.device.parse::<DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
+    let bf16 = crate::cpu::apply_matmul(config.matmul, device)?;
+    Ok((device, bf16))
+}
+
 pub fn report(choice: DeviceChoice) -> Result<DeviceReport> {
     let device = choice.resolve()?;
     let a = Tensor::randn([256, 256], (Kind::Float, Device::Cpu));

@@ -19,13 +19,15 @@
 //! - Both: `discrim_acc`, the accuracy of argmax_z q(s|z) on the skills' final
 //!   states (and on every visited state, `discrim_acc_all_steps`).
 
+use std::time::Instant;
+
 use anyhow::{ensure, Context, Result};
 use cdp_shared::env::nav2d::{TrueRegion, REGION_GRID};
 use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::cdp::Learner;
+use crate::cdp::{Event, Learner, Progress};
 
 /// Centroids at least this far apart count as distinct skills.
 const DISTINCT: f64 = 0.1;
@@ -33,6 +35,66 @@ const DISTINCT: f64 = 0.1;
 pub const STANDING: f64 = 0.05;
 /// HalfCheetah: mean x-velocities more than this apart are distinct speeds (m/s).
 pub const DISTINCT_SPEED: f64 = 0.3;
+
+/// What a run reports when it ends (eval.json), in-process or served.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub eval: EvalReport,
+    pub progress: Progress,
+    pub events: Vec<Event>,
+    pub wall_seconds: f64,
+    /// (env step, true return) of every finished training episode, per phase:
+    /// the learning curves. Absent in reports of older versions.
+    #[serde(default)]
+    pub returns: TrainingReturns,
+    /// The resolved configuration the run trained with, every field explicit
+    /// (TOML, the text `cdp-learner resolve` writes: save it to rerun). Absent
+    /// in reports of older versions.
+    #[serde(default)]
+    pub config: Option<String>,
+}
+
+impl RunSummary {
+    /// The report of `learner`'s finished run, evaluated as `eval`, started at `start`.
+    pub fn of(learner: &Learner, eval: EvalReport, start: Instant) -> Self {
+        Self {
+            eval,
+            progress: learner.progress(),
+            events: learner.history().to_vec(),
+            wall_seconds: start.elapsed().as_secs_f64(),
+            returns: TrainingReturns::of(learner),
+            config: Some(learner.config().to_toml()),
+        }
+    }
+
+    /// Write the report as `dir/eval.json`; returns its text.
+    pub fn write(&self, dir: &std::path::Path) -> Result<String> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join("eval.json");
+        let text = serde_json::to_string_pretty(self)?;
+        std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+        Ok(text)
+    }
+}
+
+/// The seed of the evaluation's episodes: the run's seed, moved away from
+/// the seeds its training envs use.
+pub fn eval_seed(config: &crate::config::RunConfig) -> u64 {
+    config.seed.wrapping_add(1_000_003)
+}
+
+/// The true return of each training episode, by the phase's env step at its end.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TrainingReturns {
+    pub exploration: Vec<(u64, f64)>,
+    pub skill_learning: Vec<(u64, f64)>,
+}
+
+impl TrainingReturns {
+    pub fn of(learner: &Learner) -> Self {
+        Self { exploration: learner.explore_returns().to_vec(), skill_learning: learner.skill_returns().to_vec() }
+    }
+}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SkillEval {
@@ -453,7 +515,7 @@ mod tests {
                 nav2d: None,
                 half_cheetah: None,
             };
-            (format!("{env}_{method}"), crate::inproc::RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None })
+            (format!("{env}_{method}"), RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None })
         };
         let runs = [run("nav2d", "cdp", -50.0), run("nav2d", "cdp", -60.0), run("half_cheetah", "cdp", 80.0), run("nav2d", "smm", -140.0)];
         let text = comparison(&runs);
@@ -497,7 +559,7 @@ mod tests {
 
 /// One line per run, then the exploration return of each method on each env
 /// averaged over its runs: what `cdp-learner report` prints.
-pub fn comparison(runs: &[(String, crate::inproc::RunSummary)]) -> String {
+pub fn comparison(runs: &[(String, RunSummary)]) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     let mut s = format!(
         "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}\n",

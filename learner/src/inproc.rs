@@ -21,55 +21,11 @@ use cdp_shared::teacher::Teacher;
 use cdp_shared::wire::EpisodeTag;
 use serde::{Deserialize, Serialize};
 
-use crate::cdp::{Event, Learner, Phase, Progress};
+use crate::cdp::{Learner, Phase, Progress};
 use crate::config::RunConfig;
-use crate::eval::{evaluate, EvalReport};
+use crate::eval::{eval_seed, evaluate};
+pub use crate::eval::{RunSummary, TrainingReturns};
 use crate::replay::Transition;
-
-/// What the in-process run reports when it ends.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct RunSummary {
-    pub eval: EvalReport,
-    pub progress: Progress,
-    pub events: Vec<Event>,
-    pub wall_seconds: f64,
-    /// (env step, true return) of every finished training episode, per phase:
-    /// the learning curves. Absent in reports of older versions.
-    #[serde(default)]
-    pub returns: TrainingReturns,
-    /// The resolved configuration the run trained with, every field explicit
-    /// (TOML, the text `cdp-learner resolve` writes: save it to rerun). Absent
-    /// in reports of older versions.
-    #[serde(default)]
-    pub config: Option<String>,
-}
-
-impl RunSummary {
-    /// The report of `learner`'s finished run, evaluated as `eval`, started at `start`.
-    pub fn of(learner: &Learner, eval: EvalReport, start: Instant) -> Self {
-        Self {
-            eval,
-            progress: learner.progress(),
-            events: learner.history().to_vec(),
-            wall_seconds: start.elapsed().as_secs_f64(),
-            returns: TrainingReturns::of(learner),
-            config: Some(learner.config().to_toml()),
-        }
-    }
-}
-
-/// The true return of each training episode, by the phase's env step at its end.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct TrainingReturns {
-    pub exploration: Vec<(u64, f64)>,
-    pub skill_learning: Vec<(u64, f64)>,
-}
-
-impl TrainingReturns {
-    pub fn of(learner: &Learner) -> Self {
-        Self { exploration: learner.explore_returns().to_vec(), skill_learning: learner.skill_returns().to_vec() }
-    }
-}
 
 /// How to run, besides the configuration.
 #[derive(Debug, Clone, Default)]
@@ -177,9 +133,7 @@ impl Rollout {
 /// `progress_every` seconds.
 pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Progress, Phase)) -> Result<Option<RunSummary>> {
     let start = Instant::now();
-    crate::cpu::tune_for_tensors();
-    let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
-    crate::cpu::apply_matmul(config.matmul, device)?;
+    let (device, _) = crate::device::prepare(&config)?;
     if config.threads > 0 {
         tch::set_num_threads(config.threads);
     }
@@ -234,12 +188,10 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
             progress(&p, phase);
         }
     }
-    let eval = evaluate(&learner, config.seed.wrapping_add(1_000_003))?;
+    let eval = evaluate(&learner, eval_seed(&config))?;
     let summary = RunSummary::of(&learner, eval, start);
     if let Some(dir) = &options.out_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let path = dir.join("eval.json");
-        std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+        summary.write(dir)?;
     }
     Ok(Some(summary))
 }

@@ -12,11 +12,13 @@
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
 //! - [`config`]: the run configuration file.
 //! - [`profile`]: where the learner's time goes, per phase and part.
+//! - [`query_book`]: the preference queries out with a teacher, their ids, budget and expiry.
 //! - [`row_cache`]: r_hat and log q per buffer row, computed once per model version.
 //! - [`region`]: the preferred region S_hat (r_hat normalised over reference states, above beta).
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
+//! - [`serve`]: the learner process of a multi-process run (intake, evaluation episodes, ports, status).
 //! - [`threads`]: the served learner's libtorch threads, from the actors' CPU use.
 //! - [`vqvae`]: the VQ-VAE skill discriminator q_phi.
 
@@ -39,6 +41,7 @@ pub mod reward_model;
 pub mod reward_scale;
 pub mod row_cache;
 pub mod sac;
+pub mod query_book;
 pub mod serve;
 pub mod threads;
 pub mod vqvae;

@@ -26,6 +26,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use iceoryx2::node::NodeView;
 pub use iceoryx2::port::publisher::Publisher;
+pub use iceoryx2::node::Node;
 pub use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -147,6 +148,34 @@ impl RunIpc {
         })
         .map_err(iox)
         .with_context(|| format!("listing the iceoryx2 nodes of run {}", self.run))?;
+        Ok(removed)
+    }
+
+    /// Remove what the run leaves on this machine once every process of it
+    /// has ended: its folder `/tmp/cdp_iox2/<run>/` and its iceoryx2 files in
+    /// /dev/shm (`cdp_<run>_<40 hex>_...`). Does nothing while a node of the
+    /// run is alive (its processes still use them); returns the entries removed.
+    pub fn remove_run_files(self) -> Result<usize> {
+        self.cleanup_dead_nodes()?;
+        if !self.live_nodes()?.is_empty() {
+            return Ok(0);
+        }
+        let prefix = format!("cdp_{}_", self.run);
+        let mut removed = 0;
+        let shm = std::fs::read_dir("/dev/shm").context("listing /dev/shm")?;
+        for entry in shm.flatten() {
+            let name = entry.file_name().to_string_lossy().to_string();
+            // The prefix, then iceoryx2's 40-hex-digit hash and '_': never another run's (ids may share a prefix).
+            let ours = name.strip_prefix(&prefix).is_some_and(|rest| rest.len() > 41 && rest.as_bytes()[40] == b'_' && rest[..40].bytes().all(|b| b.is_ascii_hexdigit()));
+            if ours && std::fs::remove_file(entry.path()).is_ok() {
+                removed += 1;
+            }
+        }
+        let root = format!("/tmp/cdp_iox2/{}", self.run);
+        drop(self);
+        if std::fs::remove_dir_all(&root).is_ok() {
+            removed += 1;
+        }
         Ok(removed)
     }
 

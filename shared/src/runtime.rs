@@ -178,8 +178,11 @@ pub struct LearnerStatus {
     pub policy_lag_max: u64,
     /// Batches lost to drop_oldest (gaps in the actors' sequence numbers).
     pub batches_lost: u64,
-    /// Batches refused for another protocol version or other shapes.
+    /// Batches refused (another protocol version, other shapes or skill
+    /// count, a payload of the wrong length, t or z out of range).
     pub batches_refused: u64,
+    /// (reason, batches) of every cause of refusal seen.
+    pub batches_refused_by: Vec<(String, u64)>,
     /// Batches of an earlier phase, ignored.
     pub batches_stale: u64,
     /// Transitions that did not follow their episode (after a loss or a restart), ignored.

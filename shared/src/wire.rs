@@ -33,7 +33,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use schemars::JsonSchema;
 
 /// Version of every message layout in this module; bump on any change.
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 
 /// Where a run is; the learner decides, the actors follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
@@ -74,12 +74,20 @@ impl fmt::Display for Phase {
     }
 }
 
-/// Shapes of one kind of transition, from the env's spec.
+/// Shapes of one kind of transition, from the env's spec, and the run's
+/// skill count K (every z is below it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BatchShape {
     pub obs_dim: u32,
     pub act_dim: u32,
     pub state_dim: u32,
+    pub skills: u32,
+}
+
+impl BatchShape {
+    pub fn of(spec: &crate::env::EnvSpec, skills: usize) -> Self {
+        Self { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32, skills: skills as u32 }
+    }
 }
 
 /// The fixed part of a transition batch (the iceoryx2 user header).
@@ -102,6 +110,8 @@ pub struct BatchHeader {
     pub phase: u32,
     /// Restarts of this actor id before this process (its episodes are new).
     pub incarnation: u32,
+    /// The run's skill count K the actor was started with.
+    pub skills: u32,
 }
 
 /// Why a message was refused.
@@ -128,6 +138,19 @@ impl fmt::Display for WireError {
 
 impl std::error::Error for WireError {}
 
+impl WireError {
+    /// A short name of the cause, for counting refusals by reason.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Self::Protocol { .. } => "protocol",
+            Self::Shape { what, .. } => what,
+            Self::Length { .. } => "length",
+            Self::Checksum { .. } => "checksum",
+            Self::Decode(_) => "decode",
+        }
+    }
+}
+
 impl BatchHeader {
     pub fn new(actor: u32, seq: u64, policy_version: u64, count: u32, shape: BatchShape, phase: Phase) -> Self {
         Self {
@@ -141,6 +164,7 @@ impl BatchHeader {
             state_dim: shape.state_dim,
             phase: phase.code(),
             incarnation: 0,
+            skills: shape.skills,
         }
     }
 
@@ -149,7 +173,12 @@ impl BatchHeader {
         if self.protocol != PROTOCOL_VERSION {
             return Err(WireError::Protocol { got: self.protocol, expected: PROTOCOL_VERSION });
         }
-        for (what, got, expected) in [("obs_dim", self.obs_dim, shape.obs_dim), ("act_dim", self.act_dim, shape.act_dim), ("state_dim", self.state_dim, shape.state_dim)] {
+        for (what, got, expected) in [
+            ("obs_dim", self.obs_dim, shape.obs_dim),
+            ("act_dim", self.act_dim, shape.act_dim),
+            ("state_dim", self.state_dim, shape.state_dim),
+            ("skills", self.skills, shape.skills),
+        ] {
             if got != expected {
                 return Err(WireError::Shape { what, got, expected });
             }
@@ -482,8 +511,9 @@ impl LogRecord for BatchHeader {
         ("state_dim", "u32"),
         ("phase", "u32"),
         ("incarnation", "u32"),
+        ("skills", "u32"),
     ];
-    const BYTES: usize = 48;
+    const BYTES: usize = 52;
 
     fn put(&self, out: &mut Vec<u8>) {
         for w in [self.protocol, self.actor] {
@@ -492,12 +522,18 @@ impl LogRecord for BatchHeader {
         for w in [self.seq, self.policy_version] {
             out.extend_from_slice(&w.to_le_bytes());
         }
-        for w in [self.count, self.obs_dim, self.act_dim, self.state_dim, self.phase, self.incarnation] {
+        for w in [self.count, self.obs_dim, self.act_dim, self.state_dim, self.phase, self.incarnation, self.skills] {
             out.extend_from_slice(&w.to_le_bytes());
         }
     }
 
     fn take(bytes: &[u8]) -> Result<Self, WireError> {
+        need(bytes, 4, "transition batch")?;
+        // The layout after the version is that version's: refuse others first.
+        let protocol = u32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+        if protocol != PROTOCOL_VERSION {
+            return Err(WireError::Protocol { got: protocol, expected: PROTOCOL_VERSION });
+        }
         need(bytes, Self::BYTES, "transition batch")?;
         let mut r = Le(bytes);
         Ok(Self {
@@ -511,6 +547,7 @@ impl LogRecord for BatchHeader {
             state_dim: r.u32(),
             phase: r.u32(),
             incarnation: r.u32(),
+            skills: r.u32(),
         })
     }
 }
@@ -741,13 +778,18 @@ mod tests {
     fn log_records_round_trip_and_match_their_field_lists() {
         assert_eq!(field_bytes(BatchHeader::FIELDS), BatchHeader::BYTES);
         assert_eq!(field_bytes(PolicyHeader::FIELDS), PolicyHeader::BYTES);
-        let mut b = BatchHeader::new(3, u64::MAX - 1, 9, 2, BatchShape { obs_dim: 2, act_dim: 1, state_dim: 3 }, Phase::Evaluation);
+        let mut b = BatchHeader::new(3, u64::MAX - 1, 9, 2, BatchShape { obs_dim: 2, act_dim: 1, state_dim: 3, skills: 7 }, Phase::Evaluation);
         b.incarnation = 4;
         let rec = b.record(&[1.5, -2.0]);
         assert_eq!(rec.len(), BatchHeader::BYTES + 8);
-        // The documented offsets: seq at 8, incarnation last.
+        // The documented offsets: seq at 8, incarnation then skills last.
         assert_eq!(u64::from_le_bytes(rec[8..16].try_into().unwrap()), u64::MAX - 1);
         assert_eq!(u32::from_le_bytes(rec[44..48].try_into().unwrap()), 4);
+        assert_eq!(u32::from_le_bytes(rec[48..52].try_into().unwrap()), 7);
+        // A record of another version is refused before its layout is trusted.
+        let mut older = rec.clone();
+        older[0..4].copy_from_slice(&5u32.to_le_bytes());
+        assert_eq!(BatchHeader::split_record(&older).unwrap_err().reason(), "protocol");
         assert_eq!(BatchHeader::split_record(&rec).unwrap(), (b, vec![1.5, -2.0]));
         let shape = PolicyShape { dims: vec![3, 4, 2], act_dim: 1, log_std_min: -5.0, log_std_max: 2.0 };
         let w: Vec<f32> = (0..shape.words()).map(|i| i as f32 * 0.5).collect();
@@ -762,7 +804,7 @@ mod tests {
 
     #[test]
     fn batches_round_trip_exactly_and_bad_headers_are_named() {
-        let shape = BatchShape { obs_dim: 2, act_dim: 1, state_dim: 3 };
+        let shape = BatchShape { obs_dim: 2, act_dim: 1, state_dim: 3, skills: 10 };
         let header = BatchHeader::new(3, 7, 11, 2, shape, Phase::SkillLearning);
         let layout = header.layout();
         assert_eq!(layout.words(), 2 * 4 + 2 * (2 + 1 + 2 + 3 + 1));
@@ -785,6 +827,8 @@ mod tests {
         assert_eq!(old.check(shape).unwrap_err().to_string(), format!("message of protocol version 0, this build speaks {PROTOCOL_VERSION}"));
         let other = BatchShape { obs_dim: 17, ..shape };
         assert_eq!(header.check(other).unwrap_err().to_string(), "message with obs_dim 2, expected 17");
+        let more_skills = BatchShape { skills: 20, ..shape };
+        assert_eq!(header.check(more_skills).unwrap_err().reason(), "skills");
         assert!(layout.read(&payload[1..], 0).unwrap_err().to_string().contains("payload of"));
         let short = TransitionRef { obs: &[0.0], ..trs[0] };
         assert!(layout.write(&mut payload, [short, trs[1]].into_iter()).unwrap_err().to_string().contains("obs length 1"));

@@ -72,7 +72,7 @@ fn publish(config: &Path, run: &str, n: usize, bridge: bool) -> Result<()> {
     }
     publisher.update_connections().map_err(iox)?;
     let source: Vec<f32> = (0..words).map(|i| i as f32).collect();
-    let shape = BatchShape { obs_dim: layout.obs as u32, act_dim: layout.act as u32, state_dim: layout.state as u32 };
+    let shape = BatchShape { obs_dim: layout.obs as u32, act_dim: layout.act as u32, state_dim: layout.state as u32, skills: 10 };
     let send = |part: u32, seq: u64| -> Result<usize> {
         let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
         *s.user_header_mut() = BatchHeader::new(part, seq, 0, layout.count as u32, shape, Phase::Exploration);

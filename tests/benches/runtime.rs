@@ -95,7 +95,7 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
         std::thread::sleep(Duration::from_millis(1));
     }
     publisher.update_connections().map_err(iox)?;
-    let shape = BatchShape { obs_dim: 17, act_dim: 6, state_dim: 18 };
+    let shape = BatchShape { obs_dim: 17, act_dim: 6, state_dim: 18, skills: 10 };
     let send = |part: u32, seq: u64| -> Result<()> {
         let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
         *s.user_header_mut() = BatchHeader::new(part, seq, 0, transitions as u32, shape, Phase::Exploration);

@@ -27,6 +27,10 @@ pub struct Report {
     pub file_bytes: u64,
     pub complete: bool,
     pub warning: Option<String>,
+    /// Files the log came in (`run.mcap`, `run.1.mcap`, ...: a recorder restarted).
+    pub segments: usize,
+    /// How each earlier segment ended, when its recorder was killed.
+    pub segment_notes: Vec<String>,
     pub run: BTreeMap<String, String>,
     pub start_ns: u64,
     pub end_ns: u64,
@@ -80,6 +84,8 @@ pub fn report(path: &Path) -> Result<Report> {
         file_bytes: log.file_bytes,
         complete: log.complete,
         warning: log.warning(path),
+        segments: log.segments,
+        segment_notes: log.segment_notes.clone(),
         run: log.metadata.get(RUN_METADATA).cloned().unwrap_or_default(),
         start_ns: if log.messages > 0 { start } else { 0 },
         end_ns: end,
@@ -97,6 +103,12 @@ pub fn print(r: &Report, with_config: bool) {
     println!("{}: {:.1} MB, {} messages over {:.1} s{}", r.path, r.file_bytes as f64 / 1e6, r.messages, r.seconds, if r.complete { "" } else { " (not finished)" });
     if let Some(w) = &r.warning {
         println!("warning: {w}");
+    }
+    if r.segments > 1 {
+        println!("in {} segments (the recorder was restarted {} times):", r.segments, r.segments - 1);
+        for note in &r.segment_notes {
+            println!("  {note}");
+        }
     }
     let get = |k: &str| r.run.get(k).map_or("?", String::as_str);
     println!("run {} (protocol {}, cdp {}), started {}", get("run_id"), get("protocol"), get("cdp_version"), time_of(r.run.get("started_unix_ns")));

@@ -27,6 +27,10 @@
 //! little-endian header (`wire::LogRecord::FIELDS`) then the `f32` payload
 //! exactly as it travelled over shared memory.
 //!
+//! A run's log may come in segments: `run.mcap`, then `run.1.mcap`,
+//! `run.2.mcap`, ... when `cdp run` restarted a recorder that died. Every
+//! reader ([`read::scan`]) takes the segments of a run as one log, in order.
+//!
 //! - [`write`]: the log writer (channels, metadata, flushes, finish).
 //! - [`read`]: reading a log back, also one whose recorder was killed.
 //! - [`record`]: the recorder process.
@@ -45,6 +49,34 @@ use cdp_shared::runtime::{ActorStatus, LabelerStatus, LearnerStatus, RecorderSta
 use cdp_shared::wire::{self, BatchHeader, Control, DiscoveryRound, LabelerMsg, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RegionSnapshot, RewardRound};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+
+/// Segment `n` of the log `base`: `base` itself for 0, else `STEM.n.EXT`
+/// beside it (`run.mcap` -> `run.1.mcap`).
+pub fn segment_path(base: &std::path::Path, n: u32) -> std::path::PathBuf {
+    if n == 0 {
+        return base.to_path_buf();
+    }
+    let stem = base.file_stem().map_or("run".into(), |s| s.to_string_lossy().to_string());
+    let name = match base.extension() {
+        Some(ext) => format!("{stem}.{n}.{}", ext.to_string_lossy()),
+        None => format!("{stem}.{n}"),
+    };
+    base.with_file_name(name)
+}
+
+/// The segments of the log `base` that exist, in order: `base`, then
+/// `STEM.1.EXT`, `STEM.2.EXT`, ... up to the first missing one.
+pub fn segments(base: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = vec![base.to_path_buf()];
+    for n in 1.. {
+        let next = segment_path(base, n);
+        if !next.exists() {
+            break;
+        }
+        out.push(next);
+    }
+    out
+}
 
 /// The MCAP profile of our logs.
 pub const PROFILE: &str = "cdp";
@@ -252,5 +284,25 @@ mod tests {
                 assert_eq!(last["offset"].as_u64().unwrap() + width, doc["header_bytes"].as_u64().unwrap());
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod segment_tests {
+    use super::*;
+
+    #[test]
+    fn segments_are_named_after_the_base_and_found_in_order() {
+        let dir = std::env::temp_dir().join(format!("cdp-segments-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let base = dir.join("run.mcap");
+        assert_eq!(segment_path(&base, 0), base);
+        assert_eq!(segment_path(&base, 2), dir.join("run.2.mcap"));
+        for p in [&base, &dir.join("run.1.mcap"), &dir.join("run.2.mcap"), &dir.join("run.4.mcap")] {
+            std::fs::write(p, b"").unwrap();
+        }
+        // run.4 follows a missing run.3: not a segment of this log.
+        assert_eq!(segments(&base), vec![base.clone(), dir.join("run.1.mcap"), dir.join("run.2.mcap")]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -9,6 +9,10 @@
 //! every message before that point and says so in [`LogEnd::problem`]; a
 //! file that is not MCAP, or holds no readable message at all, is an error
 //! naming the file and what is wrong.
+//!
+//! A log in segments (`run.mcap`, `run.1.mcap`, ...: a recorder restarted)
+//! is read as one: each segment in turn, the problems of all but the last
+//! (the killed recorder's tail) kept as notes.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -46,8 +50,13 @@ pub struct LogEnd {
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Channels by topic: (schema name, message encoding).
     pub channels: BTreeMap<String, (String, String)>,
-    /// Bytes of the file.
+    /// Bytes of the file (of every segment).
     pub file_bytes: u64,
+    /// Segments read.
+    pub segments: usize,
+    /// How each earlier segment ended when not finished (its recorder was
+    /// killed and a new one continued in the next segment).
+    pub segment_notes: Vec<String>,
 }
 
 impl LogEnd {
@@ -63,9 +72,51 @@ impl LogEnd {
     }
 }
 
-/// Read every message of `path` in file order, calling `on` for each; metadata
-/// and channels are collected. `on` may stop the scan early by returning `Ok(false)`.
+/// Read every message of the log `path` (all its segments) in file order,
+/// calling `on` for each; metadata and channels are collected. `on` may stop
+/// the scan early by returning `Ok(false)`.
 pub fn scan(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogEnd> {
+    let files = super::segments(path);
+    let mut total = LogEnd::default();
+    for (i, file) in files.iter().enumerate() {
+        let last = i + 1 == files.len();
+        let mut stopped = false;
+        let end = match scan_file(file, |m| {
+            let go = on(m)?;
+            stopped = !go;
+            Ok(go)
+        }) {
+            Ok(end) => end,
+            // A later segment whose recorder died at once: nothing of it to read.
+            Err(e) if i > 0 => {
+                total.segment_notes.push(format!("{e:#}"));
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
+        total.segments += 1;
+        total.messages += end.messages;
+        total.file_bytes += end.file_bytes;
+        total.metadata.extend(end.metadata);
+        total.channels.extend(end.channels);
+        total.complete = end.complete;
+        if last || stopped {
+            total.problem = end.problem;
+        } else if !end.complete || end.problem.is_some() {
+            total.segment_notes.push(match end.problem {
+                Some(p) => format!("{} ended early ({p}); the log continues in the next segment", file.display()),
+                None => format!("{} has no summary; the log continues in the next segment", file.display()),
+            });
+        }
+        if stopped {
+            break;
+        }
+    }
+    Ok(total)
+}
+
+/// [`scan`] of one file.
+fn scan_file(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogEnd> {
     let mut file = File::open(path).with_context(|| format!("opening the run log {}", path.display()))?;
     let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
     let mut head = [0u8; 8];

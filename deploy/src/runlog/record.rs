@@ -34,7 +34,10 @@ use super::{PolicyInfo, Topic};
 pub struct RecordArgs {
     pub config: PathBuf,
     pub run_id: String,
+    /// The log (its first segment).
     pub out: PathBuf,
+    /// The segment to write: 0 `out` itself, n `out`'s `STEM.n.EXT`.
+    pub segment: u32,
 }
 
 /// Seconds the recorder keeps listening after the learner said stop.
@@ -70,8 +73,10 @@ struct Counters {
 }
 
 impl Counters {
-    fn batch(&mut self, actor: u32, incarnation: u32, seq: u64) {
-        let next = self.next_seq.entry((actor, incarnation)).or_insert(0);
+    /// `continued`: an earlier segment's recorder saw the batches before, so
+    /// each sequence counts from the first batch seen here.
+    fn batch(&mut self, actor: u32, incarnation: u32, seq: u64, continued: bool) {
+        let next = self.next_seq.entry((actor, incarnation)).or_insert(if continued { seq } else { 0 });
         if seq > *next {
             self.batches_missed += seq - *next;
         }
@@ -98,8 +103,15 @@ pub fn run(args: RecordArgs) -> Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let mut log = LogWriter::create(&args.out, &RunInfo { run_id: args.run_id.clone(), config })?;
-    tracing::info!(run = %args.run_id, out = %args.out.display(), "recording");
+    if args.segment == 0 {
+        // A new log: later segments beside it belong to an earlier run in this folder.
+        for old in super::segments(&args.out).iter().skip(1) {
+            std::fs::remove_file(old).with_context(|| format!("removing {}, a segment of an earlier log", old.display()))?;
+        }
+    }
+    let out = super::segment_path(&args.out, args.segment);
+    let mut log = LogWriter::create(&out, &RunInfo { run_id: args.run_id.clone(), config })?;
+    tracing::info!(run = %args.run_id, out = %out.display(), segment = args.segment, "recording");
 
     let mut keeper = WeightsKeeper { every: rt.record_weights_every, last_phase: None, pending: None };
     let mut counters = Counters::default();
@@ -115,7 +127,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
         let before = (log.messages(), log.data_bytes());
         while let Some(s) = transitions.receive().map_err(iox).context("receiving transitions")? {
             let h = *s.user_header();
-            counters.batch(h.actor, h.incarnation, h.seq);
+            counters.batch(h.actor, h.incarnation, h.seq, args.segment > 0);
             log.write(Topic::Transitions, now_ns(), &h.record(s.payload()))?;
         }
         while let Some(s) = policy.receive().map_err(iox).context("receiving the policy")? {
@@ -251,9 +263,15 @@ mod tests {
     fn gaps_in_sequence_numbers_are_counted_per_actor_and_incarnation() {
         let mut c = Counters::default();
         for (actor, inc, seq) in [(0, 0, 0), (0, 0, 1), (0, 0, 4), (1, 0, 0), (0, 1, 0), (0, 1, 2)] {
-            c.batch(actor, inc, seq);
+            c.batch(actor, inc, seq, false);
         }
         assert_eq!(c.batches_missed, 2 + 1);
+        // A recorder continuing a log counts from the first batch it sees, not from 0.
+        let mut later = Counters::default();
+        for seq in [500, 501, 503] {
+            later.batch(0, 0, seq, true);
+        }
+        assert_eq!(later.batches_missed, 1);
     }
 
     #[test]

@@ -34,6 +34,7 @@ use crate::checkpoint;
 use crate::config::{DiscriminatorInput, Method, RunConfig};
 use crate::density::Density;
 use crate::profile::{Part, Profile};
+use crate::query_book::QueryBook;
 use crate::row_cache::RowCache;
 use crate::region::{preferred_region, uniform_states, Normaliser, RegionReference};
 use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef, Transition};
@@ -77,22 +78,15 @@ pub struct Progress {
     pub last_sac: SacStats,
 }
 
-/// A query out with a teacher.
-#[derive(Serialize, Deserialize)]
-struct Pending {
-    query: Query,
-    sent: bool,
-}
-
 /// The small state of a [`Learner`]: serialised whole into a checkpoint.
 #[derive(Serialize, Deserialize)]
 struct LearnerState {
     rng: ChaCha8Rng,
     phase: Phase,
-    labels_used: usize,
-    pending: Vec<Pending>,
+    /// The queries out with a teacher, their ids and the labels used.
+    #[serde(flatten)]
+    queries: QueryBook,
     answered_unfitted: usize,
-    next_query_id: u64,
     reward_fitted: bool,
     disc_fitted: bool,
     normaliser: Option<Normaliser>,
@@ -204,10 +198,8 @@ impl Learner {
                 rng: ChaCha8Rng::seed_from_u64(config.seed),
                 // Plain SAC has no exploration phase: it learns its one policy from the start.
                 phase: if config.method.explores() { Phase::Exploration } else { Phase::SkillLearning },
-                labels_used: 0,
-                pending: Vec::new(),
+                queries: QueryBook::new(config.preference.budget, config.preference.expire_after),
                 answered_unfitted: 0,
-                next_query_id: 0,
                 reward_fitted: false,
                 disc_fitted: false,
                 normaliser: None,
@@ -391,7 +383,7 @@ impl Learner {
                 let warm = self.st.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
                 self.due_updates(false, warm)?;
                 self.rounds()?;
-                if self.st.explore_steps >= self.config.schedule.explore_steps && self.st.pending.is_empty() {
+                if self.st.explore_steps >= self.config.schedule.explore_steps && self.st.queries.pending() == 0 {
                     self.finish_exploration()?;
                 }
             }
@@ -487,8 +479,8 @@ impl Learner {
             explore_steps: self.st.explore_steps,
             skill_steps: self.st.skill_steps,
             updates: self.explore_sac.updates() + self.skill_sac.updates(),
-            labels_used: self.st.labels_used,
-            pending_queries: self.st.pending.len(),
+            labels_used: self.st.queries.labels_used(),
+            pending_queries: self.st.queries.pending(),
             reward_rounds: self.st.reward_rounds,
             discovery_rounds: self.st.discovery_rounds,
             explore_oracle_return: if n > 0 { self.st.explore_returns.iter().map(|r| r.1).sum::<f64>() / n as f64 } else { f64::NAN },

@@ -45,6 +45,7 @@ impl Learner {
         let floats = |name: &str| -> Result<Vec<f32>> { Ok(Vec::try_from(checkpoint::get(&t, name)?)?) };
         self.prefs = PreferenceData { seg0: floats("prefs.seg0")?, seg1: floats("prefs.seg1")?, y0: floats("prefs.y0")? };
         self.st = serde_json::from_value(meta["state"].take()).with_context(|| format!("reading the learner state in {}", dir.display()))?;
+        self.st.queries.set_terms(self.config.preference.budget, self.config.preference.expire_after);
         // New models and buffers: nothing cached for the old ones holds.
         self.rhat_rows.clear();
         self.logq_rows.clear();

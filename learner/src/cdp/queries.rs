@@ -13,7 +13,7 @@ impl Learner {
 
     fn build_queries(&mut self) -> Result<()> {
         let p = self.config.preference.clone();
-        let n = p.queries_per_round.min(p.budget - self.st.labels_used - self.st.pending.len());
+        let n = self.st.queries.room(p.queries_per_round);
         let h = p.segment_len;
         let pool = match p.selection {
             crate::reward_model::QuerySelection::Uniform => n,
@@ -44,12 +44,13 @@ impl Learner {
             states: r.segment_states(s).to_vec(),
             true_rewards: r.segment_true_rewards(s).to_vec(),
         };
-        for i in chosen {
-            let (a, b) = pairs[i];
-            let q = Query { id: self.st.next_query_id, asked_at: self.st.explore_steps, left: segment(&self.replay, a), right: segment(&self.replay, b) };
-            self.st.next_query_id += 1;
-            self.st.pending.push(Pending { query: q, sent: false });
-        }
+        let asked_at = self.st.explore_steps;
+        let mut chosen = chosen.into_iter();
+        let count = chosen.len();
+        self.st.queries.ask(count, |id| {
+            let (a, b) = pairs[chosen.next().expect("one chosen pair per query")];
+            Query { id, asked_at, left: segment(&self.replay, a), right: segment(&self.replay, b) }
+        });
         self.st.reward_rounds += 1;
         self.events.push(Event::QueriesAsked { round: self.st.reward_rounds, count: n, at_step: self.st.explore_steps });
         Ok(())
@@ -57,15 +58,9 @@ impl Learner {
 
     /// Drop the queries unanswered for `preference.expire_after` env steps.
     pub(super) fn expire_queries(&mut self) {
-        let after = self.config.preference.expire_after;
-        if after == 0 {
-            return;
-        }
         let now = self.st.explore_steps;
-        let (expired, kept): (Vec<Pending>, Vec<Pending>) = std::mem::take(&mut self.st.pending).into_iter().partition(|p| now >= p.query.asked_at + after);
-        self.st.pending = kept;
-        if !expired.is_empty() {
-            let ids: Vec<u64> = expired.iter().map(|p| p.query.id).collect();
+        let ids = self.st.queries.expire(now);
+        if !ids.is_empty() {
             tracing::info!(count = ids.len(), at_step = now, "queries expired unanswered");
             self.events.push(Event::QueriesExpired { ids, at_step: now });
         }
@@ -81,7 +76,7 @@ impl Learner {
         let mut round_at = None; // the step of the last round replayed (one round asks at one step)
         for entry in entries {
             match entry {
-                Entry::Asked(q) if q.id >= self.st.next_query_id => {
+                Entry::Asked(q) if q.id >= self.st.queries.next_id() => {
                     // The round that asked it ran (a round runs when explore_steps reaches it).
                     let s = &self.config.schedule;
                     while self.st.next_reward_round <= q.asked_at && self.st.next_reward_round <= s.explore_steps {
@@ -91,17 +86,16 @@ impl Learner {
                         round_at = Some(q.asked_at);
                         self.st.reward_rounds += 1;
                     }
-                    self.st.next_query_id = q.id + 1;
-                    self.st.pending.push(Pending { query: q.clone(), sent: false });
+                    self.st.queries.take_back(q.clone());
                 }
                 Entry::Asked(_) => {} // in this state already
                 Entry::Answered { query, answer } => {
-                    if self.st.pending.iter().any(|p| p.query.id == *query) {
+                    if self.st.queries.is_pending(*query) {
                         self.answer(*query, *answer)?;
                         labels += 1;
                     }
                 }
-                Entry::Expired { query } => self.st.pending.retain(|p| p.query.id != *query),
+                Entry::Expired { query } => self.st.queries.drop_query(*query),
             }
         }
         Ok(labels)
@@ -109,27 +103,22 @@ impl Learner {
 
     /// The queries not yet handed out (each once); they stay pending until answered.
     pub fn take_queries(&mut self) -> Vec<Query> {
-        self.st.pending.iter_mut().filter(|p| !p.sent).map(|p| {
-            p.sent = true;
-            p.query.clone()
-        }).collect()
+        self.st.queries.take_unsent()
     }
 
     /// Hand every pending query out again (a labeler restarted and lost them).
     pub fn resend_pending(&mut self) {
-        self.st.pending.iter_mut().for_each(|p| p.sent = false);
+        self.st.queries.resend_all();
     }
 
     /// Queries waiting for an answer.
     pub fn pending_queries(&self) -> usize {
-        self.st.pending.len()
+        self.st.queries.pending()
     }
 
     /// Record a teacher's answer. Unknown or already answered ids are an error.
     pub fn answer(&mut self, id: u64, answer: Answer) -> Result<()> {
-        let pos = self.st.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
-        let q = self.st.pending.remove(pos).query;
-        self.st.labels_used += 1; // skipped answers count against the budget too
+        let q = self.st.queries.answer(id)?; // skipped answers count against the budget too
         if let Some(y0) = answer.target() {
             self.prefs.push(&q.left.obs, &q.right.obs, y0);
             self.st.answered_unfitted += 1;

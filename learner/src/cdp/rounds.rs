@@ -11,18 +11,18 @@ impl Learner {
         self.expire_queries();
         while self.st.explore_steps >= self.st.next_reward_round && self.st.next_reward_round <= s.explore_steps {
             self.st.next_reward_round += s.reward_every;
-            if self.config.method.uses_preferences() && self.st.labels_used + self.st.pending.len() < p.budget {
+            if self.config.method.uses_preferences() && self.st.queries.room(p.queries_per_round) > 0 {
                 self.ask_queries()?;
             }
         }
-        if self.st.pending.is_empty() && self.st.answered_unfitted > 0 {
+        if self.st.queries.pending() == 0 && self.st.answered_unfitted > 0 {
             self.fit_reward()?;
         }
         while self.st.explore_steps >= self.st.next_discovery_round && self.st.next_discovery_round <= s.explore_steps {
             self.st.next_discovery_round += s.discovery_every;
             self.st.discovery_due = true;
         }
-        if self.st.discovery_due && self.st.pending.is_empty() && self.config.method.uses_diversity() {
+        if self.st.discovery_due && self.st.queries.pending() == 0 && self.config.method.uses_diversity() {
             if !self.config.method.uses_region() || self.st.reward_fitted {
                 self.discover()?;
             }
@@ -79,11 +79,11 @@ impl Learner {
         let (region, norm, judged) = self.region_rows()?;
         self.st.normaliser = Some(norm);
         let fraction = region.len() as f64 / judged.max(1) as f64;
-        tracing::info!(round = self.st.reward_rounds, labels = self.st.labels_used, accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
+        tracing::info!(round = self.st.reward_rounds, labels = self.st.queries.labels_used(), accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
         self.events.push(Event::RewardFitted {
             round: self.st.reward_rounds,
             report,
-            labels_used: self.st.labels_used,
+            labels_used: self.st.queries.labels_used(),
             region_states: region.len(),
             region_fraction: fraction,
         });
@@ -147,7 +147,7 @@ impl Learner {
                 "{:?} explored without a reward model: none of the {} answers was usable (all skipped?); \
                  a `skip` teacher needs non-negative rewards (Nav2D's gaussian reward, HalfCheetah run)",
                 self.config.method,
-                self.st.labels_used
+                self.st.queries.labels_used()
             );
         }
         // Unless a discovery round just ran on this very buffer and r_hat.

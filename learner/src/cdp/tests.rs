@@ -195,7 +195,7 @@ fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
     let before = l.prefs.len();
     l.answer(qs[0].id, Answer::Skip).unwrap();
     l.answer(qs[1].id, Answer::Equal).unwrap();
-    assert_eq!((l.st.labels_used, l.prefs.len()), (2, before + 1));
+    assert_eq!((l.st.queries.labels_used(), l.prefs.len()), (2, before + 1));
     assert_eq!(l.prefs.y0.last(), Some(&0.5));
     let err = l.answer(qs[0].id, Answer::Left).unwrap_err().to_string();
     assert!(err.contains("already answered"), "{err}");
@@ -209,6 +209,7 @@ fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
 fn unanswered_queries_expire_and_free_their_budget() {
     let mut l = fitted_learner(crate::config::Method::Cdp);
     l.config.preference.expire_after = 100;
+    l.st.queries.set_terms(l.config.preference.budget, 100);
     l.ask_queries().unwrap();
     let asked_at = l.st.explore_steps;
     let qs = l.take_queries();
@@ -218,7 +219,7 @@ fn unanswered_queries_expire_and_free_their_budget() {
     assert_eq!(l.pending_queries(), 127, "expired a step early");
     l.st.explore_steps = asked_at + 100;
     l.expire_queries();
-    assert_eq!((l.pending_queries(), l.st.labels_used), (0, 1));
+    assert_eq!((l.pending_queries(), l.st.queries.labels_used()), (0, 1));
     let Some(Event::QueriesExpired { ids, at_step }) = l.events.last() else { panic!("no expiry event: {:?}", l.events.last()) };
     assert_eq!((ids.len(), ids[0], *at_step), (127, qs[1].id, asked_at + 100));
     assert!(l.answer(qs[1].id, Answer::Right).is_err(), "an expired query took an answer");
@@ -233,7 +234,7 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
     let dir = std::env::temp_dir().join(format!("cdp-journal-learner-{}", std::process::id()));
     l.st.next_reward_round = 40; // the round at step 40 is the one after the checkpoint
     l.save(&dir, serde_json::Value::Null).unwrap();
-    let (labels, prefs, rounds) = (l.st.labels_used, l.prefs.len(), l.st.reward_rounds);
+    let (labels, prefs, rounds) = (l.st.queries.labels_used(), l.prefs.len(), l.st.reward_rounds);
     // After the checkpoint: a round asked at step 40, three answers (one a skip), one expiry.
     l.st.explore_steps = 40;
     l.ask_queries().unwrap();
@@ -249,10 +250,10 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
     let mut back = fitted_learner(crate::config::Method::Cdp);
     back.restore(&dir).unwrap();
     assert_eq!(back.replay_journal(&journal).unwrap(), 3);
-    assert_eq!((back.st.labels_used, back.prefs.len()), (labels + 3, prefs + 2));
+    assert_eq!((back.st.queries.labels_used(), back.prefs.len()), (labels + 3, prefs + 2));
     assert_eq!(back.prefs.y0[prefs..], [1.0, 0.0]);
     assert_eq!(back.pending_queries(), qs.len() - 4);
-    assert_eq!(back.st.next_query_id, qs.last().unwrap().id + 1);
+    assert_eq!(back.st.queries.next_id(), qs.last().unwrap().id + 1);
     assert_eq!(back.st.reward_rounds, rounds + 1);
     assert_eq!(back.st.next_reward_round, 40 + back.config.schedule.reward_every, "the round of step 40 would run again");
     let again = back.take_queries();
@@ -263,7 +264,7 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
     twice.restore(&dir).unwrap();
     twice.replay_journal(&journal).unwrap();
     twice.replay_journal(&journal).unwrap();
-    assert_eq!((twice.st.labels_used, twice.pending_queries()), (labels + 3, qs.len() - 4));
+    assert_eq!((twice.st.queries.labels_used(), twice.pending_queries()), (labels + 3, qs.len() - 4));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! publish control(exploration)
-//! loop:  transitions  -> check each batch (protocol, shapes, phase, sequence), store it
+//! loop:  transitions  -> check each batch (intake.rs: refuse and count), store it
 //!        labels       -> answers to the learner (Hello: a labeler restarted, send pending again)
 //!        train        -> the updates the received transitions paid for, rounds when due
 //!        queries      -> new ones to the labeler (training never waits for answers)
@@ -25,22 +25,29 @@
 //! The learner knows shapes, not env internals: the spec comes from the
 //! config, everything else from the batches.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{self, iox, BatchSubscriber, MsgPublisher, MsgSubscriber, PolicyPublisher, RunIpc, UpdateConnections};
-use cdp_shared::runtime::{stop_requested, LearnerStatus, Reporter, Status};
+use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
+use cdp_shared::runtime::{stop_requested, Status};
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase};
+
+mod collect;
+mod intake;
+mod ports;
+mod status;
+
+use collect::EvalCollector;
+use intake::{Intake, Taken};
+use ports::Ports;
+use status::Since;
 
 use crate::cdp::Learner;
 use crate::config::RunConfig;
-use crate::eval::{self, EvalRollouts};
-use crate::inproc::RunSummary;
+use crate::eval;
+use crate::eval::RunSummary;
 use crate::journal::{Entry, Journal};
-use crate::profile::Part;
-use crate::replay::Transition;
 use crate::threads::ThreadPlan;
 
 /// How to serve, besides the configuration.
@@ -61,97 +68,10 @@ fn version_base(incarnation: u32) -> u64 {
     u64::from(incarnation) << 40
 }
 
-struct Ports {
-    batches: BatchSubscriber,
-    labels: MsgSubscriber,
-    /// Every process's status: the actors' CPU use, for the thread choice.
-    statuses: MsgSubscriber,
-    policy: PolicyPublisher,
-    control: MsgPublisher,
-    queries: MsgPublisher,
-    report: Reporter,
-}
-
-/// The evaluation episodes gathered so far.
-struct EvalCollector {
-    per_skill: usize,
-    episode_len: usize,
-    /// Open episodes: (skill, next_obs, states, rewards), by episode id.
-    open: HashMap<u64, (usize, Vec<f32>, Vec<f32>, Vec<f32>)>,
-    /// Finished episodes per skill (at most `per_skill` each): (next_obs, states, rewards).
-    done: Vec<Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>>,
-}
-
-impl EvalCollector {
-    fn new(skills: usize, per_skill: usize, episode_len: usize) -> Self {
-        Self { per_skill, episode_len, open: HashMap::new(), done: vec![Vec::new(); skills] }
-    }
-
-    fn add(&mut self, tr: &Transition) {
-        let z = tr.z as usize;
-        if z >= self.done.len() || (tr.t == 0) == self.open.contains_key(&tr.episode) {
-            return; // a skill we do not know, or an episode we did not see start
-        }
-        let e = self.open.entry(tr.episode).or_insert_with(|| (z, Vec::new(), Vec::new(), Vec::new()));
-        if e.1.len() != tr.t as usize * tr.next_obs.len() {
-            self.open.remove(&tr.episode); // a gap: this episode cannot count
-            return;
-        }
-        e.1.extend_from_slice(tr.next_obs);
-        e.2.extend_from_slice(tr.state);
-        e.3.push(tr.reward);
-        if tr.t as usize + 1 == self.episode_len {
-            let (z, obs, states, rewards) = self.open.remove(&tr.episode).expect("just inserted");
-            if self.done[z].len() < self.per_skill {
-                self.done[z].push((obs, states, rewards));
-            }
-        }
-    }
-
-    fn collected(&self) -> usize {
-        self.done.iter().map(Vec::len).sum()
-    }
-
-    fn complete(&self) -> bool {
-        self.done.iter().all(|d| d.len() == self.per_skill)
-    }
-
-    /// The episodes in [`EvalRollouts`]' `[t][i]` layout, skill-major.
-    fn rollouts(&self, obs_dim: usize, state_dim: usize) -> EvalRollouts {
-        let l = self.episode_len;
-        let (mut next_obs, mut states, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
-        for t in 0..l {
-            for eps in &self.done {
-                for (o, s, r) in eps {
-                    next_obs.extend_from_slice(&o[t * obs_dim..(t + 1) * obs_dim]);
-                    states.extend_from_slice(&s[t * state_dim..(t + 1) * state_dim]);
-                    rewards.push(r[t]);
-                }
-            }
-        }
-        EvalRollouts { episodes_per_skill: self.per_skill, episode_len: l, next_obs, states, rewards }
-    }
-}
-
-/// Counters of the batches received.
-#[derive(Default)]
-struct Intake {
-    /// Next expected sequence number per (actor, incarnation).
-    next_seq: HashMap<(u32, u32), u64>,
-    /// Batches taken per (actor, incarnation).
-    taken: HashMap<(u32, u32), u64>,
-    lag_sum: f64,
-    lag_n: u64,
-    status: LearnerStatus,
-}
-
-
 /// Serve `config` until the evaluation is written; returns the summary.
 pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary> {
     let start = Instant::now();
-    crate::cpu::tune_for_tensors();
-    let device = config.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
-    let bf16 = crate::cpu::apply_matmul(config.matmul, device)?;
+    let (device, bf16) = crate::device::prepare(&config)?;
     let rt = config.runtime.clone();
     // The actors share this machine: the learner takes the cores they leave,
     // measured from their CPU use (learner/src/threads.rs).
@@ -178,23 +98,15 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     } else {
         Journal::create(&journal_path)?
     };
-    let shape = BatchShape { obs_dim: spec.obs_dim as u32, act_dim: spec.act_dim as u32, state_dim: spec.state_dim as u32 };
+    let shape = BatchShape::of(&spec, config.skills);
     let layout = wire::BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
     let policy_words = learner.policy_weights(Phase::Exploration).1.len().max(learner.policy_weights(Phase::SkillLearning).1.len());
     let qos = rt.qos(layout.words(), policy_words);
 
     let ipc = RunIpc::new(&options.run_id)?;
     let node = ipc.node("learner")?;
-    let ports = Ports {
-        batches: ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?,
-        labels: ipc.messages(&node, "labels", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to labels")?,
-        statuses: ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?,
-        policy: ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?,
-        control: ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?,
-        queries: ipc.message_publisher(&ipc.messages(&node, "queries", &qos)?)?,
-        report: Reporter::new(&ipc, &node, &qos, "learner")?,
-    };
-    let eval_seed = config.seed.wrapping_add(1_000_003);
+    let ports = Ports::open(&ipc, &node, &qos, rt.queue_batches)?;
+    let eval_seed = eval::eval_seed(&config);
     let mut phase = learner.phase();
     let send_control = |phase: Phase, stop: bool| ipc::send_bytes(&ports.control, &wire::encode(&Control { phase, stop, eval_seed }));
     send_control(phase, false)?;
@@ -204,23 +116,14 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let mut version = version_base(options.incarnation);
     let mut last_checkpoint = learner.progress().explore_steps + learner.progress().skill_steps;
     let mut published = (None::<Phase>, 0u64); // (phase, updates at publish)
-    let mut intake = Intake::default();
+    let mut intake = Intake::new(shape, spec.episode_len, options.restart, version_base(options.incarnation));
     intake.status.total_steps = total_steps;
+    intake.status.eval_needed = config.skills * config.schedule.eval_episodes;
     intake.status.budget = config.preference.budget;
     intake.status.matmul = if bf16 { "bf16" } else { "fp32" }.into();
     let mut collector = EvalCollector::new(config.skills, config.schedule.eval_episodes, spec.episode_len);
-    let mut last_status = (Instant::now(), 0u64, 0u64); // (time, env steps, updates)
-    let publish = |phase: Phase, learner: &mut Learner, version: &mut u64| -> Result<()> {
-        let start = Instant::now();
-        let (shape, weights) = learner.policy_weights(phase);
-        *version += 1;
-        let header = shape.header(phase, *version, &weights)?;
-        let mut sample = ports.policy.loan_slice_uninit(weights.len()).map_err(iox).context("loaning policy weights")?.write_from_slice(&weights);
-        *sample.user_header_mut() = header;
-        sample.send().map_err(iox).context("publishing policy weights")?;
-        learner.add_time(Part::Publish, start.elapsed().as_secs_f64());
-        Ok(())
-    };
+    let mut last_status = Since { at: Instant::now(), steps: 0, updates: 0 };
+    let publish = |phase: Phase, learner: &mut Learner, version: &mut u64| ports.publish(phase, learner, version);
 
     let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
     loop {
@@ -241,32 +144,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         while let Some(sample) = ports.batches.receive().map_err(iox).context("receiving transitions")? {
             received += 1;
             let h = *sample.user_header();
-            if let Err(e) = h.check(shape) {
-                intake.status.batches_refused += 1;
-                tracing::error!(actor = h.actor, "refused a transition batch: {e}");
-                continue;
-            }
-            // Every actor incarnation counts from 0: a batch lost before its first one
-            // counts too (for a restarted learner, from the first batch it sees).
-            let expected = intake.next_seq.entry((h.actor, h.incarnation)).or_insert(if options.restart { h.seq } else { 0 });
-            intake.status.batches_lost += h.seq.saturating_sub(*expected);
-            *expected = h.seq + 1;
-            *intake.taken.entry((h.actor, h.incarnation)).or_insert(0) += 1;
-            if Phase::from_code(h.phase).ok() != Some(phase) {
-                intake.status.batches_stale += 1;
-                continue;
-            }
-            let l = h.layout();
-            let mut trs = Vec::with_capacity(l.count);
-            for i in 0..l.count {
-                trs.push(l.read(sample.payload(), i).with_context(|| format!("batch {} of actor {}", h.seq, h.actor))?);
-            }
-            if h.policy_version > version_base(options.incarnation) {
-                let lag = version.saturating_sub(h.policy_version);
-                intake.lag_sum += lag as f64;
-                intake.lag_n += 1;
-                intake.status.policy_lag_max = intake.status.policy_lag_max.max(lag);
-            }
+            let Taken::Batch(trs) = intake.take(&h, sample.payload(), phase, version) else { continue };
             if phase == Phase::Evaluation {
                 trs.iter().for_each(|tr| collector.add(tr));
             } else {
@@ -341,42 +219,17 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         }
 
         // Status.
-        let now = Instant::now();
-        let dt = now.duration_since(last_status.0).as_secs_f64();
         let done = phase == Phase::Evaluation && collector.complete();
-        if dt >= rt.status_every || done {
-            let s = &mut intake.status;
-            s.phase = Some(phase);
-            s.explore_steps = p.explore_steps;
-            s.skill_steps = p.skill_steps;
-            s.updates = p.updates;
-            s.updates_per_s = (p.updates - last_status.2) as f64 / dt.max(1e-9);
-            s.env_steps_per_s = (step - last_status.1) as f64 / dt.max(1e-9);
-            s.labels_used = p.labels_used;
-            s.pending_queries = p.pending_queries;
-            s.policy_version = version;
-            s.policy_lag_mean = if intake.lag_n > 0 { intake.lag_sum / intake.lag_n as f64 } else { 0.0 };
-            s.actors_seen = intake.taken.iter().map(|(&(a, i), &n)| (a, i, n)).collect();
-            s.actors_seen.sort_unstable();
-            s.eval_episodes = collector.collected();
-            s.eval_needed = config.skills * config.schedule.eval_episodes;
-            s.explore_oracle_return = p.explore_oracle_return;
-            let sac = p.last_sac;
-            (s.critic_loss, s.actor_loss, s.alpha, s.q_mean, s.entropy) = (sac.critic_loss, sac.actor_loss, sac.alpha, sac.q_mean, sac.entropy);
-            (s.threads, s.actor_cores) = (threads.threads(), threads.actor_cores(now));
-            s.done = false;
+        if last_status.at.elapsed().as_secs_f64() >= rt.status_every || done {
+            let s = intake.status_now(phase, &p, last_status, version, &collector, &threads);
             ports.report.status(&Status::Learner(s.clone()))?;
-            (intake.lag_sum, intake.lag_n) = (0.0, 0);
-            last_status = (now, step, p.updates);
+            last_status = Since { at: Instant::now(), steps: step, updates: p.updates };
         }
         if done {
             let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);
             let report = eval::score(&learner, &rollouts)?;
             let summary = RunSummary::of(&learner, report, start);
-            std::fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
-            let path = options.out_dir.join("eval.json");
-            let text = serde_json::to_string_pretty(&summary)?;
-            std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+            let text = summary.write(&options.out_dir)?;
             ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
             intake.status.done = true;
             let path = options.out_dir.join("runtime.json");

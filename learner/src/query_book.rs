@@ -1,0 +1,200 @@
+//! The book of preference queries: which are out with a teacher, their ids,
+//! the label budget and their expiry. No learning and no network here: the
+//! learner asks through it, the teacher's answers and the journal's entries
+//! come back through it.
+//!
+//! ```text
+//! room(per_round)      how many a round may ask: min(per round, budget - used - pending)
+//! ask(build)           new queries, ids from next_id on, pending and not yet sent
+//! take_unsent          each pending query handed out once ...
+//! resend_all           ... and again after a labeler restarted
+//! answer(id)           the query leaves the book; the label counts against the budget (skips too)
+//! expire(now)          those asked expire_after env steps ago or more leave unanswered
+//! ```
+//!
+//! Serialised into the learner's checkpoint with its queries; the budget and
+//! the expiry come from the configuration (`preference.budget`,
+//! `preference.expire_after`) each time the book is made or restored.
+
+use anyhow::{Context, Result};
+use cdp_shared::wire::Query;
+use serde::{Deserialize, Serialize};
+
+/// A query out with a teacher.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Pending {
+    query: Query,
+    sent: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct QueryBook {
+    /// Answers taken (skipped ones too: they cost a label).
+    labels_used: usize,
+    pending: Vec<Pending>,
+    /// The id of the next query asked.
+    next_query_id: u64,
+    #[serde(skip)]
+    budget: usize,
+    /// Env steps a query may wait for its answer; 0: for ever.
+    #[serde(skip)]
+    expire_after: u64,
+}
+
+impl QueryBook {
+    pub fn new(budget: usize, expire_after: u64) -> Self {
+        Self { labels_used: 0, pending: Vec::new(), next_query_id: 0, budget, expire_after }
+    }
+
+    /// After a restore: the budget and expiry of this run's configuration.
+    pub fn set_terms(&mut self, budget: usize, expire_after: u64) {
+        (self.budget, self.expire_after) = (budget, expire_after);
+    }
+
+    pub fn labels_used(&self) -> usize {
+        self.labels_used
+    }
+
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    pub fn next_id(&self) -> u64 {
+        self.next_query_id
+    }
+
+    /// How many queries a round may ask: at most `per_round`, and no more
+    /// than the budget leaves after the answers taken and those still out.
+    pub fn room(&self, per_round: usize) -> usize {
+        per_round.min(self.budget.saturating_sub(self.labels_used + self.pending.len()))
+    }
+
+    /// Add `n` new queries, `make(id)` building each from its id.
+    pub fn ask(&mut self, n: usize, mut make: impl FnMut(u64) -> Query) {
+        for _ in 0..n {
+            let query = make(self.next_query_id);
+            self.next_query_id += 1;
+            self.pending.push(Pending { query, sent: false });
+        }
+    }
+
+    /// The pending queries not handed out yet (each once).
+    pub fn take_unsent(&mut self) -> Vec<Query> {
+        self.pending
+            .iter_mut()
+            .filter(|p| !p.sent)
+            .map(|p| {
+                p.sent = true;
+                p.query.clone()
+            })
+            .collect()
+    }
+
+    /// Hand every pending query out again (a labeler restarted and lost them).
+    pub fn resend_all(&mut self) {
+        self.pending.iter_mut().for_each(|p| p.sent = false);
+    }
+
+    /// Take the answer to query `id`: the query leaves the book and a label
+    /// is used. Unknown or already answered ids are an error.
+    pub fn answer(&mut self, id: u64) -> Result<Query> {
+        let pos = self.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
+        self.labels_used += 1;
+        Ok(self.pending.remove(pos).query)
+    }
+
+    /// Drop the queries asked `expire_after` env steps before `now` or
+    /// earlier; returns their ids (none when `expire_after` is 0).
+    pub fn expire(&mut self, now: u64) -> Vec<u64> {
+        if self.expire_after == 0 {
+            return Vec::new();
+        }
+        let after = self.expire_after;
+        let (expired, kept): (Vec<Pending>, Vec<Pending>) = std::mem::take(&mut self.pending).into_iter().partition(|p| now >= p.query.asked_at + after);
+        self.pending = kept;
+        expired.into_iter().map(|p| p.query.id).collect()
+    }
+
+    /// A query of the journal asked after this book's state: pending again
+    /// (to be handed out once more), and the next id after it.
+    pub fn take_back(&mut self, query: Query) {
+        self.next_query_id = self.next_query_id.max(query.id + 1);
+        self.pending.push(Pending { query, sent: false });
+    }
+
+    pub fn is_pending(&self, id: u64) -> bool {
+        self.pending.iter().any(|p| p.query.id == id)
+    }
+
+    /// Drop query `id` without an answer (the journal says it expired).
+    pub fn drop_query(&mut self, id: u64) {
+        self.pending.retain(|p| p.query.id != id);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cdp_shared::wire::Segment;
+
+    fn query(id: u64, asked_at: u64) -> Query {
+        let seg = Segment { obs: vec![0.0], states: vec![0.0], true_rewards: vec![0.0] };
+        Query { id, asked_at, left: seg.clone(), right: seg }
+    }
+
+    #[test]
+    fn the_budget_counts_answers_and_queries_still_out() {
+        let mut b = QueryBook::new(5, 0);
+        assert_eq!(b.room(3), 3);
+        b.ask(3, |id| query(id, 10));
+        assert_eq!((b.room(3), b.pending(), b.next_id()), (2, 3, 3));
+        b.answer(1).unwrap();
+        assert_eq!((b.labels_used(), b.room(3)), (1, 2), "1 answered, 2 out, of 5");
+        assert!(b.answer(1).is_err(), "an answered query took a second answer");
+        assert!(b.answer(99).is_err(), "a query never asked took an answer");
+        b.ask(2, |id| query(id, 20));
+        assert_eq!(b.room(3), 0, "the budget is spent: 1 answered, 4 out");
+        assert_eq!(b.next_id(), 5);
+    }
+
+    #[test]
+    fn queries_go_out_once_and_again_after_a_resend() {
+        let mut b = QueryBook::new(10, 0);
+        b.ask(2, |id| query(id, 0));
+        assert_eq!(b.take_unsent().len(), 2);
+        assert!(b.take_unsent().is_empty());
+        b.ask(1, |id| query(id, 0));
+        assert_eq!(b.take_unsent().iter().map(|q| q.id).collect::<Vec<_>>(), [2]);
+        b.resend_all();
+        assert_eq!(b.take_unsent().len(), 3);
+    }
+
+    #[test]
+    fn queries_expire_after_their_steps_and_free_the_budget() {
+        let mut b = QueryBook::new(4, 100);
+        b.ask(2, |id| query(id, 50));
+        b.ask(2, |id| query(id, 120));
+        assert_eq!(b.room(4), 0);
+        assert!(b.expire(149).is_empty(), "expired a step early");
+        assert_eq!(b.expire(150), [0, 1]);
+        assert_eq!((b.pending(), b.room(4), b.labels_used()), (2, 2, 0));
+        assert!(b.answer(0).is_err(), "an expired query took an answer");
+        assert!(QueryBook::new(4, 0).expire(u64::MAX).is_empty());
+    }
+
+    #[test]
+    fn a_book_restored_takes_back_the_journal_and_keeps_its_terms_from_the_config() {
+        let mut b = QueryBook::new(10, 0);
+        b.ask(2, |id| query(id, 0));
+        b.answer(0).unwrap();
+        let mut back: QueryBook = serde_json::from_str(&serde_json::to_string(&b).unwrap()).unwrap();
+        assert_eq!(back.room(10), 0, "terms are not part of the state");
+        back.set_terms(10, 0);
+        assert_eq!((back.labels_used(), back.pending(), back.room(10)), (1, 1, 8));
+        back.take_back(query(5, 3));
+        assert_eq!(back.next_id(), 6);
+        assert!(back.is_pending(5));
+        back.drop_query(5);
+        assert!(!back.is_pending(5));
+    }
+}

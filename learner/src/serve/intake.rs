@@ -1,0 +1,201 @@
+//! Intake of the transition batches other processes send: refuse and count,
+//! never die, on anything a batch may carry.
+//!
+//! ```text
+//! header   protocol, obs/act/state dims, skill count K    -> refused (reason)
+//! payload  length the header implies                      -> refused "length"
+//! rows     every t < episode_len, every z < K             -> refused "t" / "z"
+//! sequence gap in (actor, incarnation) seq numbers        -> counted lost, batch kept
+//! phase    collected in another phase than the learner's  -> counted stale, ignored
+//! lag      learner's policy version - the batch's         -> mean and max in status
+//! ```
+//!
+//! A refused batch changes nothing but the counters: `batches_refused` and
+//! `batches_refused_by` (reason -> batches) in the status and runtime.json.
+//! One whose header passed (only its payload is wrong) and that is the next
+//! of its actor's sequence moves the sequence on, so it is not also counted
+//! lost. Each cause is logged once per actor, naming it; repeats are counted.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+
+use cdp_shared::runtime::LearnerStatus;
+use cdp_shared::wire::{BatchHeader, BatchShape, Phase};
+
+use crate::replay::Transition;
+
+/// What became of one batch.
+pub(super) enum Taken<'a> {
+    /// Refused: nothing of it is used.
+    Refused,
+    /// Of an earlier phase: ignored.
+    Stale,
+    /// Its transitions, checked.
+    Batch(Vec<Transition<'a>>),
+}
+
+/// Counters of the batches received, and the checks every batch passes.
+pub(super) struct Intake {
+    shape: BatchShape,
+    episode_len: u32,
+    /// A restarted learner counts each sequence from the first batch it sees.
+    restart: bool,
+    /// Policy versions above this one were chosen by this learner incarnation's weights.
+    version_floor: u64,
+    /// Next expected sequence number per (actor, incarnation).
+    next_seq: HashMap<(u32, u32), u64>,
+    /// Batches taken per (actor, incarnation).
+    pub(super) taken: HashMap<(u32, u32), u64>,
+    refused_by: BTreeMap<&'static str, u64>,
+    /// (actor, reason) already logged.
+    logged: HashSet<(u32, &'static str)>,
+    pub(super) lag_sum: f64,
+    pub(super) lag_n: u64,
+    pub(super) status: LearnerStatus,
+}
+
+impl Intake {
+    pub(super) fn new(shape: BatchShape, episode_len: usize, restart: bool, version_floor: u64) -> Self {
+        Self {
+            shape,
+            episode_len: episode_len as u32,
+            restart,
+            version_floor,
+            next_seq: HashMap::new(),
+            taken: HashMap::new(),
+            refused_by: BTreeMap::new(),
+            logged: HashSet::new(),
+            lag_sum: 0.0,
+            lag_n: 0,
+            status: LearnerStatus::default(),
+        }
+    }
+
+    /// Check one batch `h` + `payload` received while the learner is in
+    /// `phase` at policy `version`.
+    pub(super) fn take<'a>(&mut self, h: &BatchHeader, payload: &'a [f32], phase: Phase, version: u64) -> Taken<'a> {
+        let trs = match self.check(h, payload) {
+            Ok(trs) => trs,
+            Err((reason, why)) => {
+                if h.check(self.shape).is_ok() {
+                    let expected = self.next_seq.entry((h.actor, h.incarnation)).or_insert(if self.restart { h.seq } else { 0 });
+                    if *expected == h.seq {
+                        *expected += 1;
+                    }
+                }
+                self.status.batches_refused += 1;
+                *self.refused_by.entry(reason).or_insert(0) += 1;
+                self.status.batches_refused_by = self.refused_by.iter().map(|(r, n)| (r.to_string(), *n)).collect();
+                if self.logged.insert((h.actor, reason)) {
+                    tracing::error!(
+                        actor = h.actor,
+                        incarnation = h.incarnation,
+                        "refused a transition batch ({reason}): {why} (this actor's further batches refused for it are counted, not logged)"
+                    );
+                }
+                return Taken::Refused;
+            }
+        };
+        // Every actor incarnation counts from 0: a batch lost before its first one
+        // counts too (for a restarted learner, from the first batch it sees).
+        let expected = self.next_seq.entry((h.actor, h.incarnation)).or_insert(if self.restart { h.seq } else { 0 });
+        self.status.batches_lost += h.seq.saturating_sub(*expected);
+        *expected = h.seq + 1;
+        *self.taken.entry((h.actor, h.incarnation)).or_insert(0) += 1;
+        if Phase::from_code(h.phase).ok() != Some(phase) {
+            self.status.batches_stale += 1;
+            return Taken::Stale;
+        }
+        if h.policy_version > self.version_floor {
+            let lag = version.saturating_sub(h.policy_version);
+            self.lag_sum += lag as f64;
+            self.lag_n += 1;
+            self.status.policy_lag_max = self.status.policy_lag_max.max(lag);
+        }
+        Taken::Batch(trs)
+    }
+
+    /// The batch's transitions, or (reason, what is wrong).
+    fn check<'a>(&self, h: &BatchHeader, payload: &'a [f32]) -> Result<Vec<Transition<'a>>, (&'static str, String)> {
+        h.check(self.shape).map_err(|e| (e.reason(), e.to_string()))?;
+        let l = h.layout();
+        if payload.len() != l.words() {
+            return Err(("length", format!("payload of {} words, its header's {} transitions need {}", payload.len(), l.count, l.words())));
+        }
+        let mut trs = Vec::with_capacity(l.count);
+        for i in 0..l.count {
+            let tr = l.read(payload, i).map_err(|e| (e.reason(), e.to_string()))?;
+            if tr.t >= self.episode_len {
+                return Err(("t", format!("transition {i} (seq {}) at step t = {}, past the episode's {} steps", h.seq, tr.t, self.episode_len)));
+            }
+            if tr.z >= self.shape.skills {
+                return Err(("z", format!("transition {i} (seq {}) of skill z = {}, the run has K = {}", h.seq, tr.z, self.shape.skills)));
+            }
+            trs.push(tr);
+        }
+        Ok(trs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cdp_shared::wire::{BatchLayout, TransitionRef};
+
+    const SHAPE: BatchShape = BatchShape { obs_dim: 2, act_dim: 1, state_dim: 2, skills: 4 };
+
+    fn batch(seq: u64, t: u32, z: u32) -> (BatchHeader, Vec<f32>) {
+        let h = BatchHeader::new(1, seq, 0, 2, SHAPE, Phase::Exploration);
+        let l: BatchLayout = h.layout();
+        let mut payload = vec![0.0; l.words()];
+        let tr = TransitionRef { episode: 3, t, z, obs: &[0.0, 0.0], action: &[0.0], next_obs: &[0.0, 0.0], state: &[0.0, 0.0], reward: 0.0 };
+        l.write(&mut payload, [tr, TransitionRef { t: 0, z: 0, ..tr }].into_iter()).unwrap();
+        (h, payload)
+    }
+
+    fn refused(i: &mut Intake, h: &BatchHeader, payload: &[f32]) -> bool {
+        matches!(i.take(h, payload, Phase::Exploration, 0), Taken::Refused)
+    }
+
+    #[test]
+    fn every_malformed_batch_is_refused_and_counted_by_reason() {
+        let mut i = Intake::new(SHAPE, 100, false, 0);
+        let (h, p) = batch(0, 99, 3);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(trs) if trs.len() == 2));
+        let (h, p) = batch(1, 100, 0);
+        assert!(refused(&mut i, &h, &p), "t = episode_len");
+        let (h, p) = batch(2, 0, 4);
+        assert!(refused(&mut i, &h, &p), "z = K");
+        let (h, p) = batch(3, 0, 0);
+        assert!(refused(&mut i, &h, &p[1..]), "a short payload");
+        let mut long = p.clone();
+        long.push(0.0);
+        assert!(refused(&mut i, &h, &long), "a long payload");
+        assert!(refused(&mut i, &BatchHeader { skills: 10, ..h }, &p), "another K");
+        assert!(refused(&mut i, &BatchHeader { protocol: 1, ..h }, &p), "another protocol");
+        assert!(refused(&mut i, &BatchHeader { count: 1 << 30, ..h }, &p), "a count the payload does not hold");
+        assert_eq!(i.status.batches_refused, 7);
+        let by: BTreeMap<String, u64> = i.status.batches_refused_by.iter().cloned().collect();
+        assert_eq!(by, [("length", 3), ("protocol", 1), ("skills", 1), ("t", 1), ("z", 1)].into_iter().map(|(r, n)| (r.to_string(), n)).collect());
+        // Seqs 1-3 were refused, not lost: the next good one, seq 4, follows on.
+        let (h, p) = batch(4, 5, 1);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
+        assert_eq!(i.status.batches_lost, 0);
+        assert_eq!(i.taken[&(1, 0)], 2);
+        // A gap is still a loss.
+        let (h, p) = batch(9, 5, 1);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
+        assert_eq!(i.status.batches_lost, 4);
+    }
+
+    #[test]
+    fn batches_of_another_phase_are_stale_and_lag_is_measured() {
+        let mut i = Intake::new(SHAPE, 100, false, 0);
+        let (h, p) = batch(0, 1, 1);
+        assert!(matches!(i.take(&h, &p, Phase::SkillLearning, 0), Taken::Stale));
+        assert_eq!(i.status.batches_stale, 1);
+        let (h, p) = batch(1, 1, 1);
+        let h = BatchHeader { policy_version: 5, ..h };
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 8), Taken::Batch(_)));
+        assert_eq!((i.lag_n, i.status.policy_lag_max), (1, 3));
+    }
+}

@@ -1,0 +1,50 @@
+//! The served learner's ends of the run's streams, and its policy publish.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use cdp_shared::ipc::{iox, BatchSubscriber, MsgPublisher, MsgSubscriber, Node, PolicyPublisher, Qos, RunIpc, Service};
+use cdp_shared::runtime::Reporter;
+use cdp_shared::wire::Phase;
+
+use crate::cdp::Learner;
+use crate::profile::Part;
+
+pub(super) struct Ports {
+    pub(super) batches: BatchSubscriber,
+    pub(super) labels: MsgSubscriber,
+    /// Every process's status: the actors' CPU use, for the thread choice.
+    pub(super) statuses: MsgSubscriber,
+    pub(super) policy: PolicyPublisher,
+    pub(super) control: MsgPublisher,
+    pub(super) queries: MsgPublisher,
+    pub(super) report: Reporter,
+}
+
+impl Ports {
+    /// Open every end on `node`, transitions with `queue_batches` per actor.
+    pub(super) fn open(ipc: &RunIpc, node: &Node<Service>, qos: &Qos, queue_batches: usize) -> Result<Self> {
+        Ok(Self {
+            batches: ipc.transitions(node, qos)?.subscriber_builder().buffer_size(queue_batches).create().map_err(iox).context("subscribing to transitions")?,
+            labels: ipc.messages(node, "labels", qos)?.subscriber_builder().create().map_err(iox).context("subscribing to labels")?,
+            statuses: ipc.messages(node, "status", qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?,
+            policy: ipc.policy_publisher(&ipc.policy(node, qos)?, qos)?,
+            control: ipc.message_publisher(&ipc.messages(node, "control", qos)?)?,
+            queries: ipc.message_publisher(&ipc.messages(node, "queries", qos)?)?,
+            report: Reporter::new(ipc, node, qos, "learner")?,
+        })
+    }
+
+    /// Publish the acting policy of `phase` as the next `version`.
+    pub(super) fn publish(&self, phase: Phase, learner: &mut Learner, version: &mut u64) -> Result<()> {
+        let start = Instant::now();
+        let (shape, weights) = learner.policy_weights(phase);
+        *version += 1;
+        let header = shape.header(phase, *version, &weights)?;
+        let mut sample = self.policy.loan_slice_uninit(weights.len()).map_err(iox).context("loaning policy weights")?.write_from_slice(&weights);
+        *sample.user_header_mut() = header;
+        sample.send().map_err(iox).context("publishing policy weights")?;
+        learner.add_time(Part::Publish, start.elapsed().as_secs_f64());
+        Ok(())
+    }
+}
