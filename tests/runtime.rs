@@ -150,7 +150,7 @@ fn a_stopped_learner_shows_as_stalled_and_the_run_completes_once_continued() {
     signal(pid, libc::SIGCONT);
     let (ok, _, stderr) = run.finish().unwrap();
     assert!(ok, "{stderr}");
-    assert!(stderr.contains("STALLED? no word from the learner"), "the progress line did not show the stall:\n{stderr}");
+    assert!(stderr.lines().any(|l| l.contains("STALLED? no status from") && l.contains("learner (")), "the progress line did not show the stall:\n{stderr}");
 }
 
 /// What a crashed run left in shared memory does not block a new run of the

@@ -251,13 +251,14 @@ struct Board {
     actors: std::collections::BTreeMap<u32, ActorStatus>,
     labeler: Option<LabelerStatus>,
     recorder: Option<RecorderStatus>,
-    /// When each actor's (by id) and the labeler's (`None`) newest status came.
-    heard: std::collections::BTreeMap<Option<u32>, Instant>,
-    /// When the learner's newest status came.
-    learner_heard: Option<Instant>,
+    /// When each process's newest status came, by its name (`learner`, `actor-N`, ...).
+    heard: std::collections::BTreeMap<String, Instant>,
+    /// Processes gone for good (remote actors taken over here, finished ones): not stalled.
+    gone: std::collections::BTreeSet<String>,
 }
 
-/// Seconds without a learner status after which the progress line says so.
+/// Seconds without a process's status after which the progress line says so
+/// (a few status periods: runtime.status_every is 1 s by default).
 const STALL_AFTER_S: f64 = 15.0;
 
 impl Board {
@@ -292,8 +293,14 @@ impl Board {
         if l.eval_needed > 0 && l.eval_episodes > 0 {
             s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);
         }
-        if let Some(silent) = self.learner_heard.map(|t| t.elapsed().as_secs_f64()).filter(|&t| t > STALL_AFTER_S) {
-            s += &format!(" | STALLED? no word from the learner for {silent:.0} s (stopped, or blocked: see logs/learner.log)");
+        let silent: Vec<String> = self
+            .heard
+            .iter()
+            .filter(|(name, t)| !self.gone.contains(*name) && t.elapsed().as_secs_f64() > STALL_AFTER_S)
+            .map(|(name, t)| format!("{name} ({:.0} s)", t.elapsed().as_secs_f64()))
+            .collect();
+        if !silent.is_empty() {
+            s += &format!(" | STALLED? no status from {}: stopped, or blocked? (see their logs)", silent.join(", "));
         }
         if let Some(r) = &self.recorder {
             s += &format!(" | log {:.1} MB", r.file_bytes as f64 / 1e6);
@@ -308,21 +315,22 @@ impl Board {
     fn take(&mut self, bytes: &[u8]) -> bool {
         match wire::decode::<Status>(bytes) {
             Ok(Status::Learner(l)) => {
-                self.learner_heard = Some(Instant::now());
+                self.heard.insert("learner".into(), Instant::now());
                 self.learner = Some(l);
             }
             Ok(Status::Actor(a)) => {
-                self.heard.insert(Some(a.actor), Instant::now());
+                self.heard.insert(format!("actor-{}", a.actor), Instant::now());
                 self.actors.insert(a.actor, a);
             }
             Ok(Status::Labeler(l)) => {
-                self.heard.insert(None, Instant::now());
+                self.heard.insert("labeler".into(), Instant::now());
                 if !l.url.is_empty() && self.labeler.as_ref().is_none_or(|old| old.url != l.url) {
                     eprintln!("answer the preference queries at {}", l.url);
                 }
                 self.labeler = Some(l);
             }
             Ok(Status::Recorder(r)) => {
+                self.heard.insert("recorder".into(), Instant::now());
                 self.recorder = Some(r);
                 return true;
             }
@@ -364,7 +372,7 @@ impl Remote {
     /// `gone_after`; report a labeler silent as long.
     fn take_over_silent(&mut self, board: &Board, common: &dyn Fn(&[&str]) -> Vec<String>, procs: &mut Vec<Proc>, out: &Path) -> Result<()> {
         for &a in &self.actors {
-            let silent = board.heard.get(&Some(a as u32)).map(Instant::elapsed);
+            let silent = board.heard.get(&format!("actor-{a}")).map(Instant::elapsed);
             if self.taken.contains(&a) || silent.is_none_or(|s| s < self.gone_after) {
                 continue;
             }
@@ -382,7 +390,7 @@ impl Remote {
             procs.push(p);
             self.taken.insert(a);
         }
-        let labeler_silent = board.heard.get(&None).map(Instant::elapsed);
+        let labeler_silent = board.heard.get("labeler").map(Instant::elapsed);
         if self.labeler && !self.labeler_reported && labeler_silent.is_some_and(|s| s >= self.gone_after) {
             tracing::error!(
                 silent_s = labeler_silent.unwrap_or_default().as_secs_f64(),
@@ -566,6 +574,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             if exit.success() {
                 // It was told to stop (the learner's last word is on its way to us too).
                 tracing::info!(name = %p.name, "finished");
+                board.gone.insert(p.name.clone());
                 continue;
             }
             if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {

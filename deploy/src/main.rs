@@ -37,10 +37,13 @@ enum Command {
     /// Run CDP with every process: the learner, the labeler and N actors.
     ///
     /// Checks the configuration, writes it whole to OUT/config.toml, starts
-    /// `cdp-learner serve`, `cdp-labeler run` and `cdp-actor run` for each
-    /// actor (their logs in OUT/logs/), prints a progress line every few
-    /// seconds, restarts an actor or the labeler that dies, and stops
-    /// everything at the end or on Ctrl-C. The learner writes OUT/eval.json
+    /// the recorder (OUT/run.mcap), `cdp-learner serve`, `cdp-labeler run`
+    /// and `cdp-actor run` for each actor (their logs in OUT/logs/), prints a
+    /// progress line every few seconds, restarts any of them that dies
+    /// (runtime.max_restarts each: the learner from its checkpoint and query
+    /// journal, the recorder into the log's next segment OUT/run.N.mcap; a
+    /// child's usage error ends the run at once), and stops everything at
+    /// the end or on Ctrl-C. The learner writes OUT/eval.json
     /// and OUT/runtime.json; OUT/processes.json records every process.
     /// Exits non-zero naming the part that failed.
     Run {

@@ -97,10 +97,6 @@ impl Adam {
         fused_cpu(&fused, coeffs);
     }
 
-    pub fn lr(&self) -> f64 {
-        self.lr
-    }
-
     /// Steps taken.
     pub fn steps(&self) -> i64 {
         self.step

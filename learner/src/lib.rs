@@ -4,6 +4,7 @@
 //! - [`device`]: which libtorch device to compute on.
 //! - [`eval`]: deterministic skill rollouts and its metrics.
 //! - [`inproc`]: the in-process loop (env batch, learner, simulated teacher in one thread).
+//! - [`journal`]: a served run's query journal (`OUT/queries.jsonl`), taken back after a crash.
 //! - [`nn`]: the MLP every model is made of.
 //! - [`adam`]: Adam with saveable state.
 //! - [`balance`]: discovery's balanced draws of states (`discovery.balance`).
@@ -16,6 +17,7 @@
 //! - [`row_cache`]: r_hat and log q per buffer row, computed once per model version.
 //! - [`region`]: the preferred region S_hat (r_hat normalised over reference states, above beta).
 //! - [`replay`]: the episode-slot replay buffer (rewards computed at sampling).
+//! - [`reward_scale`]: running scales of the eq. 12 terms (`reward.normalise`).
 //! - [`reward_model`]: the Bradley-Terry preference reward ensemble and query selection.
 //! - [`sac`]: Soft Actor-Critic for skill policies pi(a | s, z).
 //! - [`serve`]: the learner process of a multi-process run (intake, evaluation episodes, ports, status).

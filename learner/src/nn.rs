@@ -481,7 +481,7 @@ pub fn uniform(rng: &mut impl rand::Rng, dims: &[i64], bound: f64, device: tch::
 
 /// A `dims`-shaped tensor of standard normal samples drawn from `rng`
 /// (not from libtorch's generator, so checkpoints can hold the RNG state).
-pub fn gaussian(rng: &mut impl rand::Rng, dims: &[i64], device: tch::Device) -> Tensor {
+pub fn gaussian(rng: &mut (impl rand::Rng + ?Sized), dims: &[i64], device: tch::Device) -> Tensor {
     let n: i64 = dims.iter().product();
     let v: Vec<f32> = (0..n).map(|_| rng.sample(rand_distr::StandardNormal)).collect();
     Tensor::from_slice(&v).reshape(dims).to_device(device)

@@ -247,7 +247,7 @@ impl Sac {
         tch::no_grad(|| match rng {
             None => self.gaussian_params(&self.actor.forward(x)).0.tanh(),
             Some(rng) => {
-                let noise = gaussian(&mut RngRef(rng), &[x.size()[0], self.act_dim], x.device());
+                let noise = gaussian(rng, &[x.size()[0], self.act_dim], x.device());
                 self.sample(x, &noise).a
             }
         })
@@ -355,11 +355,6 @@ impl Sac {
         (shape, self.actor.flat_weights())
     }
 
-    /// The actor's weights alone: what actors need to act (`pi.l0.weight`, ...).
-    pub fn actor_vars(&self) -> &VarStore {
-        &self.actor_vs
-    }
-
     /// Every network, optimiser and counter, as named tensors.
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = Vec::new();
@@ -408,21 +403,6 @@ impl Sample {
 struct Step {
     grads: Vec<Tensor>,
     loss: Tensor,
-}
-
-/// Lets a `&mut dyn RngCore` be used where `impl Rng` is expected.
-struct RngRef<'a>(&'a mut dyn rand::RngCore);
-
-impl rand::RngCore for RngRef<'_> {
-    fn next_u32(&mut self) -> u32 {
-        self.0.next_u32()
-    }
-    fn next_u64(&mut self) -> u64 {
-        self.0.next_u64()
-    }
-    fn fill_bytes(&mut self, dst: &mut [u8]) {
-        self.0.fill_bytes(dst)
-    }
 }
 
 #[cfg(test)]

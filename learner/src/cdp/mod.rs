@@ -468,11 +468,6 @@ impl Learner {
         Some(norm.apply(&self.reward_model.reward(states)))
     }
 
-    /// The discriminator's skill centres in its input space `[K, d]`.
-    pub fn skill_centres(&self) -> Tensor {
-        self.disc.centres()
-    }
-
     pub fn progress(&self) -> Progress {
         let n = self.st.explore_returns.len();
         Progress {
@@ -517,10 +512,5 @@ impl Learner {
     /// Every event of the run so far, in order (kept across checkpoints).
     pub fn history(&self) -> &[Event] {
         &self.st.history
-    }
-
-    /// The reward model's report of every round.
-    pub fn fit_history(&self) -> &[FitReport] {
-        &self.st.fit_history
     }
 }
