@@ -16,7 +16,7 @@ use anyhow::{bail, Result};
 use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
 
-use crate::launch::{self, actor_proc, labeler_proc, stop_all, Proc};
+use crate::procs::{self, actor_proc, labeler_proc, stop_all, Proc, Role};
 
 /// What `cdp join` was asked.
 #[derive(Debug, Clone)]
@@ -64,7 +64,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
     let started = Instant::now();
     let out = args.out.clone();
     std::fs::create_dir_all(out.join("logs")).map_err(|e| anyhow::anyhow!("creating {}: {e}", out.join("logs").display()))?;
-    let config = launch::resolve_config(&args.config, &args.sets, &out)?;
+    let config = procs::resolve_config(&args.config, &args.sets, &out)?;
     let settings = ProcessSettings::from_file(&config)?;
     if !settings.network.enabled() {
         bail!("{} has no [network] hub: nothing to join (set network.hub to the learner's host, tcp/HOST:PORT)", args.config.display());
@@ -77,7 +77,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
         v
     };
     let host = crate::bridge::host_name();
-    let mut procs = vec![Proc::new("bridge".into(), "cdp", [common(&["bridge", "--side", "spoke"]), vec!["--host".into(), host.clone()]].concat(), true)];
+    let mut procs = vec![Proc::new(Role::Bridge, [common(&["bridge", "--side", "spoke"]), vec!["--host".into(), host.clone()]].concat(), true)];
     procs[0].start(&out)?;
     wait_for_bridge(&mut procs[0], &args.run_id, &out, settings.network.host_timeout)?;
     if labeler {
@@ -100,7 +100,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
             let Some(exit) = p.poll()? else { continue };
             if exit.success() {
                 tracing::info!(name = %p.name(), "finished");
-            } else if p.name() == "bridge" && exit.code() == Some(crate::bridge::HUB_GONE) {
+            } else if p.role() == Role::Bridge && exit.code() == Some(crate::bridge::HUB_GONE) {
                 failure = Some(anyhow::anyhow!(
                     "the hub {} stayed unreachable longer than network.host_timeout ({} s); this host's processes are stopped. The end of {}:\n{}",
                     settings.network.hub,
@@ -124,7 +124,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(50));
     };
     stop_all(&mut procs, Duration::from_secs(3))?;
-    launch::remove_run_files(RunIpc::new(&args.run_id)?);
+    procs::remove_run_files(RunIpc::new(&args.run_id)?);
     result?;
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
     Ok(())
@@ -140,7 +140,7 @@ fn wait_for_bridge(bridge: &mut Proc, run_id: &str, out: &std::path::Path, host_
             return Ok(());
         }
         if let Some(exit) = bridge.poll()? {
-            bail!("the bridge could not join the hub ({}); the end of {}:\n{}", launch::describe(exit), bridge.log_path(out).display(), bridge.log_tail(out, 15));
+            bail!("the bridge could not join the hub ({}); the end of {}:\n{}", procs::describe(exit), bridge.log_path(out).display(), bridge.log_tail(out, 15));
         }
         if stop_requested() {
             bail!("interrupted while joining");

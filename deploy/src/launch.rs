@@ -21,19 +21,15 @@
 //! Children run in their own process group, so a Ctrl-C in the terminal
 //! reaches only the launcher, which then stops them in order.
 
-use std::fs::File;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::{stop_requested, ActorStatus, LabelerStatus, LearnerStatus, ProcessSettings, RecorderStatus, Status};
 use cdp_shared::wire;
-use serde::Serialize;
 
-use crate::procs;
+use crate::procs::{actor_proc, default_run_id, describe, labeler_proc, remove_run_files, resolve_config, stop_all, Proc, Role};
 
 /// What `cdp run` was asked.
 #[derive(Debug, Clone)]
@@ -47,201 +43,6 @@ pub struct RunArgs {
     pub progress_every: f64,
     /// `Some(bind)`: a person answers on the web labeler served there.
     pub human: Option<String>,
-}
-
-/// The exit status of a process whose command line was refused (clap's).
-const USAGE_ERROR: i32 = 2;
-
-/// One child process and its history.
-#[derive(Debug, Serialize)]
-pub(crate) struct Proc {
-    name: String,
-    #[serde(skip)]
-    child: Option<Child>,
-    pids: Vec<u32>,
-    restarts: usize,
-    /// How each incarnation ended.
-    exits: Vec<String>,
-    /// The last status message it sent (rates, counters), if any.
-    last_status: Option<serde_json::Value>,
-    #[serde(skip)]
-    args: Vec<String>,
-    #[serde(skip)]
-    binary: &'static str,
-    #[serde(skip)]
-    restartable: bool,
-    /// What the last incarnation printed on stdout (the learner's table).
-    #[serde(skip)]
-    stdout: String,
-    /// Its first incarnation number (an actor taken over from a silent host
-    /// counts on from the incarnations that host ran).
-    #[serde(skip_serializing_if = "is_zero")]
-    first_incarnation: u32,
-    /// Started here in place of a host that went silent (`network.host_timeout`).
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
-    taken_over: bool,
-}
-
-fn is_zero(n: &u32) -> bool {
-    *n == 0
-}
-
-pub(crate) fn describe(status: ExitStatus) -> String {
-    use std::os::unix::process::ExitStatusExt;
-    match (status.code(), status.signal()) {
-        (Some(c), _) => format!("exit {c}"),
-        (None, Some(s)) => format!("signal {s}"),
-        _ => "unknown".into(),
-    }
-}
-
-/// The niceness of the actors and the recorder. The learner is the run's
-/// bottleneck, two OpenMP threads meeting at a barrier after each kernel: a
-/// wake-up of another process that preempts one of them stalls both. At +10
-/// the scheduler weighs a helper at a tenth of the learner, so its wake-ups
-/// rarely preempt; a helper that needs a core (MuJoCo actors) still gets
-/// every core the learner leaves (`learner/src/threads.rs`). The labeler
-/// keeps the learner's priority: it serves a person, wakes rarely, and must
-/// be up before the first queries can expire.
-pub(crate) const HELPER_NICE: libc::c_int = 10;
-
-/// Raise `pid`'s niceness by `by` (best effort: a failure is logged, the run goes on).
-fn lower_priority(pid: u32, by: libc::c_int) {
-    // SAFETY: getpriority/setpriority(2) on a pid we just started; no memory is shared.
-    let rc = unsafe {
-        let now = libc::getpriority(libc::PRIO_PROCESS, pid as libc::id_t);
-        libc::setpriority(libc::PRIO_PROCESS, pid as libc::id_t, (now + by).min(19))
-    };
-    if rc != 0 {
-        tracing::warn!(pid, error = %std::io::Error::last_os_error(), "could not lower the priority of a helper process");
-    }
-}
-
-impl Proc {
-    /// A process `name` (its log is OUT/logs/NAME.log) running `binary args`, not started yet.
-    pub(crate) fn new(name: String, binary: &'static str, args: Vec<String>, restartable: bool) -> Self {
-        Self {
-            name,
-            child: None,
-            pids: vec![],
-            restarts: 0,
-            exits: vec![],
-            last_status: None,
-            args,
-            binary,
-            restartable,
-            stdout: String::new(),
-            first_incarnation: 0,
-            taken_over: false,
-        }
-    }
-
-    pub(crate) fn log_path(&self, out: &Path) -> PathBuf {
-        out.join("logs").join(format!("{}.log", self.name))
-    }
-
-    pub(crate) fn start(&mut self, out: &Path) -> Result<()> {
-        let log = File::options().create(true).append(true).open(self.log_path(out)).with_context(|| format!("opening {}", self.log_path(out).display()))?;
-        let mut args = self.args.clone();
-        if self.binary == "cdp-actor" {
-            args.extend(["--incarnation".into(), (self.first_incarnation as usize + self.restarts).to_string()]);
-        }
-        if self.name == "recorder" && self.restarts > 0 {
-            // The log continues in its next segment (run.N.mcap); readers take them as one.
-            args.extend(["--segment".into(), self.restarts.to_string()]);
-        }
-        if self.binary == "cdp-learner" && self.restarts > 0 {
-            // Continue from its checkpoint and query journal (learner/src/serve.rs).
-            args.extend(["--restart".into(), "--incarnation".into(), self.restarts.to_string()]);
-        }
-        let child = Command::new(procs::binary(self.binary)?)
-            .args(&args)
-            .stdin(Stdio::null())
-            .stdout(if self.binary == "cdp-learner" { Stdio::piped() } else { Stdio::null() })
-            .stderr(log)
-            .process_group(0)
-            .spawn()
-            .with_context(|| format!("starting {}", self.name))?;
-        if matches!(self.binary, "cdp-actor" | "cdp") {
-            lower_priority(child.id(), HELPER_NICE);
-        }
-        tracing::debug!(name = %self.name, pid = child.id(), "started");
-        self.pids.push(child.id());
-        self.child = Some(child);
-        Ok(())
-    }
-
-    pub(crate) fn signal(&self, sig: libc::c_int) {
-        if let Some(c) = &self.child {
-            // SAFETY: kill(2) on a pid we started and have not reaped.
-            unsafe {
-                libc::kill(c.id() as libc::pid_t, sig);
-            }
-        }
-    }
-
-    /// Reap the child if it ended (then it is no longer running).
-    pub(crate) fn poll(&mut self) -> Result<Option<ExitStatus>> {
-        let Some(c) = self.child.as_mut() else { return Ok(None) };
-        let status = c.try_wait().with_context(|| format!("waiting for {}", self.name))?;
-        if let Some(s) = status {
-            self.exits.push(describe(s));
-            if let Some(mut o) = c.stdout.take() {
-                use std::io::Read;
-                self.stdout.clear();
-                let _ = o.read_to_string(&mut self.stdout);
-            }
-            self.child = None;
-        }
-        Ok(status)
-    }
-
-    /// After a failed `exit`: start it again if it may be restarted and has
-    /// restarts left, else the error that ends the run (naming its log).
-    pub(crate) fn restart_or_fail(&mut self, exit: ExitStatus, max_restarts: usize, out: &Path) -> Result<()> {
-        if exit.code() == Some(USAGE_ERROR) {
-            bail!(
-                "{} refused its command line ({}): a usage error, not restarted (it would fail the same way); the end of {}:\n{}",
-                self.name,
-                describe(exit),
-                self.log_path(out).display(),
-                self.log_tail(out, 15)
-            );
-        }
-        if self.restartable && self.restarts < max_restarts {
-            self.restarts += 1;
-            tracing::warn!(name = %self.name, how = %describe(exit), restart = self.restarts, "a process ended early; restarting it");
-            return self.start(out);
-        }
-        bail!(
-            "{} ended ({}) and was restarted {} times already; the end of {}:\n{}",
-            self.name,
-            describe(exit),
-            self.restarts,
-            self.log_path(out).display(),
-            self.log_tail(out, 15)
-        )
-    }
-
-    pub(crate) fn name(&self) -> &str {
-        &self.name
-    }
-
-    /// What the last incarnation printed on stdout (the learner's table).
-    pub(crate) fn stdout(&self) -> &str {
-        &self.stdout
-    }
-
-    pub(crate) fn running(&self) -> bool {
-        self.child.is_some()
-    }
-
-    /// The last lines of its log, for an error message.
-    pub(crate) fn log_tail(&self, out: &Path, lines: usize) -> String {
-        let text = std::fs::read_to_string(self.log_path(out)).unwrap_or_default();
-        let all: Vec<&str> = text.lines().collect();
-        all[all.len().saturating_sub(lines)..].join("\n")
-    }
 }
 
 /// The newest status of each process, for the progress line.
@@ -428,76 +229,6 @@ fn start_recorder(p: &mut Proc, out: &Path, status: &cdp_shared::ipc::MsgSubscri
     }
 }
 
-/// The labeler process; `human`: served on the web page at this address.
-pub(crate) fn labeler_proc(common: &dyn Fn(&[&str]) -> Vec<String>, human: Option<&str>) -> Proc {
-    let mut args = common(&["run"]);
-    if let Some(bind) = human {
-        args.extend(["--human".into(), "--bind".into(), bind.to_string()]);
-    }
-    Proc::new("labeler".into(), "cdp-labeler", args, true)
-}
-
-/// Actor process `a`.
-pub(crate) fn actor_proc(common: &dyn Fn(&[&str]) -> Vec<String>, a: usize) -> Proc {
-    Proc::new(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), true)
-}
-
-pub(crate) fn default_run_id() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    format!("run-{secs}-{}", std::process::id())
-}
-
-/// Write the checked, whole configuration of `config` (with `sets` applied)
-/// to `out/config.toml`, through the learner, which owns its schema.
-pub fn resolve_config(config: &Path, sets: &[String], out: &Path) -> Result<PathBuf> {
-    let path = out.join("config.toml");
-    let mut cmd = procs::command("cdp-learner")?;
-    cmd.args(["resolve", "--config"]).arg(config).arg("--write").arg(&path).stderr(Stdio::piped());
-    for s in sets {
-        cmd.args(["--set", s]);
-    }
-    let output = cmd.output().context("running cdp-learner resolve")?;
-    if !output.status.success() {
-        let err = String::from_utf8_lossy(&output.stderr);
-        bail!("the configuration was refused: {}", err.trim().trim_start_matches("error: "));
-    }
-    Ok(path)
-}
-
-/// Every process of the run has ended: remove its iceoryx2 files from this machine.
-pub(crate) fn remove_run_files(ipc: RunIpc) {
-    let run = ipc.run().to_string();
-    match ipc.remove_run_files() {
-        Ok(n) => tracing::debug!(run, removed = n, "removed the run's iceoryx2 files"),
-        Err(e) => tracing::warn!(run, "could not remove the run's iceoryx2 files: {e:#}"),
-    }
-}
-
-/// Stop every child still running: SIGTERM, then SIGKILL after `grace`.
-pub(crate) fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
-    for p in procs.iter() {
-        p.signal(libc::SIGTERM);
-    }
-    let start = Instant::now();
-    loop {
-        for p in procs.iter_mut() {
-            p.poll()?;
-        }
-        if !procs.iter().any(Proc::running) {
-            return Ok(());
-        }
-        if start.elapsed() > grace {
-            for p in procs.iter_mut() {
-                if p.running() {
-                    tracing::warn!(name = %p.name, "did not stop in time; killing it");
-                    p.signal(libc::SIGKILL);
-                }
-            }
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 /// Run every process of the run to its end.
 pub fn run(args: RunArgs) -> Result<()> {
     cdp_shared::runtime::install_stop_signals();
@@ -522,12 +253,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
         v
     };
-    let proc = Proc::new;
     let mut board = Board::default();
     let mut procs = Vec::new();
     if settings.runtime.record {
         let log = out.join("run.mcap");
-        let mut recorder = proc("recorder".into(), "cdp", [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), true);
+        let mut recorder = Proc::new(Role::Recorder, [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), true);
         start_recorder(&mut recorder, &out, &status, &mut board)?;
         procs.push(recorder);
     }
@@ -535,9 +265,9 @@ pub fn run(args: RunArgs) -> Result<()> {
     let net = &settings.network;
     if net.enabled() {
         // Across hosts: the hub's bridge, before the processes whose streams it carries.
-        procs.push(proc("bridge".into(), "cdp", [common(&["bridge", "--side", "hub"]), vec!["--host".into(), crate::bridge::host_name()]].concat(), true));
+        procs.push(Proc::new(Role::Bridge, [common(&["bridge", "--side", "hub"]), vec!["--host".into(), crate::bridge::host_name()]].concat(), true));
     }
-    procs.push(proc("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
+    procs.push(Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
     if !net.remote_labeler {
         procs.push(labeler_proc(&common, args.human.as_deref()));
     }
@@ -567,8 +297,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         for i in 0..procs.len() {
             let Some(exit) = procs[i].poll()? else { continue };
             let p = &mut procs[i];
-            if p.name == "learner" && exit.success() {
-                outcome = Some(Ok(p.stdout.clone()));
+            if p.role() == Role::Learner && exit.success() {
+                outcome = Some(Ok(p.stdout().to_string()));
                 break;
             }
             if exit.success() {
@@ -601,11 +331,12 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     stop_all(&mut procs, Duration::from_secs(3))?;
     for p in procs.iter_mut() {
-        p.last_status = match p.name.as_str() {
-            "learner" => board.learner.as_ref().and_then(|s| serde_json::to_value(s).ok()),
-            "labeler" => board.labeler.as_ref().and_then(|s| serde_json::to_value(s).ok()),
-            "recorder" => board.recorder.as_ref().and_then(|s| serde_json::to_value(s).ok()),
-            name => name.strip_prefix("actor-").and_then(|a| a.parse::<u32>().ok()).and_then(|a| board.actors.get(&a)).and_then(|s| serde_json::to_value(s).ok()),
+        p.last_status = match p.role() {
+            Role::Learner => board.learner.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            Role::Labeler => board.labeler.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            Role::Recorder => board.recorder.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            Role::Actor(a) => board.actors.get(&(a as u32)).and_then(|s| serde_json::to_value(s).ok()),
+            Role::Bridge => None,
         };
     }
     let record = out.join("processes.json");

@@ -33,7 +33,7 @@ use cdp_shared::wire::{self, BatchHeader, BatchLayout, Control, LabelerMsg, LogR
 
 use super::read::scan;
 use super::{Topic, RUN_METADATA};
-use crate::launch::{self, describe, Proc};
+use crate::procs::{self, describe, Proc, Role};
 
 /// After the last batch, a learner that has taken every step fed to it in
 /// its phase and stays put this long (not evaluating) is starved: the log
@@ -204,7 +204,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     // The learner's configuration, checked against the recorded one.
     let recorded_path = args.out.join("recorded_config.toml");
     std::fs::write(&recorded_path, &recorded_text).with_context(|| format!("writing {}", recorded_path.display()))?;
-    let config = launch::resolve_config(args.config.as_deref().unwrap_or(&recorded_path), &args.sets, &args.out)?;
+    let config = procs::resolve_config(args.config.as_deref().unwrap_or(&recorded_path), &args.sets, &args.out)?;
     let config_text = std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?;
     let table = |text: &str, what: &str| -> Result<toml::Table> { toml::from_str(text).with_context(|| format!("parsing {what}")) };
     check_compatible(&table(&recorded_text, "the recorded configuration")?, &table(&config_text, "the learner's configuration")?)?;
@@ -212,7 +212,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let settings = ProcessSettings::from_file(&config)?;
 
     // The run's services, then the learner.
-    let run_id = launch::default_run_id();
+    let run_id = procs::default_run_id();
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("replayer")?;
     let spec = recorded.env.spec().context("the recorded env's shapes")?;
@@ -233,7 +233,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
         v
     };
-    let mut learner = Proc::new("learner".into(), "cdp-learner", [common(&["serve"]), vec!["--out".into(), args.out.display().to_string()]].concat(), false);
+    let mut learner = Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), args.out.display().to_string()]].concat(), false);
     learner.start(&args.out)?;
     tracing::info!(run = %run_id, log = %args.log.display(), out = %args.out.display(), "replaying into a new learner");
 
@@ -320,7 +320,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         }
         labeler.answer(&mut tally)?;
         if let Some(exit) = learner.poll()? {
-            launch::stop_all(&mut actors, Duration::from_secs(5))?;
+            procs::stop_all(&mut actors, Duration::from_secs(5))?;
             if !exit.success() {
                 bail!("the learner failed ({}); the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
             }
@@ -328,12 +328,12 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         }
         if stop_requested() {
             learner.signal(libc::SIGTERM);
-            launch::stop_all(&mut actors, Duration::from_secs(3))?;
+            procs::stop_all(&mut actors, Duration::from_secs(3))?;
             bail!("interrupted");
         }
         if phase == Some(Phase::Evaluation) && actors.is_empty() {
             for a in 0..settings.runtime.actors {
-                let mut p = Proc::new(format!("actor-{a}"), "cdp-actor", [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), false);
+                let mut p = Proc::new(Role::Actor(a), [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), false);
                 p.start(&args.out)?;
                 actors.push(p);
             }
