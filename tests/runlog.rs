@@ -180,7 +180,7 @@ fn a_killed_recorder_is_restarted_and_the_log_continues_in_a_next_segment() {
     // And a learner trains from both segments.
     let again = out.join("replayed");
     let (ok, table, stderr) = run_bin("cdp", &["replay", log.to_str().unwrap(), "--out", again.to_str().unwrap(), "--set", "schedule.explore_steps=2000", "--set", "schedule.skill_steps=0"]).unwrap();
-    assert!(ok && table.contains("evaluation: cdp on nav2d"), "{stderr}");
+    assert!(ok && table.contains("evaluation: cdp on nav2d"), "the replay of both segments failed:\n{table}\n{stderr}");
 }
 
 /// `cdp record` alone (no run around it) writes a finished log on SIGTERM;
