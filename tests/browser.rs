@@ -1,5 +1,6 @@
 //! The web labeler in a real browser: headless Debian chromium,
-//! driven over WebDriver by chromedriver (deploy/browser.sh installs both).
+//! driven over WebDriver (the fantoccini client) by chromedriver
+//! (deploy/browser.sh installs both).
 //! A whole Nav2D smoke run and a HalfCheetah smoke run are answered on the
 //! page by clicks and keys only; the learners get exactly those labels; the
 //! two query pages are saved as screenshots (test artifacts).
@@ -10,7 +11,11 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_tests::{http, launch, Launched};
+use cdp_tests::{launch, Launched};
+use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+use fantoccini::key::Key;
+use fantoccini::{Client, ClientBuilder, Locator};
+use hyper_util::client::legacy::connect::HttpConnector;
 use serde_json::{json, Value};
 
 use crate::labeler::page_address;
@@ -22,18 +27,13 @@ fn artifacts() -> PathBuf {
     dir
 }
 
-/// chromedriver and one headless chromium session.
+/// chromedriver and one headless chromium session, driven through the
+/// fantoccini WebDriver client on a runtime of its own (the test is sync).
 struct Browser {
     driver: Child,
-    addr: String,
-    session: String,
+    rt: tokio::runtime::Runtime,
+    client: Option<Client>,
 }
-
-/// WebDriver's key codes for the keys the page knows.
-const ARROW_LEFT: &str = "\u{E012}";
-const ARROW_RIGHT: &str = "\u{E014}";
-const ENTER: &str = "\u{E007}";
-const TAB: &str = "\u{E004}";
 
 impl Browser {
     fn start() -> Result<Self> {
@@ -44,67 +44,58 @@ impl Browser {
             .stderr(Stdio::null())
             .spawn()
             .context("starting chromedriver (run deploy/browser.sh to install chromium and chromium-driver)")?;
-        let addr = format!("127.0.0.1:{port}");
-        let start = Instant::now();
-        while http(&addr, "GET", "/status", "").is_err() {
-            if start.elapsed() > Duration::from_secs(20) {
-                bail!("chromedriver did not listen on {addr}");
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        let caps = json!({"capabilities": {"alwaysMatch": {"browserName": "chrome", "goog:chromeOptions": {
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        let mut b = Self { driver, rt, client: None };
+        let caps = json!({"browserName": "chrome", "goog:chromeOptions": {
             "binary": "/usr/bin/chromium",
-            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1000,1000"]}}}});
-        let mut b = Self { driver, addr, session: String::new() };
-        let v = b.call("POST", "/session", &caps)?;
-        b.session = v["sessionId"].as_str().context("no session id")?.to_string();
+            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1000,1000"]}});
+        let Value::Object(caps) = caps else { unreachable!("a JSON object") };
+        let url = format!("http://127.0.0.1:{port}");
+        let start = Instant::now();
+        // chromedriver takes a moment to listen; until then the session cannot start.
+        let client = loop {
+            match b.rt.block_on(ClientBuilder::new(HttpConnector::new()).capabilities(caps.clone()).connect(&url)) {
+                Ok(c) => break c,
+                Err(e) if start.elapsed() > Duration::from_secs(20) => bail!("no WebDriver session from chromedriver at {url} in 20 s: {e}"),
+                Err(_) => std::thread::sleep(Duration::from_millis(100)),
+            }
+        };
+        b.client = Some(client);
         Ok(b)
     }
 
-    /// One WebDriver command: its `value`, or the driver's error.
-    fn call(&self, method: &str, path: &str, body: &Value) -> Result<Value> {
-        let path = if self.session.is_empty() { path.to_string() } else { format!("/session/{}{path}", self.session) };
-        let body = if method == "GET" || method == "DELETE" { String::new() } else { body.to_string() };
-        let (code, text) = http(&self.addr, method, &path, &body)?;
-        let v: Value = serde_json::from_str(&text).with_context(|| format!("WebDriver {method} {path}: {text}"))?;
-        if code != 200 {
-            bail!("WebDriver {method} {path}: {code} {}", v["value"]);
-        }
-        Ok(v["value"].clone())
+    fn client(&self) -> &Client {
+        self.client.as_ref().expect("a session (made in start)")
     }
 
     fn goto(&self, url: &str) -> Result<()> {
-        self.call("POST", "/url", &json!({ "url": url })).map(drop)
-    }
-
-    fn element(&self, css: &str) -> Result<String> {
-        let v = self.call("POST", "/element", &json!({"using": "css selector", "value": css}))?;
-        Ok(v.as_object().and_then(|o| o.values().next()).and_then(Value::as_str).context("no element id")?.to_string())
+        self.rt.block_on(self.client().goto(url)).with_context(|| format!("opening {url}"))
     }
 
     fn click(&self, css: &str) -> Result<()> {
-        let id = self.element(css)?;
-        self.call("POST", &format!("/element/{id}/click"), &json!({})).map(drop)
+        self.rt.block_on(async { self.client().find(Locator::Css(css)).await?.click().await }).with_context(|| format!("clicking {css}"))
     }
 
     fn text(&self, css: &str) -> Result<String> {
-        let id = self.element(css)?;
-        Ok(self.call("GET", &format!("/element/{id}/text"), &Value::Null)?.as_str().unwrap_or_default().to_string())
+        self.rt.block_on(async { self.client().find(Locator::Css(css)).await?.text().await }).with_context(|| format!("the text of {css}"))
     }
 
     /// Press and release `key` (a character or a WebDriver key code) on the page.
-    fn key(&self, key: &str) -> Result<()> {
-        let actions = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [{"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}]}]});
-        self.call("POST", "/actions", &actions).map(drop)
+    fn key(&self, key: char) -> Result<()> {
+        let press = KeyActions::new("keyboard".into()).then(KeyAction::Down { value: key }).then(KeyAction::Up { value: key });
+        self.rt.block_on(self.client().perform_actions(press)).with_context(|| format!("pressing {key:?}"))
     }
 
     fn script(&self, js: &str) -> Result<Value> {
-        self.call("POST", "/execute/sync", &json!({"script": js, "args": []}))
+        self.rt.block_on(self.client().execute(js, vec![])).with_context(|| format!("running {js:?}"))
+    }
+
+    fn reload(&self) -> Result<()> {
+        self.rt.block_on(self.client().refresh()).context("reloading the page")
     }
 
     fn screenshot(&self, path: &std::path::Path) -> Result<()> {
-        let b64 = self.call("GET", "/screenshot", &Value::Null)?;
-        let png = decode_base64(b64.as_str().context("no screenshot")?)?;
+        let png = self.rt.block_on(self.client().screenshot()).context("a screenshot")?;
         std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
     }
 
@@ -129,33 +120,12 @@ impl Browser {
 
 impl Drop for Browser {
     fn drop(&mut self) {
-        let _ = self.call("DELETE", "", &Value::Null);
+        if let Some(client) = self.client.take() {
+            let _ = self.rt.block_on(client.close());
+        }
         let _ = self.driver.kill();
         let _ = self.driver.wait();
     }
-}
-
-/// Standard base64 (WebDriver's screenshots).
-fn decode_base64(text: &str) -> Result<Vec<u8>> {
-    let mut out = Vec::with_capacity(text.len() * 3 / 4);
-    let (mut acc, mut bits) = (0u32, 0);
-    for c in text.bytes().filter(|c| !c.is_ascii_whitespace() && *c != b'=') {
-        let v = match c {
-            b'A'..=b'Z' => c - b'A',
-            b'a'..=b'z' => c - b'a' + 26,
-            b'0'..=b'9' => c - b'0' + 52,
-            b'+' => 62,
-            b'/' => 63,
-            _ => bail!("not base64: {:?}", c as char),
-        };
-        acc = (acc << 6) | u32::from(v);
-        bits += 6;
-        if bits >= 8 {
-            bits -= 8;
-            out.push((acc >> bits) as u8);
-        }
-    }
-    Ok(out)
 }
 
 /// The ways a person answers, in turn: each button clicked, each key pressed,
@@ -176,16 +146,16 @@ const WAYS: [(&str, &str); 10] = [
 fn answer_one(b: &Browser, way: &str) -> Result<()> {
     match way.split_once(' ').context("a way")? {
         ("click", css) => b.click(css),
-        ("key", "ArrowLeft") => b.key(ARROW_LEFT),
-        ("key", "ArrowRight") => b.key(ARROW_RIGHT),
-        ("key", k) => b.key(k),
+        ("key", "ArrowLeft") => b.key(Key::Left.into()),
+        ("key", "ArrowRight") => b.key(Key::Right.into()),
+        ("key", k) => b.key(k.chars().next().context("a key")?),
         _ => {
             // Tab moves the focus through the page's controls until the right button has it.
             for _ in 0..8 {
                 if b.script("return document.activeElement.id")? == "b-right" {
-                    return b.key(ENTER);
+                    return b.key(Key::Enter.into());
                 }
-                b.key(TAB)?;
+                b.key(Key::Tab.into())?;
             }
             bail!("eight Tabs never reached the right button");
         }
@@ -220,7 +190,7 @@ fn answer_run_in_browser(run: &mut Launched, shot: &std::path::Path, settle: Dur
         if given.len() == 5 && !reloaded {
             // A reload shows the same query and the same count of answers.
             let before = b.text("#budget")?;
-            b.call("POST", "/refresh", &json!({}))?;
+            b.reload()?;
             assert_eq!(b.shown_query(Duration::from_secs(5))?, Some(id), "the reload showed another query");
             let after = b.text("#budget")?;
             assert!(before.contains(&format!("({} answered here)", given.len())) && after.contains(&format!("({} answered here)", given.len())), "{before} / {after}");

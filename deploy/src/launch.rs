@@ -46,6 +46,13 @@ pub struct RunArgs {
 }
 
 /// The newest status of each process, for the progress line.
+///
+/// The progress is a plain line every `--progress-every` seconds, not an
+/// indicatif bar, on purpose: `cdp run` is mostly watched through a log (nohup,
+/// CI, `tee`), where a redrawn bar is either hidden (no TTY) or a smear of
+/// carriage returns, and its line carries a dozen counters from five processes
+/// (rates, labels, lag, refusals, stalls) that a bar template would squeeze
+/// into one message anyway. Each line stands alone, so `grep` and `tail` work.
 #[derive(Default)]
 struct Board {
     learner: Option<LearnerStatus>,
