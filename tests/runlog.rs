@@ -204,7 +204,7 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     let status = ipc.message_publisher(&ipc.messages(&node, "status", &qos).unwrap()).unwrap();
     let status_in = ipc.messages(&node, "status", &qos).unwrap().subscriber_builder().create().map_err(cdp_shared::ipc::iox).unwrap();
     let events_in = ipc.messages(&node, "events", &qos).unwrap().subscriber_builder().create().map_err(cdp_shared::ipc::iox).unwrap();
-    use cdp_shared::runtime::Status;
+    use cdp_shared::wire::Status;
     use cdp_shared::wire::Event;
     // Once the recorder reports (it listens), the foreign message; then its warning on the events stream.
     let heard = |want: &dyn Fn() -> bool| assert!(cdp_shared::ipc::wait_for(Duration::from_secs(60), want), "the recorder never answered");

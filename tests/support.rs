@@ -199,7 +199,7 @@ pub fn signal(pid: u32, signal: libc::c_int) {
 pub struct StatusWatch {
     _node: iceoryx2::prelude::Node<cdp_shared::ipc::Service>,
     sub: cdp_shared::ipc::MsgSubscriber,
-    pub learner: Option<cdp_shared::runtime::LearnerStatus>,
+    pub learner: Option<cdp_shared::wire::LearnerStatus>,
 }
 
 impl StatusWatch {
@@ -212,11 +212,11 @@ impl StatusWatch {
     }
 
     /// Read status messages until `pred` holds for the learner's newest one.
-    pub fn until(&mut self, timeout: std::time::Duration, pred: impl Fn(&cdp_shared::runtime::LearnerStatus) -> bool) -> Result<cdp_shared::runtime::LearnerStatus> {
+    pub fn until(&mut self, timeout: std::time::Duration, pred: impl Fn(&cdp_shared::wire::LearnerStatus) -> bool) -> Result<cdp_shared::wire::LearnerStatus> {
         let start = std::time::Instant::now();
         loop {
             while let Some(s) = self.sub.receive().map_err(cdp_shared::ipc::iox)? {
-                if let Ok(cdp_shared::runtime::Status::Learner(l)) = cdp_shared::wire::decode(s.payload()) {
+                if let Ok(cdp_shared::wire::Status::Learner(l)) = cdp_shared::wire::decode(s.payload()) {
                     self.learner = Some(l);
                 }
             }

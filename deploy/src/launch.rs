@@ -26,8 +26,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::RunIpc;
-use cdp_shared::runtime::{stop_requested, ActorStatus, LabelerStatus, LearnerStatus, ProcessSettings, RecorderStatus, Status};
-use cdp_shared::wire;
+use cdp_shared::runtime::{stop_requested, ProcessSettings};
+use cdp_shared::wire::{self, ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus, Status};
 
 use crate::procs::{actor_proc, default_run_id, describe, labeler_proc, remove_run_files, resolve_config, stop_all, Proc, Role};
 

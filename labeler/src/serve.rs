@@ -19,9 +19,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::ipc::{self, iox, RunIpc};
-use cdp_shared::runtime::{stop_requested, LabelerStatus, LearnerStatus, ProcessSettings, Reporter, Status};
+use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
+use cdp_shared::wire::{self, Control, Event, LabelerMsg, LabelerStatus, LearnerStatus, Query, RewardRound, Status};
 use cdp_shared::teacher::{Answer, Teacher};
-use cdp_shared::wire::{self, Control, Event, LabelerMsg, Query, RewardRound};
 
 /// Where answers come from.
 pub trait Answerer {

@@ -38,9 +38,8 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use cdp_shared::env::half_cheetah::Limb;
 use cdp_shared::env::SideView;
-use cdp_shared::runtime::LearnerStatus;
+use cdp_shared::wire::{LearnerStatus, Query, RewardRound};
 use cdp_shared::teacher::Answer;
-use cdp_shared::wire::{Query, RewardRound};
 use serde::{Deserialize, Serialize};
 
 use crate::serve::Answerer;

@@ -1,19 +1,17 @@
 //! What the processes of a multi-process run share besides the wire: the
 //! `[runtime]` table, the part of a run's config file every process reads,
-//! the status messages the launcher shows, and the stop signal.
+//! how a process reports its status and events, and the stop signal.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use schemars::JsonSchema;
 
 use crate::env::EnvConfig;
 use crate::ipc::{send_bytes, Backpressure, MsgPublisher, Qos, RunIpc, Service};
-use crate::wire::{self, Event};
+use crate::wire::{self, Event, Status};
 use iceoryx2::prelude::Node;
 use crate::teacher::TeacherConfig;
-use crate::wire::Phase;
 
 /// `[runtime]`: how a multi-process run (`cdp run`) is laid out.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -149,88 +147,6 @@ impl ProcessSettings {
     }
 }
 
-/// What each process reports about every `runtime.status_every` seconds.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum Status {
-    Learner(LearnerStatus),
-    Actor(ActorStatus),
-    Labeler(LabelerStatus),
-    Recorder(RecorderStatus),
-}
-
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
-pub struct LearnerStatus {
-    pub phase: Option<Phase>,
-    pub explore_steps: u64,
-    pub skill_steps: u64,
-    /// Env steps of the whole run the schedule asks for.
-    pub total_steps: u64,
-    pub updates: u64,
-    pub updates_per_s: f64,
-    pub env_steps_per_s: f64,
-    pub labels_used: usize,
-    pub budget: usize,
-    pub pending_queries: usize,
-    pub policy_version: u64,
-    /// Learner's policy version minus the version that chose each transition
-    /// received since the last status: mean and max.
-    pub policy_lag_mean: f64,
-    pub policy_lag_max: u64,
-    /// Batches lost to drop_oldest (gaps in the actors' sequence numbers).
-    pub batches_lost: u64,
-    /// Batches refused (another protocol version, other shapes or skill
-    /// count, a payload of the wrong length, t or z out of range).
-    pub batches_refused: u64,
-    /// (reason, batches) of every cause of refusal seen.
-    pub batches_refused_by: Vec<(String, u64)>,
-    /// Batches of an earlier phase, ignored.
-    pub batches_stale: u64,
-    /// Transitions that did not follow their episode (after a loss or a restart), ignored.
-    pub transitions_dropped: u64,
-    /// Batches taken from the queues in the last status period, and the most
-    /// found waiting at once (the queue depth).
-    pub batches_received: u64,
-    pub queue_depth_max: u64,
-    /// (actor, incarnation, batches taken) of every actor whose batches arrived.
-    pub actors_seen: Vec<(u32, u32, u64)>,
-    /// Evaluation episodes collected of those needed.
-    pub eval_episodes: usize,
-    pub eval_needed: usize,
-    pub explore_oracle_return: f64,
-    /// The last SAC update of the phase's learner: losses, temperature, mean Q, entropy.
-    pub critic_loss: f64,
-    pub actor_loss: f64,
-    pub alpha: f64,
-    pub q_mean: f64,
-    pub entropy: f64,
-    /// libtorch threads the learner computes with now (chosen from the actors' CPU use unless configured).
-    pub threads: i32,
-    /// The actors' CPU use the thread choice saw: cores, summed over actors.
-    pub actor_cores: f64,
-    /// Precision of the learner's float32 matmuls on the CPU, "fp32" or
-    /// "bf16" (inputs rounded to bfloat16): the run's `matmul` setting, resolved.
-    pub matmul: String,
-    /// The run is over (eval.json written).
-    pub done: bool,
-}
-
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
-pub struct ActorStatus {
-    pub actor: u32,
-    pub incarnation: u32,
-    pub pid: u32,
-    pub env_steps: u64,
-    pub env_steps_per_s: f64,
-    pub episodes: u64,
-    pub batches_sent: u64,
-    pub policy_version: u64,
-    /// Seconds spent waiting in send (backpressure) since the last status.
-    pub blocked_s: f64,
-    /// Cores this process used since the last status: CPU seconds (user +
-    /// system) per second. The learner leaves the actors what they use.
-    pub cpu_cores: f64,
-}
-
 /// How long a polling loop sleeps after a turn that found nothing to do:
 /// from [`IdleBackoff::MIN`], doubling while it stays idle up to a cap, and
 /// back to the minimum as soon as work arrives. An idle process then wakes a
@@ -274,33 +190,6 @@ pub fn process_cpu_seconds() -> f64 {
     }
     let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
     seconds(usage.ru_utime) + seconds(usage.ru_stime)
-}
-
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
-pub struct LabelerStatus {
-    pub kind: String,
-    /// Where a person answers (the human labeler's page), else empty.
-    pub url: String,
-    pub pid: u32,
-    pub answered: u64,
-    pub waiting: usize,
-}
-
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
-pub struct RecorderStatus {
-    pub pid: u32,
-    /// Messages written so far, every channel.
-    pub messages: u64,
-    /// Message bytes written (before compression), and the file's size on disk.
-    pub data_bytes: u64,
-    pub file_bytes: u64,
-    /// Rates since the last status.
-    pub messages_per_s: f64,
-    pub data_mb_per_s: f64,
-    /// Transition batches missing from the log: gaps in an actor's sequence numbers.
-    pub batches_missed: u64,
-    /// Messages that could not be decoded (another protocol version), not written.
-    pub undecodable: u64,
 }
 
 /// How a process reports: its status on the status stream, events (rounds,

@@ -45,8 +45,7 @@ pub mod record;
 pub mod replay;
 pub mod write;
 
-use cdp_shared::runtime::{ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus};
-use cdp_shared::wire::{self, BatchHeader, Control, DiscoveryRound, LabelerMsg, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RegionSnapshot, RewardRound};
+use cdp_shared::wire::{self, ActorStatus, BatchHeader, Control, DiscoveryRound, LabelerMsg, LabelerStatus, LearnerStatus, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RecorderStatus, RegionSnapshot, RewardRound};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 

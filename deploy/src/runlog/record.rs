@@ -22,8 +22,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::ipc::{iox, MsgSubscriber, RunIpc};
-use cdp_shared::runtime::{stop_requested, ProcessSettings, RecorderStatus, Reporter, Status};
-use cdp_shared::wire::{self, Control, Event, LabelerMsg, LogRecord, PolicyHeader, Query};
+use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
+use cdp_shared::wire::{self, Control, Event, LabelerMsg, LogRecord, PolicyHeader, Query, RecorderStatus, Status};
 use serde::Serialize;
 
 use super::write::{now_ns, LogWriter, RunInfo};

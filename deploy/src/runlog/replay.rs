@@ -27,9 +27,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use cdp_shared::ipc::{iox, send_bytes, MsgPublisher, MsgSubscriber, RunIpc};
-use cdp_shared::runtime::{stop_requested, ProcessSettings, Status};
+use cdp_shared::runtime::{stop_requested, ProcessSettings};
+use cdp_shared::wire::{self, BatchHeader, BatchLayout, Control, LabelerMsg, LogRecord, Phase, Query, Status};
 use cdp_shared::teacher::Answer;
-use cdp_shared::wire::{self, BatchHeader, BatchLayout, Control, LabelerMsg, LogRecord, Phase, Query};
 
 use super::read::scan;
 use super::{Topic, RUN_METADATA};

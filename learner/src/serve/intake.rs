@@ -18,8 +18,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
-use cdp_shared::runtime::LearnerStatus;
-use cdp_shared::wire::{BatchHeader, BatchShape, Phase};
+use cdp_shared::wire::{BatchHeader, BatchShape, LearnerStatus, Phase};
 
 use crate::replay::Transition;
 

@@ -30,8 +30,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
-use cdp_shared::runtime::{stop_requested, Status};
-use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase};
+use cdp_shared::runtime::stop_requested;
+use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase, Status};
 
 mod collect;
 mod intake;

@@ -4,8 +4,7 @@
 
 use std::time::Instant;
 
-use cdp_shared::runtime::LearnerStatus;
-use cdp_shared::wire::Phase;
+use cdp_shared::wire::{LearnerStatus, Phase};
 
 use super::collect::EvalCollector;
 use super::intake::Intake;

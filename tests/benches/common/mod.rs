@@ -156,7 +156,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     while t0.elapsed().as_secs_f64() < secs {
         steps += count(&mut seen)?;
         while let Some(m) = status.receive().map_err(iox)? {
-            if let Ok(cdp_shared::runtime::Status::Recorder(r)) = wire::decode(m.payload()) {
+            if let Ok(cdp_shared::wire::Status::Recorder(r)) = wire::decode(m.payload()) {
                 periods.push((Instant::now(), r));
             }
         }
