@@ -201,19 +201,20 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     let ipc = cdp_shared::ipc::RunIpc::new(&run_id).unwrap();
     let node = ipc.node("test-foreign").unwrap();
     let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
-    let status = ipc.message_publisher(&ipc.messages(&node, "status", &qos).unwrap()).unwrap();
-    let status_in = ipc.messages(&node, "status", &qos).unwrap().subscriber_builder().create().map_err(cdp_shared::ipc::iox).unwrap();
-    let events_in = ipc.messages(&node, "events", &qos).unwrap().subscriber_builder().create().map_err(cdp_shared::ipc::iox).unwrap();
-    use cdp_shared::wire::Status;
-    use cdp_shared::wire::Event;
+    use cdp_shared::ipc::Stream;
+    use cdp_shared::wire::{Event, Status};
+    // Raw bytes: a typed publisher could not write a foreign message.
+    let status = ipc.message_publisher(&ipc.messages(&node, Stream::Status, &qos).unwrap()).unwrap();
+    let status_in = ipc.subscribe::<Status>(&node, &qos).unwrap();
+    let events_in = ipc.subscribe::<Event>(&node, &qos).unwrap();
     // Once the recorder reports (it listens), the foreign message; then its warning on the events stream.
     let heard = |want: &dyn Fn() -> bool| assert!(cdp_shared::ipc::wait_for(Duration::from_secs(60), want), "the recorder never answered");
-    heard(&|| std::iter::from_fn(|| status_in.receive().unwrap()).any(|s| matches!(cdp_shared::wire::decode::<Status>(s.payload()), Ok(Status::Recorder(_)))));
+    heard(&|| std::iter::from_fn(|| status_in.next().unwrap()).any(|s| matches!(s, Ok(Status::Recorder(_)))));
     cdp_shared::ipc::send_bytes(&status, &[99, 0, 0, 0]).unwrap();
-    heard(&|| std::iter::from_fn(|| events_in.receive().unwrap()).any(|s| matches!(cdp_shared::wire::decode::<Event>(s.payload()), Ok(Event::Log(_)))));
+    heard(&|| std::iter::from_fn(|| events_in.next().unwrap()).any(|e| matches!(e, Ok(Event::Log(_)))));
     // Two more statuses, so the log holds its warning (written on its way back) for sure.
     for _ in 0..2 {
-        heard(&|| std::iter::from_fn(|| status_in.receive().unwrap()).any(|s| matches!(cdp_shared::wire::decode::<Status>(s.payload()), Ok(Status::Recorder(_)))));
+        heard(&|| std::iter::from_fn(|| status_in.next().unwrap()).any(|s| matches!(s, Ok(Status::Recorder(_)))));
     }
     signal(child.id(), libc::SIGTERM);
     assert!(child.wait().unwrap().success());

@@ -237,7 +237,7 @@ fn a_stream_made_by_another_protocol_version_is_refused_at_open() {
         .unwrap();
     let ours = ipc.node("ours").unwrap();
     let qos = RuntimeConfig::default().qos(0, 0);
-    let err = format!("{:#}", ipc.messages(&ours, "queries", &qos).unwrap_err());
+    let err = format!("{:#}", ipc.messages(&ours, cdp_shared::ipc::Stream::Queries, &qos).unwrap_err());
     assert!(err.contains("IncompatibleAttributes") && err.contains("another cdp version") && err.contains("queries"), "{err}");
 }
 

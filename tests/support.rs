@@ -198,7 +198,7 @@ pub fn signal(pid: u32, signal: libc::c_int) {
 /// Watch a run's status stream.
 pub struct StatusWatch {
     _node: iceoryx2::prelude::Node<cdp_shared::ipc::Service>,
-    sub: cdp_shared::ipc::MsgSubscriber,
+    sub: cdp_shared::ipc::Inbox<cdp_shared::wire::Status>,
     pub learner: Option<cdp_shared::wire::LearnerStatus>,
 }
 
@@ -207,7 +207,7 @@ impl StatusWatch {
         let ipc = cdp_shared::ipc::RunIpc::new(run_id)?;
         let node = ipc.node("test-watch")?;
         let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
-        let sub = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox)?;
+        let sub = ipc.subscribe(&node, &qos)?;
         Ok(Self { _node: node, sub, learner: None })
     }
 
@@ -215,8 +215,8 @@ impl StatusWatch {
     pub fn until(&mut self, timeout: std::time::Duration, pred: impl Fn(&cdp_shared::wire::LearnerStatus) -> bool) -> Result<cdp_shared::wire::LearnerStatus> {
         let start = std::time::Instant::now();
         loop {
-            while let Some(s) = self.sub.receive().map_err(cdp_shared::ipc::iox)? {
-                if let Ok(cdp_shared::wire::Status::Learner(l)) = cdp_shared::wire::decode(s.payload()) {
+            while let Some(s) = self.sub.next()? {
+                if let Ok(cdp_shared::wire::Status::Learner(l)) = s {
                     self.learner = Some(l);
                 }
             }

@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
-use cdp_shared::ipc::{BatchPublisher, MsgSubscriber, PolicySubscriber, RunIpc};
+use cdp_shared::ipc::{BatchPublisher, Inbox, PolicySubscriber, RunIpc};
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
 use cdp_shared::wire::{self, ActorStatus, BatchHeader, BatchLayout, BatchShape, Control, EpisodeTag, Phase, Status, TransitionRef};
@@ -38,7 +38,7 @@ pub struct Identity {
 struct Ports {
     batches: BatchPublisher,
     policy: PolicySubscriber,
-    control: MsgSubscriber,
+    control: Inbox<Control>,
     report: Reporter,
 }
 
@@ -171,14 +171,6 @@ impl Actor {
         Ok(())
     }
 
-    fn newest_control(sub: &MsgSubscriber) -> Result<Option<Control>> {
-        let mut newest = None;
-        while let Some(sample) = sub.receive().map_err(cdp_shared::ipc::iox).context("receiving control")? {
-            newest = Some(wire::decode::<Control>(sample.payload()).context("a control message")?);
-        }
-        Ok(newest)
-    }
-
     /// Fill one batch of `batch_steps` steps of every env and send it.
     fn one_batch(&mut self, ports: &Ports, phase: Phase) -> Result<()> {
         let (n, steps) = (self.envs.z.len(), self.settings.runtime.batch_steps);
@@ -246,7 +238,7 @@ impl Actor {
         let ports = Ports {
             batches: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
             policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to the policy")?,
-            control: ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to control")?,
+            control: ipc.subscribe(&node, &qos)?,
             report: Reporter::new(ipc, &node, &qos, &format!("actor-{}", self.id.actor))?,
         };
         tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");
@@ -256,7 +248,7 @@ impl Actor {
                 tracing::info!(actor = self.id.actor, "stop signal: leaving");
                 return ports.report.warnings();
             }
-            if let Some(c) = Self::newest_control(&ports.control)? {
+            if let Some(c) = ports.control.latest()? {
                 if c.stop {
                     tracing::info!(actor = self.id.actor, steps = self.stats.env_steps, "the learner says stop");
                     return ports.report.warnings();

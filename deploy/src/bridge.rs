@@ -40,7 +40,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use cdp_shared::ipc::{iox, MsgPublisher, MsgSubscriber, Qos, RunIpc, UpdateConnections};
+use cdp_shared::ipc::{iox, MsgPublisher, MsgSubscriber, Qos, RunIpc, Stream, UpdateConnections};
 use cdp_shared::network::NetworkConfig;
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
 use cdp_shared::wire::{BatchLayout, LogRecord};
@@ -69,39 +69,19 @@ impl Side {
     }
 }
 
-/// The streams that cross, each in one direction.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Stream {
-    Transitions,
-    Labels,
-    Status,
-    Events,
-    Policy,
-    Control,
-    Queries,
+/// Which way each stream crosses between hosts.
+trait Crossing {
+    /// Written by the hub's processes (else by the spokes').
+    fn from_hub(self) -> bool;
+    /// Only its newest message matters to a host that joins late.
+    fn newest_matters(self) -> bool;
 }
 
-impl Stream {
-    const ALL: [Stream; 7] = [Stream::Transitions, Stream::Labels, Stream::Status, Stream::Events, Stream::Policy, Stream::Control, Stream::Queries];
-
-    fn name(self) -> &'static str {
-        match self {
-            Stream::Transitions => "transitions",
-            Stream::Labels => "labels",
-            Stream::Status => "status",
-            Stream::Events => "events",
-            Stream::Policy => "policy",
-            Stream::Control => "control",
-            Stream::Queries => "queries",
-        }
-    }
-
-    /// Written by the hub's processes (else by the spokes').
+impl Crossing for Stream {
     fn from_hub(self) -> bool {
         matches!(self, Stream::Policy | Stream::Control | Stream::Queries)
     }
 
-    /// Only its newest message matters to a host that joins late.
     fn newest_matters(self) -> bool {
         matches!(self, Stream::Policy | Stream::Control)
     }
@@ -362,7 +342,7 @@ fn carry(stream: Stream, side: Side, keys: &Keys, qos: Qos, session: &zenoh::Ses
         let local = match stream {
             Stream::Transitions => Outgoing::Batches(ipc.transitions(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
             Stream::Policy => Outgoing::Policy(ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
-            s => Outgoing::Messages(ipc.messages(&node, s.name(), &qos)?.subscriber_builder().create().map_err(iox)?),
+            s => Outgoing::Messages(ipc.messages(&node, s, &qos)?.subscriber_builder().create().map_err(iox)?),
         };
         let congestion = if stream == Stream::Transitions && qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest {
             CongestionControl::Drop
@@ -376,7 +356,7 @@ fn carry(stream: Stream, side: Side, keys: &Keys, qos: Qos, session: &zenoh::Ses
         let local = match stream {
             Stream::Transitions => Incoming::Batches(ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?),
             Stream::Policy => Incoming::Policy(ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?),
-            s => Incoming::Messages(ipc.message_publisher(&ipc.messages(&node, s.name(), &qos)?)?),
+            s => Incoming::Messages(ipc.message_publisher(&ipc.messages(&node, s, &qos)?)?),
         };
         let remote = session.declare_subscriber(key.clone()).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {key}: {e}"))?;
         let mut into = In { stream, remote, local };

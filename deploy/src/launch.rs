@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::RunIpc;
+use cdp_shared::ipc::{Inbox, RunIpc};
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
 use cdp_shared::wire::{self, ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus, Status};
 
@@ -120,8 +120,8 @@ impl Board {
     }
 
     /// Take one status message; returns whether it was the recorder's.
-    fn take(&mut self, bytes: &[u8]) -> bool {
-        match wire::decode::<Status>(bytes) {
+    fn take(&mut self, status: Result<Status, wire::WireError>) -> bool {
+        match status {
             Ok(Status::Learner(l)) => {
                 self.heard.insert("learner".into(), Instant::now());
                 self.learner = Some(l);
@@ -216,12 +216,12 @@ const TAKEOVER_SLACK_S: f64 = 15.0;
 
 /// Start the recorder and wait until it listens (its first status), so no
 /// stream's first messages go unrecorded.
-fn start_recorder(p: &mut Proc, out: &Path, status: &cdp_shared::ipc::MsgSubscriber, board: &mut Board) -> Result<()> {
+fn start_recorder(p: &mut Proc, out: &Path, status: &Inbox<Status>, board: &mut Board) -> Result<()> {
     p.start(out)?;
     let start = Instant::now();
     loop {
-        while let Some(sample) = status.receive().map_err(cdp_shared::ipc::iox).context("receiving status")? {
-            if board.take(sample.payload()) {
+        while let Some(s) = status.next()? {
+            if board.take(s) {
                 return Ok(());
             }
         }
@@ -253,7 +253,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("launcher")?;
     let qos = settings.runtime.qos(0, 0);
-    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to status")?;
+    let status = ipc.subscribe::<Status>(&node, &qos)?;
 
     let common = |extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
@@ -293,8 +293,8 @@ pub fn run(args: RunArgs) -> Result<()> {
             tracing::warn!("interrupted: stopping every process");
             break Err(anyhow::anyhow!("interrupted"));
         }
-        while let Some(sample) = status.receive().map_err(cdp_shared::ipc::iox).context("receiving status")? {
-            board.take(sample.payload());
+        while let Some(s) = status.next()? {
+            board.take(s);
         }
         if last_line.elapsed().as_secs_f64() >= args.progress_every {
             eprintln!("{}", board.line(started, settings.runtime.actors));

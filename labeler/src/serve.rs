@@ -18,9 +18,9 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{self, iox, RunIpc};
+use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
-use cdp_shared::wire::{self, Control, Event, LabelerMsg, LabelerStatus, LearnerStatus, Query, RewardRound, Status};
+use cdp_shared::wire::{Control, Event, LabelerMsg, LabelerStatus, LearnerStatus, Query, RewardRound, Status};
 use cdp_shared::teacher::{Answer, Teacher};
 
 /// Where answers come from.
@@ -84,16 +84,16 @@ impl Answerer for Simulated {
 pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answerer) -> Result<LabelerStatus> {
     let node = ipc.node("labeler")?;
     let qos = settings.runtime.qos(0, 0);
-    let queries = ipc.messages(&node, "queries", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to queries")?;
-    let control = ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to control")?;
-    let labels = ipc.message_publisher(&ipc.messages(&node, "labels", &qos)?)?;
+    let queries = ipc.subscribe::<Query>(&node, &qos)?;
+    let control = ipc.subscribe::<Control>(&node, &qos)?;
+    let labels = ipc.publisher::<LabelerMsg>(&node, &qos)?;
     let report = Reporter::new(ipc, &node, &qos, "labeler")?;
     // What the learner reports, for an answerer that shows it to a person.
-    let status_in = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?;
-    let events_in = ipc.messages(&node, "events", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to events")?;
+    let status_in = ipc.subscribe::<Status>(&node, &qos)?;
+    let events_in = ipc.subscribe::<Event>(&node, &qos)?;
     let kind = answerer.kind();
     let mut status = LabelerStatus { kind: kind.clone(), url: answerer.url().unwrap_or_default(), pid: std::process::id(), ..Default::default() };
-    ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) }))?;
+    labels.send(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) })?;
     tracing::info!(%kind, "labeler ready");
     let mut seen: HashSet<u64> = HashSet::new();
     let mut given: HashMap<u64, Answer> = HashMap::new();
@@ -107,35 +107,35 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
             report.warnings()?;
             return Ok(status);
         }
-        while let Some(sample) = control.receive().map_err(iox).context("receiving control")? {
-            if wire::decode::<Control>(sample.payload()).context("a control message")?.stop {
+        while let Some(c) = control.next()? {
+            if c.context("a control message")?.stop {
                 tracing::info!(answered = status.answered, "the learner says stop");
                 report.warnings()?;
                 return Ok(status);
             }
         }
         let mut idle = true;
-        while let Some(sample) = queries.receive().map_err(iox).context("receiving queries")? {
+        while let Some(q) = queries.next()? {
             idle = false;
-            match wire::decode::<Query>(sample.payload()) {
+            match q {
                 Ok(q) if seen.insert(q.id) => answerer.offer(q),
                 // Sent again: by a restarted learner that lost our answer, or after our Hello.
                 Ok(q) => {
                     if let Some(&answer) = given.get(&q.id) {
                         tracing::info!(query = q.id, ?answer, "the learner asks again: sending the answer again");
-                        ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Answer { query: q.id, answer })).with_context(|| format!("sending the answer to query {} again", q.id))?;
+                        labels.send(&LabelerMsg::Answer { query: q.id, answer }).with_context(|| format!("sending the answer to query {} again", q.id))?;
                     }
                 }
                 Err(e) => tracing::error!("refused a query: {e}"),
             }
         }
-        while let Some(sample) = status_in.receive().map_err(iox).context("receiving status")? {
-            if let Ok(Status::Learner(l)) = wire::decode::<Status>(sample.payload()) {
+        while let Some(s) = status_in.next()? {
+            if let Ok(Status::Learner(l)) = s {
                 answerer.learner_status(&l);
             }
         }
-        while let Some(sample) = events_in.receive().map_err(iox).context("receiving events")? {
-            match wire::decode::<Event>(sample.payload()) {
+        while let Some(e) = events_in.next()? {
+            match e {
                 Ok(Event::RewardRound(r)) => answerer.reward_round(&r),
                 Ok(Event::Expired(e)) => {
                     tracing::info!(count = e.ids.len(), at_step = e.at_step, "queries expired unanswered");
@@ -146,7 +146,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
         }
         for (query, answer) in answerer.answers() {
             idle = false;
-            ipc::send_bytes(&labels, &wire::encode(&LabelerMsg::Answer { query, answer })).with_context(|| format!("sending the answer to query {query}"))?;
+            labels.send(&LabelerMsg::Answer { query, answer }).with_context(|| format!("sending the answer to query {query}"))?;
             given.insert(query, answer);
             status.answered += 1;
         }

@@ -33,9 +33,9 @@ use iceoryx2::prelude::*;
 pub use iceoryx2::prelude::ZeroCopySend;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSub;
-use serde::{Deserialize, Serialize};
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
-use crate::wire::{BatchHeader, PolicyHeader, PROTOCOL_VERSION};
+use crate::wire::{self, BatchHeader, Control, Event, LabelerMsg, PolicyHeader, Query, Status, WireError, PROTOCOL_VERSION};
 
 pub type Service = ipc::Service;
 pub type BatchPublisher = Publisher<Service, [f32], BatchHeader>;
@@ -44,6 +44,105 @@ pub type PolicyPublisher = Publisher<Service, [f32], PolicyHeader>;
 pub type PolicySubscriber = Subscriber<Service, [f32], PolicyHeader>;
 pub type MsgPublisher = Publisher<Service, [u8], ()>;
 pub type MsgSubscriber = Subscriber<Service, [u8], ()>;
+
+/// The streams of a run (the table above), named once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stream {
+    Transitions,
+    Policy,
+    Control,
+    Queries,
+    Labels,
+    Status,
+    Events,
+}
+
+impl Stream {
+    pub const ALL: [Stream; 7] = [Stream::Transitions, Stream::Policy, Stream::Control, Stream::Queries, Stream::Labels, Stream::Status, Stream::Events];
+
+    /// The stream's name: its iceoryx2 service `cdp/NAME`, its key across hosts.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stream::Transitions => "transitions",
+            Stream::Policy => "policy",
+            Stream::Control => "control",
+            Stream::Queries => "queries",
+            Stream::Labels => "labels",
+            Stream::Status => "status",
+            Stream::Events => "events",
+        }
+    }
+}
+
+impl std::fmt::Display for Stream {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A small message and the stream it travels on.
+pub trait Message: Serialize + DeserializeOwned {
+    const STREAM: Stream;
+}
+
+impl Message for Control {
+    const STREAM: Stream = Stream::Control;
+}
+impl Message for Query {
+    const STREAM: Stream = Stream::Queries;
+}
+impl Message for LabelerMsg {
+    const STREAM: Stream = Stream::Labels;
+}
+impl Message for Status {
+    const STREAM: Stream = Stream::Status;
+}
+impl Message for Event {
+    const STREAM: Stream = Stream::Events;
+}
+
+/// A reader of the stream of `T` ([`RunIpc::subscribe`]): each message decoded.
+pub struct Inbox<T> {
+    subscriber: MsgSubscriber,
+    _message: std::marker::PhantomData<fn() -> T>,
+}
+
+impl<T: Message> Inbox<T> {
+    /// The next waiting message (`None` when none waits); one that does not
+    /// decode (another protocol version, damaged bytes) is `Some(Err)`.
+    pub fn next(&self) -> Result<Option<Result<T, WireError>>> {
+        let sample = self.subscriber.receive().map_err(iox).with_context(|| format!("receiving from {}", T::STREAM))?;
+        Ok(sample.map(|s| wire::decode::<T>(s.payload())))
+    }
+
+    /// Every waiting message, the newest kept (`None` when none waits); one
+    /// that does not decode is an error naming the stream.
+    pub fn latest(&self) -> Result<Option<T>> {
+        let mut newest = None;
+        while let Some(m) = self.next()? {
+            newest = Some(m.with_context(|| format!("a message on {}", T::STREAM))?);
+        }
+        Ok(newest)
+    }
+}
+
+/// A writer of the stream of `T` ([`RunIpc::publisher`]).
+pub struct Outbox<T> {
+    publisher: MsgPublisher,
+    _message: std::marker::PhantomData<fn(T)>,
+}
+
+impl<T: Message> Outbox<T> {
+    /// Encode `message` with the protocol version and send it.
+    pub fn send(&self, message: &T) -> Result<()> {
+        send_bytes(&self.publisher, &wire::encode(message)).with_context(|| format!("sending on {}", T::STREAM))
+    }
+
+    /// Hand the stream's history to subscribers that came since the last send.
+    pub fn update_connections(&self) -> Result<()> {
+        self.publisher.update_connections().map_err(iox).with_context(|| format!("connecting {} to new subscribers", T::STREAM))
+    }
+}
 
 /// The attribute every service carries.
 const PROTOCOL_KEY: &str = "cdp.protocol";
@@ -195,7 +294,7 @@ impl RunIpc {
         Ok(out)
     }
 
-    fn service_name(&self, stream: &str) -> Result<ServiceName> {
+    fn service_name(&self, stream: Stream) -> Result<ServiceName> {
         ServiceName::new(&format!("cdp/{stream}")).with_context(|| format!("service name for {stream}"))
     }
 
@@ -209,7 +308,7 @@ impl RunIpc {
     fn open<P, H>(
         &self,
         node: &Node<Service>,
-        stream: &str,
+        stream: Stream,
         publishers: usize,
         subscribers: usize,
         buffer: usize,
@@ -246,7 +345,7 @@ impl RunIpc {
     /// Transition batches, actors to learner.
     pub fn transitions(&self, node: &Node<Service>, qos: &Qos) -> Result<PubSub<Service, [f32], BatchHeader>> {
         let safe = qos.backpressure == Backpressure::DropOldest;
-        self.open::<f32, BatchHeader>(node, "transitions", qos.actor_ports(), Qos::READERS, qos.queue_batches, 0, safe)
+        self.open::<f32, BatchHeader>(node, Stream::Transitions, qos.actor_ports(), Qos::READERS, qos.queue_batches, 0, safe)
     }
 
     /// The transitions publisher of an actor: blocks or overwrites as `qos` says.
@@ -274,7 +373,7 @@ impl RunIpc {
 
     /// Policy weights, learner to actors; a late joiner gets the newest at once.
     pub fn policy(&self, node: &Node<Service>, qos: &Qos) -> Result<PubSub<Service, [f32], PolicyHeader>> {
-        self.open::<f32, PolicyHeader>(node, "policy", 2, qos.actor_ports() + Qos::READERS, 2, 1, true)
+        self.open::<f32, PolicyHeader>(node, Stream::Policy, 2, qos.actor_ports() + Qos::READERS, 2, 1, true)
     }
 
     pub fn policy_publisher(&self, service: &PubSub<Service, [f32], PolicyHeader>, qos: &Qos) -> Result<PolicyPublisher> {
@@ -288,21 +387,35 @@ impl RunIpc {
             .context("creating the policy publisher")
     }
 
-    /// A small-message stream (`control`, `queries`, `labels`, `status`, `events`).
+    /// A small-message stream as bytes (`control`, `queries`, `labels`,
+    /// `status`, `events`), for those that pass messages on without reading
+    /// them; the rest use [`RunIpc::subscribe`] and [`RunIpc::publisher`].
     /// `history` newest messages go to late subscribers; `buffer` queue per
     /// publisher; the oldest is replaced when a reader falls behind (these
     /// streams never block their writer: training never waits for a labeler).
-    pub fn messages(&self, node: &Node<Service>, stream: &str, qos: &Qos) -> Result<PubSub<Service, [u8], ()>> {
+    pub fn messages(&self, node: &Node<Service>, stream: Stream, qos: &Qos) -> Result<PubSub<Service, [u8], ()>> {
         let (publishers, subscribers, buffer, history) = match stream {
-            "control" => (2, qos.actor_ports() + Qos::READERS + 2, 4, 1),
-            "queries" => (2, Qos::READERS + 2, 2048, 0),
-            "labels" => (4, Qos::READERS, 2048, 0),
+            Stream::Control => (2, qos.actor_ports() + Qos::READERS + 2, 4, 1),
+            Stream::Queries => (2, Qos::READERS + 2, 2048, 0),
+            Stream::Labels => (4, Qos::READERS, 2048, 0),
             // Read by the launcher, the recorder, the labeler (and a restarted one), a replayer, tools.
-            "status" => (qos.actor_ports() + 6, Qos::READERS + 4, 64, 0),
-            "events" => (qos.actor_ports() + 6, Qos::READERS + 4, 256, 0),
-            other => bail!("no message stream {other:?}"),
+            Stream::Status => (qos.actor_ports() + 6, Qos::READERS + 4, 64, 0),
+            Stream::Events => (qos.actor_ports() + 6, Qos::READERS + 4, 256, 0),
+            Stream::Transitions | Stream::Policy => bail!("{stream} is not a small-message stream"),
         };
         self.open::<u8, ()>(node, stream, publishers, subscribers, buffer, history, true)
+    }
+
+    /// A subscriber of the stream `T` travels on, each message decoded.
+    pub fn subscribe<T: Message>(&self, node: &Node<Service>, qos: &Qos) -> Result<Inbox<T>> {
+        let subscriber = self.messages(node, T::STREAM, qos)?.subscriber_builder().create().map_err(iox).with_context(|| format!("subscribing to {}", T::STREAM))?;
+        Ok(Inbox { subscriber, _message: std::marker::PhantomData })
+    }
+
+    /// A publisher on the stream `T` travels on.
+    pub fn publisher<T: Message>(&self, node: &Node<Service>, qos: &Qos) -> Result<Outbox<T>> {
+        let publisher = self.message_publisher(&self.messages(node, T::STREAM, qos)?).with_context(|| format!("publishing on {}", T::STREAM))?;
+        Ok(Outbox { publisher, _message: std::marker::PhantomData })
     }
 
     pub fn message_publisher(&self, service: &PubSub<Service, [u8], ()>) -> Result<MsgPublisher> {
@@ -349,4 +462,34 @@ pub fn wait_for(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
 /// instead of 1 000).
 pub fn blocked_send_sleep(retries: u64) -> Duration {
     Duration::from_micros(100u64 << retries.min(7)).min(Duration::from_millis(8))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::Phase;
+
+    #[test]
+    fn typed_streams_decode_each_message_and_name_the_stream_of_one_that_does_not() {
+        let ipc = RunIpc::new(&format!("ipc-typed-{}", std::process::id())).unwrap();
+        let node = ipc.node("typed").unwrap();
+        let qos = crate::runtime::RuntimeConfig::default().qos(0, 0);
+        let inbox = ipc.subscribe::<Control>(&node, &qos).unwrap();
+        let outbox = ipc.publisher::<Control>(&node, &qos).unwrap();
+        let raw = ipc.message_publisher(&ipc.messages(&node, Stream::Control, &qos).unwrap()).unwrap();
+        for seed in [1, 2] {
+            outbox.send(&Control { phase: Phase::Exploration, stop: false, eval_seed: seed }).unwrap();
+        }
+        assert_eq!(inbox.latest().unwrap().map(|c| c.eval_seed), Some(2), "the newest of two");
+        assert!(inbox.latest().unwrap().is_none(), "nothing waits any more");
+        // Bytes of another protocol version: next says so, latest refuses them naming the stream.
+        send_bytes(&raw, &[99, 0, 0, 0]).unwrap();
+        assert!(matches!(inbox.next().unwrap(), Some(Err(WireError::Protocol { got: 99, .. }))));
+        send_bytes(&raw, &[99, 0, 0, 0]).unwrap();
+        let err = format!("{:#}", inbox.latest().unwrap_err());
+        assert!(err.contains("a message on control") && err.contains("protocol version 99"), "{err}");
+        assert!(ipc.messages(&node, Stream::Transitions, &qos).is_err(), "transitions are not small messages");
+        drop((inbox, outbox, raw, node));
+        assert!(ipc.remove_run_files().unwrap() > 0);
+    }
 }

@@ -8,8 +8,8 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::env::EnvConfig;
-use crate::ipc::{send_bytes, Backpressure, MsgPublisher, Qos, RunIpc, Service};
-use crate::wire::{self, Event, Status};
+use crate::ipc::{Backpressure, Outbox, Qos, RunIpc, Service};
+use crate::wire::{Event, Status};
 use iceoryx2::prelude::Node;
 use crate::teacher::TeacherConfig;
 
@@ -196,27 +196,27 @@ pub fn process_cpu_seconds() -> f64 {
 /// evaluation) and its captured warnings on the events stream.
 pub struct Reporter {
     process: String,
-    status: MsgPublisher,
-    events: MsgPublisher,
+    status: Outbox<Status>,
+    events: Outbox<Event>,
 }
 
 impl Reporter {
     pub fn new(ipc: &RunIpc, node: &Node<Service>, qos: &Qos, process: &str) -> Result<Self> {
         Ok(Self {
             process: process.to_string(),
-            status: ipc.message_publisher(&ipc.messages(node, "status", qos)?)?,
-            events: ipc.message_publisher(&ipc.messages(node, "events", qos)?)?,
+            status: ipc.publisher(node, qos)?,
+            events: ipc.publisher(node, qos)?,
         })
     }
 
     /// Send a status, and the warnings logged since the last one.
     pub fn status(&self, status: &Status) -> Result<()> {
-        send_bytes(&self.status, &wire::encode(status)).context("sending a status")?;
+        self.status.send(status)?;
         self.warnings()
     }
 
     pub fn event(&self, event: &Event) -> Result<()> {
-        send_bytes(&self.events, &wire::encode(event)).context("sending an event")
+        self.events.send(event)
     }
 
     /// Send the warnings and errors logged since the last call.

@@ -14,8 +14,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{self, iox, RunIpc};
-use cdp_shared::wire::{self, Control, LabelerMsg, Phase, Query, Segment};
+use cdp_shared::ipc::RunIpc;
+use cdp_shared::wire::{Control, LabelerMsg, Phase, Query, Segment};
 use cdp_tests::{bin, config_file, http};
 
 fn percentile(v: &mut [f64], p: f64) -> f64 {
@@ -31,10 +31,10 @@ fn main() -> Result<()> {
     let ipc = RunIpc::new(&run)?;
     let node = ipc.node("bench-learner")?;
     let qos = cdp_shared::runtime::ProcessSettings::from_file(&config)?.runtime.qos(0, 0);
-    let control = ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?;
-    let queries = ipc.message_publisher(&ipc.messages(&node, "queries", &qos)?)?;
-    let labels = ipc.messages(&node, "labels", &qos)?.subscriber_builder().create().map_err(iox)?;
-    ipc::send_bytes(&control, &wire::encode(&Control { phase: Phase::Exploration, stop: false, eval_seed: 0 }))?;
+    let control = ipc.publisher::<Control>(&node, &qos)?;
+    let queries = ipc.publisher::<Query>(&node, &qos)?;
+    let labels = ipc.subscribe::<LabelerMsg>(&node, &qos)?;
+    control.send(&Control { phase: Phase::Exploration, stop: false, eval_seed: 0 })?;
 
     let mut child = Command::new(bin("cdp-labeler")?)
         .args(["run", "--config", config.to_str().unwrap(), "--run-id", &run, "--human", "--bind", "127.0.0.1:0"])
@@ -57,7 +57,7 @@ fn main() -> Result<()> {
     let addr = rx.recv_timeout(Duration::from_secs(30)).context("the labeler never printed its address")?;
     // The labeler's Hello first.
     let waited = Instant::now();
-    while labels.receive().map_err(iox)?.is_none() {
+    while labels.next()?.is_none() {
         if waited.elapsed() > Duration::from_secs(10) {
             bail!("no Hello from the labeler");
         }
@@ -67,7 +67,7 @@ fn main() -> Result<()> {
     let seg = |x: f32| Segment { obs: vec![x; 50], states: vec![x; 50], true_rewards: vec![0.0; 25] };
     let (mut to_learner, mut round_trip) = (Vec::new(), Vec::new());
     for id in 0..n {
-        ipc::send_bytes(&queries, &wire::encode(&Query { id, asked_at: id, left: seg(0.1), right: seg(-0.1) }))?;
+        queries.send(&Query { id, asked_at: id, left: seg(0.1), right: seg(-0.1) })?;
         // Until the page shows it.
         loop {
             let (_, state) = http(&addr, "GET", "/api/state", "")?;
@@ -85,8 +85,8 @@ fn main() -> Result<()> {
             bail!("answer refused: {code} {body}");
         }
         loop {
-            if let Some(s) = labels.receive().map_err(iox)? {
-                if let Ok(LabelerMsg::Answer { query, .. }) = wire::decode::<LabelerMsg>(s.payload()) {
+            if let Some(s) = labels.next()? {
+                if let Ok(LabelerMsg::Answer { query, .. }) = s {
                     if query == id {
                         break;
                     }
@@ -99,7 +99,7 @@ fn main() -> Result<()> {
         }
         to_learner.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    ipc::send_bytes(&control, &wire::encode(&Control { phase: Phase::Exploration, stop: true, eval_seed: 0 }))?;
+    control.send(&Control { phase: Phase::Exploration, stop: true, eval_seed: 0 })?;
     let _ = child.wait();
     println!(
         "web labeler, {n} answers: POST /api/answer -> the learner has it: median {:.2} ms, p99 {:.2} ms, max {:.2} ms (target < 50 ms); baseline GET /api/state round trip median {:.2} ms",

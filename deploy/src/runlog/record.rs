@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{iox, MsgSubscriber, RunIpc};
+use cdp_shared::ipc::{iox, Inbox, Message, RunIpc, Stream};
 use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
 use cdp_shared::wire::{self, Control, Event, LabelerMsg, LogRecord, PolicyHeader, Query, RecorderStatus, Status};
 use serde::Serialize;
@@ -94,10 +94,11 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let node = ipc.node("recorder")?;
     let transitions = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?;
     let policy = ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to the policy")?;
-    let sub = |stream: &str| -> Result<MsgSubscriber> {
-        ipc.messages(&node, stream, &qos)?.subscriber_builder().create().map_err(iox).with_context(|| format!("subscribing to {stream}"))
-    };
-    let (control, queries, labels, status, events) = (sub("control")?, sub("queries")?, sub("labels")?, sub("status")?, sub("events")?);
+    let control = ipc.subscribe::<Control>(&node, &qos)?;
+    let queries = ipc.subscribe::<Query>(&node, &qos)?;
+    let labels = ipc.subscribe::<LabelerMsg>(&node, &qos)?;
+    let status = ipc.subscribe::<Status>(&node, &qos)?;
+    let events = ipc.subscribe::<Event>(&node, &qos)?;
     let report = Reporter::new(&ipc, &node, &qos, "recorder")?;
 
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -143,41 +144,31 @@ pub fn run(args: RecordArgs) -> Result<()> {
                 keeper.pending = Some(record);
             }
         }
-        while let Some(s) = control.receive().map_err(iox).context("receiving control")? {
-            match wire::decode::<Control>(s.payload()) {
+        while let Some(c) = control.next()? {
+            match c {
                 Ok(c) => {
                     log.write(Topic::Control, now_ns(), &json(&c))?;
                     if c.stop && stop_at.is_none() {
                         stop_at = Some(Instant::now() + LINGER);
                     }
                 }
-                Err(e) => undecodable(&mut counters, "control", &e),
+                Err(e) => undecodable(&mut counters, Stream::Control, &e),
             }
         }
-        for (sub, topic) in [(&queries, Topic::Queries), (&labels, Topic::Labels)] {
-            while let Some(s) = sub.receive().map_err(iox).with_context(|| format!("receiving {}", topic.name()))? {
-                let body = match topic {
-                    Topic::Queries => wire::decode::<Query>(s.payload()).map(|q| json(&q)),
-                    _ => wire::decode::<LabelerMsg>(s.payload()).map(|m| json(&m)),
-                };
-                match body {
-                    Ok(b) => log.write(topic, now_ns(), &b)?,
-                    Err(e) => undecodable(&mut counters, topic.name(), &e),
-                }
-            }
-        }
-        while let Some(s) = status.receive().map_err(iox).context("receiving status")? {
-            match wire::decode::<Status>(s.payload()) {
+        record_all(&queries, Topic::Queries, &mut log, &mut counters)?;
+        record_all(&labels, Topic::Labels, &mut log, &mut counters)?;
+        while let Some(st) = status.next()? {
+            match st {
                 // Its own status is written where it is made (the last one never comes back).
                 Ok(Status::Recorder(r)) if r.pid == std::process::id() => {}
                 Ok(st) => write_status(&mut log, &st)?,
-                Err(e) => undecodable(&mut counters, "status", &e),
+                Err(e) => undecodable(&mut counters, Stream::Status, &e),
             }
         }
-        while let Some(s) = events.receive().map_err(iox).context("receiving events")? {
-            match wire::decode::<Event>(s.payload()) {
+        while let Some(e) = events.next()? {
+            match e {
                 Ok(e) => write_event(&mut log, &e)?,
-                Err(e) => undecodable(&mut counters, "events", &e),
+                Err(e) => undecodable(&mut counters, Stream::Events, &e),
             }
         }
         let (msgs, bytes) = (log.messages() - before.0, log.data_bytes() - before.1);
@@ -224,6 +215,17 @@ pub fn run(args: RecordArgs) -> Result<()> {
     Ok(())
 }
 
+/// Write every waiting message of `inbox` to `topic` as JSON; count those that do not decode.
+fn record_all<T: Message>(inbox: &Inbox<T>, topic: Topic, log: &mut LogWriter, counters: &mut Counters) -> Result<()> {
+    while let Some(m) = inbox.next()? {
+        match m {
+            Ok(m) => log.write(topic, now_ns(), &json(&m))?,
+            Err(e) => undecodable(counters, T::STREAM, &e),
+        }
+    }
+    Ok(())
+}
+
 fn write_status(log: &mut LogWriter, status: &Status) -> Result<()> {
     let (topic, body) = match status {
         Status::Learner(s) => (Topic::StatusLearner, json(s)),
@@ -247,10 +249,10 @@ fn write_event(log: &mut LogWriter, event: &Event) -> Result<()> {
     log.write(topic, now_ns(), &body)
 }
 
-fn undecodable(counters: &mut Counters, stream: &str, e: &wire::WireError) {
+fn undecodable(counters: &mut Counters, stream: Stream, e: &wire::WireError) {
     counters.undecodable += 1;
     if counters.undecodable <= 5 {
-        tracing::warn!(stream, "not recorded: {e}");
+        tracing::warn!(stream = stream.name(), "not recorded: {e}");
     }
 }
 

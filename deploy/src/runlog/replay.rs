@@ -26,9 +26,9 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use cdp_shared::ipc::{iox, send_bytes, MsgPublisher, MsgSubscriber, RunIpc};
+use cdp_shared::ipc::{iox, Inbox, Outbox, RunIpc};
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
-use cdp_shared::wire::{self, BatchHeader, BatchLayout, Control, LabelerMsg, LogRecord, Phase, Query, Status};
+use cdp_shared::wire::{BatchHeader, BatchLayout, Control, LabelerMsg, LogRecord, Phase, Query, Status};
 use cdp_shared::teacher::Answer;
 
 use super::read::scan;
@@ -128,26 +128,17 @@ fn show(v: Option<&toml::Value>) -> String {
     v.map_or("(unset)".into(), |v| v.to_string())
 }
 
-/// The learner's newest phase, if control said something since.
-fn newest_phase(control: &MsgSubscriber) -> Result<Option<Control>> {
-    let mut last = None;
-    while let Some(s) = control.receive().map_err(iox).context("receiving control")? {
-        last = Some(wire::decode::<Control>(s.payload()).context("a control message from the learner")?);
-    }
-    Ok(last)
-}
-
 struct Labeler<'a> {
     labels: &'a Labels,
-    queries: MsgSubscriber,
-    out: MsgPublisher,
+    queries: Inbox<Query>,
+    out: Outbox<LabelerMsg>,
 }
 
 impl Labeler<'_> {
     /// Answer every query waiting.
     fn answer(&self, tally: &mut Tally) -> Result<()> {
-        while let Some(s) = self.queries.receive().map_err(iox).context("receiving queries")? {
-            let q = wire::decode::<Query>(s.payload()).context("a query from the learner")?;
+        while let Some(q) = self.queries.next()? {
+            let q = q.context("a query from the learner")?;
             let answer = match self.labels.answer(&q) {
                 Some((a, d)) if d == 0.0 => {
                     tally.exact += 1;
@@ -163,7 +154,7 @@ impl Labeler<'_> {
                     Answer::Skip
                 }
             };
-            send_bytes(&self.out, &wire::encode(&LabelerMsg::Answer { query: q.id, answer })).with_context(|| format!("answering query {}", q.id))?;
+            self.out.send(&LabelerMsg::Answer { query: q.id, answer }).with_context(|| format!("answering query {}", q.id))?;
         }
         Ok(())
     }
@@ -220,14 +211,10 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let words = BatchLayout { count: batch, obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
     let qos = settings.runtime.qos(words, 0);
     let publisher = ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?;
-    let control = ipc.messages(&node, "control", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to control")?;
-    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?;
-    let labeler = Labeler {
-        labels: &labels,
-        queries: ipc.messages(&node, "queries", &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to queries")?,
-        out: ipc.message_publisher(&ipc.messages(&node, "labels", &qos)?)?,
-    };
-    send_bytes(&labeler.out, &wire::encode(&LabelerMsg::Hello { labeler: format!("replay of {}", args.log.display()) }))?;
+    let control = ipc.subscribe::<Control>(&node, &qos)?;
+    let status = ipc.subscribe::<Status>(&node, &qos)?;
+    let labeler = Labeler { labels: &labels, queries: ipc.subscribe(&node, &qos)?, out: ipc.publisher(&node, &qos)? };
+    labeler.out.send(&LabelerMsg::Hello { labeler: format!("replay of {}", args.log.display()) })?;
     let common = |extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
         v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
@@ -265,7 +252,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         // As an actor: wait for the learner to be in the batch's phase.
         loop {
             check_learner(&mut learner)?;
-            if let Some(c) = newest_phase(&control)? {
+            if let Some(c) = control.latest().context("a control message from the learner")? {
                 phase = Some(c.phase);
             }
             labeler.answer(&mut tally)?;
@@ -305,11 +292,11 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let mut progress = (0u64, Instant::now());
     let mut took_all = false;
     loop {
-        if let Some(c) = newest_phase(&control)? {
+        if let Some(c) = control.latest().context("a control message from the learner")? {
             phase = Some(c.phase);
         }
-        while let Some(s) = status.receive().map_err(iox).context("receiving status")? {
-            if let Ok(Status::Learner(l)) = wire::decode::<Status>(s.payload()) {
+        while let Some(s) = status.next()? {
+            if let Ok(Status::Learner(l)) = s {
                 let steps = l.explore_steps + l.skill_steps;
                 if steps != progress.0 {
                     progress = (steps, Instant::now());

@@ -29,7 +29,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
+use cdp_shared::ipc::{iox, RunIpc, UpdateConnections};
 use cdp_shared::runtime::stop_requested;
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase, Status};
 
@@ -108,7 +108,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let ports = Ports::open(&ipc, &node, &qos, rt.queue_batches)?;
     let eval_seed = eval::eval_seed(&config);
     let mut phase = learner.phase();
-    let send_control = |phase: Phase, stop: bool| ipc::send_bytes(&ports.control, &wire::encode(&Control { phase, stop, eval_seed }));
+    let send_control = |phase: Phase, stop: bool| ports.control.send(&Control { phase, stop, eval_seed });
     send_control(phase, false)?;
     tracing::info!(run = %options.run_id, actors = rt.actors, envs = config.schedule.num_envs, "learner ready");
 
@@ -134,7 +134,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         }
         // A process that joined since (a restarted actor, a late labeler) gets
         // the newest control and policy from the services' history now.
-        ports.control.update_connections().map_err(iox).context("connecting control to new subscribers")?;
+        ports.control.update_connections()?;
         ports.policy.update_connections().map_err(iox).context("connecting the policy to new subscribers")?;
 
         // Transitions: drain every queue. iceoryx2 hands out samples of the
@@ -155,8 +155,8 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         intake.status.queue_depth_max = intake.status.queue_depth_max.max(received);
 
         // Answers.
-        while let Some(sample) = ports.labels.receive().map_err(iox).context("receiving labels")? {
-            match wire::decode::<LabelerMsg>(sample.payload()) {
+        while let Some(m) = ports.labels.next()? {
+            match m {
                 Ok(LabelerMsg::Hello { labeler }) => {
                     tracing::info!(%labeler, pending = learner.pending_queries(), "a labeler started; sending the pending queries again");
                     learner.resend_pending();
@@ -170,8 +170,8 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         }
 
         // The actors' CPU use, and the thread choice from it.
-        while let Some(sample) = ports.statuses.receive().map_err(iox).context("receiving status")? {
-            if let Ok(Status::Actor(a)) = wire::decode::<Status>(sample.payload()) {
+        while let Some(s) = ports.statuses.next()? {
+            if let Ok(Status::Actor(a)) = s {
                 threads.actor_used(a.actor, a.incarnation, a.cpu_cores);
             }
         }
@@ -192,7 +192,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 journal.write(&Entry::Asked(q.clone()))?;
                 journaled = q.id + 1;
             }
-            ipc::send_bytes(&ports.queries, &wire::encode(&q)).with_context(|| format!("sending query {}", q.id))?;
+            ports.queries.send(&q).with_context(|| format!("sending query {}", q.id))?;
         }
         if learner.phase() != phase {
             phase = learner.phase();

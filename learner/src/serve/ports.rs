@@ -3,21 +3,21 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{iox, BatchSubscriber, MsgPublisher, MsgSubscriber, Node, PolicyPublisher, Qos, RunIpc, Service};
+use cdp_shared::ipc::{iox, BatchSubscriber, Inbox, Node, Outbox, PolicyPublisher, Qos, RunIpc, Service};
 use cdp_shared::runtime::Reporter;
-use cdp_shared::wire::Phase;
+use cdp_shared::wire::{Control, LabelerMsg, Phase, Query, Status};
 
 use crate::cdp::Learner;
 use crate::profile::Part;
 
 pub(super) struct Ports {
     pub(super) batches: BatchSubscriber,
-    pub(super) labels: MsgSubscriber,
+    pub(super) labels: Inbox<LabelerMsg>,
     /// Every process's status: the actors' CPU use, for the thread choice.
-    pub(super) statuses: MsgSubscriber,
+    pub(super) statuses: Inbox<Status>,
     pub(super) policy: PolicyPublisher,
-    pub(super) control: MsgPublisher,
-    pub(super) queries: MsgPublisher,
+    pub(super) control: Outbox<Control>,
+    pub(super) queries: Outbox<Query>,
     pub(super) report: Reporter,
 }
 
@@ -26,11 +26,11 @@ impl Ports {
     pub(super) fn open(ipc: &RunIpc, node: &Node<Service>, qos: &Qos, queue_batches: usize) -> Result<Self> {
         Ok(Self {
             batches: ipc.transitions(node, qos)?.subscriber_builder().buffer_size(queue_batches).create().map_err(iox).context("subscribing to transitions")?,
-            labels: ipc.messages(node, "labels", qos)?.subscriber_builder().create().map_err(iox).context("subscribing to labels")?,
-            statuses: ipc.messages(node, "status", qos)?.subscriber_builder().create().map_err(iox).context("subscribing to status")?,
+            labels: ipc.subscribe(node, qos)?,
+            statuses: ipc.subscribe(node, qos)?,
             policy: ipc.policy_publisher(&ipc.policy(node, qos)?, qos)?,
-            control: ipc.message_publisher(&ipc.messages(node, "control", qos)?)?,
-            queries: ipc.message_publisher(&ipc.messages(node, "queries", qos)?)?,
+            control: ipc.publisher(node, qos)?,
+            queries: ipc.publisher(node, qos)?,
             report: Reporter::new(ipc, node, qos, "learner")?,
         })
     }

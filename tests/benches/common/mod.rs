@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use cdp_shared::env::EnvConfig;
 use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
-use cdp_shared::wire::{self, BatchLayout, Control, Phase, PolicyShape};
+use cdp_shared::wire::{BatchLayout, Control, Phase, PolicyShape};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -82,14 +82,14 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let (shape, weights) = random_policy(spec.obs_dim + 10, spec.act_dim, &mut ChaCha8Rng::seed_from_u64(3));
     let qos = rt.qos(layout.words(), weights.len());
     let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox)?;
-    let control = ipc.message_publisher(&ipc.messages(&node, "control", &qos)?)?;
+    let control = ipc.publisher::<Control>(&node, &qos)?;
     let policy = ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?;
     let mut sample = policy.loan_slice_uninit(weights.len()).map_err(iox)?.write_from_slice(&weights);
     *sample.user_header_mut() = shape.header(Phase::Exploration, 1, &weights)?;
     sample.send().map_err(iox)?;
     let go = Control { phase: Phase::Exploration, stop: false, eval_seed: 0 };
-    ipc::send_bytes(&control, &wire::encode(&go))?;
-    let status = ipc.messages(&node, "status", &qos)?.subscriber_builder().create().map_err(iox)?;
+    control.send(&go)?;
+    let status = ipc.subscribe::<cdp_shared::wire::Status>(&node, &qos)?;
     let mut recorder = match record {
         Some(path) => {
             let child = Command::new(cdp_tests::bin("cdp")?)
@@ -149,14 +149,14 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
         count(&mut seen)?;
         std::thread::sleep(Duration::from_micros(200));
     }
-    while status.receive().map_err(iox)?.is_some() {}
+    while status.next()?.is_some() {}
     let t0 = Instant::now();
     let mut steps = 0;
     let mut periods = Vec::new();
     while t0.elapsed().as_secs_f64() < secs {
         steps += count(&mut seen)?;
-        while let Some(m) = status.receive().map_err(iox)? {
-            if let Ok(cdp_shared::wire::Status::Recorder(r)) = wire::decode(m.payload()) {
+        while let Some(m) = status.next()? {
+            if let Ok(cdp_shared::wire::Status::Recorder(r)) = m {
                 periods.push((Instant::now(), r));
             }
         }
@@ -171,7 +171,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
         }
         _ => Recorded::default(),
     };
-    ipc::send_bytes(&control, &wire::encode(&Control { stop: true, ..go }))?;
+    control.send(&Control { stop: true, ..go })?;
     let stop_at = Instant::now();
     for c in children.iter_mut() {
         while c.try_wait()?.is_none() {
