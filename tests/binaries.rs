@@ -37,7 +37,7 @@ fn a_bad_run_configuration_is_refused_before_anything_starts() {
     let config = cdp_tests::config_file("nav2d_smoke.toml");
     let (ok, _, err) = run_bin("cdp", &["run", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap(), "--set", "runtime.actors=0"]).unwrap();
     assert!(!ok);
-    assert!(err.contains("runtime.actors = 0 must lie in [1, 64]"), "{err}");
+    assert!(err.contains("runtime.actors = 0: must lie in [1, 64]"), "{err}");
     assert!(!out.join("logs/learner.log").exists(), "a process was started for a refused configuration");
     let (ok, _, err) = run_bin("cdp", &["run", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap(), "--set", "runtime.queue=3"]).unwrap();
     assert!(!ok && err.contains("no field 'runtime.queue'") && err.contains("queue_batches"), "{err}");

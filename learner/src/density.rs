@@ -19,6 +19,7 @@
 //! dL/dlv    = dL/dh * eps * sd / 2 + (e^lv - 1) / (2 B)  (0 where lv is clamped)
 //! ```
 
+use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
 use std::collections::HashMap;
 
 use anyhow::Result;
@@ -49,14 +50,10 @@ impl Default for DensityConfig {
 }
 
 impl DensityConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        if self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) || self.latent < 1 {
-            return Err(format!("density.hidden {:?} and latent {} must be positive sizes", self.hidden, self.latent));
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(format!("density.lr {} must be positive", self.lr));
-        }
-        Ok(())
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure_layers("density.hidden", &self.hidden)?;
+        ensure(self.latent >= 1, "density.latent", self.latent, "must be at least 1")?;
+        ensure_positive("density.lr", self.lr)
     }
 }
 

@@ -14,6 +14,7 @@
 //! y = (1, 0) for "left", (0, 1) for "right", (0.5, 0.5) for "equal"; skipped
 //! queries never reach the dataset. Each member sees the data in its own order.
 
+use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
 use std::collections::HashMap;
 
 use anyhow::{ensure, Result};
@@ -63,24 +64,13 @@ impl Default for RewardModelConfig {
 }
 
 impl RewardModelConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        let fail = |m: String| Err(format!("reward_model.{m}"));
-        if self.ensemble == 0 {
-            return fail("ensemble must be at least 1".into());
-        }
-        if self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) {
-            return fail(format!("hidden {:?} must list at least one positive layer size", self.hidden));
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return fail(format!("lr {} must be positive", self.lr));
-        }
-        if self.batch_size == 0 || self.max_epochs == 0 {
-            return fail("batch_size and max_epochs must be at least 1".into());
-        }
-        if !(0.0..=1.0).contains(&self.stop_accuracy) {
-            return fail(format!("stop_accuracy {} must lie in [0, 1]", self.stop_accuracy));
-        }
-        Ok(())
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure(self.ensemble >= 1, "reward_model.ensemble", self.ensemble, "must be at least 1")?;
+        ensure_layers("reward_model.hidden", &self.hidden)?;
+        ensure_positive("reward_model.lr", self.lr)?;
+        ensure(self.batch_size >= 1, "reward_model.batch_size", self.batch_size, "must be at least 1")?;
+        ensure(self.max_epochs >= 1, "reward_model.max_epochs", self.max_epochs, "must be at least 1")?;
+        ensure((0.0..=1.0).contains(&self.stop_accuracy), "reward_model.stop_accuracy", self.stop_accuracy, "must lie in [0, 1]")
     }
 }
 

@@ -23,6 +23,7 @@
 //! bookkeeping was a large part of the update (README, SAC benchmark). A unit
 //! test checks them against autograd's gradients of the same losses.
 
+use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
 use std::collections::HashMap;
 
 use anyhow::Result;
@@ -77,27 +78,14 @@ impl SacConfig {
     }
 
     /// Reject settings SAC cannot train with, naming the field under `table`.
-    pub fn validate(&self, table: &str) -> Result<(), String> {
-        let fail = |m: String| Err(format!("{table}.{m}"));
-        if self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) {
-            return fail(format!("hidden {:?} must list at least one positive layer size", self.hidden));
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return fail(format!("lr {} must be positive", self.lr));
-        }
-        if !(0.0..1.0).contains(&self.gamma) {
-            return fail(format!("gamma {} must lie in [0, 1)", self.gamma));
-        }
-        if !(self.tau > 0.0 && self.tau <= 1.0) {
-            return fail(format!("tau {} must lie in (0, 1]", self.tau));
-        }
-        if !(self.alpha_init > 0.0 && self.alpha_init.is_finite()) {
-            return fail(format!("alpha_init {} must be positive", self.alpha_init));
-        }
-        if !(self.log_std_min < self.log_std_max) {
-            return fail(format!("log_std_min {} must be below log_std_max {}", self.log_std_min, self.log_std_max));
-        }
-        Ok(())
+    pub fn validate(&self, table: &str) -> Result<(), ConfigError> {
+        let field = |name: &str| format!("{table}.{name}");
+        ensure_layers(&field("hidden"), &self.hidden)?;
+        ensure_positive(&field("lr"), self.lr)?;
+        ensure((0.0..1.0).contains(&self.gamma), &field("gamma"), self.gamma, "must lie in [0, 1)")?;
+        ensure(self.tau > 0.0 && self.tau <= 1.0, &field("tau"), self.tau, "must lie in (0, 1]")?;
+        ensure_positive(&field("alpha_init"), self.alpha_init)?;
+        ensure(self.log_std_min < self.log_std_max, &field("log_std_min"), self.log_std_min, &format!("must be below log_std_max {}", self.log_std_max))
     }
 }
 

@@ -14,6 +14,7 @@
 //! (a standard VQ-VAE remedy for codebook collapse; set `restart_dead_codes =
 //! false` for the plain method). Weights persist across discovery rounds.
 
+use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
 use std::collections::HashMap;
 
 use anyhow::{ensure, Result};
@@ -54,18 +55,13 @@ impl Default for VqVaeConfig {
 }
 
 impl VqVaeConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        let fail = |m: String| Err(format!("discriminator.{m}"));
-        if self.code_dim < 1 || self.hidden.is_empty() || self.hidden.iter().any(|&h| h < 1) {
-            return fail(format!("code_dim {} and hidden {:?} must be positive sizes", self.code_dim, self.hidden));
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite()) || !(self.commitment >= 0.0) || !(self.clamp > 0.0) {
-            return fail(format!("lr {}, commitment {}, clamp {} must be positive", self.lr, self.commitment, self.clamp));
-        }
-        if self.batch_size == 0 {
-            return fail("batch_size must be at least 1".into());
-        }
-        Ok(())
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure(self.code_dim >= 1, "discriminator.code_dim", self.code_dim, "must be at least 1")?;
+        ensure_layers("discriminator.hidden", &self.hidden)?;
+        ensure_positive("discriminator.lr", self.lr)?;
+        ensure(self.commitment >= 0.0 && self.commitment.is_finite(), "discriminator.commitment", self.commitment, "must be a non-negative number")?;
+        ensure_positive("discriminator.clamp", self.clamp)?;
+        ensure(self.batch_size >= 1, "discriminator.batch_size", self.batch_size, "must be at least 1")
     }
 }
 

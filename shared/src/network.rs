@@ -11,6 +11,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use crate::config::{ensure, ConfigError};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -63,34 +64,28 @@ impl NetworkConfig {
         if self.listen.is_empty() { &self.hub } else { &self.listen }
     }
 
-    pub fn validate(&self, actors: usize) -> Result<()> {
+    pub fn validate(&self, actors: usize) -> Result<(), ConfigError> {
         if !self.enabled() {
-            if !self.listen.is_empty() || !self.remote_actors.is_empty() || self.remote_labeler {
-                bail!("network.listen, network.remote_actors and network.remote_labeler need network.hub (the learner's host, tcp/HOST:PORT)");
+            let unhubbed = [("network.listen", !self.listen.is_empty(), format!("{:?}", self.listen)), ("network.remote_actors", !self.remote_actors.is_empty(), format!("{:?}", self.remote_actors)), ("network.remote_labeler", self.remote_labeler, "true".into())];
+            for (field, set, value) in unhubbed {
+                ensure(!set, field, value, "needs network.hub (the learner's host, tcp/HOST:PORT)")?;
             }
             return Ok(());
         }
-        for (name, e) in [("hub", &self.hub), ("listen", &self.listen)] {
+        for (name, e) in [("network.hub", &self.hub), ("network.listen", &self.listen)] {
             if !e.is_empty() {
-                endpoint_host(e).with_context(|| format!("network.{name} = {e:?}"))?;
+                endpoint_host(e).map_err(|err| ConfigError::new(name, format!("{e:?}"), format!("{err:#}")))?;
             }
         }
         let mut seen = std::collections::BTreeSet::new();
+        let ids = format!("{:?}", self.remote_actors);
         for &a in &self.remote_actors {
-            if a >= actors {
-                bail!("network.remote_actors names actor {a}, but the run has {actors} (runtime.actors; ids 0..{actors})");
-            }
-            if !seen.insert(a) {
-                bail!("network.remote_actors names actor {a} twice");
-            }
+            ensure(a < actors, "network.remote_actors", &ids, &format!("names actor {a}, but the run has {actors} (runtime.actors; ids 0..{actors})"))?;
+            ensure(seen.insert(a), "network.remote_actors", &ids, &format!("names actor {a} twice"))?;
         }
-        if self.user.is_empty() || self.user.contains(':') {
-            bail!("network.user = {:?} must be a non-empty name without ':'", self.user);
-        }
-        for (name, v) in [("host_timeout", self.host_timeout), ("block_timeout", self.block_timeout)] {
-            if !(v.is_finite() && v > 0.0 && v <= 86400.0) {
-                bail!("network.{name} = {v} must be a number of seconds in (0, 86400]");
-            }
+        ensure(!self.user.is_empty() && !self.user.contains(':'), "network.user", format!("{:?}", self.user), "must be a non-empty name without ':'")?;
+        for (name, v) in [("network.host_timeout", self.host_timeout), ("network.block_timeout", self.block_timeout)] {
+            ensure(v.is_finite() && v > 0.0 && v <= 86400.0, name, v, "must be a number of seconds in (0, 86400]")?;
         }
         Ok(())
     }
@@ -185,7 +180,7 @@ mod tests {
     fn remote_parts_need_a_hub_and_name_real_actors() {
         assert!(NetworkConfig::default().validate(2).is_ok());
         let e = NetworkConfig { remote_actors: vec![1], ..Default::default() }.validate(2).unwrap_err().to_string();
-        assert!(e.contains("need network.hub"), "{e}");
+        assert!(e.starts_with("network.remote_actors = [1]: needs network.hub"), "{e}");
         let e = NetworkConfig { remote_actors: vec![2], ..net("tcp/127.0.0.1:7447") }.validate(2).unwrap_err().to_string();
         assert!(e.contains("actor 2") && e.contains("runtime.actors"), "{e}");
         let e = NetworkConfig { remote_actors: vec![1, 1], ..net("tcp/127.0.0.1:7447") }.validate(2).unwrap_err().to_string();

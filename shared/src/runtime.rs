@@ -7,6 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+use crate::config::{ensure, ensure_range, overlay, ConfigError};
 use crate::env::EnvConfig;
 use crate::ipc::{Backpressure, Outbox, Qos, RunIpc, Service};
 use crate::wire::{Event, Status};
@@ -63,29 +64,20 @@ impl Default for RuntimeConfig {
 }
 
 impl RuntimeConfig {
-    pub fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         for (name, v, lo, hi) in [
-            ("actors", self.actors, 1, 64),
-            ("envs_per_actor", self.envs_per_actor, 1, 4096),
-            ("batch_steps", self.batch_steps, 1, 100_000),
-            ("queue_batches", self.queue_batches, 1, 4096),
+            ("runtime.actors", self.actors, 1, 64),
+            ("runtime.envs_per_actor", self.envs_per_actor, 1, 4096),
+            ("runtime.batch_steps", self.batch_steps, 1, 100_000),
+            ("runtime.queue_batches", self.queue_batches, 1, 4096),
         ] {
-            if v < lo || v > hi {
-                bail!("runtime.{name} = {v} must lie in [{lo}, {hi}]");
-            }
+            ensure_range(name, v, lo, hi)?;
         }
-        if self.policy_every == 0 {
-            bail!("runtime.policy_every must be at least 1");
+        ensure(self.policy_every >= 1, "runtime.policy_every", self.policy_every, "must be at least 1")?;
+        for (name, v) in [("runtime.status_every", self.status_every), ("runtime.record_flush_every", self.record_flush_every)] {
+            ensure(v.is_finite() && v > 0.0, name, v, "must be a positive number of seconds")?;
         }
-        for (name, v) in [("status_every", self.status_every), ("record_flush_every", self.record_flush_every)] {
-            if !(v.is_finite() && v > 0.0) {
-                bail!("runtime.{name} = {v} must be a positive number of seconds");
-            }
-        }
-        if self.record_weights_every == 0 {
-            bail!("runtime.record_weights_every must be at least 1");
-        }
-        Ok(())
+        ensure(self.record_weights_every >= 1, "runtime.record_weights_every", self.record_weights_every, "must be at least 1")
     }
 
     /// Transitions in one batch.
@@ -99,31 +91,23 @@ impl RuntimeConfig {
     }
 }
 
-/// The part of a run's config file that actors and the labeler read. The
-/// learner and the launcher validate the whole file (unknown fields and
-/// impossible values refused); these processes only pick their tables.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+/// The part of a run's config file every process reads, parsed by one
+/// function ([`ProcessSettings::from_table`]) for all of them: the learner's
+/// whole configuration takes these tables from it, so no process can read
+/// them with other defaults or rules. The learner and the launcher validate
+/// the whole file (unknown fields and impossible values refused); actors and
+/// the labeler only pick these tables.
+#[derive(Debug, Clone, PartialEq)]
 pub struct ProcessSettings {
-    #[serde(default = "default_env")]
+    /// `[env]`: which environment (default: nav2d with its defaults).
     pub env: EnvConfig,
-    #[serde(default = "default_skills")]
+    /// K, the number of skills (default 10).
     pub skills: usize,
-    #[serde(default)]
+    /// Seed of every generator (default 0).
     pub seed: u64,
-    #[serde(default)]
     pub runtime: RuntimeConfig,
-    #[serde(default)]
     pub teacher: TeacherConfig,
-    #[serde(default)]
     pub network: crate::network::NetworkConfig,
-}
-
-fn default_env() -> EnvConfig {
-    EnvConfig::by_name("nav2d").expect("nav2d exists")
-}
-
-fn default_skills() -> usize {
-    10
 }
 
 impl ProcessSettings {
@@ -136,13 +120,48 @@ impl ProcessSettings {
     /// The same from a configuration's text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
         let table: toml::Table = toml::from_str(text).with_context(|| format!("parsing the run configuration {origin}"))?;
-        let keep: toml::Table = table.into_iter().filter(|(k, _)| ["env", "skills", "seed", "runtime", "teacher", "network"].contains(&k.as_str())).collect();
-        let s: Self = keep.try_into().with_context(|| format!("in the run configuration {origin}"))?;
-        s.runtime.validate().with_context(|| format!("in the run configuration {origin}"))?;
-        s.network.validate(s.runtime.actors).with_context(|| format!("in the run configuration {origin}"))?;
-        if s.skills == 0 {
-            bail!("skills must be at least 1 (in {origin})");
-        }
+        Self::from_table(&table, origin)
+    }
+
+    /// K when a configuration names none.
+    pub const DEFAULT_SKILLS: usize = 10;
+
+    /// The top-level keys of a configuration these settings hold.
+    pub const KEYS: [&'static str; 6] = ["env", "skills", "seed", "runtime", "teacher", "network"];
+
+    /// These settings from a parsed configuration (its other keys are not
+    /// looked at): each table overlaid on its defaults, then checked.
+    pub fn from_table(table: &toml::Table, origin: &str) -> Result<Self> {
+        let inside = || format!("in the run configuration {origin}");
+        let value = |key: &str| table.get(key).cloned();
+        let sub = |key: &str| -> Result<Option<toml::Table>> {
+            match value(key) {
+                None => Ok(None),
+                Some(toml::Value::Table(t)) => Ok(Some(t)),
+                Some(other) => bail!("{key} = {other} is not a table [{key}] ({})", inside()),
+            }
+        };
+        let env = match value("env") {
+            Some(v) => v.try_into().with_context(|| format!("in [env] ({})", inside()))?,
+            None => EnvConfig::by_name("nav2d").expect("nav2d exists"),
+        };
+        let number = |key: &str, default: u64| -> Result<u64> {
+            value(key).map_or(Ok(default), |v| v.clone().try_into().with_context(|| format!("{key} = {v} must be a whole number ({})", inside())))
+        };
+        let s = Self {
+            env,
+            skills: number("skills", Self::DEFAULT_SKILLS as u64)? as usize,
+            seed: number("seed", 0)?,
+            runtime: overlay(RuntimeConfig::default(), sub("runtime")?, "runtime").with_context(inside)?,
+            // Whole, not overlaid: its optional typical_return has no default to overlay on.
+            teacher: sub("teacher")?.map_or(Ok(TeacherConfig::default()), |t| t.try_into().with_context(|| format!("in [teacher] ({})", inside())))?,
+            network: overlay(crate::network::NetworkConfig::default(), sub("network")?, "network").with_context(inside)?,
+        };
+        s.env.validate().with_context(inside)?;
+        ensure(s.skills >= 1, "skills", s.skills, "must be at least 1").with_context(inside)?;
+        s.teacher.validate().with_context(inside)?;
+        s.runtime.validate().with_context(inside)?;
+        s.network.validate(s.runtime.actors).with_context(inside)?;
         Ok(s)
     }
 }

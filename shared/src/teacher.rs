@@ -22,6 +22,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use crate::config::{ensure, ConfigError};
 
 /// A teacher's (or a person's) answer to one query.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
@@ -93,15 +94,13 @@ impl Default for TeacherConfig {
 }
 
 impl TeacherConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        if !(self.beta > 0.0 && self.beta.is_finite()) {
-            return Err(format!("teacher.beta {} must be positive", self.beta));
-        }
-        if !(0.0..=1.0).contains(&self.myopic_gamma) || !(0.0..=1.0).contains(&self.mistake_prob) {
-            return Err(format!("teacher.myopic_gamma {} and mistake_prob {} must lie in [0, 1]", self.myopic_gamma, self.mistake_prob));
-        }
-        if !(self.eps >= 0.0) || self.typical_return.is_some_and(|t| !(t > 0.0)) {
-            return Err(format!("teacher.eps {} and typical_return {:?} must be non-negative / positive", self.eps, self.typical_return));
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure(self.beta > 0.0 && self.beta.is_finite(), "teacher.beta", self.beta, "must be a positive number")?;
+        ensure((0.0..=1.0).contains(&self.myopic_gamma), "teacher.myopic_gamma", self.myopic_gamma, "must lie in [0, 1]")?;
+        ensure((0.0..=1.0).contains(&self.mistake_prob), "teacher.mistake_prob", self.mistake_prob, "must lie in [0, 1]")?;
+        ensure(self.eps >= 0.0, "teacher.eps", self.eps, "must be a non-negative number")?;
+        if let Some(t) = self.typical_return {
+            ensure(t > 0.0, "teacher.typical_return", t, "must be a positive number")?;
         }
         Ok(())
     }

@@ -26,6 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::config::{ensure, ConfigError};
 use super::{check_len, check_step_batch, clip_actions, EnvError, EnvSpec, StepBatch, VecEnv};
 
 /// What the oracle rewards the cheetah for.
@@ -86,22 +87,15 @@ impl Default for HalfCheetahConfig {
 
 impl HalfCheetahConfig {
     /// Reject settings that cannot run, naming the value.
-    pub fn validate(&self) -> Result<(), EnvError> {
-        let bad = |message: String| Err(EnvError::Config { env: "half_cheetah".into(), message });
-        if self.episode_len == 0 {
-            return bad("episode_len must be at least 1".into());
-        }
-        if self.frame_skip == 0 {
-            return bad("frame_skip must be at least 1".into());
-        }
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure(self.episode_len >= 1, "env.episode_len", self.episode_len, "must be at least 1")?;
+        ensure(self.frame_skip >= 1, "env.frame_skip", self.frame_skip, "must be at least 1")?;
         for (name, v) in [
-            ("reset_noise_scale", self.reset_noise_scale),
-            ("forward_reward_weight", self.forward_reward_weight),
-            ("ctrl_cost_weight", self.ctrl_cost_weight),
+            ("env.reset_noise_scale", self.reset_noise_scale),
+            ("env.forward_reward_weight", self.forward_reward_weight),
+            ("env.ctrl_cost_weight", self.ctrl_cost_weight),
         ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(format!("{name} {v} must be a non-negative number"));
-            }
+            ensure(v.is_finite() && v >= 0.0, name, v, "must be a non-negative number")?;
         }
         Ok(())
     }

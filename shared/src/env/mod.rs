@@ -94,6 +94,8 @@ pub enum EnvError {
     NonFiniteAction { env: String, index: usize, dim: usize, value: f32 },
     #[error("{env}: invalid configuration: {message}")]
     Config { env: String, message: String },
+    #[error("invalid configuration: {0}")]
+    Setting(#[from] crate::config::ConfigError),
     #[error("{env}: cannot load the model {path}: {message}")]
     Model { env: String, path: String, message: String },
     #[error("{env}: simulation diverged in env {index} (non-finite state after a step)")]
@@ -153,6 +155,14 @@ impl EnvConfig {
     }
 
     /// The shapes of this env (builds one to read them).
+    /// Refuse settings the env cannot run with, naming the field.
+    pub fn validate(&self) -> Result<(), crate::config::ConfigError> {
+        match self {
+            EnvConfig::Nav2d(c) => c.validate(),
+            EnvConfig::HalfCheetah(c) => c.validate(),
+        }
+    }
+
     pub fn spec(&self) -> Result<EnvSpec, EnvError> {
         Ok(self.build(1, 0)?.spec().clone())
     }

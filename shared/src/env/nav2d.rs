@@ -17,6 +17,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::config::{ensure, ConfigError};
 use crate::region::RegionRule;
 
 use super::{check_len, check_step_batch, clip_actions, EnvError, EnvSpec, StepBatch, VecEnv};
@@ -59,21 +60,11 @@ impl Default for Nav2dConfig {
 
 impl Nav2dConfig {
     /// Reject settings that cannot describe a room, naming the value.
-    pub fn validate(&self) -> Result<(), EnvError> {
-        let bad = |message: String| Err(EnvError::Config { env: "nav2d".into(), message });
-        if self.goal.iter().any(|g| !g.is_finite() || g.abs() > ROOM) {
-            return bad(format!("goal {:?} must lie inside the room [-1, 1]^2", self.goal));
-        }
-        if !(self.sigma.is_finite() && self.sigma > 0.0) {
-            return bad(format!("sigma {} must be a positive number", self.sigma));
-        }
-        if self.episode_len == 0 {
-            return bad("episode_len must be at least 1".into());
-        }
-        if !(self.step_size.is_finite() && self.step_size > 0.0) {
-            return bad(format!("step_size {} must be a positive number", self.step_size));
-        }
-        Ok(())
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure(self.goal.iter().all(|g| g.is_finite() && g.abs() <= ROOM), "env.goal", format!("{:?}", self.goal), "must lie inside the room [-1, 1]^2")?;
+        ensure(self.sigma.is_finite() && self.sigma > 0.0, "env.sigma", self.sigma, "must be a positive number")?;
+        ensure(self.episode_len >= 1, "env.episode_len", self.episode_len, "must be at least 1")?;
+        ensure(self.step_size.is_finite() && self.step_size > 0.0, "env.step_size", self.step_size, "must be a positive number")
     }
 
     /// The oracle's task: goal and reward shape.

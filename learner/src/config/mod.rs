@@ -1,15 +1,18 @@
 //! The run configuration: one TOML file, every field documented, defaults as
 //! the paper's reference settings, unknown fields rejected, impossible values refused by
-//! [`RunConfig::validate`] with the field named.
+//! [`RunConfig::validate`] with the field named (`checks.rs`).
 //!
 //! Ready configs: `configs/nav2d.toml`, `configs/half_cheetah.toml` (and the
 //! CI-sized `configs/nav2d_ci.toml`).
 
+mod checks;
+
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use cdp_shared::config::overlay;
 use cdp_shared::env::EnvConfig;
-use cdp_shared::runtime::RuntimeConfig;
+use cdp_shared::runtime::{ProcessSettings, RuntimeConfig};
 use cdp_shared::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
@@ -226,17 +229,15 @@ pub struct RunConfig {
     pub network: cdp_shared::network::NetworkConfig,
 }
 
-/// The same structure with every field optional: what a file may say.
+/// The learner's own keys with every field optional: what a file may say
+/// besides the tables every process reads ([`ProcessSettings`]).
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RunFile {
     method: Option<Method>,
-    skills: Option<usize>,
-    seed: Option<u64>,
     device: Option<String>,
     threads: Option<i32>,
     matmul: Option<MatmulPrecision>,
-    env: Option<EnvConfig>,
     schedule: Option<toml::Table>,
     preference: Option<toml::Table>,
     reward: Option<toml::Table>,
@@ -246,22 +247,6 @@ struct RunFile {
     density: Option<DensityConfig>,
     explore_sac: Option<toml::Table>,
     skill_sac: Option<toml::Table>,
-    teacher: Option<TeacherConfig>,
-    runtime: Option<toml::Table>,
-    network: Option<toml::Table>,
-}
-
-/// Overlay the keys of `table` on `base` (unknown keys rejected by T's serde).
-fn overlay<T: Serialize + for<'de> Deserialize<'de>>(base: T, table: Option<toml::Table>, name: &str) -> Result<T> {
-    let Some(table) = table else { return Ok(base) };
-    let mut merged = toml::Table::try_from(&base).with_context(|| format!("defaults of [{name}]"))?;
-    for (k, v) in table {
-        if !merged.contains_key(&k) {
-            bail!("[{name}] has no field '{k}'; valid: {}", merged.keys().cloned().collect::<Vec<_>>().join(", "));
-        }
-        merged.insert(k, v);
-    }
-    merged.try_into().with_context(|| format!("in [{name}]"))
 }
 
 impl Schedule {
@@ -317,7 +302,7 @@ impl RunConfig {
     pub fn defaults(env: EnvConfig) -> Self {
         Self {
             method: Method::Cdp,
-            skills: 10,
+            skills: ProcessSettings::DEFAULT_SKILLS,
             seed: 0,
             device: "auto".into(),
             threads: 0,
@@ -340,13 +325,15 @@ impl RunConfig {
 
     /// Parse a TOML text (`source` names it in errors) and validate it.
     pub fn from_toml(text: &str, source: &str) -> Result<Self> {
-        let file: RunFile = toml::from_str(text).with_context(|| format!("parsing the run configuration {source}"))?;
-        let env = file.env.unwrap_or(EnvConfig::Nav2d(Default::default()));
-        let d = Self::defaults(env);
+        let mut table: toml::Table = toml::from_str(text).with_context(|| format!("parsing the run configuration {source}"))?;
+        let common = ProcessSettings::from_table(&table, source)?;
+        table.retain(|k, _| !ProcessSettings::KEYS.iter().any(|key| *key == k));
+        let file: RunFile = table.try_into().with_context(|| format!("in the run configuration {source}"))?;
+        let d = Self::defaults(common.env);
         let config = Self {
             method: file.method.unwrap_or(d.method),
-            skills: file.skills.unwrap_or(d.skills),
-            seed: file.seed.unwrap_or(d.seed),
+            skills: common.skills,
+            seed: common.seed,
             device: file.device.unwrap_or(d.device),
             threads: file.threads.unwrap_or(d.threads),
             matmul: file.matmul.unwrap_or(d.matmul),
@@ -359,9 +346,9 @@ impl RunConfig {
             density: file.density.unwrap_or(d.density),
             explore_sac: overlay(d.explore_sac, file.explore_sac, "explore_sac")?,
             skill_sac: overlay(d.skill_sac, file.skill_sac, "skill_sac")?,
-            teacher: file.teacher.unwrap_or(d.teacher),
-            runtime: overlay(d.runtime, file.runtime, "runtime")?,
-            network: overlay(d.network, file.network, "network")?,
+            teacher: common.teacher,
+            runtime: common.runtime,
+            network: common.network,
             env: d.env,
         };
         config.validate().with_context(|| format!("in the run configuration {source}"))?;
@@ -410,134 +397,6 @@ impl RunConfig {
     pub fn total_steps(&self) -> u64 {
         if self.method.explores() { self.schedule.explore_steps + self.schedule.skill_steps } else { self.schedule.skill_steps }
     }
-
-    /// Refuse settings that cannot run, naming the field and the value.
-    pub fn validate(&self) -> Result<()> {
-        let s = &self.schedule;
-        let p = &self.preference;
-        let episode_len = match &self.env {
-            EnvConfig::Nav2d(c) => {
-                c.validate()?;
-                c.episode_len
-            }
-            EnvConfig::HalfCheetah(c) => {
-                c.validate()?;
-                c.episode_len
-            }
-        };
-        let prefs = self.method.uses_preferences();
-        let checks: [(bool, String); 16] = [
-            if self.method.explores() {
-                (self.skills >= 2, format!("skills {} must be at least 2", self.skills))
-            } else {
-                (self.skills == 1, format!("method = \"sac\" trains one policy without skills: set skills = 1 (got {})", self.skills))
-            },
-            (s.num_envs >= 1, "schedule.num_envs must be at least 1".into()),
-            (s.explore_steps > 0 || !self.method.explores(), "schedule.explore_steps must be positive".into()),
-            (s.skill_steps > 0 || self.method.explores(), "method = \"sac\" trains for schedule.skill_steps env steps: it must be positive".into()),
-            (s.random_steps <= s.explore_steps, format!("schedule.random_steps {} exceeds explore_steps {}", s.random_steps, s.explore_steps)),
-            (s.reward_every > 0 && s.discovery_every > 0, "schedule.reward_every and discovery_every must be positive".into()),
-            (s.updates_per_step > 0.0 && s.updates_per_step.is_finite(), format!("schedule.updates_per_step {} must be positive", s.updates_per_step)),
-            (s.batch_size >= 1, "schedule.batch_size must be at least 1".into()),
-            (s.replay_capacity >= episode_len * s.num_envs * 2, format!("schedule.replay_capacity {} must hold at least two episodes per env ({} steps)", s.replay_capacity, episode_len * s.num_envs * 2)),
-            ((0.0..1.0).contains(&p.beta), format!("preference.beta {} must lie in [0, 1)", p.beta)),
-            (p.segment_len >= 1 && p.segment_len <= episode_len, format!("preference.segment_len {} must lie in 1..={episode_len} (the episode length)", p.segment_len)),
-            (p.queries_per_round >= 1 && p.pool_factor >= 1, "preference.queries_per_round and pool_factor must be at least 1".into()),
-            (s.eval_episodes >= 1, "schedule.eval_episodes must be at least 1".into()),
-            (self.threads >= 0, format!("threads {} must be 0 (every core the run leaves) or a positive count", self.threads)),
-            (p.budget >= 1 || !prefs, format!("preference.budget 0: method {:?} learns r_hat from labels and needs at least 1", self.method)),
-            (
-                s.reward_from <= s.explore_steps || !prefs,
-                format!("schedule.reward_from {} comes after the exploration's {} steps: method {:?} would never ask a query", s.reward_from, s.explore_steps, self.method),
-            ),
-        ];
-        for (ok, message) in checks {
-            if !ok {
-                bail!("{message}");
-            }
-        }
-        for (name, v) in [("c_pref", self.reward.c_pref), ("c_dens", self.reward.c_dens), ("c_div", self.reward.c_div)] {
-            if !v.is_finite() {
-                bail!("reward.{name} {v} must be a finite number");
-            }
-        }
-        if self.discovery.input == DiscriminatorInput::PreferredLatent && !self.method.uses_preferences() {
-            bail!("discovery.input = preferred_latent needs a reward model, which method {:?} does not learn", self.method);
-        }
-        if self.discovery.input == DiscriminatorInput::Prior && !matches!(self.env, EnvConfig::HalfCheetah(_)) {
-            bail!("discovery.input = prior needs an env with a prior feature (half_cheetah); {} has none", self.env.name());
-        }
-        self.device.parse::<crate::device::DeviceChoice>().map_err(anyhow::Error::msg).context("device")?;
-        self.reward_model.validate().map_err(anyhow::Error::msg)?;
-        self.discriminator.validate().map_err(anyhow::Error::msg)?;
-        self.density.validate().map_err(anyhow::Error::msg)?;
-        self.explore_sac.validate("explore_sac").map_err(anyhow::Error::msg)?;
-        self.skill_sac.validate("skill_sac").map_err(anyhow::Error::msg)?;
-        self.teacher.validate().map_err(anyhow::Error::msg)?;
-        self.runtime.validate()?;
-        self.network.validate(self.runtime.actors)?;
-        self.check_memory(machine_memory_bytes())
-    }
-
-    /// Refuse sizes this machine (`available` bytes) cannot hold, naming the
-    /// field that asks the most, before anything is allocated. An estimate
-    /// of the largest allocations (the replay buffers, the networks with
-    /// their gradients and Adam moments, the discriminator's states), in
-    /// floating point so that no size overflows.
-    pub fn check_memory(&self, available: f64) -> Result<()> {
-        let spec = self.env.spec()?;
-        let (s, k) = (&self.schedule, self.skills as f64);
-        let (obs, act, state) = (spec.obs_dim as f64, spec.act_dim as f64, spec.state_dim as f64);
-        let per_env_episodes = (spec.episode_len * s.num_envs) as f64;
-        let replay = |steps: u64| (s.replay_capacity as f64).min(steps as f64 + per_env_episodes);
-        // A row: s, s', a, the state, reward, episode, t, z and a spare word or two.
-        let row = 4.0 * (2.0 * obs + act + state + 8.0);
-        // Weights, gradients and two Adam moments: 4 copies of 4 bytes per parameter.
-        let net = |input: f64, hidden: &[i64], output: f64| {
-            let mut dims = vec![input];
-            dims.extend(hidden.iter().map(|&h| h as f64));
-            dims.push(output);
-            16.0 * dims.windows(2).map(|w| (w[0] + 1.0) * w[1]).sum::<f64>()
-        };
-        let sac = |c: &crate::sac::SacConfig, input: f64| net(input, &c.hidden, 2.0 * act) + 4.0 * net(input + act, &c.hidden, 1.0);
-        let needs = [
-            ("the replay buffers (schedule.replay_capacity, at most the phase's steps)", (replay(s.explore_steps) + replay(s.skill_steps)) * row),
-            ("explore_sac.hidden", sac(&self.explore_sac, obs)),
-            ("skill_sac.hidden", sac(&self.skill_sac, obs + k)),
-            ("reward_model.hidden", self.reward_model.ensemble as f64 * net(obs + act, &self.reward_model.hidden, 1.0)),
-            ("discriminator.hidden", 2.0 * net(state.max(obs), &self.discriminator.hidden, self.discriminator.code_dim as f64)),
-            ("density.hidden", 2.0 * net(state.max(obs), &self.density.hidden, 2.0 * self.density.latent as f64)),
-            ("discovery.max_states", 4.0 * state.max(obs) * self.discovery.max_states as f64),
-        ];
-        let total: f64 = needs.iter().map(|n| n.1).sum();
-        if total > available {
-            let (field, most) = needs.iter().copied().fold(("", 0.0), |a, b| if b.1 > a.1 { b } else { a });
-            bail!(
-                "this configuration needs about {} of memory, {} of it for {field}; this machine has {}: make it smaller",
-                human_bytes(total),
-                human_bytes(most),
-                human_bytes(available)
-            );
-        }
-        Ok(())
-    }
-}
-
-/// This machine's memory in bytes (MemTotal; a generous guess if unreadable).
-fn machine_memory_bytes() -> f64 {
-    std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|m| m.lines().find_map(|l| l.strip_prefix("MemTotal:").and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())))
-        .map_or(1e15, |kb| kb * 1024.0)
-}
-
-fn human_bytes(b: f64) -> String {
-    let units = ["B", "KB", "MB", "GB", "TB", "PB", "EB"];
-    let i = ((b.max(1.0).log10() / 3.0).floor() as usize).min(units.len() - 1);
-    if b >= 1e21 {
-        return format!("{b:.1e} bytes");
-    }
-    format!("{:.1} {}", b / 10f64.powi(3 * i as i32), units[i])
 }
 
 /// The fields in which two configurations differ, one `field: a -> b` per line.
@@ -578,7 +437,29 @@ mod tests {
         let e = format!("{:#}", c.with_overrides(&["schedule.explor=1".into()]).unwrap_err());
         assert!(e.contains("no field 'schedule.explor'") && e.contains("explore_steps"), "{e}");
         let e = format!("{:#}", c.with_overrides(&["preference.beta=2".into()]).unwrap_err());
-        assert!(e.contains("beta 2"), "{e}");
+        assert!(e.contains("preference.beta = 2: must lie in [0, 1)"), "{e}");
+    }
+
+    /// Every process reads the shared tables with the learner's defaults and rules.
+    #[test]
+    fn every_process_reads_the_shared_tables_as_the_learner_does() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        let mut texts: Vec<(String, String)> = files.iter().map(|f| (f.display().to_string(), std::fs::read_to_string(f).unwrap())).collect();
+        texts.push(("partial tables".into(), "skills = 4\n[runtime]\nactors = 3\n[network]\nhost_timeout = 9.0\n[teacher]\nkind = \"myopic\"\n".into()));
+        texts.push(("empty".into(), String::new()));
+        assert!(texts.len() >= 8, "{texts:?}");
+        for (name, text) in &texts {
+            let c = RunConfig::from_toml(text, name).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+            let p = ProcessSettings::from_toml(text, name).unwrap();
+            assert_eq!((&p.env, p.skills, p.seed, &p.runtime, &p.teacher, &p.network), (&c.env, c.skills, c.seed, &c.runtime, &c.teacher, &c.network), "{name}");
+        }
+        // And refuse what the learner refuses in them, with the same words.
+        for bad in ["skills = 0", "skills = -4", "[runtime]\nactors = 0", "[runtime]\nactorz = 2", "[network]\nlisten = \"tcp/127.0.0.1:1\"", "[teacher]\nbeta = -1.0"] {
+            let (c, p) = (format!("{:#}", RunConfig::from_toml(bad, "t").unwrap_err()), format!("{:#}", ProcessSettings::from_toml(bad, "t").unwrap_err()));
+            assert_eq!(c, p, "{bad}");
+        }
     }
 
     #[test]
@@ -637,11 +518,11 @@ mod tests {
         let e = err("method = \"diayn\"\n");
         assert!(e.contains("diayn") && e.contains("smm_prior"), "{e}");
         let e = err("[preference]\nbeta = 1.5\n");
-        assert!(e.contains("preference.beta 1.5") && e.contains("bad.toml"), "{e}");
+        assert!(e.contains("preference.beta = 1.5: must lie in [0, 1)") && e.contains("bad.toml"), "{e}");
         let e = err("[preference]\nsegment_len = 500\n");
-        assert!(e.contains("segment_len 500"), "{e}");
+        assert!(e.contains("preference.segment_len = 500: must lie in [1, 100]"), "{e}");
         let e = err("[explore_sac]\ngamma = 1.0\n");
-        assert!(e.contains("explore_sac.gamma 1"), "{e}");
+        assert!(e.contains("explore_sac.gamma = 1: must lie in [0, 1)"), "{e}");
         let e = err("[discovery]\ninput = \"prior\"\n");
         assert!(e.contains("half_cheetah"), "{e}");
         let e = err("[env]\nname = \"nav2d\"\ngoal = [2.0, 0.0]\n");
@@ -649,11 +530,11 @@ mod tests {
         let e = err("device = \"tpu\"\n");
         assert!(e.contains("tpu"), "{e}");
         let e = err("threads = -4\n");
-        assert!(e.contains("threads -4"), "{e}");
+        assert!(e.contains("threads = -4: must be 0"), "{e}");
         let e = err("[preference]\nbudget = 0\n");
-        assert!(e.contains("preference.budget 0"), "{e}");
+        assert!(e.contains("preference.budget = 0: method Cdp learns r_hat"), "{e}");
         let e = err("[schedule]\nreward_from = 60000\n");
-        assert!(e.contains("schedule.reward_from 60000"), "{e}");
+        assert!(e.contains("schedule.reward_from = 60000: comes after"), "{e}");
         // Methods without labels need neither.
         RunConfig::from_toml("method = \"edl\"\n[preference]\nbudget = 0\n", "ok.toml").unwrap();
     }
