@@ -1,5 +1,6 @@
 use super::*;
 use cdp_shared::env::{EnvConfig, Nav2dConfig, VecEnv};
+use crate::replay::Transition;
 
 /// Store episodes `ids` of a deterministic Nav2D walk (skill = id mod 4)
 /// in the learner's current phase.
