@@ -27,7 +27,7 @@ use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::cdp::{Event, Learner, Progress};
+use crate::cdp::{nan_if_null, Event, Learner, Progress};
 
 /// Centroids at least this far apart count as distinct skills.
 const DISTINCT: f64 = 0.1;
@@ -164,9 +164,12 @@ pub struct EvalReport {
     /// policy, as in exploration-only runs). Absent in reports of older versions.
     #[serde(default)]
     pub skill_steps: u64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub discrim_acc: f64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub discrim_acc_all_steps: f64,
-    /// Mean true return of the exploration episodes.
+    /// Mean true return of the exploration episodes (NaN for a method that does not explore).
+    #[serde(deserialize_with = "nan_if_null")]
     pub explore_oracle_return: f64,
     /// Mean true return of every evaluation episode (the deterministic policy
     /// on the env's own reward). Absent in reports of older versions.
@@ -496,6 +499,16 @@ pub fn table(r: &EvalReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A figure that does not exist yet (NaN, written as null) reads back as NaN.
+    #[test]
+    fn reports_with_missing_figures_read_back() {
+        let p = Progress { skill_return: f64::NAN, explore_oracle_return: -5.0, ..Default::default() };
+        let text = serde_json::to_string(&p).unwrap();
+        assert!(text.contains("\"skill_return\":null"), "{text}");
+        let back: Progress = serde_json::from_str(&text).unwrap();
+        assert!(back.skill_return.is_nan() && back.explore_oracle_return == -5.0);
+    }
 
     /// Exploration returns of different envs are averaged apart.
     #[test]

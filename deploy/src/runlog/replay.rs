@@ -42,6 +42,10 @@ const STARVED: Duration = Duration::from_secs(5);
 /// The same for a learner that has not reported taking them all (a long
 /// round may be running).
 const STARVED_UNSURE: Duration = Duration::from_secs(120);
+/// Status periods without a learner status after which it counts as busy
+/// (in a round, which sends no status), not idle: the starvation clock
+/// starts again when it reports next.
+const BUSY_PERIODS: f64 = 2.5;
 
 /// How fast the transitions go out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -289,7 +293,10 @@ pub fn run(args: ReplayArgs) -> Result<()> {
 
     // Until the learner evaluates: keep answering; then actors roll the new policy out.
     let mut actors: Vec<Proc> = Vec::new();
+    // (steps, since when the learner has reported them without a break), and its last status.
     let mut progress = (0u64, Instant::now());
+    let mut heard = Instant::now();
+    let busy_gap = Duration::from_secs_f64(BUSY_PERIODS * settings.runtime.status_every);
     let mut took_all = false;
     loop {
         if let Some(c) = control.latest().context("a control message from the learner")? {
@@ -298,9 +305,10 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         while let Some(s) = status.next()? {
             if let Ok(Status::Learner(l)) = s {
                 let steps = l.explore_steps + l.skill_steps;
-                if steps != progress.0 {
+                if steps != progress.0 || heard.elapsed() > busy_gap {
                     progress = (steps, Instant::now());
                 }
+                heard = Instant::now();
                 let in_phase = if l.phase == Some(Phase::SkillLearning) { l.skill_steps } else { l.explore_steps };
                 took_all = l.phase.is_some_and(|p| in_phase >= fed.get(&p.code()).copied().unwrap_or(0));
             }
@@ -327,7 +335,12 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             tracing::info!(actors = actors.len(), "evaluation: actors roll the new policy out");
         }
         let patience = if took_all { STARVED } else { STARVED_UNSURE };
-        if phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience {
+        if phase != Some(Phase::Evaluation) && heard.elapsed() > STARVED_UNSURE {
+            learner.signal(libc::SIGTERM);
+            bail!("the learner has sent no status for {} s after every recorded batch; see {}", STARVED_UNSURE.as_secs(), learner.log_path(&args.out).display());
+        }
+        // Starved only while it keeps reporting: a silent learner is busy in a round.
+        if phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience && heard.elapsed() <= busy_gap {
             learner.signal(libc::SIGTERM);
             bail!(
                 "the log ran out before the learner's schedule did: it is still in {} after every recorded batch ({} replayed, {} skipped); \

@@ -70,12 +70,21 @@ pub struct Progress {
     pub pending_queries: usize,
     pub reward_rounds: usize,
     pub discovery_rounds: usize,
-    /// Mean true return of the exploration episodes finished so far.
+    /// Mean true return of the exploration episodes finished so far (NaN before the first).
+    #[serde(deserialize_with = "nan_if_null")]
     pub explore_oracle_return: f64,
-    /// Mean true return of the last 10 skill-learning episodes (plain SAC's progress).
-    #[serde(default)]
+    /// Mean true return of the last 10 skill-learning episodes (plain SAC's
+    /// progress; NaN before the first, and in exploration-only runs).
+    #[serde(default, deserialize_with = "nan_if_null")]
     pub skill_return: f64,
     pub last_sac: SacStats,
+}
+
+/// serde: a number JSON wrote as `null` reads back as NaN. serde_json writes
+/// a NaN as `null`, so a report with a figure that does not exist yet (an
+/// exploration-only run's skill return) reads back as it was.
+pub(crate) fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// The small state of a [`Learner`]: serialised whole into a checkpoint.
