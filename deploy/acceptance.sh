@@ -28,6 +28,7 @@ bash deploy/setup.sh
 cargo build --release --workspace --bins
 # A private copy of the binary, so a rebuild while the runs go on cannot change them.
 bin=$(mktemp -d "${TMPDIR:-/tmp}/cdp-acceptance.XXXXXX")
+trap 'rm -rf "$bin"' EXIT
 cp "$(bash deploy/bin-dir.sh)/cdp-learner" "$bin/"
 out=runs/acceptance
 mkdir -p "$out"
