@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The learning core's acceptance experiments (oracle teacher, K = 10), then a summary table.
 #
-#   bash deploy/acceptance.sh [nav2d|exploration|half_cheetah|generalise|cheetah_tasks|all] [JOBS]
+#   bash deploy/acceptance.sh SUITE [JOBS]
 #
-#   nav2d          cdp and edl on Nav2D, goal top right, beta 0.75, the reference schedule
+#   nav2d          cdp and edl on Nav2D, goal top right, beta 0.75, the reference
+#                  schedule, seeds 0 1 2
 #   exploration    cdp, smm_prior, smm exploration phases on Nav2D, seeds 0 1 2
 #   half_cheetah   cdp on run_back, beta 0.5, discriminator on the velocity prior,
 #                  the preferred latent f_psi, and the raw state (configs/half_cheetah.toml)
@@ -12,6 +13,21 @@
 #                  case's seed 0 first); 50k exploration + 50k skill-learning steps
 #   cheetah_tasks  cdp on HalfCheetah run and run_back with one config
 #                  (configs/half_cheetah.toml), seeds 0 1 2
+#   cheetah_long   cdp on run_back with each discriminator input (prior,
+#                  preferred_latent, state), 200k + 200k steps, seeds 0 1 2
+#   beta_nav       the beta study on Nav2D: cdp at beta 0.25 0.5 0.75 0.9, the
+#                  default goal and reward, 50k + 50k steps, seeds 0 1 2
+#   beta_cheetah   the beta study on HalfCheetah run_back (velocity prior,
+#                  configs/half_cheetah.toml): beta 0.1 0.3 0.5 0.7 0.9, seeds 0 1 2
+#   plr_nav        Nav2D cdp with the preferred latent f_psi (eq. 13) as the
+#                  discriminator's input beside the raw state, 50k + 50k, seeds 0 1 2
+#   teachers       Nav2D cdp with each simulated teacher (stochastic, myopic,
+#                  skip, equal, mistake at 0.1 and 0.2), 50k + 50k, seeds 0 1 2
+#   selection      Nav2D cdp with each query selection (uniform, disagreement,
+#                  entropy) at budgets 200, 500 and 1400, 50k + 50k, seeds 0 1 2
+#   all            every suite above, in this order
+#
+# Within a suite, every case's seed 0 runs first, then seed 1, then seed 2.
 #
 # JOBS runs go side by side (default 2), one libtorch thread each. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
@@ -24,6 +40,10 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 which=${1:-all}
 jobs=${2:-2}
+case $which in
+    nav2d|exploration|half_cheetah|generalise|cheetah_tasks|cheetah_long|beta_nav|beta_cheetah|plr_nav|teachers|selection|all) ;;
+    *) echo "acceptance.sh: no suite '$which'; the suites are listed at the top of $0" >&2; exit 2 ;;
+esac
 bash deploy/setup.sh
 cargo build --release --workspace --bins
 # A private copy of the binary, so a rebuild while the runs go on cannot change them.
@@ -38,8 +58,11 @@ list() {
     local c=configs/nav2d.toml h=configs/half_cheetah.toml
     local every="--set schedule.checkpoint_every=10000 --set threads=1"
     if [ "$which" = nav2d ] || [ "$which" = all ]; then
-        echo "nav2d_cdp $c $every --set method=cdp"
-        echo "nav2d_edl $c $every --set method=edl"
+        for seed in 0 1 2; do
+            for m in cdp edl; do
+                echo "nav2d_${m}_s$seed $c $every --set method=$m --set seed=$seed"
+            done
+        done
     fi
     if [ "$which" = exploration ] || [ "$which" = all ]; then
         for seed in 0 1 2; do
@@ -68,6 +91,55 @@ list() {
         for seed in 0 1 2; do
             for task in run run_back; do
                 echo "cheetah_${task}_s$seed $h $every --set seed=$seed --set env.task=$task"
+            done
+        done
+    fi
+    # The Nav2D cases of the paper's further studies: the default goal and reward, 50k + 50k.
+    local nav="$c $every --set schedule.skill_steps=50000"
+    if [ "$which" = cheetah_long ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for input in prior preferred_latent state; do
+                echo "cheetah_long_${input}_s$seed $h $every --set seed=$seed --set env.task=run_back --set discovery.input=$input --set schedule.explore_steps=200000 --set schedule.skill_steps=200000"
+            done
+        done
+    fi
+    if [ "$which" = beta_nav ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for beta in 0.25 0.5 0.75 0.9; do
+                echo "beta_nav_b${beta}_s$seed $nav --set seed=$seed --set preference.beta=$beta"
+            done
+        done
+    fi
+    if [ "$which" = beta_cheetah ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for beta in 0.1 0.3 0.5 0.7 0.9; do
+                echo "beta_cheetah_b${beta}_s$seed $h $every --set seed=$seed --set env.task=run_back --set preference.beta=$beta"
+            done
+        done
+    fi
+    if [ "$which" = plr_nav ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for input in preferred_latent state; do
+                echo "plr_nav_${input}_s$seed $nav --set seed=$seed --set discovery.input=$input"
+            done
+        done
+    fi
+    if [ "$which" = teachers ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for kind in stochastic myopic skip equal; do
+                echo "teacher_${kind}_s$seed $nav --set seed=$seed --set teacher.seed=$seed --set teacher.kind=$kind"
+            done
+            for p in 0.1 0.2; do
+                echo "teacher_mistake${p}_s$seed $nav --set seed=$seed --set teacher.seed=$seed --set teacher.kind=mistake --set teacher.mistake_prob=$p"
+            done
+        done
+    fi
+    if [ "$which" = selection ] || [ "$which" = all ]; then
+        for seed in 0 1 2; do
+            for sel in uniform disagreement entropy; do
+                for budget in 200 500 1400; do
+                    echo "select_${sel}_n${budget}_s$seed $nav --set seed=$seed --set preference.selection=$sel --set preference.budget=$budget"
+                done
             done
         done
     fi

@@ -135,6 +135,10 @@ pub struct Nav2dMetrics {
     /// whatever its shape. Absent without a reward model and in older reports.
     #[serde(default)]
     pub reward_rank_correlation: Option<f64>,
+    /// Mean over skills of the distance of the final-state centroid from the
+    /// start (0, 0): how far the skills go (the paper's beta study). Absent in older reports.
+    #[serde(default)]
+    pub mean_distance_from_start: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -152,6 +156,11 @@ pub struct CheetahMetrics {
     /// The most skills whose mean x-velocities are pairwise more than 0.3 m/s apart.
     #[serde(default)]
     pub distinct_speeds: Option<usize>,
+    /// Mean over skills of the distance an episode covers along x (|mean
+    /// x-velocity| x episode length x dt, in m; the paper's beta study).
+    /// Absent in older reports.
+    #[serde(default)]
+    pub mean_distance_covered: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -329,6 +338,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
                 region_recall: r,
                 region_f1: f1,
                 reward_rank_correlation: rank,
+                mean_distance_from_start: Some(cents.iter().map(|c| c.iter().map(|x| x * x).sum::<f64>().sqrt()).sum::<f64>() / k as f64),
             });
         }
         EnvConfig::HalfCheetah(c) => {
@@ -354,6 +364,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
                 skills_forwards: Some(fwd),
                 skills_preferred_direction: Some(if c.task.direction() > 0.0 { fwd } else { back }),
                 distinct_speeds: Some(distinct_speeds(&speeds, DISTINCT_SPEED)),
+                mean_distance_covered: Some(speeds.iter().map(|v| v.abs() * l as f64 * spec.dt).sum::<f64>() / k as f64),
             });
         }
     }
@@ -472,7 +483,12 @@ pub fn table(r: &EvalReport) -> String {
              (Nav2D's start, dynamics and evaluation policy are deterministic: a skill's episodes are identical)\n",
             n.in_region, r.skills, n.true_region_fraction
         );
-        s += &format!("skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}\n", n.skill_spread, n.distinct_skills);
+        s += &format!(
+            "skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}; mean distance from the start {}\n",
+            n.skill_spread,
+            n.distinct_skills,
+            opt(n.mean_distance_from_start)
+        );
         s += &format!(
             "region precision {} recall {} F1 {}; r_hat's rank correlation with the true reward over the room {}\n",
             opt(n.region_precision),
@@ -484,13 +500,14 @@ pub fn table(r: &EvalReport) -> String {
     if let Some(c) = &r.half_cheetah {
         let opt_n = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
         s += &format!(
-            "velocity_var {:.3}; of {} skills: {} backwards, {} forwards (|v_x| > {STANDING} m/s), {} in the task's direction; distinct speeds (> {DISTINCT_SPEED} m/s apart) {}\n",
+            "velocity_var {:.3}; of {} skills: {} backwards, {} forwards (|v_x| > {STANDING} m/s), {} in the task's direction; distinct speeds (> {DISTINCT_SPEED} m/s apart) {}; mean distance covered {} m\n",
             c.velocity_var,
             r.skills,
             c.skills_backwards,
             opt_n(c.skills_forwards),
             opt_n(c.skills_preferred_direction),
-            opt_n(c.distinct_speeds)
+            opt_n(c.distinct_speeds),
+            c.mean_distance_covered.map_or("-".to_string(), |d| format!("{d:.1}"))
         );
     }
     s
