@@ -76,3 +76,33 @@ fn the_learner_finds_libtorch_and_refuses_a_missing_gpu() {
         assert!(!ok && err.contains("cuda:0"), "{err}");
     }
 }
+
+/// `cdp sweep` over committed reports: one row per case with its seeds'
+/// mean and standard deviation, as computed here from the same files, and a
+/// figure; a figure the reports lack is named with the file.
+#[test]
+fn sweep_tables_and_draws_the_seeds_of_committed_reports() {
+    let dir = cdp_tests::tests_file("../docs/results/acceptance");
+    let file = |m: &str, s: usize| dir.join(format!("explore_{m}_s{s}.json"));
+    let reports: Vec<String> = ["cdp", "smm_prior", "smm"].iter().flat_map(|m| (0..3).map(|s| file(m, s).display().to_string()).collect::<Vec<_>>()).collect();
+    let out = cdp_tests::scratch("sweep").join("explore.png");
+    let mut args = vec!["sweep", "--x", "method", "--y", "eval.explore_oracle_return", "--out", out.to_str().unwrap()];
+    args.extend(reports.iter().map(String::as_str));
+    let (ok, table, stderr) = run_bin("cdp", &args).unwrap();
+    assert!(ok, "{stderr}");
+    for m in ["cdp", "smm_prior", "smm"] {
+        let r: Vec<f64> = (0..3)
+            .map(|s| {
+                let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(file(m, s)).unwrap()).unwrap();
+                v["eval"]["explore_oracle_return"].as_f64().unwrap()
+            })
+            .collect();
+        let mean = r.iter().sum::<f64>() / 3.0;
+        let sd = (r.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / 2.0).sqrt();
+        assert!(table.contains(&format!("| {m} | 3 | {mean:.3} ± {sd:.3} |")), "{m}: {mean:.3} ± {sd:.3} not in\n{table}");
+    }
+    let png = std::fs::read(&out).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{} bytes", png.len());
+    let (ok, _, stderr) = run_bin("cdp", &["sweep", "--x", "method", "--y", "eval.nav2d.regionf1", &reports[0]]).unwrap();
+    assert!(!ok && stderr.contains("no figure \"eval.nav2d.regionf1\"") && stderr.contains("explore_cdp_s0.json"), "{stderr}");
+}

@@ -17,6 +17,7 @@ mod join;
 mod launch;
 mod procs;
 mod runlog;
+mod sweep;
 
 use std::path::PathBuf;
 
@@ -124,6 +125,31 @@ enum Command {
         log: PathBuf,
         /// Folder for the figures.
         #[arg(long, default_value = "plots")]
+        out: PathBuf,
+    },
+    /// Figures and a table from many reports: a sweep over a setting, seeds as error bars.
+    ///
+    /// Each report (an eval.json, e.g. docs/results/acceptance/*.json) is one
+    /// point: its x is a setting of the configuration it ran with (--x, e.g.
+    /// preference.beta, method, teacher.kind), each y a figure of the report
+    /// (--y, a dotted path into its JSON: eval.nav2d.in_region,
+    /// eval.nav2d.mean_distance_from_start, eval.half_cheetah.velocity_var,
+    /// eval.explore_oracle_return, wall_seconds). Reports of the same x are
+    /// that case's seeds: the PNG shows each seed as a dot and the mean with
+    /// one standard deviation either side, one panel per --y; the table
+    /// (Markdown, on stdout) gives n, mean and standard deviation per x.
+    Sweep {
+        /// The reports (eval.json files).
+        #[arg(required = true)]
+        reports: Vec<PathBuf>,
+        /// The setting on the x axis (dotted, as in --set).
+        #[arg(long)]
+        x: String,
+        /// A figure on a y axis (dotted path in the report); repeat for more panels.
+        #[arg(long, required = true)]
+        y: Vec<String>,
+        /// The PNG to write.
+        #[arg(long, default_value = "sweep.png")]
         out: PathBuf,
     },
     /// Train a new learner offline from a run log: its transitions and its labels.
@@ -262,6 +288,11 @@ fn run() -> Result<()> {
             for p in runlog::plot::plot(&log, &out)? {
                 println!("{}", p.display());
             }
+            Ok(())
+        }
+        Command::Sweep { reports, x, y, out } => {
+            print!("{}", sweep::run(&sweep::SweepArgs { reports, x, y, out: out.clone() })?);
+            eprintln!("figure: {}", out.display());
             Ok(())
         }
         Command::Replay { log, config, sets, out, speed } => runlog::replay::run(runlog::replay::ReplayArgs { log, config, sets, out, speed }),

@@ -33,7 +33,7 @@ use super::{Topic, RUN_METADATA};
 const SIZE: (u32, u32) = (900, 800);
 
 /// A chart with two f64 axes on a bitmap.
-type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+pub(crate) type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
 
 /// One evaluation episode: its skill and its states in order.
 struct Episode {
@@ -81,7 +81,7 @@ pub fn plot(log: &Path, out: &Path) -> Result<Vec<PathBuf>> {
 }
 
 /// The font every figure's text is drawn in (deploy/setup.sh puts it in the assets).
-fn register_font() -> Result<()> {
+pub(crate) fn register_font() -> Result<()> {
     static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
         let path = cdp_shared::assets::file("plot-font.ttf")?;
@@ -172,7 +172,7 @@ fn colour(z: u32) -> RGBColor {
     RGBColor(c.0, c.1, c.2)
 }
 
-fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
+pub(crate) fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow!("{e}")
 }
 
@@ -194,7 +194,20 @@ fn room<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, da
 }
 
 /// A titled chart over `x` by `y` with labelled axes.
-fn chart<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, x: std::ops::Range<f64>, y: std::ops::Range<f64>, desc: (&str, &str), grid: bool) -> Result<Chart<'a, 'b>> {
+pub(crate) fn chart<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, x: std::ops::Range<f64>, y: std::ops::Range<f64>, desc: (&str, &str), grid: bool) -> Result<Chart<'a, 'b>> {
+    chart_named(area, title, x, y, desc, grid, None)
+}
+
+/// The same, with the x axis labelled by `names` at 0, 1, 2, ... (categories) when given.
+pub(crate) fn chart_named<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, Shift>,
+    title: &str,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+    desc: (&str, &str),
+    grid: bool,
+    names: Option<&[String]>,
+) -> Result<Chart<'a, 'b>> {
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 22))
         .margin(15)
@@ -205,6 +218,10 @@ fn chart<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, x
         .map_err(err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(desc.0).y_desc(desc.1).label_style(("sans-serif", 15)).axis_desc_style(("sans-serif", 16));
+    let name_of = |v: &f64| names.and_then(|n| (v.fract().abs() < 1e-9 && *v >= 0.0).then(|| n.get(*v as usize)).flatten()).cloned().unwrap_or_default();
+    if let Some(n) = names {
+        mesh.x_labels(n.len() + 1).x_label_formatter(&name_of);
+    }
     if !grid {
         mesh.disable_mesh();
     }
@@ -213,7 +230,7 @@ fn chart<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str, x
 }
 
 /// The series' legend box at `pos`.
-fn legend<'b: 'a, 'a>(chart: &mut Chart<'a, 'b>, pos: SeriesLabelPosition) -> Result<()> {
+pub(crate) fn legend<'b: 'a, 'a>(chart: &mut Chart<'a, 'b>, pos: SeriesLabelPosition) -> Result<()> {
     chart.configure_series_labels().label_font(("sans-serif", 15)).background_style(WHITE.mix(0.85)).border_style(BLACK).position(pos).draw().map_err(err)
 }
 

@@ -1,0 +1,195 @@
+//! `cdp sweep REPORTS... --x KEY --y PATH [--y PATH ...] --out FILE.png`:
+//! figures and a table from a folder of reports (`eval.json`), for sweeps
+//! and seeds.
+//!
+//! Each report is one point: its x is a setting of the configuration it ran
+//! with (the report's `config`, e.g. `preference.beta` or `method`), each y
+//! a figure of the report (a dotted path into its JSON, e.g.
+//! `eval.nav2d.in_region` or `eval.half_cheetah.velocity_var`). Reports of
+//! the same x are the seeds of one case: the figure shows every seed as a
+//! dot and their mean with one standard deviation either side, one panel
+//! per y; the table prints n, mean and standard deviation per x.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{anyhow, bail, Context, Result};
+use plotters::prelude::*;
+use serde_json::Value;
+
+use crate::runlog::plot::{chart_named, err, legend, register_font};
+
+pub struct SweepArgs {
+    pub reports: Vec<PathBuf>,
+    pub x: String,
+    pub y: Vec<String>,
+    pub out: PathBuf,
+}
+
+/// One report's x and its figures.
+struct Point {
+    x: String,
+    ys: Vec<f64>,
+}
+
+/// The x of every case in order (numbers ascending, else as first met), and its points.
+struct Cases {
+    numeric: bool,
+    order: Vec<String>,
+    points: Vec<Point>,
+}
+
+/// Draw the figure, print the table; returns the table.
+pub fn run(args: &SweepArgs) -> Result<String> {
+    if args.reports.is_empty() {
+        bail!("no reports given (eval.json files, e.g. docs/results/acceptance/beta_nav_*.json)");
+    }
+    if args.y.is_empty() {
+        bail!("no --y given: a figure of the reports, e.g. --y eval.nav2d.in_region");
+    }
+    let cases = gather(args)?;
+    let table = table(args, &cases);
+    draw(args, &cases)?;
+    Ok(table)
+}
+
+fn gather(args: &SweepArgs) -> Result<Cases> {
+    let mut points = Vec::new();
+    for path in &args.reports {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+        let x = setting(&report, &args.x).with_context(|| format!("in {}", path.display()))?;
+        let ys = args.y.iter().map(|y| figure(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
+        points.push(Point { x, ys });
+    }
+    let numeric = points.iter().all(|p| p.x.parse::<f64>().is_ok());
+    let mut order: Vec<String> = Vec::new();
+    for p in &points {
+        if !order.contains(&p.x) {
+            order.push(p.x.clone());
+        }
+    }
+    if numeric {
+        order.sort_by(|a, b| a.parse::<f64>().unwrap_or(0.0).total_cmp(&b.parse::<f64>().unwrap_or(0.0)));
+    }
+    Ok(Cases { numeric, order, points })
+}
+
+/// The value of setting `key` (dotted: `preference.beta`) in the report's configuration.
+fn setting(report: &Value, key: &str) -> Result<String> {
+    let text = report.get("config").and_then(Value::as_str).context("the report carries no `config` (written before reports did): its settings are unknown")?;
+    let mut v: toml::Value = toml::from_str(text).context("its `config` is not TOML")?;
+    for part in key.split('.') {
+        v = v.get(part).cloned().with_context(|| format!("its configuration has no setting {key:?}"))?;
+    }
+    Ok(match v {
+        toml::Value::String(s) => s,
+        other => other.to_string(),
+    })
+}
+
+/// The number at dotted `path` in the report (`null`, a NaN written by serde_json, reads as NaN).
+fn figure(report: &Value, path: &str) -> Result<f64> {
+    let mut v = report;
+    for part in path.split('.') {
+        v = match v {
+            Value::Array(items) => part.parse::<usize>().ok().and_then(|i| items.get(i)),
+            _ => v.get(part),
+        }
+        .with_context(|| format!("no figure {path:?} (no {part:?} there; the figures are under eval, progress, wall_seconds)"))?;
+    }
+    match v {
+        Value::Null => Ok(f64::NAN),
+        Value::Bool(b) => Ok(f64::from(u8::from(*b))),
+        other => other.as_f64().with_context(|| format!("{path:?} is not a number but {other}")),
+    }
+}
+
+/// n, mean and standard deviation (n - 1) of the finite values.
+fn stats(values: &[f64]) -> (usize, f64, f64) {
+    let v: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    let n = v.len();
+    if n == 0 {
+        return (0, f64::NAN, f64::NAN);
+    }
+    let mean = v.iter().sum::<f64>() / n as f64;
+    let sd = if n > 1 { (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1) as f64).sqrt() } else { 0.0 };
+    (n, mean, sd)
+}
+
+fn values<'a>(cases: &'a Cases, x: &'a str, y: usize) -> impl Iterator<Item = f64> + 'a {
+    cases.points.iter().filter(move |p| p.x == x).map(move |p| p.ys[y])
+}
+
+fn table(args: &SweepArgs, cases: &Cases) -> String {
+    let mut s = format!("| {} | n |", args.x);
+    for y in &args.y {
+        s += &format!(" {y} (mean ± sd) |");
+    }
+    s += &format!("\n| --- | --- |{}\n", " --- |".repeat(args.y.len()));
+    for x in &cases.order {
+        let n = cases.points.iter().filter(|p| &p.x == x).count();
+        s += &format!("| {x} | {n} |");
+        for y in 0..args.y.len() {
+            let (_, mean, sd) = stats(&values(cases, x, y).collect::<Vec<_>>());
+            s += &format!(" {mean:.3} ± {sd:.3} |");
+        }
+        s += "\n";
+    }
+    s
+}
+
+fn draw(args: &SweepArgs, cases: &Cases) -> Result<()> {
+    register_font()?;
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let panels = args.y.len();
+    let root = BitMapBackend::new(&args.out, (900, 360 * panels as u32 + 40)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    // Where each case sits on the x axis: its value, or its place among the categories.
+    let pos: BTreeMap<&str, f64> = cases.order.iter().enumerate().map(|(i, x)| (x.as_str(), if cases.numeric { x.parse().unwrap_or(0.0) } else { i as f64 })).collect();
+    let (lo, hi) = pos.values().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let pad = if hi > lo { (hi - lo) * 0.08 } else { 0.5 };
+    for (y, area) in args.y.iter().enumerate().zip(root.split_evenly((panels, 1))) {
+        let (yi, name) = y;
+        let all: Vec<f64> = cases.points.iter().map(|p| p.ys[yi]).filter(|v| v.is_finite()).collect();
+        let (ylo, yhi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let (ylo, yhi) = if all.is_empty() { (0.0, 1.0) } else { (ylo, yhi) };
+        let ypad = ((yhi - ylo) * 0.1).max(1e-3);
+        let title = format!("{name} by {}", args.x);
+        let names = (!cases.numeric).then_some(cases.order.as_slice());
+        let mut c = chart_named(&area, &title, (lo - pad)..(hi + pad), (ylo - ypad)..(yhi + ypad), (&args.x, name), true, names)?;
+        let means: Vec<(f64, f64, f64)> = cases.order.iter().filter_map(|x| {
+            let (n, mean, sd) = stats(&values(cases, x, yi).collect::<Vec<_>>());
+            (n > 0).then(|| (pos[x.as_str()], mean, sd))
+        }).collect();
+        c.draw_series(means.iter().map(|&(x, m, sd)| ErrorBar::new_vertical(x, m - sd, m, m + sd, BLUE.stroke_width(2), 14))).map_err(err)?.label("mean ± sd over seeds").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE.stroke_width(2)));
+        if cases.numeric {
+            c.draw_series(LineSeries::new(means.iter().map(|&(x, m, _)| (x, m)), BLUE.stroke_width(1))).map_err(err)?;
+        }
+        let seeds = cases.points.iter().filter(|p| p.ys[yi].is_finite()).map(|p| Circle::new((pos[p.x.as_str()], p.ys[yi]), 4, RGBColor(150, 150, 150).filled()));
+        c.draw_series(seeds).map_err(err)?.label("one seed").legend(|(x, y)| Circle::new((x + 5, y), 4, RGBColor(150, 150, 150).filled()));
+        legend(&mut c, SeriesLabelPosition::UpperRight)?;
+    }
+    root.present().map_err(|e| anyhow!("writing {}: {e}", args.out.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn figures_and_settings_are_read_by_path_and_named_when_missing() {
+        let r: Value = serde_json::json!({"config": "seed = 2\n[preference]\nbeta = 0.5\nselection = \"uniform\"\n", "eval": {"nav2d": {"in_region": 0.9}, "per_skill": [{"x": 3}], "skill_return": null}});
+        assert_eq!(setting(&r, "preference.beta").unwrap(), "0.5");
+        assert_eq!(setting(&r, "preference.selection").unwrap(), "uniform");
+        assert!(format!("{:#}", setting(&r, "preference.bet").unwrap_err()).contains("no setting \"preference.bet\""));
+        assert_eq!(figure(&r, "eval.nav2d.in_region").unwrap(), 0.9);
+        assert_eq!(figure(&r, "eval.per_skill.0.x").unwrap(), 3.0);
+        assert!(figure(&r, "eval.skill_return").unwrap().is_nan());
+        assert!(format!("{:#}", figure(&r, "eval.nav2d.f1").unwrap_err()).contains("no \"f1\" there"));
+        assert!(format!("{:#}", setting(&serde_json::json!({"config": null}), "seed").unwrap_err()).contains("no `config`"));
+        assert_eq!(stats(&[1.0, 3.0, f64::NAN]), (2, 2.0, 2f64.sqrt()));
+    }
+}
