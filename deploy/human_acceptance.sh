@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Nav2D CDP trained from the web labeler alone: the oracle run's command with
 # --labeler human, answered on the page by deploy/scripted_person.py (who
-# judges the drawn paths by their distance to the goal, as a person would).
+# judges the drawn paths by where they end and how near they come to the goal,
+# with a person's errors: misjudged lengths, close pairs called equal, some skipped).
 #
 #   bash deploy/human_acceptance.sh [OUT]     (default runs/acceptance/nav2d_human)
 set -euo pipefail
