@@ -19,15 +19,12 @@
 //! - Both: `discrim_acc`, the accuracy of argmax_z q(s|z) on the skills' final
 //!   states (and on every visited state, `discrim_acc_all_steps`).
 
-use std::time::Instant;
-
 use anyhow::{ensure, Context, Result};
 use cdp_shared::env::nav2d::{TrueRegion, REGION_GRID};
 use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
-use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::cdp::{nan_if_null, Event, Learner, Progress};
+use crate::cdp::Learner;
 
 /// Centroids at least this far apart count as distinct skills.
 const DISTINCT: f64 = 0.1;
@@ -36,158 +33,11 @@ pub const STANDING: f64 = 0.05;
 /// HalfCheetah: mean x-velocities more than this apart are distinct speeds (m/s).
 pub const DISTINCT_SPEED: f64 = 0.3;
 
-/// What a run reports when it ends (eval.json), in-process or served.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct RunSummary {
-    pub eval: EvalReport,
-    pub progress: Progress,
-    pub events: Vec<Event>,
-    pub wall_seconds: f64,
-    /// (env step, true return) of every finished training episode, per phase:
-    /// the learning curves. Absent in reports of older versions.
-    #[serde(default)]
-    pub returns: TrainingReturns,
-    /// The resolved configuration the run trained with, every field explicit
-    /// (TOML, the text `cdp-learner resolve` writes: save it to rerun). Absent
-    /// in reports of older versions.
-    #[serde(default)]
-    pub config: Option<String>,
-}
+mod report;
+mod table;
 
-impl RunSummary {
-    /// The report of `learner`'s finished run, evaluated as `eval`, started at `start`.
-    pub fn of(learner: &Learner, eval: EvalReport, start: Instant) -> Self {
-        Self {
-            eval,
-            progress: learner.progress(),
-            events: learner.history().to_vec(),
-            wall_seconds: start.elapsed().as_secs_f64(),
-            returns: TrainingReturns::of(learner),
-            config: Some(learner.config().to_toml()),
-        }
-    }
-
-    /// Write the report as `dir/eval.json`; returns its text.
-    pub fn write(&self, dir: &std::path::Path) -> Result<String> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let path = dir.join("eval.json");
-        let text = serde_json::to_string_pretty(self)?;
-        std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
-        Ok(text)
-    }
-}
-
-/// The seed of the evaluation's episodes: the run's seed, moved away from
-/// the seeds its training envs use.
-pub fn eval_seed(config: &crate::config::RunConfig) -> u64 {
-    config.seed.wrapping_add(1_000_003)
-}
-
-/// The true return of each training episode, by the phase's env step at its end.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct TrainingReturns {
-    pub exploration: Vec<(u64, f64)>,
-    pub skill_learning: Vec<(u64, f64)>,
-}
-
-impl TrainingReturns {
-    pub fn of(learner: &Learner) -> Self {
-        Self { exploration: learner.explore_returns().to_vec(), skill_learning: learner.skill_returns().to_vec() }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SkillEval {
-    pub skill: usize,
-    /// Mean final observation over the skill's episodes (Nav2D: x, y).
-    pub final_centroid: Vec<f64>,
-    /// Fraction of the skill's final states the discriminator assigns to it.
-    pub discrim_acc: f64,
-    /// Nav2D: fraction of the skill's final states in the true region.
-    pub in_region: Option<f64>,
-    /// HalfCheetah: mean x-velocity over the skill's steps.
-    pub mean_x_velocity: Option<f64>,
-    /// Mean true return (the env's reward) of the skill's evaluation episodes.
-    /// Absent in reports of older versions.
-    #[serde(default)]
-    pub mean_return: Option<f64>,
-    /// Where the discriminator puts the skill (its decoded centre, eq. 3), in
-    /// the units of what it sees: the state, or the prior feature (HalfCheetah:
-    /// the x-velocity the skill is rewarded for). Absent for the
-    /// preferred-latent input, whose units mean nothing outside the model, and
-    /// in reports of older versions.
-    #[serde(default)]
-    pub target: Option<Vec<f64>>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Nav2dMetrics {
-    pub in_region: f64,
-    pub skill_spread: f64,
-    pub distinct_skills: usize,
-    pub true_region_fraction: f64,
-    /// Precision, recall and F1 of S_hat on the grid (None without a reward model).
-    pub region_precision: Option<f64>,
-    pub region_recall: Option<f64>,
-    pub region_f1: Option<f64>,
-    /// Spearman's rank correlation of r_hat with the true reward over the
-    /// grid: how well r_hat orders the room (1: as the true reward does),
-    /// whatever its shape. Absent without a reward model and in older reports.
-    #[serde(default)]
-    pub reward_rank_correlation: Option<f64>,
-    /// Mean over skills of the distance of the final-state centroid from the
-    /// start (0, 0): how far the skills go (the paper's beta study). Absent in older reports.
-    #[serde(default)]
-    pub mean_distance_from_start: Option<f64>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CheetahMetrics {
-    pub velocity_var: f64,
-    pub backwards_fraction: f64,
-    /// Skills with mean x-velocity below -0.05 m/s.
-    pub skills_backwards: usize,
-    /// Skills with mean x-velocity above 0.05 m/s (absent in older reports).
-    #[serde(default)]
-    pub skills_forwards: Option<usize>,
-    /// The task's direction: `skills_forwards` for `run`, `skills_backwards` for `run_back`.
-    #[serde(default)]
-    pub skills_preferred_direction: Option<usize>,
-    /// The most skills whose mean x-velocities are pairwise more than 0.3 m/s apart.
-    #[serde(default)]
-    pub distinct_speeds: Option<usize>,
-    /// Mean over skills of the distance an episode covers along x (|mean
-    /// x-velocity| x episode length x dt, in m; the paper's beta study).
-    /// Absent in older reports.
-    #[serde(default)]
-    pub mean_distance_covered: Option<f64>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EvalReport {
-    pub method: String,
-    pub env: String,
-    pub skills: usize,
-    pub episodes_per_skill: usize,
-    /// Env steps of skill learning behind the evaluated policy (0: an untrained
-    /// policy, as in exploration-only runs). Absent in reports of older versions.
-    #[serde(default)]
-    pub skill_steps: u64,
-    #[serde(deserialize_with = "nan_if_null")]
-    pub discrim_acc: f64,
-    #[serde(deserialize_with = "nan_if_null")]
-    pub discrim_acc_all_steps: f64,
-    /// Mean true return of the exploration episodes (NaN for a method that does not explore).
-    #[serde(deserialize_with = "nan_if_null")]
-    pub explore_oracle_return: f64,
-    /// Mean true return of every evaluation episode (the deterministic policy
-    /// on the env's own reward). Absent in reports of older versions.
-    #[serde(default)]
-    pub eval_return: Option<f64>,
-    pub per_skill: Vec<SkillEval>,
-    pub nav2d: Option<Nav2dMetrics>,
-    pub half_cheetah: Option<CheetahMetrics>,
-}
+pub use report::*;
+pub use table::{comparison, table};
 
 /// The most of `speeds` that are pairwise more than `d` apart: in one
 /// dimension, taking each value that clears the last one taken, in sorted
@@ -446,76 +296,11 @@ fn pearson(a: &[f64], b: &[f64]) -> f64 {
     }
 }
 
-/// The report as a human-readable table.
-pub fn table(r: &EvalReport) -> String {
-    let mut s = format!(
-        "evaluation: {} on {}, {} skills x {} episodes, after {} skill-learning steps{}\n",
-        r.method,
-        r.env,
-        r.skills,
-        r.episodes_per_skill,
-        r.skill_steps,
-        if r.skill_steps == 0 { " (untrained skill policy: exploration-only run)" } else { "" }
-    );
-    s += &format!("{:>5} {:>22} {:>22} {:>12} {:>10} {:>10}\n", "skill", "final centroid", "discriminator centre", "discrim acc", "in region", "mean v_x");
-    let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
-    let first_two = |v: &[f64]| v.iter().take(2).map(|v| format!("{v:+.3}")).collect::<Vec<_>>().join(", ");
-    for k in &r.per_skill {
-        let target = k.target.as_deref().map_or("-".to_string(), first_two);
-        s += &format!(
-            "{:>5} {:>22} {:>22} {:>12.3} {:>10} {:>10}\n",
-            k.skill,
-            first_two(&k.final_centroid),
-            target,
-            k.discrim_acc,
-            opt(k.in_region),
-            opt(k.mean_x_velocity)
-        );
-    }
-    s += &format!("discrim_acc {:.3} (final states), {:.3} (all steps); exploration oracle return {:.3}\n", r.discrim_acc, r.discrim_acc_all_steps, r.explore_oracle_return);
-    if let Some(ret) = r.eval_return {
-        s += &format!("evaluation return (the env's reward, mean over every episode) {ret:.3}\n");
-    }
-    if let Some(n) = &r.nav2d {
-        let inside = r.per_skill.iter().filter(|k| k.in_region == Some(1.0)).count();
-        s += &format!(
-            "in_region {:.3}: {inside} of {} skills end in the true region, which covers {:.3} of the room \
-             (Nav2D's start, dynamics and evaluation policy are deterministic: a skill's episodes are identical)\n",
-            n.in_region, r.skills, n.true_region_fraction
-        );
-        s += &format!(
-            "skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}; mean distance from the start {}\n",
-            n.skill_spread,
-            n.distinct_skills,
-            opt(n.mean_distance_from_start)
-        );
-        s += &format!(
-            "region precision {} recall {} F1 {}; r_hat's rank correlation with the true reward over the room {}\n",
-            opt(n.region_precision),
-            opt(n.region_recall),
-            opt(n.region_f1),
-            opt(n.reward_rank_correlation)
-        );
-    }
-    if let Some(c) = &r.half_cheetah {
-        let opt_n = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
-        s += &format!(
-            "velocity_var {:.3}; of {} skills: {} backwards, {} forwards (|v_x| > {STANDING} m/s), {} in the task's direction; distinct speeds (> {DISTINCT_SPEED} m/s apart) {}; mean distance covered {} m\n",
-            c.velocity_var,
-            r.skills,
-            c.skills_backwards,
-            opt_n(c.skills_forwards),
-            opt_n(c.skills_preferred_direction),
-            opt_n(c.distinct_speeds),
-            c.mean_distance_covered.map_or("-".to_string(), |d| format!("{d:.1}"))
-        );
-    }
-    s
-}
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cdp::Progress;
 
     /// A figure that does not exist yet (NaN, written as null) reads back as NaN.
     #[test]
@@ -585,42 +370,4 @@ mod tests {
         assert_eq!(max_separated(&c, 2.0), 1);
         assert_eq!(max_separated(&c, 0.01), 4);
     }
-}
-
-/// One line per run, then the exploration return of each method on each env
-/// averaged over its runs: what `cdp-learner report` prints.
-pub fn comparison(runs: &[(String, RunSummary)]) -> String {
-    let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
-    let mut s = format!(
-        "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}\n",
-        "run", "method", "env", "seed?", "in_region", "discrim", "distinct", "F1", "direction", "explore R"
-    );
-    for (name, r) in runs {
-        let e = &r.eval;
-        let seed = name.rsplit_once("_s").and_then(|(_, s)| s.parse::<u64>().ok()).map_or("-".into(), |s| s.to_string());
-        s += &format!(
-            "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9.3} {:>9} {:>9} {:>10} {:>9.2}\n",
-            name,
-            e.method,
-            e.env,
-            seed,
-            opt(e.nav2d.as_ref().map(|n| n.in_region)),
-            e.discrim_acc,
-            e.nav2d.as_ref().map(|n| n.distinct_skills).or(e.half_cheetah.as_ref().and_then(|c| c.distinct_speeds)).map_or("-".into(), |d| d.to_string()),
-            opt(e.nav2d.as_ref().and_then(|n| n.region_f1)),
-            e.half_cheetah.as_ref().map_or("-".into(), |c| format!("{}/{}", c.skills_preferred_direction.unwrap_or(c.skills_backwards), e.skills)),
-            e.explore_oracle_return,
-        );
-    }
-    // Returns of different envs are on different scales: one mean per (env, method).
-    let mut groups: Vec<(&str, &str)> = runs.iter().map(|(_, r)| (r.eval.env.as_str(), r.eval.method.as_str())).collect();
-    groups.sort();
-    groups.dedup();
-    s += "mean exploration oracle return by env and method:";
-    for (env, m) in groups {
-        let v: Vec<f64> =
-            runs.iter().filter(|(_, r)| r.eval.env == env && r.eval.method == m).map(|(_, r)| r.eval.explore_oracle_return).collect();
-        s += &format!("  {env} {m} {:.2} (n={})", v.iter().sum::<f64>() / v.len() as f64, v.len());
-    }
-    s + "\n"
 }
