@@ -216,7 +216,9 @@ fn a_partition_heals_and_strangers_are_refused() {
         [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", run, "--out", &dir.join(out).display().to_string()])].concat()
     };
     // Long enough that the run outlasts the partition (the hub's own actor goes on meanwhile).
-    let longer = ["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000"];
+    // host_timeout 30 s: the 12 s cut is detected after Zenoh's 10 s lease, and the
+    // spoke's redial after the link is back can take seconds more on a loaded machine.
+    let longer = ["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"];
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &config, &run_id, "hub"), s(&longer)].concat()).unwrap();
