@@ -139,7 +139,11 @@ const FIGURES: [&str; 5] = ["skills.png", "preferred_region.png", "discriminator
 fn a_killed_recorder_is_restarted_and_the_log_continues_in_a_next_segment() {
     let run = launch("runlog-kill", SMOKE, &["--set", "schedule.explore_steps=20000", "--set", "schedule.skill_steps=3000"]).unwrap();
     let mut watch = StatusWatch::new(&run.run_id).unwrap();
-    watch.until(Duration::from_secs(60), |l| l.explore_steps > 2500).unwrap();
+    // Both actors running, then one flush (runtime.record_flush_every, 2 s)
+    // more: each actor's first batches are in a closed chunk of the first
+    // segment, so what the kill loses shows as a gap after a recorded batch.
+    watch.until(Duration::from_secs(60), |l| l.explore_steps > 2500 && l.actors_seen.len() == 2 && l.actors_seen.iter().all(|a| a.2 >= 20)).unwrap();
+    std::thread::sleep(Duration::from_secs(3));
     let pid = run.pid_of("recorder", Duration::from_secs(5)).unwrap();
     signal(pid, libc::SIGKILL);
     let out = run.out.clone();
@@ -169,7 +173,7 @@ fn a_killed_recorder_is_restarted_and_the_log_continues_in_a_next_segment() {
         let gaps = a["gaps"].as_array().unwrap();
         assert!(gaps.len() <= 1, "actor {actor}: {gaps:?}");
         for g in gaps {
-            let seconds = g["seconds"].as_f64().unwrap();
+            let seconds = g["seconds"].as_f64().unwrap_or_else(|| panic!("actor {actor}: batches missing before its first recorded one: {g}"));
             assert!(seconds < 2.0 + 8.0, "actor {actor}: a gap of {seconds:.1} s in the log: {g}");
         }
     }

@@ -58,6 +58,8 @@ pub enum Event {
     PhaseChanged { phase: Phase, at_step: u64 },
     /// Queries unanswered for `preference.expire_after` env steps, dropped.
     QueriesExpired { ids: Vec<u64>, at_step: u64 },
+    /// Exploration ended with S_hat too small for a discriminator; it goes on to `to_step`.
+    ExplorationExtended { at_step: u64, to_step: u64, region_states: usize },
 }
 
 /// Counters a progress line shows.
@@ -100,6 +102,9 @@ struct LearnerState {
     disc_fitted: bool,
     normaliser: Option<Normaliser>,
     explore_steps: u64,
+    /// Env steps exploration was extended by (`schedule.max_explore_extension`).
+    #[serde(default)]
+    explore_extended: u64,
     skill_steps: u64,
     update_debt: f64,
     next_reward_round: u64,
@@ -214,6 +219,7 @@ impl Learner {
                 disc_fitted: false,
                 normaliser: None,
                 explore_steps: 0,
+                explore_extended: 0,
                 skill_steps: 0,
                 update_debt: 0.0,
                 next_reward_round: s.reward_from.max(1),
@@ -275,7 +281,7 @@ impl Learner {
                 let warm = self.st.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
                 self.due_updates(false, warm)?;
                 self.rounds()?;
-                if self.st.explore_steps >= self.config.schedule.explore_steps && self.st.queries.pending() == 0 {
+                if self.st.explore_steps >= self.config.schedule.explore_steps + self.st.explore_extended && self.st.queries.pending() == 0 {
                     self.finish_exploration()?;
                 }
             }

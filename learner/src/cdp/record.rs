@@ -58,7 +58,7 @@ impl Learner {
                 W::Region(self.region_snapshot(SNAPSHOT_STATES, "discovery")?),
             ],
             Event::QueriesExpired { ids, at_step } => vec![W::Expired(cdp_shared::wire::QueriesExpired { ids: ids.clone(), at_step: *at_step })],
-            Event::QueriesAsked { .. } | Event::PhaseChanged { .. } => Vec::new(),
+            Event::QueriesAsked { .. } | Event::PhaseChanged { .. } | Event::ExplorationExtended { .. } => Vec::new(),
         })
     }
 }

@@ -154,8 +154,34 @@ impl Learner {
         if self.st.disc_current_at != Some(self.st.explore_steps) {
             self.discover()?;
         }
+        if !self.st.disc_fitted && !self.config.method.uses_region() {
+            bail!("no discriminator could be trained at the end of exploration");
+        }
         if !self.st.disc_fitted {
-            bail!("no discriminator could be trained at the end of exploration (preferred region too small at beta {})", self.config.preference.beta);
+            // S_hat is still too small: the explorer has not reached the
+            // preferred states yet. Explore on, a discovery round at a time.
+            let s = self.config.schedule.clone();
+            let room = (s.max_explore_extension * s.explore_steps as f64) as u64;
+            let (region, _, judged) = self.region_rows()?;
+            let more = s.discovery_every.min(room.saturating_sub(self.st.explore_extended));
+            if more == 0 {
+                bail!(
+                    "no discriminator could be trained at the end of exploration: the preferred region holds {} of {judged} explored states \
+                     (fewer than the {} skills) at beta {} after {} env steps, {} of them beyond explore_steps \
+                     (schedule.max_explore_extension {}); a lower beta or a longer exploration may reach it",
+                    region.len(),
+                    self.config.skills,
+                    self.config.preference.beta,
+                    self.st.explore_steps,
+                    self.st.explore_extended,
+                    s.max_explore_extension,
+                );
+            }
+            self.st.explore_extended += more;
+            let to_step = s.explore_steps + self.st.explore_extended;
+            tracing::warn!(region_states = region.len(), judged, to_step, "the preferred region is too small for the skills at the end of exploration: exploring on");
+            self.events.push(Event::ExplorationExtended { at_step: self.st.explore_steps, to_step, region_states: region.len() });
+            return Ok(());
         }
         self.set_phase(Phase::SkillLearning);
         if self.config.schedule.skill_steps == 0 {

@@ -20,6 +20,11 @@ fn walk(l: &mut Learner, ids: std::ops::Range<u64>) {
 /// A small learner with 4 Nav2D episodes of walk stored and both r_hat and q
 /// fitted; its exploration buffer holds `explore_steps + 100` steps.
 fn fitted_learner_holding(method: crate::config::Method, explore_steps: u64) -> Learner {
+    fitted_learner_with(method, explore_steps, |_| {})
+}
+
+/// [`fitted_learner_holding`] with `tweak` applied to its configuration.
+fn fitted_learner_with(method: crate::config::Method, explore_steps: u64, tweak: impl FnOnce(&mut RunConfig)) -> Learner {
     let mut c = RunConfig::defaults(EnvConfig::Nav2d(Nav2dConfig::default()));
     c.method = method;
     c.schedule.explore_steps = explore_steps;
@@ -32,6 +37,7 @@ fn fitted_learner_holding(method: crate::config::Method, explore_steps: u64) -> 
     // The walk covers a corner of the room: normalise over its own states, so that S_hat is not empty.
     c.preference.reference = crate::region::RegionReference::Buffer;
     c.reward = crate::config::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0, normalise: false };
+    tweak(&mut c);
     let env = cdp_shared::env::Nav2d::new(Nav2dConfig::default(), 1).unwrap();
     let mut l = Learner::new(c, env.spec().clone(), Device::Cpu).unwrap();
     walk(&mut l, 0..4);
@@ -184,6 +190,50 @@ fn skill_targets_are_where_each_skills_reward_peaks() {
     let own = assigned.iter().enumerate().filter(|&(i, &a)| a == i as i64).count() as i64;
     assert!(own >= distinct, "targets assigned {assigned:?}; {distinct} distinct targets");
     assert!(distinct >= 2, "the walk's four skills collapsed to one target: {targets}");
+}
+
+/// An exploration that ends with S_hat smaller than the skills goes on, a
+/// discovery round at a time, and ends once S_hat holds enough (here: the
+/// buffer's top quarter, about 100 of 400 states, then 350 of 1400, for 300
+/// skills); past `max_explore_extension` the run fails, naming the region.
+#[test]
+fn exploration_goes_on_while_the_region_holds_fewer_states_than_skills() {
+    let many_skills = |c: &mut RunConfig| {
+        c.skills = 300;
+        c.schedule.discovery_every = 600;
+        c.schedule.max_explore_extension = 0.5;
+    };
+    let mut l = fitted_learner_with(crate::config::Method::Cdp, 2000, many_skills);
+    assert!(!l.st.disc_fitted);
+    l.st.explore_steps = 2000;
+    l.finish_exploration().unwrap();
+    assert_eq!(l.phase(), Phase::Exploration);
+    // The top quarter of the buffer: the states ranked above 300 of the 400.
+    assert!(matches!(l.events.last(), Some(Event::ExplorationExtended { to_step: 2600, region_states: 95..=100, .. })), "{:?}", l.events.last());
+    walk(&mut l, 4..14);
+    l.st.explore_steps = 2600;
+    l.finish_exploration().unwrap();
+    assert!(l.st.disc_fitted);
+    assert_eq!(l.phase(), Phase::SkillLearning);
+
+    // Without new states: 600 + 400 more steps (half of 2000), then an error that says why.
+    let mut l = fitted_learner_with(crate::config::Method::Cdp, 2000, many_skills);
+    for to_step in [2600, 3000] {
+        l.st.explore_steps = to_step - if to_step == 2600 { 600 } else { 400 };
+        l.finish_exploration().unwrap();
+        assert!(matches!(l.events.last(), Some(Event::ExplorationExtended { to_step: t, .. }) if *t == to_step), "{:?}", l.events.last());
+    }
+    l.st.explore_steps = 3000;
+    let e = l.finish_exploration().unwrap_err().to_string();
+    assert!(e.contains(" of 400 explored states") && e.contains("300 skills") && e.contains("1000 of them beyond explore_steps"), "{e}");
+
+    // max_explore_extension = 0: the error at once.
+    let mut l = fitted_learner_with(crate::config::Method::Cdp, 2000, |c| {
+        many_skills(c);
+        c.schedule.max_explore_extension = 0.0;
+    });
+    l.st.explore_steps = 2000;
+    assert!(l.finish_exploration().unwrap_err().to_string().contains("0 of them beyond"));
 }
 
 #[test]

@@ -24,6 +24,7 @@ impl RunConfig {
         ensure(s.explore_steps > 0 || !self.method.explores(), "schedule.explore_steps", s.explore_steps, "must be positive")?;
         ensure(s.skill_steps > 0 || self.method.explores(), "schedule.skill_steps", s.skill_steps, "method = \"sac\" trains for these env steps: must be positive")?;
         ensure(s.random_steps <= s.explore_steps, "schedule.random_steps", s.random_steps, &format!("exceeds explore_steps {}", s.explore_steps))?;
+        ensure_range("schedule.max_explore_extension", s.max_explore_extension, 0.0, 10.0)?;
         ensure(s.reward_every > 0, "schedule.reward_every", s.reward_every, "must be positive")?;
         ensure(s.discovery_every > 0, "schedule.discovery_every", s.discovery_every, "must be positive")?;
         ensure(s.updates_per_step > 0.0 && s.updates_per_step.is_finite(), "schedule.updates_per_step", s.updates_per_step, "must be positive")?;

@@ -106,6 +106,11 @@ pub struct Schedule {
     pub num_envs: usize,
     /// Env steps of the exploration phase.
     pub explore_steps: u64,
+    /// Exploration may go on by up to this fraction of `explore_steps`, a
+    /// `discovery_every` at a time, while the preferred region still holds
+    /// fewer states than skills at its end (the explorer has not reached it
+    /// yet); 0 ends the run with an error at once instead.
+    pub max_explore_extension: f64,
     /// The first env steps act uniformly at random.
     pub random_steps: u64,
     /// Env steps of the skill-learning phase.
@@ -256,6 +261,7 @@ impl Schedule {
             EnvConfig::Nav2d(_) => Self {
                 num_envs: 1,
                 explore_steps: 50_000,
+                max_explore_extension: 0.5,
                 random_steps: 2_000,
                 skill_steps: 100_000,
                 reward_every: 5_000,
