@@ -28,6 +28,8 @@
 #   all            every suite above, in this order
 #
 # Within a suite, every case's seed 0 runs first, then seed 1, then seed 2.
+# SEEDS="0" (any of 0 1 2, in the order given) runs only those seeds:
+# every suite's first seed before any suite's second.
 #
 # JOBS runs go side by side (default 2), one libtorch thread each. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
@@ -40,6 +42,10 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 which=${1:-all}
 jobs=${2:-2}
+seeds=${SEEDS:-0 1 2}
+for s in $seeds; do
+    case $s in 0|1|2) ;; *) echo "acceptance.sh: SEEDS holds '$s'; the seeds are 0, 1 and 2" >&2; exit 2 ;; esac
+done
 case $which in
     nav2d|exploration|half_cheetah|generalise|cheetah_tasks|cheetah_long|beta_nav|beta_cheetah|plr_nav|teachers|selection|all) ;;
     *) echo "acceptance.sh: no suite '$which'; the suites are listed at the top of $0" >&2; exit 2 ;;
@@ -58,14 +64,14 @@ list() {
     local c=configs/nav2d.toml h=configs/half_cheetah.toml
     local every="--set schedule.checkpoint_every=10000 --set threads=1"
     if [ "$which" = nav2d ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for m in cdp edl; do
                 echo "nav2d_${m}_s$seed $c $every --set method=$m --set seed=$seed"
             done
         done
     fi
     if [ "$which" = exploration ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for m in cdp smm_prior smm; do
                 echo "explore_${m}_s$seed $c $every --set method=$m --set seed=$seed --set schedule.skill_steps=0"
             done
@@ -77,7 +83,7 @@ list() {
         done
     fi
     if [ "$which" = generalise ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for shape in distance gaussian; do
                 for goal in "0.75,0.75" "-0.5,0.5"; do
                     for beta in 0.5 0.8; do
@@ -88,7 +94,7 @@ list() {
         done
     fi
     if [ "$which" = cheetah_tasks ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for task in run run_back; do
                 echo "cheetah_${task}_s$seed $h $every --set seed=$seed --set env.task=$task"
             done
@@ -97,35 +103,35 @@ list() {
     # The Nav2D cases of the paper's further studies: the default goal and reward, 50k + 50k.
     local nav="$c $every --set schedule.skill_steps=50000"
     if [ "$which" = cheetah_long ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for input in prior preferred_latent state; do
                 echo "cheetah_long_${input}_s$seed $h $every --set seed=$seed --set env.task=run_back --set discovery.input=$input --set schedule.explore_steps=200000 --set schedule.skill_steps=200000"
             done
         done
     fi
     if [ "$which" = beta_nav ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for beta in 0.25 0.5 0.75 0.9; do
                 echo "beta_nav_b${beta}_s$seed $nav --set seed=$seed --set preference.beta=$beta"
             done
         done
     fi
     if [ "$which" = beta_cheetah ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for beta in 0.1 0.3 0.5 0.7 0.9; do
                 echo "beta_cheetah_b${beta}_s$seed $h $every --set seed=$seed --set env.task=run_back --set preference.beta=$beta"
             done
         done
     fi
     if [ "$which" = plr_nav ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for input in preferred_latent state; do
                 echo "plr_nav_${input}_s$seed $nav --set seed=$seed --set discovery.input=$input"
             done
         done
     fi
     if [ "$which" = teachers ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for kind in stochastic myopic skip equal; do
                 echo "teacher_${kind}_s$seed $nav --set seed=$seed --set teacher.seed=$seed --set teacher.kind=$kind"
             done
@@ -135,7 +141,7 @@ list() {
         done
     fi
     if [ "$which" = selection ] || [ "$which" = all ]; then
-        for seed in 0 1 2; do
+        for seed in $seeds; do
             for sel in uniform disagreement entropy; do
                 for budget in 200 500 1400; do
                     echo "select_${sel}_n${budget}_s$seed $nav --set seed=$seed --set preference.selection=$sel --set preference.budget=$budget"

@@ -80,6 +80,42 @@ fn the_learner_finds_libtorch_and_refuses_a_missing_gpu() {
 /// `cdp sweep` over committed reports: one row per case with its seeds'
 /// mean and standard deviation, as computed here from the same files, and a
 /// figure; a figure the reports lack is named with the file.
+/// Mean and standard deviation (n - 1), as the tables print them.
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    (mean, (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (v.len() - 1) as f64).sqrt())
+}
+
+/// `cdp curves` on the committed exploration reports: each case's last
+/// value is the mean, over its seeds, of the running mean of the last 20
+/// exploration returns.
+#[test]
+fn curves_average_the_seeds_of_committed_reports() {
+    let dir = cdp_tests::tests_file("../docs/results/acceptance");
+    let file = |m: &str, s: usize| dir.join(format!("explore_{m}_s{s}.json"));
+    let reports: Vec<String> = ["cdp", "smm"].iter().flat_map(|m| (0..3).map(|s| file(m, s).display().to_string()).collect::<Vec<_>>()).collect();
+    let out = cdp_tests::scratch("curves").join("explore.png");
+    let mut args = vec!["curves", "--by", "method", "--curve", "exploration", "--out", out.to_str().unwrap()];
+    args.extend(reports.iter().map(String::as_str));
+    let (ok, table, stderr) = run_bin("cdp", &args).unwrap();
+    assert!(ok, "{stderr}");
+    for m in ["cdp", "smm"] {
+        let last: Vec<f64> = (0..3)
+            .map(|s| {
+                let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(file(m, s)).unwrap()).unwrap();
+                let r: Vec<f64> = v["returns"]["exploration"].as_array().unwrap().iter().map(|p| p[1].as_f64().unwrap()).collect();
+                r[r.len() - 20..].iter().sum::<f64>() / 20.0
+            })
+            .collect();
+        let (mean, sd) = mean_sd(&last);
+        assert!(table.contains(&format!("| {m} | 3 | {mean:.3} ± {sd:.3} |")), "{m}: {mean:.3} ± {sd:.3} not in\n{table}");
+    }
+    let png = std::fs::read(&out).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{} bytes", png.len());
+    let (ok, _, stderr) = run_bin("cdp", &["curves", "--by", "method", "--curve", "accuracy", &reports[0]]).unwrap();
+    assert!(!ok && stderr.contains("no curve \"accuracy\"") && stderr.contains("reward_accuracy"), "{stderr}");
+}
+
 #[test]
 fn sweep_tables_and_draws_the_seeds_of_committed_reports() {
     let dir = cdp_tests::tests_file("../docs/results/acceptance");
@@ -97,8 +133,7 @@ fn sweep_tables_and_draws_the_seeds_of_committed_reports() {
                 v["eval"]["explore_oracle_return"].as_f64().unwrap()
             })
             .collect();
-        let mean = r.iter().sum::<f64>() / 3.0;
-        let sd = (r.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / 2.0).sqrt();
+        let (mean, sd) = mean_sd(&r);
         assert!(table.contains(&format!("| {m} | 3 | {mean:.3} ± {sd:.3} |")), "{m}: {mean:.3} ± {sd:.3} not in\n{table}");
     }
     let png = std::fs::read(&out).unwrap();

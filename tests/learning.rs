@@ -23,9 +23,14 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// CDP against EDL on one task: CDP's skills end in the true preferred region
-/// (read by the config's rule) and EDL's spread over the room.
+/// (read by the config's rule) and EDL's spread over the room. CDP's reward
+/// model orders segments as the true reward does, and its report draws the
+/// figures (`cdp plot eval.json`).
 fn cdp_beats_edl(config: RunConfig, task: &str) {
-    let cdp = train(config.clone(), &RunOptions::default()).unwrap().eval;
+    let dir = scratch(&format!("cdp-beats-edl-{}", task.len()));
+    let summary = train(config.clone(), &RunOptions { out_dir: Some(dir.clone()), ..Default::default() }).unwrap();
+    check_report_of(&summary, &dir, task);
+    let cdp = summary.eval;
     let mut edl_config = config;
     edl_config.method = Method::Edl;
     let edl = train(edl_config, &RunOptions::default()).unwrap().eval;
@@ -36,6 +41,35 @@ fn cdp_beats_edl(config: RunConfig, task: &str) {
     assert!(c.region_f1.unwrap() >= 0.5, "{task}: S_hat should overlap the true region: {:?}", c.region_f1);
     assert!(c.distinct_skills >= 5, "{task}: skills should not collapse: {}", c.distinct_skills);
     assert!(cdp.explore_oracle_return > edl.explore_oracle_return, "{task}: guided exploration earns more oracle return");
+}
+
+/// The reward model against the truth after its last fit, each skill's drawn
+/// path, and the figures `cdp plot` makes of the report alone.
+fn check_report_of(summary: &RunSummary, dir: &std::path::Path, task: &str) {
+    let last = summary.events.iter().rev().find_map(|e| match e {
+        cdp_learner::cdp::Event::RewardFitted { true_accuracy, labels_used, .. } => Some((*true_accuracy, *labels_used)),
+        _ => None,
+    });
+    let (accuracy, labels) = last.expect("a reward fit");
+    println!("{task}: r_hat against the true reward after {labels} labels: {accuracy:?}");
+    assert!(accuracy.unwrap() >= 0.8, "{task}: r_hat should order segments as the true reward does: {accuracy:?}");
+    for s in &summary.eval.per_skill {
+        let path = s.path.as_ref().unwrap();
+        assert!(path.len() == 100 && path.iter().all(|p| p.len() == 2), "skill {}: {} steps", s.skill, path.len());
+        // Nav2D is deterministic from the origin: every episode of a skill is
+        // this one, so the path ends at the skill's final centroid.
+        let end = path.last().unwrap();
+        assert!((0..2).all(|j| (f64::from(end[j]) - s.final_centroid[j]).abs() < 0.01), "skill {}: its path ends at {end:?}, its episodes at {:?}", s.skill, s.final_centroid);
+    }
+    let plots = dir.join("plots");
+    let (ok, listed, stderr) = cdp_tests::run_bin("cdp", &["plot", dir.join("eval.json").to_str().unwrap(), "--out", plots.to_str().unwrap()]).unwrap();
+    assert!(ok, "{stderr}");
+    for f in ["skills.png", "exploration.png", "reward_accuracy.png"] {
+        assert!(listed.contains(f), "{f} not drawn from the report: {listed}");
+        let png = std::fs::read(plots.join(f)).unwrap();
+        assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{f}: {} bytes", png.len());
+    }
+    assert!(!listed.contains("preferred_region.png") && !plots.join("preferred_region.png").exists(), "a report holds no region snapshot: {listed}");
 }
 
 #[test]

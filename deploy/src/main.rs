@@ -13,6 +13,7 @@
 //!   the streams between hosts over Zenoh (`bridge.rs`).
 
 mod bridge;
+mod curves;
 mod join;
 mod launch;
 mod procs;
@@ -112,16 +113,20 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// The paper's figures from a run log, as PNG files in OUT.
+    /// The paper's figures from a run log or an evaluation report, as PNG files in OUT.
     ///
     /// skills.png (Nav2D: evaluation trajectories over the true preferred
     /// region; HalfCheetah: each skill's x-velocity over time),
     /// preferred_region.png (the estimated S_hat), discriminator.png (the
     /// skill assigned to each buffer state, with centroids), exploration.png
     /// (oracle return of every exploration episode), reward_accuracy.png
-    /// (reward-model accuracy per round). `cdp run` writes them to OUT/plots.
+    /// (reward-model accuracy against labels used: on its labels and against
+    /// the true reward). `cdp run` writes them to OUT/plots. From a report
+    /// (an eval.json, e.g. of `cdp-learner train`) the two region figures are
+    /// left out (a report holds no region snapshot) and skills.png shows each
+    /// skill's first evaluation episode.
     Plot {
-        /// The run log.
+        /// The run log (run.mcap), or an evaluation report (a .json file).
         log: PathBuf,
         /// Folder for the figures.
         #[arg(long, default_value = "plots")]
@@ -150,6 +155,31 @@ enum Command {
         y: Vec<String>,
         /// The PNG to write.
         #[arg(long, default_value = "sweep.png")]
+        out: PathBuf,
+    },
+    /// Learning curves from many reports, one line per case, seeds averaged.
+    ///
+    /// Each report (an eval.json) adds one seed to the case of its --by
+    /// setting (e.g. teacher.kind, preference.selection). Curves:
+    /// exploration and skill_learning (true return of the episodes against
+    /// env steps, a running mean of 20), reward_accuracy (r_hat against the
+    /// true reward: the fraction of random buffer segment pairs it orders as
+    /// the true return does) and label_accuracy (r_hat on its own labels),
+    /// both against labels used. Seeds are drawn thin, their mean thick; the
+    /// table (Markdown, on stdout) gives each case's last value, mean and
+    /// standard deviation over seeds.
+    Curves {
+        /// The reports (eval.json files).
+        #[arg(required = true)]
+        reports: Vec<PathBuf>,
+        /// The setting that tells cases apart (dotted, as in --set).
+        #[arg(long)]
+        by: String,
+        /// A curve: exploration, skill_learning, reward_accuracy or label_accuracy; repeat for more panels.
+        #[arg(long = "curve", required = true)]
+        curves: Vec<String>,
+        /// The PNG to write.
+        #[arg(long, default_value = "curves.png")]
         out: PathBuf,
     },
     /// Train a new learner offline from a run log: its transitions and its labels.
@@ -292,6 +322,11 @@ fn run() -> Result<()> {
         }
         Command::Sweep { reports, x, y, out } => {
             print!("{}", sweep::run(&sweep::SweepArgs { reports, x, y, out: out.clone() })?);
+            eprintln!("figure: {}", out.display());
+            Ok(())
+        }
+        Command::Curves { reports, by, curves, out } => {
+            print!("{}", curves::run(&curves::CurvesArgs { reports, by, curves, out: out.clone() })?);
             eprintln!("figure: {}", out.display());
             Ok(())
         }

@@ -76,7 +76,7 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
 }
 
 /// The value of setting `key` (dotted: `preference.beta`) in the report's configuration.
-fn setting(report: &Value, key: &str) -> Result<String> {
+pub(crate) fn setting(report: &Value, key: &str) -> Result<String> {
     let text = report.get("config").and_then(Value::as_str).context("the report carries no `config` (written before reports did): its settings are unknown")?;
     let mut v: toml::Value = toml::from_str(text).context("its `config` is not TOML")?;
     for part in key.split('.') {
@@ -106,7 +106,7 @@ fn figure(report: &Value, path: &str) -> Result<f64> {
 }
 
 /// n, mean and standard deviation (n - 1) of the finite values.
-fn stats(values: &[f64]) -> (usize, f64, f64) {
+pub(crate) fn stats(values: &[f64]) -> (usize, f64, f64) {
     let v: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
     let n = v.len();
     if n == 0 {

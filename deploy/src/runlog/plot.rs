@@ -7,20 +7,27 @@
 //! discriminator.png     the skill the discriminator assigns each buffer state, and each
 //!                       skill's centroid (eq. 2)
 //! exploration.png       the oracle return of every exploration episode, and its running mean
-//! reward_accuracy.png   the reward model's train accuracy per round (eqs. 4-5)
+//! reward_accuracy.png   the reward model's accuracy against labels used: on its labels
+//!                       (eqs. 4-5) and against the true reward
 //! ```
 //!
 //! Everything comes from the log: the evaluation and exploration episodes
 //! from `/transitions` (states, skills, true rewards), the region and the
 //! assignments from `/events/region`, the rounds from `/events/reward`, the
 //! environment from the recorded configuration.
+//!
+//! Or from an evaluation report (`eval.json`, e.g. of `cdp-learner train`,
+//! which writes no log): skills.png from each skill's first evaluation
+//! episode (`per_skill[].path`), exploration.png from `returns.exploration`,
+//! reward_accuracy.png from the `reward_fitted` events; a report holds no
+//! region snapshot, so the two region figures are left out.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context, Result};
-use cdp_shared::env::{half_cheetah::STATE_VX, EnvConfig, EnvSpec};
+use cdp_shared::env::{EnvConfig, EnvSpec};
 use cdp_shared::region::RegionRule;
 use cdp_shared::runtime::ProcessSettings;
 use cdp_shared::wire::{BatchHeader, LogRecord, Phase, RegionSnapshot, RewardRound};
@@ -35,7 +42,8 @@ const SIZE: (u32, u32) = (900, 800);
 /// A chart with two f64 axes on a bitmap.
 pub(crate) type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
 
-/// One evaluation episode: its skill and its states in order.
+/// One evaluation episode: its skill and, per step, what the figures draw
+/// of its state (`EnvConfig::drawn`: Nav2D x, y; HalfCheetah x-velocity).
 struct Episode {
     z: u32,
     states: Vec<Vec<f32>>,
@@ -54,21 +62,32 @@ struct Data {
     rounds: Vec<RewardRound>,
     region: Option<RegionSnapshot>,
     assignment: Option<RegionSnapshot>,
+    /// beta and its rule when no snapshot says (a report's configuration).
+    preference: Option<(f64, RegionRule)>,
 }
 
 /// Make every figure the log allows into `out`; returns their paths.
 pub fn plot(log: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     register_font()?;
-    let data = gather(log)?;
+    let data = if log.extension().is_some_and(|e| e == "json") { from_report(log)? } else { gather(log)? };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut made = Vec::new();
     let mut draw = |name: &str, f: &dyn Fn(&DrawingArea<BitMapBackend, Shift>) -> Result<bool>| -> Result<()> {
         let path = out.join(name);
-        let root = BitMapBackend::new(&path, SIZE).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-        if f(&root).with_context(|| format!("drawing {}", path.display()))? {
-            root.present().map_err(|e| anyhow!("writing {}: {e}", path.display()))?;
-            made.push(out.join(name));
+        let drawn = {
+            let root = BitMapBackend::new(&path, SIZE).into_drawing_area();
+            root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+            let drawn = f(&root).with_context(|| format!("drawing {}", path.display()))?;
+            if drawn {
+                root.present().map_err(|e| anyhow!("writing {}: {e}", path.display()))?;
+            }
+            drawn
+        };
+        // The backend writes its (blank) bitmap when dropped: a figure without data leaves no file.
+        if drawn {
+            made.push(path);
+        } else if path.exists() {
+            std::fs::remove_file(&path).with_context(|| format!("removing the empty {}", path.display()))?;
         }
         Ok(())
     };
@@ -135,6 +154,7 @@ fn gather(log: &Path) -> Result<Data> {
         rounds,
         region,
         assignment,
+        preference: None,
     };
     for b in &batches {
         data.take_batch(b)?;
@@ -151,7 +171,7 @@ impl Data {
             let tr = layout.read(&payload, i).map_err(|e| anyhow!("batch {} of actor {}: {e}", h.seq, h.actor))?;
             let key = (h.actor, h.incarnation, tr.episode);
             match phase {
-                Phase::Evaluation => self.eval.entry(key).or_insert(Episode { z: tr.z, states: Vec::new() }).states.push(tr.state.to_vec()),
+                Phase::Evaluation => self.eval.entry(key).or_insert(Episode { z: tr.z, states: Vec::new() }).states.push(self.env.drawn(tr.state)),
                 Phase::Exploration => {
                     self.explore_steps += 1;
                     *self.open.entry(key).or_default() += f64::from(tr.reward);
@@ -165,6 +185,58 @@ impl Data {
         }
         Ok(())
     }
+}
+
+/// The figures' data from an evaluation report.
+fn from_report(path: &Path) -> Result<Data> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let report: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    let config = report["config"].as_str().with_context(|| format!("{} has no `config` (the resolved configuration): not an evaluation report, or one of an older version", path.display()))?;
+    let settings = ProcessSettings::from_toml(config, &format!("the configuration in {}", path.display()))?;
+    let spec = settings.env.spec().context("the report's env's shapes")?;
+    let table: toml::Table = config.parse().with_context(|| format!("the configuration in {}", path.display()))?;
+    let pref = table.get("preference");
+    let beta = pref.and_then(|p| p.get("beta")).and_then(toml::Value::as_float).unwrap_or(0.75);
+    let rule = pref.and_then(|p| p.get("region")).map(|r| r.clone().try_into::<RegionRule>()).transpose().with_context(|| format!("preference.region in {}", path.display()))?.unwrap_or_default();
+    let mut eval = BTreeMap::new();
+    for (i, s) in report["eval"]["per_skill"].as_array().into_iter().flatten().enumerate() {
+        let Some(path) = s.get("path").filter(|p| !p.is_null()) else { continue };
+        let states: Vec<Vec<f32>> = serde_json::from_value(path.clone()).with_context(|| format!("eval.per_skill[{i}].path"))?;
+        eval.insert((0, 0, i as u64), Episode { z: s["skill"].as_u64().unwrap_or(i as u64) as u32, states });
+    }
+    let explore: Vec<(u64, f64)> = serde_json::from_value(report["returns"]["exploration"].clone()).unwrap_or_default();
+    let mut rounds = Vec::new();
+    let mut asked_at = 0;
+    for e in report["events"].as_array().into_iter().flatten() {
+        match e["event"].as_str() {
+            Some("queries_asked") => asked_at = e["at_step"].as_u64().unwrap_or(0),
+            Some("reward_fitted") => rounds.push(RewardRound {
+                round: e["round"].as_u64().unwrap_or(0) as usize,
+                at_step: asked_at,
+                labels_used: e["labels_used"].as_u64().unwrap_or(0) as usize,
+                accuracy: e["report"]["accuracy"].as_f64().unwrap_or(f64::NAN),
+                loss: e["report"]["loss"].as_f64().unwrap_or(f64::NAN),
+                epochs: e["report"]["epochs"].as_u64().unwrap_or(0) as usize,
+                region_states: e["region_states"].as_u64().unwrap_or(0) as usize,
+                region_fraction: e["region_fraction"].as_f64().unwrap_or(f64::NAN),
+                true_accuracy: e["true_accuracy"].as_f64(),
+            }),
+            _ => {}
+        }
+    }
+    Ok(Data {
+        explore_steps: explore.last().map_or(0, |p| p.0),
+        env: settings.env,
+        spec,
+        skills: settings.skills,
+        eval,
+        explore,
+        open: HashMap::new(),
+        rounds,
+        region: None,
+        assignment: None,
+        preference: Some((beta, rule)),
+    })
 }
 
 fn colour(z: u32) -> RGBColor {
@@ -243,7 +315,7 @@ fn rule_name(rule: RegionRule) -> &'static str {
 
 /// beta and the rule that reads it, from the last region snapshot.
 fn beta_of(data: &Data) -> (f64, RegionRule) {
-    data.region.as_ref().or(data.assignment.as_ref()).map_or((0.75, RegionRule::default()), |s| (s.beta, s.region))
+    data.region.as_ref().or(data.assignment.as_ref()).map(|s| (s.beta, s.region)).or(data.preference).unwrap_or((0.75, RegionRule::default()))
 }
 
 fn skills(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<bool> {
@@ -277,7 +349,7 @@ fn skills(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<bool>
                     if v.len() <= t {
                         v.push((0.0, 0));
                     }
-                    v[t].0 += f64::from(s[STATE_VX]);
+                    v[t].0 += f64::from(s[0]);
                     v[t].1 += 1;
                 }
             }
@@ -389,15 +461,16 @@ fn accuracy(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<boo
     if data.rounds.is_empty() {
         return Ok(false);
     }
-    let last = data.rounds.iter().map(|r| r.round).max().unwrap_or(1) as f64;
-    let mut chart = chart(area, "reward model: train accuracy per round", 0.0..last + 1.0, 0.0..1.05, ("round", "accuracy on the labels so far"), true)?;
-    let pts: Vec<(f64, f64)> = data.rounds.iter().map(|r| (r.round as f64, r.accuracy)).collect();
-    chart.draw_series(LineSeries::new(pts.clone(), BLUE.stroke_width(2))).map_err(err)?;
-    chart
-        .draw_series(data.rounds.iter().map(|r| EmptyElement::at((r.round as f64, r.accuracy)) + Circle::new((0, 0), 5, BLUE.filled()) + Text::new(format!("{}", r.labels_used), (-10, 10), ("sans-serif", 14))))
-        .map_err(err)?
-        .label("accuracy (number: labels used)")
-        .legend(|(x, y)| Circle::new((x + 5, y), 5, BLUE.filled()));
+    let most = data.rounds.iter().map(|r| r.labels_used).max().unwrap_or(1).max(1) as f64;
+    let mut chart = chart(area, "reward model against labels used", 0.0..most * 1.05, 0.0..1.05, ("labels used", "accuracy"), true)?;
+    let series = [
+        ("on the labels so far (train)", BLUE, data.rounds.iter().map(|r| (r.labels_used as f64, r.accuracy)).collect::<Vec<_>>()),
+        ("against the true reward (random segment pairs)", RED, data.rounds.iter().filter_map(|r| Some((r.labels_used as f64, r.true_accuracy?))).collect()),
+    ];
+    for (name, colour, pts) in series.into_iter().filter(|s| !s.2.is_empty()) {
+        chart.draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2))).map_err(err)?;
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 5, colour.filled()))).map_err(err)?.label(name).legend(move |(x, y)| Circle::new((x + 5, y), 5, colour.filled()));
+    }
     legend(&mut chart, SeriesLabelPosition::LowerRight)?;
     Ok(true)
 }

@@ -53,7 +53,16 @@ pub use cdp_shared::wire::{Phase, Query, Segment};
 #[serde(tag = "event", rename_all = "snake_case")]
 pub enum Event {
     QueriesAsked { round: usize, count: usize, at_step: u64 },
-    RewardFitted { round: usize, report: FitReport, labels_used: usize, region_states: usize, region_fraction: f64 },
+    RewardFitted {
+        round: usize,
+        report: FitReport,
+        labels_used: usize,
+        region_states: usize,
+        region_fraction: f64,
+        /// r_hat against the env's true reward on random buffer segment pairs (rounds.rs).
+        #[serde(default)]
+        true_accuracy: Option<f64>,
+    },
     Discovered { report: VqReport, at_step: u64, on: String },
     PhaseChanged { phase: Phase, at_step: u64 },
     /// Queries unanswered for `preference.expire_after` env steps, dropped.

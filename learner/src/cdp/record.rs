@@ -40,7 +40,7 @@ impl Learner {
         use cdp_shared::wire::{DiscoveryRound, Event as W, RewardRound};
         const SNAPSHOT_STATES: usize = 1000;
         Ok(match event {
-            Event::RewardFitted { round, report, labels_used, region_states, region_fraction } => vec![
+            Event::RewardFitted { round, report, labels_used, region_states, region_fraction, true_accuracy } => vec![
                 W::RewardRound(RewardRound {
                     round: *round,
                     at_step: self.st.explore_steps,
@@ -50,6 +50,7 @@ impl Learner {
                     epochs: report.epochs,
                     region_states: *region_states,
                     region_fraction: *region_fraction,
+                    true_accuracy: *true_accuracy,
                 }),
                 W::Region(self.region_snapshot(SNAPSHOT_STATES, "reward")?),
             ],

@@ -3,6 +3,9 @@
 
 use super::*;
 
+/// Pairs of buffer segments the reward model is judged on after each fit.
+const AGREEMENT_PAIRS: usize = 500;
+
 impl Learner {
     /// Exploration rounds: ask queries, fit r_hat when a round's answers are in, discover.
     pub(super) fn rounds(&mut self) -> Result<()> {
@@ -79,15 +82,50 @@ impl Learner {
         let (region, norm, judged) = self.region_rows()?;
         self.st.normaliser = Some(norm);
         let fraction = region.len() as f64 / judged.max(1) as f64;
-        tracing::info!(round = self.st.reward_rounds, labels = self.st.queries.labels_used(), accuracy = report.accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
+        let true_accuracy = self.true_accuracy()?;
+        tracing::info!(round = self.st.reward_rounds, labels = self.st.queries.labels_used(), accuracy = report.accuracy, true_accuracy, epochs = report.epochs, region_states = region.len(), "reward model fitted");
         self.events.push(Event::RewardFitted {
             round: self.st.reward_rounds,
             report,
             labels_used: self.st.queries.labels_used(),
             region_states: region.len(),
             region_fraction: fraction,
+            true_accuracy,
         });
         Ok(())
+    }
+
+    /// The reward model against the truth rather than against the labels
+    /// (which a noisy teacher gets wrong): of [`AGREEMENT_PAIRS`] random pairs
+    /// of stored `segment_len`-step segments, the fraction r_hat orders as
+    /// the env's true reward does, each segment's sum compared as in eq. 4
+    /// (pairs of equal true return left out). None while no episode is long
+    /// enough. It draws from a generator of its own (the run's seed and the
+    /// round), so judging changes nothing in the run.
+    fn true_accuracy(&self) -> Result<Option<f64>> {
+        let h = self.config.preference.segment_len;
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.st.reward_rounds as u64);
+        let mut pairs = Vec::with_capacity(AGREEMENT_PAIRS);
+        for _ in 0..AGREEMENT_PAIRS {
+            match (self.replay.sample_segment(&mut rng, h), self.replay.sample_segment(&mut rng, h)) {
+                (Some(a), Some(b)) => pairs.push((a, b)),
+                _ => return Ok(None),
+            }
+        }
+        let obs: Vec<f32> = pairs.iter().flat_map(|&(a, b)| [self.replay.segment_obs(a), self.replay.segment_obs(b)]).flatten().copied().collect();
+        let states = Tensor::from_slice(&obs).reshape([-1, self.spec.obs_dim as i64]).to_device(self.device);
+        let sums = self.reward_model.reward(&states).reshape([2 * pairs.len() as i64, h as i64]).sum_dim_intlist(1, false, Kind::Double);
+        let sums = Vec::<f64>::try_from(sums.to_device(Device::Cpu)).context("r_hat of the judged segments")?;
+        let true_return = |s: SegmentRef| self.replay.segment_true_rewards(s).iter().map(|&r| f64::from(r)).sum::<f64>();
+        let (mut agree, mut judged) = (0usize, 0usize);
+        for (i, &(a, b)) in pairs.iter().enumerate() {
+            let truth = true_return(a) - true_return(b);
+            if truth.abs() > 1e-9 {
+                judged += 1;
+                agree += usize::from((sums[2 * i] - sums[2 * i + 1]) * truth > 0.0);
+            }
+        }
+        Ok((judged > 0).then(|| agree as f64 / judged as f64))
     }
 
     /// (c): train the discriminator on S_hat (cdp) or on every stored state.

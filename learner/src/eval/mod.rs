@@ -153,7 +153,10 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         let centroid: Vec<f64> = (0..d).map(|j| rows.iter().map(|&i| f64::from(last[i * d + j])).sum::<f64>() / e as f64).collect();
         let acc = rows.iter().filter(|&&i| pred[i] == s as i64).count() as f64 / e as f64;
         let ret = rows.iter().map(|&i| (0..l).map(|t| f64::from(rollouts.rewards[t * n + i])).sum::<f64>()).sum::<f64>() / e as f64;
-        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None, mean_return: Some(ret), target: None });
+        let sd = spec.state_dim;
+        let round = |v: f32| (v * 1000.0).round() / 1000.0;
+        let path = (0..l).map(|t| config.env.drawn(&states[(t * n + s * e) * sd..(t * n + s * e + 1) * sd]).into_iter().map(round).collect()).collect();
+        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None, mean_return: Some(ret), target: None, path: Some(path) });
         if let Some(t) = &targets {
             let w = t.len() / k;
             per_skill[s].target = Some(t[s * w..(s + 1) * w].to_vec());

@@ -91,6 +91,11 @@ pub struct SkillEval {
     /// in reports of older versions.
     #[serde(default)]
     pub target: Option<Vec<f64>>,
+    /// The skill's first evaluation episode as the skill figures draw it
+    /// (`EnvConfig::drawn` of each step's state, to 3 decimals): Nav2D
+    /// [x, y], HalfCheetah [x-velocity]. Absent in reports of older versions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path: Option<Vec<Vec<f32>>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

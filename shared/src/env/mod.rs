@@ -154,7 +154,17 @@ impl EnvConfig {
         }
     }
 
-    /// The shapes of this env (builds one to read them).
+    /// What of an env state (`EnvSpec::state_dim` values) the skill figures
+    /// draw: Nav2D the position (x, y), HalfCheetah the x-velocity. An
+    /// evaluation report keeps this of each skill's first episode, so
+    /// `cdp plot` draws the same figure from a report as from a run log.
+    pub fn drawn(&self, state: &[f32]) -> Vec<f32> {
+        match self {
+            Self::Nav2d(_) => state[..2].to_vec(),
+            Self::HalfCheetah(_) => vec![state[half_cheetah::STATE_VX]],
+        }
+    }
+
     /// Refuse settings the env cannot run with, naming the field.
     pub fn validate(&self) -> Result<(), crate::config::ConfigError> {
         match self {
@@ -163,6 +173,7 @@ impl EnvConfig {
         }
     }
 
+    /// The shapes of this env (builds one to read them).
     pub fn spec(&self) -> Result<EnvSpec, EnvError> {
         Ok(self.build(1, 0)?.spec().clone())
     }

@@ -39,6 +39,11 @@ pub struct RewardRound {
     /// States of the buffer in S_hat, and their fraction of the buffer.
     pub region_states: usize,
     pub region_fraction: f64,
+    /// The fraction of random pairs of buffer segments r_hat orders as the
+    /// env's true reward does (absent when no pair could be judged, and in
+    /// logs written before it existed).
+    #[serde(default)]
+    pub true_accuracy: Option<f64>,
 }
 
 /// One training of the skill discriminator (paper eq. 2).
