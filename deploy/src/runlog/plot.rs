@@ -330,7 +330,9 @@ fn skills(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<bool>
             for ep in data.eval.values() {
                 let pts: Vec<(f64, f64)> = ep.states.iter().map(|s| (f64::from(s[0]), f64::from(s[1]))).collect();
                 let c = colour(ep.z);
-                let series = chart.draw_series(LineSeries::new(pts.clone(), c.stroke_width(2))).map_err(err)?;
+                // Segment by segment: plotters joins a thick polyline with mitres,
+                // which spike far out where a skill that has arrived steps back and forth.
+                let series = chart.draw_series(pts.windows(2).map(|w| PathElement::new(w.to_vec(), c.stroke_width(2)))).map_err(err)?;
                 if labelled.insert(ep.z) {
                     series.label(format!("skill {}", ep.z)).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c.stroke_width(3)));
                 }
