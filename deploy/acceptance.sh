@@ -55,6 +55,9 @@ cargo build --release --workspace --bins
 # A private copy of the binary, so a rebuild while the runs go on cannot change them.
 bin=$(mktemp -d "${TMPDIR:-/tmp}/cdp-acceptance.XXXXXX")
 trap 'rm -rf "$bin"' EXIT
+# A stop by signal runs the EXIT trap too (bash skips it for an untrapped signal).
+trap 'exit 143' TERM
+trap 'exit 130' INT
 cp "$(bash deploy/bin-dir.sh)/cdp-learner" "$bin/"
 out=runs/acceptance
 mkdir -p "$out"
