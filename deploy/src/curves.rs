@@ -24,7 +24,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::runlog::plot::{chart, err, legend, register_font};
+use crate::runlog::plot::{chart, clear_corner, err, legend, register_font};
 use crate::sweep::{setting, stats};
 
 /// Episodes in the running mean of a return curve.
@@ -169,7 +169,9 @@ fn draw(args: &CurvesArgs, cases: &[Case]) -> Result<()> {
         let ((xlo, xhi), (ylo, yhi)) = if all.is_empty() { ((0.0, 1.0), (0.0, 1.0)) } else { (fold(|p| p.0), fold(|p| p.1)) };
         let ypad = ((yhi - ylo) * 0.08).max(1e-3);
         let title = format!("{name} by {}", args.by);
-        let mut chart = chart(area, &title, xlo.min(0.0)..xhi.max(xlo + 1.0), (ylo - ypad)..(yhi + ypad), (x_desc, y_desc), true)?;
+        let (xs, ys) = (xlo.min(0.0)..xhi.max(xlo + 1.0), (ylo - ypad)..(yhi + ypad));
+        let corner = clear_corner(&all, &xs, &ys);
+        let mut chart = chart(area, &title, xs, ys, (x_desc, y_desc), true)?;
         for (i, case) in cases.iter().enumerate() {
             let colour = Palette99::pick(i).to_rgba();
             let (solid, light) = (RGBColor(colour.0, colour.1, colour.2), RGBAColor(colour.0, colour.1, colour.2, 0.3));
@@ -186,7 +188,7 @@ fn draw(args: &CurvesArgs, cases: &[Case]) -> Result<()> {
                 .label(format!("{} ({} seeds)", case.by, case.seeds.len()))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], solid.stroke_width(3)));
         }
-        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        legend(&mut chart, corner)?;
     }
     root.present().map_err(|e| anyhow!("writing {}: {e}", args.out.display()))
 }

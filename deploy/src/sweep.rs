@@ -17,7 +17,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::runlog::plot::{chart_named, err, legend, register_font};
+use crate::runlog::plot::{chart_named, clear_corner, err, legend, register_font};
 
 pub struct SweepArgs {
     pub reports: Vec<PathBuf>,
@@ -159,7 +159,9 @@ fn draw(args: &SweepArgs, cases: &Cases) -> Result<()> {
         let ypad = ((yhi - ylo) * 0.1).max(1e-3);
         let title = format!("{name} by {}", args.x);
         let names = (!cases.numeric).then_some(cases.order.as_slice());
-        let mut c = chart_named(&area, &title, (lo - pad)..(hi + pad), (ylo - ypad)..(yhi + ypad), (&args.x, name), true, names)?;
+        let (xs, ys) = ((lo - pad)..(hi + pad), (ylo - ypad)..(yhi + ypad));
+        let corner = clear_corner(&cases.points.iter().map(|p| (pos[p.x.as_str()], p.ys[yi])).collect::<Vec<_>>(), &xs, &ys);
+        let mut c = chart_named(&area, &title, xs, ys, (&args.x, name), true, names)?;
         let means: Vec<(f64, f64, f64)> = cases.order.iter().filter_map(|x| {
             let (n, mean, sd) = stats(&values(cases, x, yi).collect::<Vec<_>>());
             (n > 0).then(|| (pos[x.as_str()], mean, sd))
@@ -170,7 +172,7 @@ fn draw(args: &SweepArgs, cases: &Cases) -> Result<()> {
         }
         let seeds = cases.points.iter().filter(|p| p.ys[yi].is_finite()).map(|p| Circle::new((pos[p.x.as_str()], p.ys[yi]), 4, RGBColor(150, 150, 150).filled()));
         c.draw_series(seeds).map_err(err)?.label("one seed").legend(|(x, y)| Circle::new((x + 5, y), 4, RGBColor(150, 150, 150).filled()));
-        legend(&mut c, SeriesLabelPosition::UpperRight)?;
+        legend(&mut c, corner)?;
     }
     root.present().map_err(|e| anyhow!("writing {}: {e}", args.out.display()))
 }

@@ -302,6 +302,18 @@ pub(crate) fn chart_named<'a, 'b>(
 }
 
 /// The series' legend box at `pos`.
+/// The corner of the plot whose quarter holds the fewest of `points` (over
+/// the axes `x` by `y`), for a legend that hides the least data.
+pub(crate) fn clear_corner(points: &[(f64, f64)], x: &std::ops::Range<f64>, y: &std::ops::Range<f64>) -> SeriesLabelPosition {
+    let (xm, ym) = ((x.start + x.end) / 2.0, (y.start + y.end) / 2.0);
+    let count = |right: bool, upper: bool| points.iter().filter(|p| (p.0 >= xm) == right && (p.1 >= ym) == upper).count();
+    [(true, true, SeriesLabelPosition::UpperRight), (false, true, SeriesLabelPosition::UpperLeft), (true, false, SeriesLabelPosition::LowerRight), (false, false, SeriesLabelPosition::LowerLeft)]
+        .into_iter()
+        .min_by_key(|(right, upper, _)| count(*right, *upper))
+        .map(|c| c.2)
+        .unwrap_or(SeriesLabelPosition::UpperRight)
+}
+
 pub(crate) fn legend<'b: 'a, 'a>(chart: &mut Chart<'a, 'b>, pos: SeriesLabelPosition) -> Result<()> {
     chart.configure_series_labels().label_font(("sans-serif", 15)).background_style(WHITE.mix(0.85)).border_style(BLACK).position(pos).draw().map_err(err)
 }
