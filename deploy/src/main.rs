@@ -147,7 +147,8 @@ enum Command {
         /// The reports (eval.json files).
         #[arg(required = true)]
         reports: Vec<PathBuf>,
-        /// The setting on the x axis (dotted, as in --set).
+        /// The setting on the x axis (dotted, as in --set); several, comma-separated
+        /// (teacher.kind,teacher.mistake_prob), make one category per combination.
         #[arg(long)]
         x: String,
         /// A figure on a y axis (dotted path in the report); repeat for more panels.
@@ -172,7 +173,8 @@ enum Command {
         /// The reports (eval.json files).
         #[arg(required = true)]
         reports: Vec<PathBuf>,
-        /// The setting that tells cases apart (dotted, as in --set).
+        /// The setting that tells cases apart (dotted, as in --set); several,
+        /// comma-separated, make one case per combination.
         #[arg(long)]
         by: String,
         /// A curve: exploration, skill_learning, reward_accuracy or label_accuracy; repeat for more panels.

@@ -75,17 +75,23 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
     Ok(Cases { numeric, order, points })
 }
 
-/// The value of setting `key` (dotted: `preference.beta`) in the report's configuration.
+/// The value of setting `key` (dotted: `preference.beta`) in the report's
+/// configuration; several keys joined by commas
+/// (`teacher.kind,teacher.mistake_prob`) give their values joined by a space.
 pub(crate) fn setting(report: &Value, key: &str) -> Result<String> {
     let text = report.get("config").and_then(Value::as_str).context("the report carries no `config` (written before reports did): its settings are unknown")?;
-    let mut v: toml::Value = toml::from_str(text).context("its `config` is not TOML")?;
-    for part in key.split('.') {
-        v = v.get(part).cloned().with_context(|| format!("its configuration has no setting {key:?}"))?;
-    }
-    Ok(match v {
-        toml::Value::String(s) => s,
-        other => other.to_string(),
-    })
+    let config: toml::Value = toml::from_str(text).context("its `config` is not TOML")?;
+    let one = |key: &str| -> Result<String> {
+        let mut v = &config;
+        for part in key.split('.') {
+            v = v.get(part).with_context(|| format!("its configuration has no setting {key:?}"))?;
+        }
+        Ok(match v {
+            toml::Value::String(s) => s.clone(),
+            other => other.to_string(),
+        })
+    };
+    Ok(key.split(',').map(|k| one(k.trim())).collect::<Result<Vec<_>>>()?.join(" "))
 }
 
 /// The number at dotted `path` in the report (`null`, a NaN written by serde_json, reads as NaN).
@@ -186,6 +192,8 @@ mod tests {
         let r: Value = serde_json::json!({"config": "seed = 2\n[preference]\nbeta = 0.5\nselection = \"uniform\"\n", "eval": {"nav2d": {"in_region": 0.9}, "per_skill": [{"x": 3}], "skill_return": null}});
         assert_eq!(setting(&r, "preference.beta").unwrap(), "0.5");
         assert_eq!(setting(&r, "preference.selection").unwrap(), "uniform");
+        assert_eq!(setting(&r, "preference.selection, preference.beta").unwrap(), "uniform 0.5");
+        assert!(format!("{:#}", setting(&r, "preference.beta,teacher.kind").unwrap_err()).contains("no setting \"teacher.kind\""));
         assert!(format!("{:#}", setting(&r, "preference.bet").unwrap_err()).contains("no setting \"preference.bet\""));
         assert_eq!(figure(&r, "eval.nav2d.in_region").unwrap(), 0.9);
         assert_eq!(figure(&r, "eval.per_skill.0.x").unwrap(), 3.0);
