@@ -22,7 +22,8 @@
 #   plr_nav        Nav2D cdp with the preferred latent f_psi (eq. 13) as the
 #                  discriminator's input beside the raw state, 50k + 50k, seeds 0 1 2
 #   teachers       Nav2D cdp with each simulated teacher (stochastic, myopic,
-#                  skip, equal, mistake at 0.1 and 0.2), 50k + 50k, seeds 0 1 2
+#                  equal, mistake at 0.1 and 0.2; skip, and the oracle beside it,
+#                  on the gaussian reward), 50k + 50k, seeds 0 1 2
 #   selection      Nav2D cdp with each query selection (uniform, disagreement,
 #                  entropy) at budgets 200, 500 and 1400, 50k + 50k, seeds 0 1 2
 #   all            every suite above, in this order
@@ -135,8 +136,14 @@ list() {
     fi
     if [ "$which" = teachers ] || [ "$which" = all ]; then
         for seed in $seeds; do
-            for kind in stochastic myopic skip equal; do
+            for kind in stochastic myopic equal; do
                 echo "teacher_${kind}_s$seed $nav --set seed=$seed --set teacher.seed=$seed --set teacher.kind=$kind"
+            done
+            # skip answers only when a segment earns a share of the typical
+            # return, so it needs non-negative rewards: the gaussian reward,
+            # beside the oracle on the same reward.
+            for kind in skip oracle; do
+                echo "teacher_${kind}_gaussian_s$seed $nav --set seed=$seed --set teacher.seed=$seed --set teacher.kind=$kind --set env.reward=gaussian"
             done
             for p in 0.1 0.2; do
                 echo "teacher_mistake${p}_s$seed $nav --set seed=$seed --set teacher.seed=$seed --set teacher.kind=mistake --set teacher.mistake_prob=$p"
