@@ -283,6 +283,12 @@ impl Learner {
     }
 
     /// Run the updates and rounds that are due; returns what happened.
+    /// The env step exploration ends at: `explore_steps`, plus any extension
+    /// for a region still too small (`schedule.max_explore_extension`).
+    fn explore_end(&self) -> u64 {
+        self.config.schedule.explore_steps + self.st.explore_extended
+    }
+
     pub fn train(&mut self) -> Result<Vec<Event>> {
         let bs = self.config.schedule.batch_size;
         match self.st.phase {
@@ -290,7 +296,7 @@ impl Learner {
                 let warm = self.st.explore_steps >= self.config.schedule.random_steps && self.replay.len() >= bs;
                 self.due_updates(false, warm)?;
                 self.rounds()?;
-                if self.st.explore_steps >= self.config.schedule.explore_steps + self.st.explore_extended && self.st.queries.pending() == 0 {
+                if self.st.explore_steps >= self.explore_end() && self.st.queries.pending() == 0 {
                     self.finish_exploration()?;
                 }
             }

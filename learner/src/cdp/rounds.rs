@@ -5,6 +5,8 @@ use super::*;
 
 /// Pairs of buffer segments the reward model is judged on after each fit.
 const AGREEMENT_PAIRS: usize = 500;
+/// States per forward pass while judging (bounded memory: 1000 segments of a HalfCheetah run are 50k states).
+const AGREEMENT_CHUNK: i64 = 8192;
 
 impl Learner {
     /// Exploration rounds: ask queries, fit r_hat when a round's answers are in, discover.
@@ -114,7 +116,7 @@ impl Learner {
         }
         let obs: Vec<f32> = pairs.iter().flat_map(|&(a, b)| [self.replay.segment_obs(a), self.replay.segment_obs(b)]).flatten().copied().collect();
         let states = Tensor::from_slice(&obs).reshape([-1, self.spec.obs_dim as i64]).to_device(self.device);
-        let sums = self.reward_model.reward(&states).reshape([2 * pairs.len() as i64, h as i64]).sum_dim_intlist(1, false, Kind::Double);
+        let sums = self.reward_model.reward_chunked(&states, AGREEMENT_CHUNK).reshape([2 * pairs.len() as i64, h as i64]).sum_dim_intlist(1, false, Kind::Double);
         let sums = Vec::<f64>::try_from(sums.to_device(Device::Cpu)).context("r_hat of the judged segments")?;
         let true_return = |s: SegmentRef| self.replay.segment_true_rewards(s).iter().map(|&r| f64::from(r)).sum::<f64>();
         let (mut agree, mut judged) = (0usize, 0usize);
@@ -216,7 +218,7 @@ impl Learner {
                 );
             }
             self.st.explore_extended += more;
-            let to_step = s.explore_steps + self.st.explore_extended;
+            let to_step = self.explore_end();
             tracing::warn!(region_states = region.len(), judged, to_step, "the preferred region is too small for the skills at the end of exploration: exploring on");
             self.events.push(Event::ExplorationExtended { at_step: self.st.explore_steps, to_step, region_states: region.len() });
             return Ok(());
