@@ -25,7 +25,7 @@ use plotters::prelude::*;
 use serde_json::Value;
 
 use crate::runlog::plot::{chart, clear_corner, err, legend, register_font};
-use crate::sweep::{setting, stats};
+use crate::sweep::{case_names, settings, stats};
 
 /// Episodes in the running mean of a return curve.
 const SMOOTH: usize = 20;
@@ -121,12 +121,15 @@ pub fn run(args: &CurvesArgs) -> Result<String> {
             bail!("no curve {c:?}; the curves are {}", CURVES.map(|c| c.0).join(", "));
         }
     }
-    let mut cases: Vec<Case> = Vec::new();
+    let (mut bys, mut runs) = (Vec::new(), Vec::new());
     for path in &args.reports {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-        let by = setting(&report, &args.by).with_context(|| format!("in {}", path.display()))?;
-        let curves = args.curves.iter().map(|c| curve(&report, c).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
+        bys.push(settings(&report, &args.by).with_context(|| format!("in {}", path.display()))?);
+        runs.push(args.curves.iter().map(|c| curve(&report, c).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?);
+    }
+    let mut cases: Vec<Case> = Vec::new();
+    for (by, curves) in case_names(&bys).into_iter().zip(runs) {
         match cases.iter_mut().find(|c| c.by == by) {
             Some(c) => c.seeds.push(curves),
             None => cases.push(Case { by, seeds: vec![curves] }),
@@ -185,7 +188,7 @@ fn draw(args: &CurvesArgs, cases: &[Case]) -> Result<()> {
             chart
                 .draw_series(LineSeries::new(mean, solid.stroke_width(3)))
                 .map_err(err)?
-                .label(format!("{} ({} seeds)", case.by, case.seeds.len()))
+                .label(format!("{} ({} seed{})", case.by, case.seeds.len(), if case.seeds.len() == 1 { "" } else { "s" }))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], solid.stroke_width(3)));
         }
         legend(&mut chart, corner)?;

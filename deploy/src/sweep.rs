@@ -54,13 +54,16 @@ pub fn run(args: &SweepArgs) -> Result<String> {
 }
 
 fn gather(args: &SweepArgs) -> Result<Cases> {
-    let mut points = Vec::new();
+    let (mut points, mut xs) = (Vec::new(), Vec::new());
     for path in &args.reports {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-        let x = setting(&report, &args.x).with_context(|| format!("in {}", path.display()))?;
+        xs.push(settings(&report, &args.x).with_context(|| format!("in {}", path.display()))?);
         let ys = args.y.iter().map(|y| figure(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
-        points.push(Point { x, ys });
+        points.push(Point { x: String::new(), ys });
+    }
+    for (p, x) in points.iter_mut().zip(case_names(&xs)) {
+        p.x = x;
     }
     let numeric = points.iter().all(|p| p.x.parse::<f64>().is_ok());
     let mut order: Vec<String> = Vec::new();
@@ -78,7 +81,13 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
 /// The value of setting `key` (dotted: `preference.beta`) in the report's
 /// configuration; several keys joined by commas
 /// (`teacher.kind,teacher.mistake_prob`) give their values joined by a space.
-pub(crate) fn setting(report: &Value, key: &str) -> Result<String> {
+#[cfg(test)]
+fn setting(report: &Value, key: &str) -> Result<String> {
+    Ok(settings(report, key)?.join(" "))
+}
+
+/// The values of the comma-separated settings `key`, one per setting.
+pub(crate) fn settings(report: &Value, key: &str) -> Result<Vec<String>> {
     let text = report.get("config").and_then(Value::as_str).context("the report carries no `config` (written before reports did): its settings are unknown")?;
     let config: toml::Value = toml::from_str(text).context("its `config` is not TOML")?;
     let one = |key: &str| -> Result<String> {
@@ -91,7 +100,24 @@ pub(crate) fn setting(report: &Value, key: &str) -> Result<String> {
             other => other.to_string(),
         })
     };
-    Ok(key.split(',').map(|k| one(k.trim())).collect::<Result<Vec<_>>>()?.join(" "))
+    key.split(',').map(|k| one(k.trim())).collect()
+}
+
+/// A name for each case from its settings' values (`settings`), joined by a
+/// space: a later setting's value is left out where it does not tell cases
+/// apart, i.e. where every case with the same earlier values has the same
+/// value of it (`teacher.kind,teacher.mistake_prob` names `equal`, but
+/// `mistake 0.1` and `mistake 0.2`). Distinct cases keep distinct names.
+pub(crate) fn case_names(cases: &[Vec<String>]) -> Vec<String> {
+    cases
+        .iter()
+        .map(|case| {
+            let kept = case.iter().enumerate().filter(|&(i, value)| {
+                i == 0 || cases.iter().any(|other| other.len() == case.len() && other[..i] == case[..i] && &other[i] != value)
+            });
+            kept.map(|(_, v)| v.as_str()).collect::<Vec<_>>().join(" ")
+        })
+        .collect()
 }
 
 /// The number at dotted `path` in the report (`null`, a NaN written by serde_json, reads as NaN).
@@ -201,5 +227,16 @@ mod tests {
         assert!(format!("{:#}", figure(&r, "eval.nav2d.f1").unwrap_err()).contains("no \"f1\" there"));
         assert!(format!("{:#}", setting(&serde_json::json!({"config": null}), "seed").unwrap_err()).contains("no `config`"));
         assert_eq!(stats(&[1.0, 3.0, f64::NAN]), (2, 2.0, 2f64.sqrt()));
+    }
+
+    #[test]
+    fn a_setting_is_named_only_where_it_tells_cases_apart() {
+        let case = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let cases = [case(&["equal", "0.1"]), case(&["mistake", "0.1"]), case(&["mistake", "0.2"]), case(&["equal", "0.1"]), case(&["oracle", "0.3"])];
+        assert_eq!(case_names(&cases), ["equal", "mistake 0.1", "mistake 0.2", "equal", "oracle"]);
+        // The first setting is always named, even where it is the same everywhere.
+        let cases = [case(&["uniform", "200"]), case(&["uniform", "500"])];
+        assert_eq!(case_names(&cases), ["uniform 200", "uniform 500"]);
+        assert_eq!(case_names(&[case(&["0.5"]), case(&["0.5"])]), ["0.5", "0.5"]);
     }
 }
