@@ -132,7 +132,6 @@ impl Rollout {
 /// `stop_after_checkpoint_at`). `progress` is called about every
 /// `progress_every` seconds.
 pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Progress, Phase)) -> Result<Option<RunSummary>> {
-    let start = Instant::now();
     let (device, _) = crate::device::prepare(&config)?;
     if config.threads > 0 {
         tch::set_num_threads(config.threads);
@@ -189,7 +188,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
     }
     let eval = evaluate(&learner, eval_seed(&config))?;
-    let summary = RunSummary::of(&learner, eval, start);
+    let summary = RunSummary::of(&learner, eval);
     if let Some(dir) = &options.out_dir {
         summary.write(dir)?;
     }

@@ -164,6 +164,10 @@ pub struct Learner {
     st: LearnerState,
     events: Vec<Event>,
     profile: Profile,
+    /// Wall-clock seconds of the run before this process took it over (from
+    /// its checkpoint), and when this process did.
+    wall_before: f64,
+    clock: std::time::Instant,
 }
 
 /// Slots of a buffer holding `capacity` transitions of `spec`'s episodes.
@@ -251,6 +255,8 @@ impl Learner {
             logq_rows: RowCache::new(replay_shape(&spec, explore_capacity).rows()),
             skill_logq_rows: RowCache::new(replay_shape(&spec, skill_capacity).rows()),
             profile: Profile::default(),
+            wall_before: 0.0,
+            clock: std::time::Instant::now(),
             explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device, &mut init),
             skill_sac: Sac::new(obs + k, act, config.skill_sac.clone(), device, &mut init),
             density: Density::new(obs, k, &config.density, device, &mut init),
@@ -425,5 +431,12 @@ impl Learner {
     /// Every event of the run so far, in order (kept across checkpoints).
     pub fn history(&self) -> &[Event] {
         &self.st.history
+    }
+
+    /// Wall-clock seconds of the whole run so far: this process's and, for a
+    /// resumed run, every earlier one's up to its checkpoint (kept across
+    /// checkpoints; the time between a stop and the resume does not count).
+    pub fn wall_seconds(&self) -> f64 {
+        self.wall_before + self.clock.elapsed().as_secs_f64()
     }
 }

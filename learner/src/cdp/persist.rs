@@ -17,7 +17,7 @@ impl Learner {
         t.push(("prefs.seg0".into(), Tensor::from_slice(&self.prefs.seg0)));
         t.push(("prefs.seg1".into(), Tensor::from_slice(&self.prefs.seg1)));
         t.push(("prefs.y0".into(), Tensor::from_slice(&self.prefs.y0)));
-        let meta = serde_json::json!({ "config": self.config.to_toml(), "state": &self.st, "extra": extra });
+        let meta = serde_json::json!({ "config": self.config.to_toml(), "state": &self.st, "wall_seconds": self.wall_seconds(), "extra": extra });
         checkpoint::write(dir, &t, &meta)
     }
 
@@ -46,6 +46,9 @@ impl Learner {
         self.prefs = PreferenceData { seg0: floats("prefs.seg0")?, seg1: floats("prefs.seg1")?, y0: floats("prefs.y0")? };
         self.st = serde_json::from_value(meta["state"].take()).with_context(|| format!("reading the learner state in {}", dir.display()))?;
         self.st.queries.set_terms(self.config.preference.budget, self.config.preference.expire_after);
+        // Checkpoints of older versions carry no wall clock: their runs count from the resume.
+        self.wall_before = meta["wall_seconds"].as_f64().unwrap_or(0.0);
+        self.clock = std::time::Instant::now();
         // New models and buffers: nothing cached for the old ones holds.
         self.rhat_rows.clear();
         self.logq_rows.clear();

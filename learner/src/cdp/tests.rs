@@ -319,6 +319,22 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A resumed run's wall clock goes on from its checkpoint's, not from zero.
+#[test]
+fn the_wall_clock_is_kept_across_a_checkpoint() {
+    let mut l = fitted_learner(crate::config::Method::Cdp);
+    l.wall_before = 3600.0; // as if the run had trained an hour before this process
+    let dir = std::env::temp_dir().join(format!("cdp-wall-clock-{}", std::process::id()));
+    l.save(&dir, serde_json::Value::Null).unwrap();
+    let saved = l.wall_seconds();
+    let mut back = fitted_learner(crate::config::Method::Cdp);
+    assert!(back.wall_seconds() < 3600.0);
+    back.restore(&dir).unwrap();
+    let resumed = back.wall_seconds();
+    assert!((3600.0..=saved).contains(&resumed), "resumed at {resumed} s, the checkpoint was taken at {saved} s or before");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Plain SAC has no exploration phase, learns on the env's own reward of
 /// each sampled row, and keeps every episode's return for its learning curve.
 #[test]

@@ -2,8 +2,6 @@
 //! JSON (old reports read back; a NaN written as null reads as NaN), and
 //! the writing of the report.
 
-use std::time::Instant;
-
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
@@ -28,13 +26,13 @@ pub struct RunSummary {
 }
 
 impl RunSummary {
-    /// The report of `learner`'s finished run, evaluated as `eval`, started at `start`.
-    pub fn of(learner: &Learner, eval: EvalReport, start: Instant) -> Self {
+    /// The report of `learner`'s finished run, evaluated as `eval`.
+    pub fn of(learner: &Learner, eval: EvalReport) -> Self {
         Self {
             eval,
             progress: learner.progress(),
             events: learner.history().to_vec(),
-            wall_seconds: start.elapsed().as_secs_f64(),
+            wall_seconds: learner.wall_seconds(),
             returns: TrainingReturns::of(learner),
             config: Some(learner.config().to_toml()),
         }

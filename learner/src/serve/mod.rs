@@ -70,7 +70,6 @@ fn version_base(incarnation: u32) -> u64 {
 
 /// Serve `config` until the evaluation is written; returns the summary.
 pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary> {
-    let start = Instant::now();
     let (device, bf16) = crate::device::prepare(&config)?;
     let rt = config.runtime.clone();
     // The actors share this machine: the learner takes the cores they leave,
@@ -228,7 +227,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         if done {
             let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);
             let report = eval::score(&learner, &rollouts)?;
-            let summary = RunSummary::of(&learner, report, start);
+            let summary = RunSummary::of(&learner, report);
             let text = summary.write(&options.out_dir)?;
             ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
             intake.status.done = true;
