@@ -25,7 +25,7 @@ use plotters::prelude::*;
 use serde_json::Value;
 
 use crate::runlog::plot::{chart, clear_corner, err, legend, register_font};
-use crate::sweep::{case_names, settings, stats};
+use crate::sweep::{by_settings, case_names, settings, stats};
 
 /// Episodes in the running mean of a return curve.
 const SMOOTH: usize = 20;
@@ -121,15 +121,17 @@ pub fn run(args: &CurvesArgs) -> Result<String> {
             bail!("no curve {c:?}; the curves are {}", CURVES.map(|c| c.0).join(", "));
         }
     }
-    let (mut bys, mut runs) = (Vec::new(), Vec::new());
+    let mut read = Vec::new();
     for path in &args.reports {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-        bys.push(settings(&report, &args.by).with_context(|| format!("in {}", path.display()))?);
-        runs.push(args.curves.iter().map(|c| curve(&report, c).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?);
+        let by = settings(&report, &args.by).with_context(|| format!("in {}", path.display()))?;
+        read.push((by, args.curves.iter().map(|c| curve(&report, c).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?));
     }
+    read.sort_by(|a, b| by_settings(&a.0, &b.0));
+    let names = case_names(&read.iter().map(|r| r.0.clone()).collect::<Vec<_>>());
     let mut cases: Vec<Case> = Vec::new();
-    for (by, curves) in case_names(&bys).into_iter().zip(runs) {
+    for (by, (_, curves)) in names.into_iter().zip(read) {
         match cases.iter_mut().find(|c| c.by == by) {
             Some(c) => c.seeds.push(curves),
             None => cases.push(Case { by, seeds: vec![curves] }),

@@ -32,7 +32,7 @@ struct Point {
     ys: Vec<f64>,
 }
 
-/// The x of every case in order (numbers ascending, else as first met), and its points.
+/// The x of every case in order ([`by_settings`]), and its points.
 struct Cases {
     numeric: bool,
     order: Vec<String>,
@@ -54,17 +54,17 @@ pub fn run(args: &SweepArgs) -> Result<String> {
 }
 
 fn gather(args: &SweepArgs) -> Result<Cases> {
-    let (mut points, mut xs) = (Vec::new(), Vec::new());
+    let mut read = Vec::new();
     for path in &args.reports {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-        xs.push(settings(&report, &args.x).with_context(|| format!("in {}", path.display()))?);
+        let x = settings(&report, &args.x).with_context(|| format!("in {}", path.display()))?;
         let ys = args.y.iter().map(|y| figure(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
-        points.push(Point { x: String::new(), ys });
+        read.push((x, ys));
     }
-    for (p, x) in points.iter_mut().zip(case_names(&xs)) {
-        p.x = x;
-    }
+    read.sort_by(|a, b| by_settings(&a.0, &b.0));
+    let names = case_names(&read.iter().map(|r| r.0.clone()).collect::<Vec<_>>());
+    let points: Vec<Point> = names.into_iter().zip(read).map(|(x, (_, ys))| Point { x, ys }).collect();
     let numeric = points.iter().all(|p| p.x.parse::<f64>().is_ok());
     let mut order: Vec<String> = Vec::new();
     for p in &points {
@@ -72,10 +72,17 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
             order.push(p.x.clone());
         }
     }
-    if numeric {
-        order.sort_by(|a, b| a.parse::<f64>().unwrap_or(0.0).total_cmp(&b.parse::<f64>().unwrap_or(0.0)));
-    }
     Ok(Cases { numeric, order, points })
+}
+
+/// The order of cases: setting by setting, numbers by value (200 before
+/// 1400), other values alphabetically.
+pub(crate) fn by_settings(a: &[String], b: &[String]) -> std::cmp::Ordering {
+    let one = |x: &String, y: &String| match (x.parse::<f64>(), y.parse::<f64>()) {
+        (Ok(x), Ok(y)) => x.total_cmp(&y),
+        _ => x.cmp(y),
+    };
+    a.iter().zip(b).map(|(x, y)| one(x, y)).find(|o| o.is_ne()).unwrap_or(a.len().cmp(&b.len()))
 }
 
 /// The value of setting `key` (dotted: `preference.beta`) in the report's
@@ -238,5 +245,8 @@ mod tests {
         let cases = [case(&["uniform", "200"]), case(&["uniform", "500"])];
         assert_eq!(case_names(&cases), ["uniform 200", "uniform 500"]);
         assert_eq!(case_names(&[case(&["0.5"]), case(&["0.5"])]), ["0.5", "0.5"]);
+        let mut cases = vec![case(&["uniform", "1400"]), case(&["entropy", "500"]), case(&["uniform", "200"]), case(&["entropy", "1400"])];
+        cases.sort_by(|a, b| by_settings(a, b));
+        assert_eq!(case_names(&cases), ["entropy 500", "entropy 1400", "uniform 200", "uniform 1400"]);
     }
 }
