@@ -24,7 +24,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::runlog::plot::{chart, clear_corner, err, legend, register_font};
+use crate::runlog::plot::{chart, err, legend, place_legend, register_font};
 use crate::sweep::{by_settings, case_names, settings, stats};
 
 /// Episodes in the running mean of a return curve.
@@ -174,8 +174,8 @@ fn draw(args: &CurvesArgs, cases: &[Case]) -> Result<()> {
         let ((xlo, xhi), (ylo, yhi)) = if all.is_empty() { ((0.0, 1.0), (0.0, 1.0)) } else { (fold(|p| p.0), fold(|p| p.1)) };
         let ypad = ((yhi - ylo) * 0.08).max(1e-3);
         let title = format!("{name} by {}", args.by);
-        let (xs, ys) = (xlo.min(0.0)..xhi.max(xlo + 1.0), (ylo - ypad)..(yhi + ypad));
-        let corner = clear_corner(&all, &xs, &ys);
+        let (xs, mut ys) = (xlo.min(0.0)..xhi.max(xlo + 1.0), (ylo - ypad)..(yhi + ypad));
+        let corner = place_legend(&all, &xs, &mut ys, cases.len(), 330.0);
         let mut chart = chart(area, &title, xs, ys, (x_desc, y_desc), true)?;
         for (i, case) in cases.iter().enumerate() {
             let colour = Palette99::pick(i).to_rgba();

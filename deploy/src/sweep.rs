@@ -17,7 +17,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::runlog::plot::{chart_named, clear_corner, err, legend, register_font};
+use crate::runlog::plot::{chart_named, err, legend, place_legend, register_font};
 
 pub struct SweepArgs {
     pub reports: Vec<PathBuf>,
@@ -195,11 +195,12 @@ fn draw(args: &SweepArgs, cases: &Cases) -> Result<()> {
         let all: Vec<f64> = cases.points.iter().map(|p| p.ys[yi]).filter(|v| v.is_finite()).collect();
         let (ylo, yhi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         let (ylo, yhi) = if all.is_empty() { (0.0, 1.0) } else { (ylo, yhi) };
-        let ypad = ((yhi - ylo) * 0.1).max(1e-3);
+        // A figure the same in every case still gets a readable axis around it.
+        let ypad = ((yhi - ylo) * 0.1).max(0.02 * ylo.abs().max(yhi.abs())).max(1e-3);
         let title = format!("{name} by {}", args.x);
         let names = (!cases.numeric).then_some(cases.order.as_slice());
-        let (xs, ys) = ((lo - pad)..(hi + pad), (ylo - ypad)..(yhi + ypad));
-        let corner = clear_corner(&cases.points.iter().map(|p| (pos[p.x.as_str()], p.ys[yi])).collect::<Vec<_>>(), &xs, &ys);
+        let (xs, mut ys) = ((lo - pad)..(hi + pad), (ylo - ypad)..(yhi + ypad));
+        let corner = place_legend(&cases.points.iter().map(|p| (pos[p.x.as_str()], p.ys[yi])).collect::<Vec<_>>(), &xs, &mut ys, 2, 270.0);
         let mut c = chart_named(&area, &title, xs, ys, (&args.x, name), true, names)?;
         let means: Vec<(f64, f64, f64)> = cases.order.iter().filter_map(|x| {
             let (n, mean, sd) = stats(&values(cases, x, yi).collect::<Vec<_>>());

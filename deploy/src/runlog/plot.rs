@@ -301,19 +301,30 @@ pub(crate) fn chart_named<'a, 'b>(
     Ok(chart)
 }
 
-/// The series' legend box at `pos`.
-/// The corner of the plot whose quarter holds the fewest of `points` (over
-/// the axes `x` by `y`), for a legend that hides the least data.
-pub(crate) fn clear_corner(points: &[(f64, f64)], x: &std::ops::Range<f64>, y: &std::ops::Range<f64>) -> SeriesLabelPosition {
-    let (xm, ym) = ((x.start + x.end) / 2.0, (y.start + y.end) / 2.0);
-    let count = |right: bool, upper: bool| points.iter().filter(|p| (p.0 >= xm) == right && (p.1 >= ym) == upper).count();
-    [(true, true, SeriesLabelPosition::UpperRight), (false, true, SeriesLabelPosition::UpperLeft), (true, false, SeriesLabelPosition::LowerRight), (false, false, SeriesLabelPosition::LowerLeft)]
-        .into_iter()
-        .min_by_key(|(right, upper, _)| count(*right, *upper))
-        .map(|c| c.2)
-        .unwrap_or(SeriesLabelPosition::UpperRight)
+/// Where a legend of `entries` lines hides no data: the first corner (upper
+/// right, upper left, lower right, lower left) whose box (about `entries`
+/// lines tall on a plot area `plot_px` pixels high, 45% of its width wide)
+/// holds none of `points` over the axes `x` by `y`. Where every corner holds
+/// some, `y` is raised until the upper right one is clear.
+pub(crate) fn place_legend(points: &[(f64, f64)], x: &std::ops::Range<f64>, y: &mut std::ops::Range<f64>, entries: usize, plot_px: f64) -> SeriesLabelPosition {
+    let f = ((entries as f64 * 20.0 + 14.0) / plot_px).min(0.8);
+    let (w, h) = (x.end - x.start, y.end - y.start);
+    let inside = |right: bool, upper: bool, p: &(f64, f64)| {
+        let in_x = if right { p.0 >= x.end - 0.45 * w } else { p.0 <= x.start + 0.45 * w };
+        let in_y = if upper { p.1 >= y.end - f * h } else { p.1 <= y.start + f * h };
+        in_x && in_y
+    };
+    let corners = [(true, true, SeriesLabelPosition::UpperRight), (false, true, SeriesLabelPosition::UpperLeft), (true, false, SeriesLabelPosition::LowerRight), (false, false, SeriesLabelPosition::LowerLeft)];
+    if let Some((_, _, corner)) = corners.into_iter().find(|(right, upper, _)| !points.iter().any(|p| inside(*right, *upper, p))) {
+        return corner;
+    }
+    // The box's bottom, at end - f * (end - start), clears the highest point, with a margin.
+    let top = points.iter().map(|p| p.1).fold(y.start, f64::max);
+    y.end = y.start + (top - y.start) / (1.0 - f) + 0.03 * h;
+    SeriesLabelPosition::UpperRight
 }
 
+/// The series' legend box at `pos`.
 pub(crate) fn legend<'b: 'a, 'a>(chart: &mut Chart<'a, 'b>, pos: SeriesLabelPosition) -> Result<()> {
     chart.configure_series_labels().label_font(("sans-serif", 15)).background_style(WHITE.mix(0.85)).border_style(BLACK).position(pos).draw().map_err(err)
 }
@@ -487,4 +498,24 @@ fn accuracy(area: &DrawingArea<BitMapBackend, Shift>, data: &Data) -> Result<boo
     }
     legend(&mut chart, SeriesLabelPosition::LowerRight)?;
     Ok(true)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_legend_goes_where_it_hides_no_point_or_makes_room_above_them() {
+        let x = 0.0..10.0;
+        // Points near the top right and the top left: the lower right is clear.
+        let mut y = 0.0..1.0;
+        assert!(matches!(place_legend(&[(9.5, 0.95), (0.5, 0.9), (0.5, 0.05)], &x, &mut y, 2, 300.0), SeriesLabelPosition::LowerRight));
+        assert_eq!(y, 0.0..1.0, "the axis changed though a corner was clear");
+        // A point in every corner: the axis is raised until the upper right box is clear.
+        let points = [(9.5, 0.95), (0.5, 0.95), (9.5, 0.05), (0.5, 0.05)];
+        let mut y = 0.0..1.0;
+        assert!(matches!(place_legend(&points, &x, &mut y, 6, 300.0), SeriesLabelPosition::UpperRight));
+        let box_bottom = y.end - (6.0 * 20.0 + 14.0) / 300.0 * (y.end - y.start);
+        assert!(box_bottom > 0.95, "the box reaches down to {box_bottom}, over the highest point");
+    }
 }
