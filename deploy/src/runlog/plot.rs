@@ -289,7 +289,13 @@ pub(crate) fn chart_named<'a, 'b>(
         .build_cartesian_2d(x, y)
         .map_err(err)?;
     let mut mesh = chart.configure_mesh();
-    mesh.x_desc(desc.0).y_desc(desc.1).label_style(("sans-serif", 15)).axis_desc_style(("sans-serif", 16));
+    // Category names shrink (to 9 pt at least) where the longest would run into its neighbour.
+    let name_size = names.map_or(15.0, |n| {
+        let longest = n.iter().map(|s| s.chars().count()).max().unwrap_or(1).max(1) as f64;
+        let spacing = f64::from(area.dim_in_pixel().0.saturating_sub(130)) / n.len().max(1) as f64;
+        (spacing / (0.58 * longest)).clamp(9.0, 15.0)
+    });
+    mesh.x_desc(desc.0).y_desc(desc.1).label_style(("sans-serif", 15)).x_label_style(("sans-serif", name_size)).axis_desc_style(("sans-serif", 16));
     let name_of = |v: &f64| names.and_then(|n| (v.fract().abs() < 1e-9 && *v >= 0.0).then(|| n.get(*v as usize)).flatten()).cloned().unwrap_or_default();
     if let Some(n) = names {
         mesh.x_labels(n.len() + 1).x_label_formatter(&name_of);
