@@ -313,7 +313,8 @@ pub(crate) fn chart_named<'a, 'b>(
 /// holds none of `points` over the axes `x` by `y`. Where every corner holds
 /// some, `y` is raised until the upper right one is clear.
 pub(crate) fn place_legend(points: &[(f64, f64)], x: &std::ops::Range<f64>, y: &mut std::ops::Range<f64>, entries: usize, plot_px: f64) -> SeriesLabelPosition {
-    let f = ((entries as f64 * 20.0 + 14.0) / plot_px).min(0.8);
+    // About 20 px a line, plus the box's border and offset and a marker's radius.
+    let f = ((entries as f64 * 20.0 + 32.0) / plot_px).min(0.8);
     let (w, h) = (x.end - x.start, y.end - y.start);
     let inside = |right: bool, upper: bool, p: &(f64, f64)| {
         let in_x = if right { p.0 >= x.end - 0.45 * w } else { p.0 <= x.start + 0.45 * w };
@@ -521,7 +522,7 @@ mod tests {
         let points = [(9.5, 0.95), (0.5, 0.95), (9.5, 0.05), (0.5, 0.05)];
         let mut y = 0.0..1.0;
         assert!(matches!(place_legend(&points, &x, &mut y, 6, 300.0), SeriesLabelPosition::UpperRight));
-        let box_bottom = y.end - (6.0 * 20.0 + 14.0) / 300.0 * (y.end - y.start);
+        let box_bottom = y.end - (6.0 * 20.0 + 32.0) / 300.0 * (y.end - y.start);
         assert!(box_bottom > 0.95, "the box reaches down to {box_bottom}, over the highest point");
     }
 }
