@@ -243,7 +243,10 @@ fn a_partition_heals_and_strangers_are_refused() {
     ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
 
     assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete after the partition:\n{}", tail(&hub_log, 30));
-    assert!(wait(&mut actors, Duration::from_secs(30), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
+    // The learner's stop normally reaches the actors' host at once; if its link dropped just then
+    // (as on a loaded machine), the host leaves once the hub has been gone host_timeout (30 s),
+    // then stops its processes: allow both.
+    assert!(wait(&mut actors, Duration::from_secs(60), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
     for (child, log, what) in [(&mut intruder, &intruder_log, "the wrong password"), (&mut other, &other_log, "another run"), (&mut old, &old_log, "another protocol")] {
         assert!(!wait(child, Duration::from_secs(60), what, log).unwrap(), "a host with {what} joined:\n{}", tail(log, 20));
         let text = std::fs::read_to_string(log).unwrap();
