@@ -25,7 +25,7 @@ use plotters::prelude::*;
 use serde_json::Value;
 
 use crate::runlog::plot::{chart, err, legend, place_legend, register_font};
-use crate::sweep::{by_settings, case_names, settings, stats};
+use crate::sweep::{named_cases, settings, stats};
 
 /// Episodes in the running mean of a return curve.
 const SMOOTH: usize = 20;
@@ -128,10 +128,8 @@ pub fn run(args: &CurvesArgs) -> Result<String> {
         let by = settings(&report, &args.by).with_context(|| format!("in {}", path.display()))?;
         read.push((by, args.curves.iter().map(|c| curve(&report, c).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?));
     }
-    read.sort_by(|a, b| by_settings(&a.0, &b.0));
-    let names = case_names(&read.iter().map(|r| r.0.clone()).collect::<Vec<_>>());
     let mut cases: Vec<Case> = Vec::new();
-    for (by, (_, curves)) in names.into_iter().zip(read) {
+    for (by, curves) in named_cases(read) {
         match cases.iter_mut().find(|c| c.by == by) {
             Some(c) => c.seeds.push(curves),
             None => cases.push(Case { by, seeds: vec![curves] }),

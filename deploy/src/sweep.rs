@@ -62,9 +62,7 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
         let ys = args.y.iter().map(|y| figure(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
         read.push((x, ys));
     }
-    read.sort_by(|a, b| by_settings(&a.0, &b.0));
-    let names = case_names(&read.iter().map(|r| r.0.clone()).collect::<Vec<_>>());
-    let points: Vec<Point> = names.into_iter().zip(read).map(|(x, (_, ys))| Point { x, ys }).collect();
+    let points: Vec<Point> = named_cases(read).into_iter().map(|(x, ys)| Point { x, ys }).collect();
     let numeric = points.iter().all(|p| p.x.parse::<f64>().is_ok());
     let mut order: Vec<String> = Vec::new();
     for p in &points {
@@ -73,6 +71,13 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
         }
     }
     Ok(Cases { numeric, order, points })
+}
+
+/// Each report's data under its case's name ([`case_names`]), in case order ([`by_settings`]).
+pub(crate) fn named_cases<T>(mut read: Vec<(Vec<String>, T)>) -> Vec<(String, T)> {
+    read.sort_by(|a, b| by_settings(&a.0, &b.0));
+    let names = case_names(&read.iter().map(|r| r.0.clone()).collect::<Vec<_>>());
+    names.into_iter().zip(read.into_iter().map(|r| r.1)).collect()
 }
 
 /// The order of cases: setting by setting, numbers by value (200 before

@@ -288,13 +288,13 @@ impl Learner {
         self.device
     }
 
-    /// Run the updates and rounds that are due; returns what happened.
     /// The env step exploration ends at: `explore_steps`, plus any extension
     /// for a region still too small (`schedule.max_explore_extension`).
     fn explore_end(&self) -> u64 {
         self.config.schedule.explore_steps + self.st.explore_extended
     }
 
+    /// Run the updates and rounds that are due; returns what happened.
     pub fn train(&mut self) -> Result<Vec<Event>> {
         let bs = self.config.schedule.batch_size;
         match self.st.phase {
