@@ -32,6 +32,10 @@
 # SEEDS="0" (any of 0 1 2, in the order given) runs only those seeds:
 # every suite's first seed before any suite's second.
 #
+# CASES="NAME ..." runs only the named runs of the suite (their names as in
+# docs/results/acceptance/), e.g. to rerun the cases a change of the method
+# touches; a name the suite does not hold is refused.
+#
 # JOBS runs go side by side (default 2), one libtorch thread each. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
 # skipped and an interrupted one resumes from its checkpoint, so the script
@@ -185,5 +189,20 @@ run_one() {
 export -f run_one
 export out bin
 
-list | xargs -P "$jobs" -L 1 bash -c 'run_one "$@"' _
+# The runs CASES names, or every run of the suite.
+chosen() {
+    local all
+    all=$(list)
+    if [ -z "${CASES:-}" ]; then
+        printf '%s\n' "$all"
+        return
+    fi
+    local name
+    for name in $CASES; do
+        grep -q "^$name " <<<"$all" || { echo "acceptance.sh: suite '$which' has no run '$name' (CASES); its runs: $(cut -d' ' -f1 <<<"$all" | tr '\n' ' ')" >&2; return 2; }
+    done
+    grep -E "^($(tr ' ' '|' <<<"$CASES" | sed 's/|*$//')) " <<<"$all"
+}
+runs=$(chosen)
+xargs -P "$jobs" -L 1 bash -c 'run_one "$@"' _ <<<"$runs"
 "$bin/cdp-learner" report "$out"/*/eval.json

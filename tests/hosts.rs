@@ -284,8 +284,10 @@ fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
     let run_id = format!("take-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
-    // Long enough to outlast the silence (the hub's own actor goes on meanwhile).
-    let longer = s(&["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000"]);
+    // Long enough to outlast the silence: the hub's own actor goes on meanwhile,
+    // at up to 600 steps/s while exploring, so 30000 steps could end 19 s after
+    // the host died, before the takeover at 23 s (a fast CI saw it).
+    let longer = s(&["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000"]);
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();

@@ -66,12 +66,14 @@ fn smoke_run_every_process_labels_flow_and_the_evaluation_has_metrics() {
     let rt = Launched::json(&out, "runtime.json").unwrap();
     assert_eq!(rt["labels_used"], 64, "{rt}");
     assert_eq!(rt["pending_queries"], 0, "{rt}");
-    // Both actors fed the learner, in fair shares (the learner is the bottleneck here:
-    // a subscriber that took only the first publisher's queue would starve the other).
+    // Both actors fed the learner, neither starved: a subscriber that took only the
+    // first publisher's queue would leave the other next to nothing. (Not equal
+    // shares: with the other tests' processes on the same cores, one actor may get
+    // less CPU than the other; a loaded CI saw 27% against 73%.)
     let shares: Vec<u64> = rt["actors_seen"].as_array().unwrap().iter().map(|a| a[2].as_u64().unwrap()).collect();
     assert_eq!(shares.len(), 2, "{rt}");
     let total: u64 = shares.iter().sum();
-    assert!(shares.iter().all(|&n| n * 3 >= total), "unfair intake {shares:?}: {rt}");
+    assert!(shares.iter().all(|&n| n * 6 >= total), "unfair intake {shares:?}: {rt}");
     assert!(rt["policy_version"].as_u64().unwrap() >= 2, "{rt}");
     for zero in ["batches_lost", "batches_refused", "transitions_dropped"] {
         assert_eq!(rt[zero], 0, "{zero}: {rt}");

@@ -13,6 +13,18 @@
 //!
 //! y = (1, 0) for "left", (0, 1) for "right", (0.5, 0.5) for "equal"; skipped
 //! queries never reach the dataset. Each member sees the data in its own order.
+//!
+//! Contradicting labels. Labels from a consistent teacher are fitted to
+//! `stop_accuracy` within a few epochs. A teacher that errs (a person's slips,
+//! B-Pref's `mistake` and `stochastic` teachers) gives labels no reward
+//! orders, and fitting them for `max_epochs` bends r_hat around each wrong
+//! label: with one label in ten flipped on Nav2D, that bending moved the
+//! preferred region off the goal. So the first fit that cannot reach
+//! `stop_accuracy` is taken as the sign of contradicting labels: it is undone,
+//! the members start again from fresh weights, and from then on every
+//! `1 / holdout`-th label is held out and each fit stops once the held-out
+//! loss has not improved for `patience` epochs, keeping the best weights
+//! (early stopping; a teacher that never contradicts itself never meets it).
 
 use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
 use std::collections::HashMap;
@@ -55,11 +67,17 @@ pub struct RewardModelConfig {
     pub max_epochs: usize,
     /// Stop a round early once the mean training accuracy reaches this.
     pub stop_accuracy: f64,
+    /// Fraction of the labels held out for early stopping once a fit has
+    /// failed to reach `stop_accuracy` (contradicting labels). 0 turns the
+    /// guard off: every fit runs to `stop_accuracy` or `max_epochs`.
+    pub holdout: f64,
+    /// Epochs without a lower held-out loss before a guarded fit stops.
+    pub patience: usize,
 }
 
 impl Default for RewardModelConfig {
     fn default() -> Self {
-        Self { ensemble: 3, hidden: vec![256, 256, 256], lr: 3e-4, batch_size: 128, max_epochs: 200, stop_accuracy: 0.97 }
+        Self { ensemble: 3, hidden: vec![256, 256, 256], lr: 3e-4, batch_size: 128, max_epochs: 200, stop_accuracy: 0.97, holdout: 0.1, patience: 10 }
     }
 }
 
@@ -70,7 +88,9 @@ impl RewardModelConfig {
         ensure_positive("reward_model.lr", self.lr)?;
         ensure(self.batch_size >= 1, "reward_model.batch_size", self.batch_size, "must be at least 1")?;
         ensure(self.max_epochs >= 1, "reward_model.max_epochs", self.max_epochs, "must be at least 1")?;
-        ensure((0.0..=1.0).contains(&self.stop_accuracy), "reward_model.stop_accuracy", self.stop_accuracy, "must lie in [0, 1]")
+        ensure((0.0..=1.0).contains(&self.stop_accuracy), "reward_model.stop_accuracy", self.stop_accuracy, "must lie in [0, 1]")?;
+        ensure((0.0..0.5).contains(&self.holdout), "reward_model.holdout", self.holdout, "must lie in [0, 0.5)")?;
+        ensure(self.patience >= 1, "reward_model.patience", self.patience, "must be at least 1")
     }
 }
 
@@ -116,6 +136,28 @@ pub struct FitReport {
     /// Mean over members of the last epoch's training accuracy (equal labels excluded).
     pub accuracy: f64,
     pub loss: f64,
+    /// Labels held out for early stopping (0 while the labels have not contradicted one another).
+    #[serde(default)]
+    pub held_out: usize,
+    /// The ensemble's loss (eq. 5) on the held-out labels, at the weights kept.
+    #[serde(default)]
+    pub held_out_loss: Option<f64>,
+}
+
+impl FitReport {
+    /// Whether this fit held labels out (the labels had contradicted one another).
+    pub fn guarded(&self) -> bool {
+        self.held_out > 0
+    }
+}
+
+/// The labelled pairs on the model's device.
+struct Labelled {
+    seg0: Tensor,
+    seg1: Tensor,
+    y0: Tensor,
+    /// y0 on the host, to count decided labels.
+    targets: Vec<f32>,
 }
 
 pub struct RewardModel {
@@ -208,28 +250,65 @@ impl RewardModel {
         order
     }
 
-    /// Fit every member on `data` (segments of `seg_len` states) for up to
-    /// `max_epochs`, stopping once the mean training accuracy reaches
-    /// `stop_accuracy`. Each epoch every member sees all labels once, in its
-    /// own order; the members step together.
-    pub fn fit(&mut self, data: &PreferenceData, seg_len: usize, rng: &mut impl Rng) -> Result<FitReport> {
+    /// Fit every member on `data` (segments of `seg_len` states): up to
+    /// `max_epochs` over the labels, stopping once the mean training accuracy
+    /// reaches `stop_accuracy`. Each epoch every member sees the labels once,
+    /// in its own order; the members step together. `guarded` (the labels
+    /// contradicted one another in an earlier fit, [`FitReport::guarded`])
+    /// holds labels out and stops early on them, and an unguarded fit that
+    /// cannot reach `stop_accuracy` turns guarded at once (module docs).
+    pub fn fit(&mut self, data: &PreferenceData, seg_len: usize, guarded: bool, rng: &mut impl Rng) -> Result<FitReport> {
         let n = data.len();
         ensure!(n > 0, "no labelled pairs to fit the reward model on");
-        let d = self.obs_dim;
-        let h = seg_len as i64;
+        let (d, h) = (self.obs_dim, seg_len as i64);
         ensure!(data.seg0.len() == n * seg_len * d as usize, "labelled segments have {} values, expected {n} x {seg_len} x {d}", data.seg0.len());
         let device = self.device();
+        let to_device = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).reshape(shape).to_device(device);
+        let labelled = Labelled {
+            seg0: to_device(&data.seg0, &[n as i64, h, d]),
+            seg1: to_device(&data.seg1, &[n as i64, h, d]),
+            y0: to_device(&data.y0, &[n as i64]),
+            targets: data.y0.clone(),
+        };
+        let guard = self.config.holdout > 0.0;
+        if !(guarded && guard) {
+            let before = guard.then(|| self.snapshot());
+            let report = self.epochs(&labelled, &(0..n as i64).collect::<Vec<_>>(), &[], rng)?;
+            match before {
+                Some(_) if report.accuracy < self.config.stop_accuracy => {
+                    // Contradicting labels: undo this fit and start again from fresh weights.
+                    *self = Self::new(d as usize, self.config.clone(), device, rng);
+                }
+                _ => return Ok(report),
+            }
+        }
+        // Every (1 / holdout)-th label is held out, the same ones in every round.
+        let held = |i: usize| (i as f64 * self.config.holdout).floor() != ((i + 1) as f64 * self.config.holdout).floor();
+        let (held_out, train): (Vec<i64>, Vec<i64>) = (0..n as i64).partition(|&i| held(i as usize));
+        if held_out.is_empty() {
+            return self.epochs(&labelled, &train, &[], rng);
+        }
+        self.epochs(&labelled, &train, &held_out, rng)
+    }
+
+    /// Up to `max_epochs` over the labels `train`; with `held_out` labels,
+    /// also stop after `patience` epochs without a lower held-out loss and
+    /// keep the weights that had the lowest.
+    fn epochs(&mut self, data: &Labelled, train: &[i64], held_out: &[i64], rng: &mut impl Rng) -> Result<FitReport> {
+        let device = self.device();
         let m = self.members.members();
-        let seg0 = Tensor::from_slice(&data.seg0).reshape([n as i64, h, d]).to_device(device);
-        let seg1 = Tensor::from_slice(&data.seg1).reshape([n as i64, h, d]).to_device(device);
-        let y0 = Tensor::from_slice(&data.y0).to_device(device);
-        let decided: f64 = data.y0.iter().filter(|&&y| y != 0.5).count() as f64;
-        let mut report = FitReport { labels: n, ..Default::default() };
+        let s = data.seg0.size();
+        let (h, d) = (s[1], s[2]);
+        let n = train.len();
+        let decided = train.iter().filter(|&&i| data.targets[i as usize] != 0.5).count() as f64;
+        let held_idx = Tensor::from_slice(held_out).to_device(device);
+        let mut report = FitReport { labels: n + held_out.len(), held_out: held_out.len(), ..Default::default() };
+        let (mut best, mut since, mut kept) = (f64::INFINITY, 0usize, None);
         let bs = self.config.batch_size;
         for epoch in 1..=self.config.max_epochs {
             let orders: Vec<Vec<i64>> = (0..m)
                 .map(|_| {
-                    let mut o: Vec<i64> = (0..n as i64).collect();
+                    let mut o = train.to_vec();
                     o.shuffle(rng);
                     o
                 })
@@ -240,8 +319,8 @@ impl RewardModel {
                 let rows: Vec<i64> = orders.iter().flat_map(|o| o[start..start + len].iter().copied()).collect();
                 let idx = Tensor::from_slice(&rows).to_device(device);
                 let pick = |t: &Tensor| t.index_select(0, &idx).reshape([m, len as i64, h, d]);
-                let y = y0.index_select(0, &idx).reshape([m, len as i64]);
-                let (r0, r1) = (self.own_returns(&pick(&seg0)), self.own_returns(&pick(&seg1)));
+                let y = data.y0.index_select(0, &idx).reshape([m, len as i64]);
+                let (r0, r1) = (self.own_returns(&pick(&data.seg0)), self.own_returns(&pick(&data.seg1)));
                 // The sum over members of each member's mean loss (eq. 5).
                 let loss = bt_loss(&r0, &r1, &y) * m as f64;
                 self.opt.minimise(&loss);
@@ -252,13 +331,41 @@ impl RewardModel {
                 correct += hit.sum(Kind::Float).double_value(&[]);
             }
             report.epochs = epoch;
-            report.loss = loss_sum / steps as f64;
+            report.loss = loss_sum / steps.max(1) as f64;
             report.accuracy = if decided > 0.0 { correct / (decided * m as f64) } else { 1.0 };
-            if report.accuracy >= self.config.stop_accuracy {
+            if held_out.is_empty() {
+                if report.accuracy >= self.config.stop_accuracy {
+                    break;
+                }
+                continue;
+            }
+            // Early stopping on the held-out labels (eq. 5 averaged over the members).
+            let pick = |t: &Tensor| t.index_select(0, &held_idx);
+            let held_loss = tch::no_grad(|| bt_loss(&self.shared_returns(&pick(&data.seg0)), &self.shared_returns(&pick(&data.seg1)), &pick(&data.y0))).double_value(&[]);
+            if held_loss < best {
+                (best, since) = (held_loss, 0);
+                kept = Some(self.snapshot());
+            } else {
+                since += 1;
+            }
+            if report.accuracy >= self.config.stop_accuracy || since >= self.config.patience {
                 break;
             }
         }
+        if let Some(kept) = kept {
+            self.restore(&kept)?;
+            report.held_out_loss = Some(best);
+        }
         Ok(report)
+    }
+
+    /// A copy of the weights and the optimiser's state.
+    fn snapshot(&self) -> HashMap<String, Tensor> {
+        tch::no_grad(|| self.state("snapshot").into_iter().map(|(k, t)| (k, t.copy())).collect())
+    }
+
+    fn restore(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        self.load_state("snapshot", saved)
     }
 
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
@@ -308,11 +415,37 @@ mod tests {
             let y = if a.iter().sum::<f32>() > b.iter().sum::<f32>() { 1.0 } else { 0.0 };
             data.push(&a, &b, y);
         }
-        let report = model.fit(&data, 5, &mut rng).unwrap();
-        assert!(report.accuracy >= 0.93 && report.epochs < 300, "{report:?}");
+        let report = model.fit(&data, 5, false, &mut rng).unwrap();
+        assert!(report.accuracy >= 0.93 && report.epochs < 300 && !report.guarded(), "{report:?}");
         let r: Vec<f32> = Vec::try_from(model.reward(&Tensor::from_slice(&[-0.9f32, 0.0, 0.9]).reshape([3, 1]))).unwrap();
         assert!(r[0] < r[1] && r[1] < r[2], "r_hat must increase with x: {r:?}");
         assert_eq!(model.features(&Tensor::zeros([4, 1], (Kind::Float, Device::Cpu))).size(), [4, 32]);
+    }
+
+    /// One label in five flipped: no reward fits them to `stop_accuracy`, so
+    /// the fit turns guarded, holds every tenth label out and stops early,
+    /// and r_hat still ranks by x.
+    #[test]
+    fn contradicting_labels_turn_the_fit_guarded() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let cfg = RewardModelConfig { hidden: vec![32, 32], lr: 3e-3, max_epochs: 300, stop_accuracy: 0.93, ..Default::default() };
+        let mut model = RewardModel::new(1, cfg, Device::Cpu, &mut rng);
+        let mut data = PreferenceData::default();
+        for _ in 0..300 {
+            let a: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let right = a.iter().sum::<f32>() > b.iter().sum::<f32>();
+            let flipped = rng.random::<f64>() < 0.2;
+            data.push(&a, &b, if right != flipped { 1.0 } else { 0.0 });
+        }
+        let report = model.fit(&data, 5, false, &mut rng).unwrap();
+        assert!(report.guarded() && report.held_out == 30 && report.labels == 300, "{report:?}");
+        assert!(report.epochs < 300 && report.held_out_loss.is_some_and(f64::is_finite), "{report:?}");
+        let r: Vec<f32> = Vec::try_from(model.reward(&Tensor::from_slice(&[-0.9f32, 0.0, 0.9]).reshape([3, 1]))).unwrap();
+        assert!(r[0] < r[1] && r[1] < r[2], "r_hat must increase with x: {r:?}");
+        // A guarded fit stays guarded: the same labels held out, early stopping again.
+        let again = model.fit(&data, 5, true, &mut rng).unwrap();
+        assert!(again.held_out == 30 && again.epochs < 300, "{again:?}");
     }
 
     #[test]

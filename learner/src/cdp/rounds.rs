@@ -61,7 +61,8 @@ impl Learner {
     /// (a) + (b): fit r_hat on every label so far, then re-estimate S_hat.
     pub(super) fn fit_reward(&mut self) -> Result<()> {
         let start = std::time::Instant::now();
-        let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, &mut self.st.rng)?;
+        let guarded = self.st.fit_history.iter().any(FitReport::guarded);
+        let report = self.reward_model.fit(&self.prefs, self.config.preference.segment_len, guarded, &mut self.st.rng)?;
         self.profile.add(self.st.phase, Part::RewardFit, start.elapsed().as_secs_f64());
         if !report.loss.is_finite() {
             bail!("the reward model diverged in round {} (loss {}) on {} labels", self.st.reward_rounds, report.loss, report.labels);
