@@ -272,22 +272,16 @@ impl RewardModel {
         };
         let guard = self.config.holdout > 0.0;
         if !(guarded && guard) {
-            let before = guard.then(|| self.snapshot());
             let report = self.epochs(&labelled, &(0..n as i64).collect::<Vec<_>>(), &[], rng)?;
-            match before {
-                Some(_) if report.accuracy < self.config.stop_accuracy => {
-                    // Contradicting labels: undo this fit and start again from fresh weights.
-                    *self = Self::new(d as usize, self.config.clone(), device, rng);
-                }
-                _ => return Ok(report),
+            if !guard || report.accuracy >= self.config.stop_accuracy {
+                return Ok(report);
             }
+            // Contradicting labels: undo this fit, start again from fresh weights.
+            *self = Self::new(d as usize, self.config.clone(), device, rng);
         }
         // Every (1 / holdout)-th label is held out, the same ones in every round.
         let held = |i: usize| (i as f64 * self.config.holdout).floor() != ((i + 1) as f64 * self.config.holdout).floor();
         let (held_out, train): (Vec<i64>, Vec<i64>) = (0..n as i64).partition(|&i| held(i as usize));
-        if held_out.is_empty() {
-            return self.epochs(&labelled, &train, &[], rng);
-        }
         self.epochs(&labelled, &train, &held_out, rng)
     }
 
