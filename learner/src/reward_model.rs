@@ -396,23 +396,35 @@ mod tests {
         assert!((r0.grad().double_value(&[0]) - 0.231059).abs() < 1e-5);
     }
 
+    /// `n` pairs of 5-state segments of 1-d states in [-1, 1], labelled by the
+    /// larger sum (the true reward r(x) = x), each label flipped with probability `flip`.
+    fn pairs_ranked_by_sum(n: usize, flip: f64, rng: &mut impl Rng) -> PreferenceData {
+        let mut data = PreferenceData::default();
+        for _ in 0..n {
+            let a: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let right = a.iter().sum::<f32>() > b.iter().sum::<f32>();
+            let flipped = flip > 0.0 && rng.random::<f64>() < flip;
+            data.push(&a, &b, if right != flipped { 1.0 } else { 0.0 });
+        }
+        data
+    }
+
+    fn assert_ranks_by_x(model: &RewardModel) {
+        let r: Vec<f32> = Vec::try_from(model.reward(&Tensor::from_slice(&[-0.9f32, 0.0, 0.9]).reshape([3, 1]))).unwrap();
+        assert!(r[0] < r[1] && r[1] < r[2], "r_hat must increase with x: {r:?}");
+    }
+
     /// Labels from a true reward r(x) = x on 1-d states: the model learns to rank by x.
     #[test]
     fn fits_a_monotone_reward_and_stops_early() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let cfg = RewardModelConfig { hidden: vec![32, 32], lr: 3e-3, max_epochs: 300, stop_accuracy: 0.93, ..Default::default() };
         let mut model = RewardModel::new(1, cfg, Device::Cpu, &mut rng);
-        let mut data = PreferenceData::default();
-        for _ in 0..200 {
-            let a: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let b: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let y = if a.iter().sum::<f32>() > b.iter().sum::<f32>() { 1.0 } else { 0.0 };
-            data.push(&a, &b, y);
-        }
+        let data = pairs_ranked_by_sum(200, 0.0, &mut rng);
         let report = model.fit(&data, 5, false, &mut rng).unwrap();
         assert!(report.accuracy >= 0.93 && report.epochs < 300 && !report.guarded(), "{report:?}");
-        let r: Vec<f32> = Vec::try_from(model.reward(&Tensor::from_slice(&[-0.9f32, 0.0, 0.9]).reshape([3, 1]))).unwrap();
-        assert!(r[0] < r[1] && r[1] < r[2], "r_hat must increase with x: {r:?}");
+        assert_ranks_by_x(&model);
         assert_eq!(model.features(&Tensor::zeros([4, 1], (Kind::Float, Device::Cpu))).size(), [4, 32]);
     }
 
@@ -424,19 +436,11 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let cfg = RewardModelConfig { hidden: vec![32, 32], lr: 3e-3, max_epochs: 300, stop_accuracy: 0.93, ..Default::default() };
         let mut model = RewardModel::new(1, cfg, Device::Cpu, &mut rng);
-        let mut data = PreferenceData::default();
-        for _ in 0..300 {
-            let a: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let b: Vec<f32> = (0..5).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let right = a.iter().sum::<f32>() > b.iter().sum::<f32>();
-            let flipped = rng.random::<f64>() < 0.2;
-            data.push(&a, &b, if right != flipped { 1.0 } else { 0.0 });
-        }
+        let data = pairs_ranked_by_sum(300, 0.2, &mut rng);
         let report = model.fit(&data, 5, false, &mut rng).unwrap();
         assert!(report.guarded() && report.held_out == 30 && report.labels == 300, "{report:?}");
         assert!(report.epochs < 300 && report.held_out_loss.is_some_and(f64::is_finite), "{report:?}");
-        let r: Vec<f32> = Vec::try_from(model.reward(&Tensor::from_slice(&[-0.9f32, 0.0, 0.9]).reshape([3, 1]))).unwrap();
-        assert!(r[0] < r[1] && r[1] < r[2], "r_hat must increase with x: {r:?}");
+        assert_ranks_by_x(&model);
         // A guarded fit stays guarded: the same labels held out, early stopping again.
         let again = model.fit(&data, 5, true, &mut rng).unwrap();
         assert!(again.held_out == 30 && again.epochs < 300, "{again:?}");
