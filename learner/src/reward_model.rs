@@ -136,7 +136,12 @@ pub struct FitReport {
     /// Mean over members of the last epoch's training accuracy (equal labels excluded).
     pub accuracy: f64,
     pub loss: f64,
-    /// Labels held out for early stopping (0 while the labels have not contradicted one another).
+    /// Whether this fit was guarded: labels held out, early stopping (the
+    /// labels had contradicted one another in this fit or an earlier one).
+    #[serde(default)]
+    pub guarded: bool,
+    /// Labels held out for early stopping (0 while unguarded, and in a guarded
+    /// fit on fewer than `1 / holdout` labels).
     #[serde(default)]
     pub held_out: usize,
     /// The ensemble's loss (eq. 5) on the held-out labels, at the weights kept.
@@ -145,9 +150,10 @@ pub struct FitReport {
 }
 
 impl FitReport {
-    /// Whether this fit held labels out (the labels had contradicted one another).
+    /// Whether this fit was guarded (reports written before `guarded` was
+    /// recorded tell it by the labels they held out).
     pub fn guarded(&self) -> bool {
-        self.held_out > 0
+        self.guarded || self.held_out > 0
     }
 }
 
@@ -282,7 +288,7 @@ impl RewardModel {
         // Every (1 / holdout)-th label is held out, the same ones in every round.
         let held = |i: usize| (i as f64 * self.config.holdout).floor() != ((i + 1) as f64 * self.config.holdout).floor();
         let (held_out, train): (Vec<i64>, Vec<i64>) = (0..n as i64).partition(|&i| held(i as usize));
-        self.epochs(&labelled, &train, &held_out, rng)
+        Ok(FitReport { guarded: true, ..self.epochs(&labelled, &train, &held_out, rng)? })
     }
 
     /// Up to `max_epochs` over the labels `train`; with `held_out` labels,
@@ -297,6 +303,11 @@ impl RewardModel {
         let decided = train.iter().filter(|&&i| data.targets[i as usize] != 0.5).count() as f64;
         let held_idx = Tensor::from_slice(held_out).to_device(device);
         let mut report = FitReport { labels: n + held_out.len(), held_out: held_out.len(), ..Default::default() };
+        // The ensemble's loss (eq. 5, averaged over the members) on the held-out labels.
+        let held_loss = |model: &Self| {
+            let pick = |t: &Tensor| t.index_select(0, &held_idx);
+            tch::no_grad(|| bt_loss(&model.shared_returns(&pick(&data.seg0)), &model.shared_returns(&pick(&data.seg1)), &pick(&data.y0))).double_value(&[])
+        };
         let (mut best, mut since, mut kept) = (f64::INFINITY, 0usize, None);
         let bs = self.config.batch_size;
         for epoch in 1..=self.config.max_epochs {
@@ -333,11 +344,10 @@ impl RewardModel {
                 }
                 continue;
             }
-            // Early stopping on the held-out labels (eq. 5 averaged over the members).
-            let pick = |t: &Tensor| t.index_select(0, &held_idx);
-            let held_loss = tch::no_grad(|| bt_loss(&self.shared_returns(&pick(&data.seg0)), &self.shared_returns(&pick(&data.seg1)), &pick(&data.y0))).double_value(&[]);
-            if held_loss < best {
-                (best, since) = (held_loss, 0);
+            // Early stopping on the held-out labels.
+            let loss = held_loss(self);
+            if loss < best {
+                (best, since) = (loss, 0);
                 kept = Some(self.snapshot());
             } else {
                 since += 1;
@@ -444,6 +454,23 @@ mod tests {
         // A guarded fit stays guarded: the same labels held out, early stopping again.
         let again = model.fit(&data, 5, true, &mut rng).unwrap();
         assert!(again.held_out == 30 && again.epochs < 300, "{again:?}");
+    }
+
+    /// Too few labels to hold one out: the fit is still reported guarded, so
+    /// the next round does not take the contradiction for a new one.
+    #[test]
+    fn a_guarded_fit_on_few_labels_holds_none_out_and_says_so() {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let cfg = RewardModelConfig { hidden: vec![8], max_epochs: 20, ..Default::default() };
+        let mut model = RewardModel::new(1, cfg, Device::Cpu, &mut rng);
+        // Four pairs, each labelled both ways: no reward fits more than half.
+        let mut data = PreferenceData::default();
+        for (a, b) in [(-0.5f32, 0.5f32), (0.1, 0.9), (-0.8, -0.2), (0.3, -0.7)] {
+            data.push(&[a], &[b], 1.0);
+            data.push(&[a], &[b], 0.0);
+        }
+        let report = model.fit(&data, 1, false, &mut rng).unwrap();
+        assert!(report.guarded() && report.held_out == 0 && report.held_out_loss.is_none(), "{report:?}");
     }
 
     #[test]
