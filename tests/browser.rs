@@ -18,7 +18,7 @@ use fantoccini::{Client, ClientBuilder, Locator};
 use hyper_util::client::legacy::connect::HttpConnector;
 use serde_json::{json, Value};
 
-use crate::labeler::page_address;
+use crate::labeler::{page_address, rest_of};
 
 /// Where the screenshots go: `$CDP_TEST_ARTIFACTS`, else `test-artifacts/` in the repository.
 fn artifacts() -> PathBuf {
@@ -165,8 +165,7 @@ fn answer_one(b: &Browser, way: &str) -> Result<()> {
 /// Answer every query of a run on its page until the run ends: (query, answer)
 /// in order. Screenshot the first query page (after `settle`) to `shot`; reload
 /// the page once on the way, which must lose nothing.
-fn answer_run_in_browser(run: &mut Launched, shot: &std::path::Path, settle: Duration) -> Result<BTreeMap<u64, String>> {
-    let (addr, _lines) = page_address(run);
+fn answer_run_in_browser(run: &mut Launched, addr: &str, shot: &std::path::Path, settle: Duration) -> Result<BTreeMap<u64, String>> {
     let b = Browser::start()?;
     b.goto(&format!("http://{addr}/"))?;
     // Every control has a name a screen reader says, and says its key.
@@ -230,10 +229,11 @@ fn journal_answers(out: &std::path::Path) -> BTreeMap<u64, String> {
 fn browser_run(tag: &str, config: &str, shot: &str, settle: Duration, budget: usize) {
     let mut run = launch(tag, config, &["--labeler", "human", "--labeler-bind", "127.0.0.1:0"]).unwrap();
     let path = artifacts().join(shot);
-    let given = answer_run_in_browser(&mut run, &path, settle).unwrap();
+    let (addr, lines) = page_address(&mut run);
+    let given = answer_run_in_browser(&mut run, &addr, &path, settle).unwrap();
     let out = run.out.clone();
-    let (ok, _, stderr) = run.finish().unwrap();
-    assert!(ok, "the run answered in the browser failed:\n{stderr}");
+    let (ok, _, _) = run.finish().unwrap();
+    assert!(ok, "the run answered in the browser failed:\n{}", rest_of(&lines));
     assert_eq!(given.len(), budget, "{given:?}");
     assert_eq!(journal_answers(&out), given, "the learner took other labels than the browser gave");
     assert_eq!(Launched::json(&out, "runtime.json").unwrap()["labels_used"], budget);

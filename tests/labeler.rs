@@ -27,12 +27,21 @@ pub fn page_address(run: &mut Launched) -> (String, std::sync::mpsc::Receiver<St
     }
 }
 
+/// The launcher's stderr lines still on the channel (waiting a little for the last ones).
+pub fn rest_of(lines: &std::sync::mpsc::Receiver<String>) -> String {
+    let mut text = Vec::new();
+    while let Ok(line) = lines.recv_timeout(Duration::from_secs(2)) {
+        text.push(line);
+    }
+    text.join("\n")
+}
+
 #[test]
 fn a_run_answered_on_the_page_survives_expiry_and_a_learner_restart_with_exactly_those_labels() {
     // Queries expire 1000 exploration steps after they are asked; a checkpoint every 500.
     let extra = ["--labeler", "human", "--labeler-bind", "127.0.0.1:0", "--set", "preference.expire_after=1000", "--set", "schedule.checkpoint_every=500"];
     let mut run = launch("human", "nav2d_smoke.toml", &extra).unwrap();
-    let (addr, _lines) = page_address(&mut run);
+    let (addr, lines) = page_address(&mut run);
     let (code, page) = http(&addr, "GET", "/", "").unwrap();
     assert!(code == 200 && page.contains("Left is better"), "{code}");
 
@@ -69,8 +78,8 @@ fn a_run_answered_on_the_page_survives_expiry_and_a_learner_restart_with_exactly
         std::thread::sleep(Duration::from_millis(100));
     }
     let out = run.out.clone();
-    let (ok, _, stderr) = run.finish().unwrap();
-    assert!(ok, "the run answered on the page failed:\n{stderr}");
+    let (ok, _, _) = run.finish().unwrap();
+    assert!(ok, "the run answered on the page failed:\n{}", rest_of(&lines));
     assert!(expired_refused && killed.is_some(), "expired {expired_refused}, killed {killed:?}");
     let procs = Launched::json(&out, "processes.json").unwrap();
     let learner = procs.as_array().unwrap().iter().find(|p| p["name"] == "learner").unwrap();

@@ -9,7 +9,7 @@
 //!
 //! ```text
 //! min_max:   norm(r) = (r - min_R r_hat) / (max_R r_hat - min_R r_hat)          (eq. 6)
-//! quantile:  norm(r) = |{ s in R : r_hat(s) < r }| / |R|      the fraction of R ranked below r
+//! quantile:  norm(r) = |{ s in R : r_hat(s) <= r }| / |R|     the fraction of R ranked at or below r
 //! ```
 //!
 //! and R is either the states in the buffer (the paper's choice) or states
@@ -28,7 +28,10 @@
 //!
 //! The [`Normaliser`] keeps what `norm` needs (the range, or the reference
 //! values in order) so that other states (the evaluation grid, a skill's
-//! rollouts) are judged on the same scale. A constant r_hat (no information
+//! rollouts) are judged on the same scale. A tie counts as at or below, so
+//! the best reference state always normalises to 1: when many buffer states
+//! are one state (an agent pinned in a corner for hundreds of steps) and
+//! r_hat ranks that state first, S_hat holds it rather than nothing. A constant r_hat (no information
 //! yet) normalises to 1 everywhere: every state is preferred, so discovery
 //! still has data.
 
@@ -106,9 +109,9 @@ impl Normaliser {
             Self::MinMax { .. } => ((rewards - lo) / (hi - lo)).to_kind(Kind::Float),
             Self::Quantile { sorted } => {
                 let knots = Tensor::from_slice(sorted).to_device(rewards.device());
-                // How many reference values lie strictly below each reward.
+                // How many reference values lie at or below each reward.
                 // (tch's receiver is the values searched for, the argument the sorted sequence.)
-                let below = rewards.to_kind(Kind::Float).contiguous().searchsorted(&knots, false, false, "left", None::<&Tensor>);
+                let below = rewards.to_kind(Kind::Float).contiguous().searchsorted(&knots, false, false, "right", None::<&Tensor>);
                 below.to_kind(Kind::Float) / sorted.len() as f64
             }
         }
@@ -155,12 +158,13 @@ mod tests {
 
     #[test]
     fn quantile_counts_the_reference_states_below() {
-        // Reference 0..10 (in any order); the buffer's 4.5 has 5 of 10 below it: 0.5.
+        // Reference 0..10 (in any order); the buffer's 4.5 has 5 of 10 below it: 0.5;
+        // 7.0 has 8 at or below it (a tie counts as below): 0.8.
         let reference = Tensor::from_slice(&[9.0f32, 1.0, 2.0, 0.0, 4.0, 3.0, 8.0, 5.0, 7.0, 6.0]);
         let buffer = Tensor::from_slice(&[4.5f32, -1.0, 100.0, 7.0, 6.5]);
         let n = Normaliser::fit(RegionRule::Quantile, &reference);
         let v: Vec<f32> = Vec::try_from(n.apply(&buffer)).unwrap();
-        assert_eq!(v, vec![0.5, 0.0, 1.0, 0.7, 0.7]);
+        assert_eq!(v, vec![0.5, 0.0, 1.0, 0.8, 0.7]);
         // beta 0.6: above the 6th of 10 reference values.
         assert_eq!(preferred_region(&buffer, &reference, RegionRule::Quantile, 0.6).0, vec![2, 3, 4]);
         // Any increasing transform of r_hat (here exp, the flat-tail shape) keeps the region.
@@ -186,6 +190,17 @@ mod tests {
         // A checkpoint of an older version holds {min, max}: read as min-max.
         let old: Normaliser = serde_json::from_str(r#"{"min": -1.0, "max": 2.0}"#).unwrap();
         assert_eq!(old, Normaliser::MinMax { min: -1.0, max: 2.0 });
+    }
+
+    /// Half the buffer is one state, the one r_hat ranks first: at beta 0.75
+    /// S_hat is that state's copies (strictly-below counting gave none).
+    #[test]
+    fn a_tied_best_state_is_preferred() {
+        let r = Tensor::from_slice(&[0.1f32, 0.2, 0.3, 0.4, 0.9, 0.9, 0.9, 0.9]);
+        let (idx, norm) = preferred_region(&r, &r, RegionRule::Quantile, 0.75);
+        assert_eq!(idx, vec![4, 5, 6, 7]);
+        let v: Vec<f32> = Vec::try_from(norm.apply(&r)).unwrap();
+        assert_eq!(v, vec![0.125, 0.25, 0.375, 0.5, 1.0, 1.0, 1.0, 1.0]);
     }
 
     #[test]

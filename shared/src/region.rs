@@ -6,7 +6,7 @@
 //!
 //! ```text
 //! min_max:   norm(r) = (r - min_R r) / (max_R r - min_R r)            the paper's eq. 6
-//! quantile:  norm(r) = |{ s in R : r(s) < r }| / |R|                 the fraction of R ranked below
+//! quantile:  norm(r) = |{ s in R : r(s) <= r }| / |R|                the fraction of R ranked at or below
 //! ```
 //!
 //! `quantile` at beta is "the best (1 - beta) of the reference states",

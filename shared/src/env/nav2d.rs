@@ -120,8 +120,11 @@ impl Nav2dTask {
                 lo + beta * (hi - lo)
             }
             RegionRule::Quantile => {
-                // norm(r) = |{g in grid : r(g) < r}| / n > beta  <=>  r > the grid's
-                // reward at rank floor(beta n), counted from the lowest.
+                // |{g in grid : r(g) < r}| / n > beta  <=>  r > the grid's reward at
+                // rank floor(beta n), counted from the lowest. (The region rule
+                // counts a tie as below, `<=`; here the few grid points exactly at
+                // the threshold's distance from the goal stay out, which keeps the
+                // true region of every report made so far.)
                 let mut r: Vec<f64> = Self::grid(REGION_GRID).map(|(x, y)| self.reward(x, y)).collect();
                 r.sort_by(f64::total_cmp);
                 r[((beta * r.len() as f64).floor() as usize).min(r.len() - 1)]
