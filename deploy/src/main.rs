@@ -142,7 +142,10 @@ enum Command {
     /// eval.explore_oracle_return, wall_seconds). Reports of the same x are
     /// that case's seeds: the PNG shows each seed as a dot and the mean with
     /// one standard deviation either side, one panel per --y; the table
-    /// (Markdown, on stdout) gives n, mean and standard deviation per x.
+    /// (Markdown, on stdout) gives n, mean and standard deviation per x. A `*`
+    /// in a path stands for every element of an array
+    /// (eval.per_skill.*.mean_x_velocity: every skill's velocity, each a dot;
+    /// the mean and deviation over all of them).
     Sweep {
         /// The reports (eval.json files).
         #[arg(required = true)]
@@ -151,7 +154,8 @@ enum Command {
         /// (teacher.kind,teacher.mistake_prob), make one category per combination.
         #[arg(long)]
         x: String,
-        /// A figure on a y axis (dotted path in the report); repeat for more panels.
+        /// A figure on a y axis (dotted path in the report, `*` for every element
+        /// of an array); repeat for more panels.
         #[arg(long, required = true)]
         y: Vec<String>,
         /// The PNG to write.

@@ -8,7 +8,10 @@
 //! `eval.nav2d.in_region` or `eval.half_cheetah.velocity_var`). Reports of
 //! the same x are the seeds of one case: the figure shows every seed as a
 //! dot and their mean with one standard deviation either side, one panel
-//! per y; the table prints n, mean and standard deviation per x.
+//! per y; the table prints n, mean and standard deviation per x. A `*` in
+//! a y's path stands for every element of an array
+//! (`eval.per_skill.*.mean_x_velocity`: each skill's velocity): each element
+//! is a dot, and the mean and deviation are over every element of every seed.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -26,10 +29,10 @@ pub struct SweepArgs {
     pub out: PathBuf,
 }
 
-/// One report's x and its figures.
+/// One report's x and its figures (one value per y, or one per element where the y's path holds `*`).
 struct Point {
     x: String,
-    ys: Vec<f64>,
+    ys: Vec<Vec<f64>>,
 }
 
 /// The x of every case in order ([`by_settings`]), and its points.
@@ -59,7 +62,7 @@ fn gather(args: &SweepArgs) -> Result<Cases> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
         let x = settings(&report, &args.x).with_context(|| format!("in {}", path.display()))?;
-        let ys = args.y.iter().map(|y| figure(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
+        let ys = args.y.iter().map(|y| figures(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
         read.push((x, ys));
     }
     let points: Vec<Point> = named_cases(read).into_iter().map(|(x, ys)| Point { x, ys }).collect();
@@ -132,21 +135,38 @@ pub(crate) fn case_names(cases: &[Vec<String>]) -> Vec<String> {
         .collect()
 }
 
-/// The number at dotted `path` in the report (`null`, a NaN written by serde_json, reads as NaN).
-fn figure(report: &Value, path: &str) -> Result<f64> {
-    let mut v = report;
+/// The numbers at dotted `path` in the report: one, or one per element of
+/// each array that a `*` stands for (`null`, a NaN written by serde_json,
+/// reads as NaN).
+fn figures(report: &Value, path: &str) -> Result<Vec<f64>> {
+    let mut found = vec![report];
     for part in path.split('.') {
-        v = match v {
-            Value::Array(items) => part.parse::<usize>().ok().and_then(|i| items.get(i)),
-            _ => v.get(part),
+        let missing = || format!("no figure {path:?} (no {part:?} there; the figures are under eval, progress, wall_seconds)");
+        let mut next = Vec::new();
+        for v in found {
+            match (v, part) {
+                (Value::Array(items), "*") => next.extend(items),
+                (Value::Array(items), _) => next.push(part.parse::<usize>().ok().and_then(|i| items.get(i)).with_context(missing)?),
+                (_, "*") => bail!("{path:?}: `*` stands for the elements of an array, and {v} is none"),
+                _ => next.push(v.get(part).with_context(missing)?),
+            }
         }
-        .with_context(|| format!("no figure {path:?} (no {part:?} there; the figures are under eval, progress, wall_seconds)"))?;
+        found = next;
     }
-    match v {
-        Value::Null => Ok(f64::NAN),
-        Value::Bool(b) => Ok(f64::from(u8::from(*b))),
-        other => other.as_f64().with_context(|| format!("{path:?} is not a number but {other}")),
-    }
+    found
+        .into_iter()
+        .map(|v| match v {
+            Value::Null => Ok(f64::NAN),
+            Value::Bool(b) => Ok(f64::from(u8::from(*b))),
+            other => other.as_f64().with_context(|| format!("{path:?} is not a number but {other}")),
+        })
+        .collect()
+}
+
+/// The one number at `path` (no `*`).
+#[cfg(test)]
+fn figure(report: &Value, path: &str) -> Result<f64> {
+    Ok(figures(report, path)?[0])
 }
 
 /// n, mean and standard deviation (n - 1) of the finite values.
@@ -162,7 +182,7 @@ pub(crate) fn stats(values: &[f64]) -> (usize, f64, f64) {
 }
 
 fn values<'a>(cases: &'a Cases, x: &'a str, y: usize) -> impl Iterator<Item = f64> + 'a {
-    cases.points.iter().filter(move |p| p.x == x).map(move |p| p.ys[y])
+    cases.points.iter().filter(move |p| p.x == x).flat_map(move |p| p.ys[y].iter().copied())
 }
 
 fn table(args: &SweepArgs, cases: &Cases) -> String {
@@ -197,7 +217,9 @@ fn draw(args: &SweepArgs, cases: &Cases) -> Result<()> {
     let pad = if hi > lo { (hi - lo) * 0.08 } else { 0.5 };
     for (y, area) in args.y.iter().enumerate().zip(root.split_evenly((panels, 1))) {
         let (yi, name) = y;
-        let all: Vec<f64> = cases.points.iter().map(|p| p.ys[yi]).filter(|v| v.is_finite()).collect();
+        // Every value of this panel, at its case's place on the x axis.
+        let dots: Vec<(f64, f64)> = cases.points.iter().flat_map(|p| p.ys[yi].iter().map(|&v| (pos[p.x.as_str()], v))).filter(|d| d.1.is_finite()).collect();
+        let all: Vec<f64> = dots.iter().map(|d| d.1).collect();
         let (ylo, yhi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         let (ylo, yhi) = if all.is_empty() { (0.0, 1.0) } else { (ylo, yhi) };
         // A figure the same in every case still gets a readable axis around it.
@@ -205,18 +227,19 @@ fn draw(args: &SweepArgs, cases: &Cases) -> Result<()> {
         let title = format!("{name} by {}", args.x);
         let names = (!cases.numeric).then_some(cases.order.as_slice());
         let (xs, mut ys) = ((lo - pad)..(hi + pad), (ylo - ypad)..(yhi + ypad));
-        let corner = place_legend(&cases.points.iter().map(|p| (pos[p.x.as_str()], p.ys[yi])).collect::<Vec<_>>(), &xs, &mut ys, 2, 270.0);
+        let corner = place_legend(&dots, &xs, &mut ys, 2, 270.0);
+        let (one, spread) = if name.split('.').any(|p| p == "*") { ("one element, one seed", "mean ± sd over elements and seeds") } else { ("one seed", "mean ± sd over seeds") };
         let mut c = chart_named(&area, &title, xs, ys, (&args.x, name), true, names)?;
         let means: Vec<(f64, f64, f64)> = cases.order.iter().filter_map(|x| {
             let (n, mean, sd) = stats(&values(cases, x, yi).collect::<Vec<_>>());
             (n > 0).then(|| (pos[x.as_str()], mean, sd))
         }).collect();
-        c.draw_series(means.iter().map(|&(x, m, sd)| ErrorBar::new_vertical(x, m - sd, m, m + sd, BLUE.stroke_width(2), 14))).map_err(err)?.label("mean ± sd over seeds").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE.stroke_width(2)));
+        c.draw_series(means.iter().map(|&(x, m, sd)| ErrorBar::new_vertical(x, m - sd, m, m + sd, BLUE.stroke_width(2), 14))).map_err(err)?.label(spread).legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE.stroke_width(2)));
         if cases.numeric {
             c.draw_series(LineSeries::new(means.iter().map(|&(x, m, _)| (x, m)), BLUE.stroke_width(1))).map_err(err)?;
         }
-        let seeds = cases.points.iter().filter(|p| p.ys[yi].is_finite()).map(|p| Circle::new((pos[p.x.as_str()], p.ys[yi]), 4, RGBColor(150, 150, 150).filled()));
-        c.draw_series(seeds).map_err(err)?.label("one seed").legend(|(x, y)| Circle::new((x + 5, y), 4, RGBColor(150, 150, 150).filled()));
+        let seeds = dots.iter().map(|&d| Circle::new(d, 4, RGBColor(150, 150, 150).filled()));
+        c.draw_series(seeds).map_err(err)?.label(one).legend(|(x, y)| Circle::new((x + 5, y), 4, RGBColor(150, 150, 150).filled()));
         legend(&mut c, corner)?;
     }
     root.present().map_err(|e| anyhow!("writing {}: {e}", args.out.display()))
@@ -236,6 +259,11 @@ mod tests {
         assert!(format!("{:#}", setting(&r, "preference.bet").unwrap_err()).contains("no setting \"preference.bet\""));
         assert_eq!(figure(&r, "eval.nav2d.in_region").unwrap(), 0.9);
         assert_eq!(figure(&r, "eval.per_skill.0.x").unwrap(), 3.0);
+        let skills: Value = serde_json::json!({"eval": {"per_skill": [{"v": -1.0}, {"v": 2.5}, {"v": null}], "n": 4}});
+        let v = figures(&skills, "eval.per_skill.*.v").unwrap();
+        assert_eq!((v.len(), v[0], v[1], v[2].is_nan()), (3, -1.0, 2.5, true));
+        assert!(format!("{:#}", figures(&skills, "eval.n.*").unwrap_err()).contains("`*` stands for the elements of an array"));
+        assert!(format!("{:#}", figures(&skills, "eval.per_skill.*.w").unwrap_err()).contains("no \"w\" there"));
         assert!(figure(&r, "eval.skill_return").unwrap().is_nan());
         assert!(format!("{:#}", figure(&r, "eval.nav2d.f1").unwrap_err()).contains("no \"f1\" there"));
         assert!(format!("{:#}", setting(&serde_json::json!({"config": null}), "seed").unwrap_err()).contains("no `config`"));
