@@ -303,11 +303,6 @@ impl RewardModel {
         let decided = train.iter().filter(|&&i| data.targets[i as usize] != 0.5).count() as f64;
         let held_idx = Tensor::from_slice(held_out).to_device(device);
         let mut report = FitReport { labels: n + held_out.len(), held_out: held_out.len(), ..Default::default() };
-        // The ensemble's loss (eq. 5, averaged over the members) on the held-out labels.
-        let held_loss = |model: &Self| {
-            let pick = |t: &Tensor| t.index_select(0, &held_idx);
-            tch::no_grad(|| bt_loss(&model.shared_returns(&pick(&data.seg0)), &model.shared_returns(&pick(&data.seg1)), &pick(&data.y0))).double_value(&[])
-        };
         let (mut best, mut since, mut kept) = (f64::INFINITY, 0usize, None);
         let bs = self.config.batch_size;
         for epoch in 1..=self.config.max_epochs {
@@ -344,10 +339,11 @@ impl RewardModel {
                 }
                 continue;
             }
-            // Early stopping on the held-out labels.
-            let loss = held_loss(self);
-            if loss < best {
-                (best, since) = (loss, 0);
+            // Early stopping on the held-out labels (eq. 5 averaged over the members).
+            let pick = |t: &Tensor| t.index_select(0, &held_idx);
+            let held_loss = tch::no_grad(|| bt_loss(&self.shared_returns(&pick(&data.seg0)), &self.shared_returns(&pick(&data.seg1)), &pick(&data.y0))).double_value(&[]);
+            if held_loss < best {
+                (best, since) = (held_loss, 0);
                 kept = Some(self.snapshot());
             } else {
                 since += 1;
