@@ -22,6 +22,8 @@ cargo bench --profile release -p cdp-shared --bench envs -- --quick
 cargo bench --profile release -p cdp-learner --bench sac -- --quick
 # The whole learner step per phase against the updates that phase must make, alone.
 cargo bench --profile release -p cdp-learner --bench step -- --quick
+# SAC updates under libgomp's wait settings and on one thread, on free cores and beside a busy process.
+cargo bench --profile release -p cdp-learner --bench omp_wait -- --quick
 # iceoryx2 against memcpy, 1/2/4 actor processes against one process, the learner and the recorder beside actors.
 cargo bench --profile release -p cdp-tests --bench runtime -- --quick
 # The web labeler: an answer on the page to the learner.

@@ -1,18 +1,31 @@
-//! How many libtorch threads a served learner computes with.
+//! How many libtorch threads the learner computes with.
 //!
-//! The actors share the machine, so the learner should leave them the cores
-//! they use, and no more: a Nav2D actor needs about 1% of a core, a
-//! HalfCheetah actor with 16 envs can need a whole one. Each actor reports its
-//! CPU use in its status (CPU seconds per second); every few seconds the
-//! learner sums the latest figures and takes the cores left over:
+//! The learner shares the machine with its actors (a Nav2D actor needs about
+//! 1% of a core, a HalfCheetah actor with 16 envs can need a whole one) and
+//! with whatever else runs there (another run, a compiler), so it should take
+//! the cores the others leave, and no more. A libtorch thread that finishes
+//! its share of an op spins for the next one; with a thread on every core,
+//! one busy process beside them leaves a working thread waiting for a core a
+//! spinning one holds. Measured on the 2-core development VM
+//! (`cargo bench -p cdp-learner --bench omp_wait`, docs/performance.md): SAC
+//! updates at Nav2D's shapes, 133/s on two threads and 100/s on one on free
+//! cores, but 25-56/s on two threads beside one busy process against 105/s on
+//! one; making the waiting threads sleep instead (`OMP_WAIT_POLICY=PASSIVE`)
+//! costs 28% on free cores and still trails one thread beside a busy one.
+//!
+//! So every few seconds the learner measures the CPU the rest of the machine
+//! used since the last look (all cores' busy time in `/proc/stat` less this
+//! process's own, from getrusage(2)) and takes the cores left over:
 //!
 //! ```text
-//! threads = clamp(cores - ceil(sum of the actors' cores - 0.25), 1, cores)
+//! threads = clamp(cores - ceil(others' cores - 0.25), 1, cores)
 //! ```
 //!
-//! (a quarter core of actors fits in the gaps of the learner's threads). A
-//! configured `threads > 0` is used as it is. The choice is in the learner's
-//! status and `runtime.json`, and logged when it changes.
+//! (a quarter core of others fits in the gaps of the learner's threads).
+//! Without `/proc/stat` (not Linux) the others are the actors alone, from the
+//! CPU use each reports in its status. A configured `threads > 0` is used as
+//! it is. The choice is in the learner's status and `runtime.json`, and logged
+//! when it changes.
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
@@ -20,11 +33,57 @@ use std::time::{Duration, Instant};
 /// Actors' CPU that fits beside the learner's threads without taking a core from them.
 const SLACK_CORES: f64 = 0.25;
 
-/// The threads for `cores` cores when the actors use `actor_cores` of them.
-pub fn threads_for(cores: usize, actor_cores: f64) -> i32 {
+/// The threads for `cores` cores when other processes use `other_cores` of them.
+pub fn threads_for(cores: usize, other_cores: f64) -> i32 {
     let cores = cores.max(1);
-    let taken = (actor_cores - SLACK_CORES).ceil().max(0.0) as usize;
+    let taken = (other_cores - SLACK_CORES).ceil().max(0.0) as usize;
     cores.saturating_sub(taken).clamp(1, cores) as i32
+}
+
+/// CPU seconds so far: every core's busy time (`/proc/stat`) and this process's.
+#[derive(Debug, Clone, Copy)]
+struct CpuTimes {
+    all_busy: f64,
+    own: f64,
+    at: Instant,
+}
+
+impl CpuTimes {
+    /// None where `/proc/stat` cannot be read or parsed (not Linux).
+    fn now() -> Option<Self> {
+        let stat = std::fs::read_to_string("/proc/stat").ok()?;
+        // SAFETY: sysconf and getrusage only write the struct we hand them.
+        let (tick, own) = unsafe {
+            let tick = libc::sysconf(libc::_SC_CLK_TCK);
+            let mut u: libc::rusage = std::mem::zeroed();
+            if tick <= 0 || libc::getrusage(libc::RUSAGE_SELF, &mut u) != 0 {
+                return None;
+            }
+            let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+            (tick as f64, secs(u.ru_utime) + secs(u.ru_stime))
+        };
+        Some(Self { all_busy: busy_ticks(&stat)? / tick, own, at: Instant::now() })
+    }
+
+    /// The cores the rest of the machine kept busy from `self` to `later`.
+    fn others_until(&self, later: &Self) -> f64 {
+        let wall = later.at.duration_since(self.at).as_secs_f64();
+        if wall <= 0.0 {
+            return 0.0;
+        }
+        ((later.all_busy - self.all_busy) - (later.own - self.own)).max(0.0) / wall
+    }
+}
+
+/// Busy ticks of all cores from `/proc/stat`'s first line: user, nice,
+/// system, irq, softirq and steal (idle and iowait are not busy; guest time
+/// is inside user already).
+fn busy_ticks(stat: &str) -> Option<f64> {
+    let line = stat.lines().next()?;
+    let mut fields = line.split_whitespace();
+    (fields.next()? == "cpu").then_some(())?;
+    let v: Vec<f64> = fields.take(8).map(|f| f.parse().ok()).collect::<Option<_>>()?;
+    (v.len() == 8).then(|| v[0] + v[1] + v[2] + v[5] + v[6] + v[7])
 }
 
 /// The learner's thread choice over a run.
@@ -36,6 +95,10 @@ pub struct ThreadPlan {
     actors: HashMap<(u32, u32), (f64, Instant)>,
     threads: i32,
     last_choice: Instant,
+    /// CPU times at the last choice (None without `/proc/stat`).
+    last_times: Option<CpuTimes>,
+    /// The other processes' cores the last choice was made from.
+    others: f64,
 }
 
 impl ThreadPlan {
@@ -45,12 +108,17 @@ impl ThreadPlan {
     const FRESH: Duration = Duration::from_secs(10);
 
     /// `configured` is the run's `threads` (0: choose). Starts on every core
-    /// (the actors have reported nothing yet) and sets libtorch's threads.
+    /// (nothing is measured yet) and sets libtorch's threads.
     pub fn new(configured: i32, cores: usize) -> Self {
         let fixed = (configured > 0).then_some(configured);
         let threads = fixed.unwrap_or(cores.max(1) as i32);
         tch::set_num_threads(threads);
-        Self { cores, fixed, actors: HashMap::new(), threads, last_choice: Instant::now() }
+        Self { cores, fixed, actors: HashMap::new(), threads, last_choice: Instant::now(), last_times: CpuTimes::now(), others: 0.0 }
+    }
+
+    /// The other processes' cores the last choice was made from.
+    pub fn other_cores(&self) -> f64 {
+        self.others
     }
 
     pub fn threads(&self) -> i32 {
@@ -76,10 +144,15 @@ impl ThreadPlan {
             return;
         }
         self.last_choice = now;
-        let used = self.actor_cores(now);
-        let threads = threads_for(self.cores, used);
+        let times = CpuTimes::now();
+        self.others = match (&self.last_times, &times) {
+            (Some(before), Some(after)) => before.others_until(after),
+            _ => self.actor_cores(now),
+        };
+        self.last_times = times;
+        let threads = threads_for(self.cores, self.others);
         if threads != self.threads {
-            tracing::info!(from = self.threads, to = threads, actor_cores = used, cores = self.cores, "libtorch threads changed for the actors' CPU use");
+            tracing::info!(from = self.threads, to = threads, other_cores = self.others, cores = self.cores, "libtorch threads changed for the other processes' CPU use");
             tch::set_num_threads(threads);
             self.threads = threads;
         }
@@ -89,6 +162,38 @@ impl ThreadPlan {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn busy_time_is_read_from_proc_stat() {
+        let stat = "cpu  100 20 30 400 50 6 7 8 9 10\ncpu0 1 2 3 4 5 6 7 8 9 10\n";
+        assert_eq!(busy_ticks(stat), Some(100.0 + 20.0 + 30.0 + 6.0 + 7.0 + 8.0));
+        assert_eq!(busy_ticks("cpu0 1 2 3 4 5 6 7 8\n"), None, "not the all-cores line");
+        assert_eq!(busy_ticks("cpu 1 2 3\n"), None, "too few fields");
+        let a = CpuTimes { all_busy: 10.0, own: 4.0, at: Instant::now() };
+        let b = CpuTimes { all_busy: 20.0, own: 9.0, at: a.at + Duration::from_secs(5) };
+        assert!((a.others_until(&b) - 1.0).abs() < 1e-9, "10 s busy, 5 of them ours, over 5 s: one core");
+    }
+
+    /// A process spinning on one core beside the learner takes a thread from it.
+    #[test]
+    fn a_busy_process_beside_takes_a_thread() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if CpuTimes::now().is_none() || cores < 2 {
+            panic!("this test needs /proc/stat and 2 cores or more ({cores} here)");
+        }
+        let before = tch::get_num_threads();
+        let mut busy = std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().unwrap();
+        let mut plan = ThreadPlan::new(0, cores);
+        std::thread::sleep(Duration::from_millis(1500));
+        plan.last_choice -= ThreadPlan::EVERY;
+        plan.update();
+        let (threads, others) = (plan.threads(), plan.other_cores());
+        busy.kill().unwrap();
+        busy.wait().unwrap();
+        tch::set_num_threads(before);
+        assert!(others >= 0.5, "the spinning shell used {others:.2} cores");
+        assert!(threads < cores as i32, "{threads} threads on {cores} cores beside a busy process");
+    }
 
     #[test]
     fn the_learner_leaves_the_actors_the_cores_they_use() {
@@ -103,6 +208,7 @@ mod tests {
 
     #[test]
     fn a_configured_count_is_kept_and_stale_actors_are_left_out() {
+        // Without /proc/stat the actors' reports are the others' CPU use.
         let before = tch::get_num_threads();
         let mut plan = ThreadPlan::new(3, 2);
         plan.actor_used(0, 0, 1.5);
@@ -110,6 +216,7 @@ mod tests {
         plan.update();
         assert_eq!(plan.threads(), 3);
         let mut plan = ThreadPlan::new(0, 4);
+        plan.last_times = None;
         plan.actor_used(0, 0, 0.9);
         plan.actor_used(1, 0, 0.9);
         plan.actors.insert((2, 0), (5.0, Instant::now() - ThreadPlan::FRESH));
