@@ -63,8 +63,11 @@ impl Drop for Busy {
     }
 }
 
+/// A libgomp setting in the environment: (variable, value).
+type Setting = Option<(&'static str, &'static str)>;
+
 /// The cases: a name, the libgomp setting (None: none) and the threads (0: every core).
-const CASES: [(&str, Option<(&str, &str)>, i32); 6] = [
+const CASES: [(&str, Setting, i32); 6] = [
     ("default", None, 0),
     ("GOMP_SPINCOUNT=100000", Some(("GOMP_SPINCOUNT", "100000")), 0),
     ("GOMP_SPINCOUNT=10000", Some(("GOMP_SPINCOUNT", "10000")), 0),
@@ -74,7 +77,7 @@ const CASES: [(&str, Option<(&str, &str)>, i32); 6] = [
 ];
 
 /// Runs the child with the libgomp setting `policy` and returns its updates/s.
-fn measure(me: &str, policy: Option<(&str, &str)>, threads: i32, seconds: f64) -> Result<f64> {
+fn measure(me: &str, policy: Setting, threads: i32, seconds: f64) -> Result<f64> {
     let mut cmd = Command::new(me);
     cmd.args(["--child", &threads.to_string(), &seconds.to_string()]).env_remove("GOMP_SPINCOUNT").env_remove("OMP_WAIT_POLICY");
     if let Some((key, value)) = policy {
