@@ -24,7 +24,8 @@
 //!   `drop_oldest` the transitions publisher drops instead; the learner counts
 //!   every lost batch from the sequence numbers, as it does locally.
 //! - Late joiners: iceoryx2 history does not cross hosts, so the hub repeats
-//!   the newest policy and control whenever a host (re)joins.
+//!   the newest policy and control whenever a host (re)joins, and the
+//!   learner's stop every 200 ms while it lingers after the run.
 //! - Isolation: keys carry the run id and the protocol version; a host of
 //!   another run or version is named in the log and nothing of it crosses.
 //!   A spoke checks that the hub runs the same resolved configuration.
@@ -302,6 +303,12 @@ const TURN: usize = 64;
 /// How long a bridge keeps carrying after the learner's stop.
 const LINGER: Duration = Duration::from_secs(2);
 
+/// How often the hub repeats the newest control (the stop) while it lingers:
+/// a link redialled after a partition has been seen to lose the one put of
+/// the stop, and a spoke that misses it waits `network.host_timeout` and
+/// fails; a repeated stop is harmless.
+const STOP_REPEAT: Duration = Duration::from_millis(200);
+
 /// What the stream threads and the main loop share.
 #[derive(Default)]
 struct Shared {
@@ -484,6 +491,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
 
     let mut joined: BTreeMap<String, Instant> = BTreeMap::new();
     let mut stop_seen: Option<Instant> = None;
+    let mut last_repeat = Instant::now();
     // A spoke: since when the hub's token is gone.
     let mut hub_away: Option<Instant> = None;
     let mut last_report = Instant::now();
@@ -504,6 +512,11 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         }
         if stop_seen.is_none() && shared.stop.load(Ordering::SeqCst) {
             stop_seen = Some(Instant::now());
+        }
+        if stop_seen.is_some() && args.side == Side::Hub && last_repeat.elapsed() > STOP_REPEAT {
+            // The stream threads repeat their newest message (control: the stop) on a join.
+            shared.joins.fetch_add(1, Ordering::SeqCst);
+            last_repeat = Instant::now();
         }
         while let Some(s) = hosts.try_recv().map_err(|e| anyhow!("host liveliness: {e}"))? {
             let key = s.key_expr().as_str().to_string();
