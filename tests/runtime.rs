@@ -204,6 +204,7 @@ fn leftovers_of_a_crashed_run_do_not_block_and_runs_side_by_side_are_isolated() 
 #[test]
 fn service_sizes_follow_the_configured_actors() {
     let run = format!("test-qos-{}", std::process::id());
+    let _files = cdp_shared::ipc::RunFilesGuard(run.clone());
     let ipc = RunIpc::new(&run).unwrap();
     let node = ipc.node("sizer").unwrap();
     let two = RuntimeConfig { actors: 2, ..Default::default() }.qos(64, 64);
@@ -227,6 +228,7 @@ fn a_stream_made_by_another_protocol_version_is_refused_at_open() {
     use iceoryx2::prelude::*;
     use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
     let run = format!("test-proto-{}", std::process::id());
+    let _files = cdp_shared::ipc::RunFilesGuard(run.clone());
     let ipc = RunIpc::new(&run).unwrap();
     let node = NodeBuilder::new().config(ipc.config()).create::<cdp_shared::ipc::Service>().unwrap();
     let old = AttributeSpecifier::new()

@@ -250,6 +250,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     let settings = ProcessSettings::from_file(&config)?;
     let run_id = args.run_id.clone().unwrap_or_else(default_run_id);
     cdp_shared::ipc::check_run_id(&run_id)?;
+    // The run's files go on every way out, an early error included (the end removes them too).
+    let _files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("launcher")?;
     let qos = settings.runtime.qos(0, 0);

@@ -197,6 +197,20 @@ pub fn check_run_id(run: &str) -> Result<()> {
     Ok(())
 }
 
+/// Removes run `0`'s files from this machine when dropped, on every way out
+/// of a scope ([`RunIpc::remove_run_files`]: nothing while a node of the run
+/// lives, so declare it before the run's nodes, which then drop first).
+pub struct RunFilesGuard(pub String);
+
+impl Drop for RunFilesGuard {
+    fn drop(&mut self) {
+        // Listing a run's nodes makes its (tiny) node-counter file: remove it too.
+        if let Err(e) = RunIpc::new(&self.0).and_then(RunIpc::remove_run_files) {
+            tracing::warn!(run = %self.0, "could not remove the run's iceoryx2 files: {e:#}");
+        }
+    }
+}
+
 impl RunIpc {
     /// The configuration of run `run`; its files live under `/tmp/cdp_iox2/<run>/`.
     pub fn new(run: &str) -> Result<Self> {

@@ -109,6 +109,7 @@ struct Carried {
 /// 1. Receive what a publisher process sends, directly or across the bridges.
 fn batches(config: &Path, n: usize, across: Option<&Across>) -> Result<Carried> {
     let run = format!("bench-hosts-{}-{}", std::process::id(), monotonic_ns() % 1_000_000);
+    let _files = cdp_shared::ipc::RunFilesGuard(run.clone());
     let _hub = across.map(|a| a.hub(config, &run)).transpose()?;
     let (layout, qos, queue) = sizes(config)?;
     let ipc = RunIpc::new(&run)?;

@@ -28,6 +28,7 @@ fn main() -> Result<()> {
     let n = if quick { 30 } else { 300 };
     let run = format!("bench-labeler-{}", std::process::id());
     let config = config_file("nav2d_smoke.toml");
+    let _files = cdp_shared::ipc::RunFilesGuard(run.clone());
     let ipc = RunIpc::new(&run)?;
     let node = ipc.node("bench-learner")?;
     let qos = cdp_shared::runtime::ProcessSettings::from_file(&config)?.runtime.qos(0, 0);

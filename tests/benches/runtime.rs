@@ -41,6 +41,7 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
     let bytes = words * 4;
     let rt = RuntimeConfig { actors: 1, queue_batches: 8, ..Default::default() };
     let qos = rt.qos(words, 0);
+    let _files = cdp_shared::ipc::RunFilesGuard(run.to_string());
     let ipc = RunIpc::new(run)?;
     let source: Vec<f32> = (0..words).map(|i| i as f32).collect();
 

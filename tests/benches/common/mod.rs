@@ -73,6 +73,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let config = actor_config(&dir, env, actors, envs, 10, across)?;
     let run = format!("bench-{env}-{actors}-{}", std::process::id());
     // The hub's bridge first, so that it takes the policy and control sent next.
+    let _files = cdp_shared::ipc::RunFilesGuard(run.clone());
     let _hub = across.map(|a| a.hub(&config, &run)).transpose()?;
     let ipc = RunIpc::new(&run)?;
     let node = ipc.node("bench-learner")?;
