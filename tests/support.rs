@@ -195,11 +195,14 @@ pub fn signal(pid: u32, signal: libc::c_int) {
     }
 }
 
-/// Watch a run's status stream.
+/// Watch a run's status stream. Its node outlives the launcher, which then
+/// cannot remove the run's iceoryx2 files: the watch removes them when it
+/// goes, after its own node (fields drop in order), if the run has ended.
 pub struct StatusWatch {
     _node: iceoryx2::prelude::Node<cdp_shared::ipc::Service>,
     sub: cdp_shared::ipc::Inbox<cdp_shared::wire::Status>,
     pub learner: Option<cdp_shared::wire::LearnerStatus>,
+    _files: cdp_shared::ipc::RunFilesGuard,
 }
 
 impl StatusWatch {
@@ -208,7 +211,7 @@ impl StatusWatch {
         let node = ipc.node("test-watch")?;
         let qos = cdp_shared::runtime::RuntimeConfig::default().qos(0, 0);
         let sub = ipc.subscribe(&node, &qos)?;
-        Ok(Self { _node: node, sub, learner: None })
+        Ok(Self { _node: node, sub, learner: None, _files: cdp_shared::ipc::RunFilesGuard(run_id.to_string()) })
     }
 
     /// Read status messages until `pred` holds for the learner's newest one.

@@ -124,7 +124,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(50));
     };
     stop_all(&mut procs, Duration::from_secs(3))?;
-    procs::remove_run_files(RunIpc::new(&args.run_id)?);
+    drop(cdp_shared::ipc::RunFilesGuard(args.run_id.clone()));
     result?;
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
     Ok(())

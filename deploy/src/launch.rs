@@ -29,7 +29,7 @@ use cdp_shared::ipc::{Inbox, RunIpc};
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
 use cdp_shared::wire::{self, ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus, Status};
 
-use crate::procs::{actor_proc, default_run_id, describe, labeler_proc, remove_run_files, resolve_config, stop_all, Proc, Role};
+use crate::procs::{actor_proc, default_run_id, describe, labeler_proc, resolve_config, stop_all, Proc, Role};
 
 /// What `cdp run` was asked.
 #[derive(Debug, Clone)]
@@ -251,7 +251,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let run_id = args.run_id.clone().unwrap_or_else(default_run_id);
     cdp_shared::ipc::check_run_id(&run_id)?;
     // The run's files go on every way out, an early error included (the end removes them too).
-    let _files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
+    let files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("launcher")?;
     let qos = settings.runtime.qos(0, 0);
@@ -350,8 +350,9 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     let record = out.join("processes.json");
     std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
-    drop((status, node));
-    remove_run_files(ipc);
+    // The run's files go with the guard once the launcher's own nodes are gone.
+    drop((status, node, ipc));
+    drop(files);
     let table = result?;
     eprintln!("{}", board.line(started, settings.runtime.actors));
     if settings.runtime.record {

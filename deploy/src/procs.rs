@@ -12,7 +12,6 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::RunIpc;
 use serde::Serialize;
 
 /// The path of the cdp binary `name` (`cdp-actor`, `cdp-learner`, ...):
@@ -320,15 +319,6 @@ pub fn resolve_config(config: &Path, sets: &[String], out: &Path) -> Result<Path
         bail!("the configuration was refused: {}", err.trim().trim_start_matches("error: "));
     }
     Ok(path)
-}
-
-/// Every process of the run has ended: remove its iceoryx2 files from this machine.
-pub(crate) fn remove_run_files(ipc: RunIpc) {
-    let run = ipc.run().to_string();
-    match ipc.remove_run_files() {
-        Ok(n) => tracing::debug!(run, removed = n, "removed the run's iceoryx2 files"),
-        Err(e) => tracing::warn!(run, "could not remove the run's iceoryx2 files: {e:#}"),
-    }
 }
 
 /// Stop every child still running: SIGTERM, then SIGKILL after `grace`.
