@@ -13,7 +13,7 @@
 //! 2. glibc malloc settings for libtorch's traffic of short-lived large tensors.
 //! 3. The run's `matmul` setting ([`apply_matmul`]): on a CPU that multiplies
 //!    bfloat16 in hardware, float32 matmuls may take their inputs in bfloat16
-//!    through oneDNN (AMX tiles here) and sum in float32. Measured here
+//!    through oneDNN (AMX tiles on Sapphire Rapids) and sum in float32. Measured here
 //!    (docs/performance.md): a SAC update of batch 256, 2 x 300 in about
 //!    two thirds of its float32 time. Everything else stays float32.
 //!
@@ -24,13 +24,40 @@
 //! thresholds keeps that memory in the heap for reuse: measured here, a SAC
 //! update went from 8.0 ms to 5.8 ms (see README).
 
-/// Whether this CPU multiplies bfloat16 in hardware (AMX-BF16 or
-/// AVX512-BF16), which is what oneDNN needs to take float32 matmuls in
-/// bfloat16 ([`set_matmul_bf16`]). From `/proc/cpuinfo`; false elsewhere.
+/// Whether float32 matmuls can take their inputs in bfloat16 here: the CPU
+/// multiplies bfloat16 in hardware (AMX-BF16 or AVX512-BF16, from
+/// `/proc/cpuinfo`) and libtorch's oneDNN actually takes that path
+/// ([`set_matmul_bf16`] changes a probe product). The flags alone are not
+/// enough: on an AMD EPYC with AVX512-BF16 (no AMX) the setting was accepted
+/// and every product stayed float32 (3e-7 from it, where bf16 inputs move a
+/// product by about 2e-3). Found once per process;
+/// leaves the setting off.
 pub fn has_bf16_matmul() -> bool {
+    static FOUND: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FOUND.get_or_init(|| cpu_flags_bf16() && bf16_takes_effect())
+}
+
+fn cpu_flags_bf16() -> bool {
     std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
         info.lines().find(|l| l.starts_with("flags")).is_some_and(|l| l.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16"))
     })
+}
+
+/// A product of the learner's size with the setting on and off: rounding the
+/// inputs to bfloat16's 8-bit mantissa moves it by about 1e-3 (relative norm),
+/// float32 summation order by about 1e-7.
+fn bf16_takes_effect() -> bool {
+    let input = |rows: i64, cols: i64, step: f64| (tch::Tensor::arange(rows * cols, (tch::Kind::Float, tch::Device::Cpu)) * step).sin().view([rows, cols]);
+    let (a, w) = (input(256, 300, 0.618), input(300, 300, 0.377));
+    if !set_matmul_bf16(false) {
+        return false;
+    }
+    let full = a.mm(&w);
+    let on = set_matmul_bf16(true);
+    let got = a.mm(&w);
+    set_matmul_bf16(false);
+    let moved = (&got - &full).norm().double_value(&[]) / full.norm().double_value(&[]);
+    on && moved > 1e-5
 }
 
 extern "C" {
@@ -58,7 +85,7 @@ pub fn apply_matmul(choice: crate::config::MatmulPrecision, device: tch::Device)
     let on = match choice {
         Fp32 => false,
         Auto => hardware && device == tch::Device::Cpu,
-        Bf16 if !hardware => anyhow::bail!("matmul = \"bf16\" needs a CPU that multiplies bfloat16 in hardware (AMX-BF16 or AVX512-BF16) and this one does not; use \"auto\" or \"fp32\""),
+        Bf16 if !hardware => anyhow::bail!("matmul = \"bf16\" needs a CPU on which libtorch multiplies bfloat16 in hardware (AMX-BF16, or AVX512-BF16 where oneDNN uses it) and this one does not; use \"auto\" or \"fp32\""),
         Bf16 => true,
     };
     anyhow::ensure!(set_matmul_bf16(on), "libtorch refused to set the float32 matmul precision to {}", if on { "bf16" } else { "fp32" });

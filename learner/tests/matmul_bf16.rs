@@ -23,14 +23,21 @@ fn relative(a: &Tensor, b: &Tensor) -> f64 {
 fn bf16_matmuls_round_their_inputs_keep_rows_independent_or_are_refused_without_hardware() {
     cpu::tune_for_tensors();
     tch::manual_seed(0);
+    let (a, w) = (Tensor::randn([256, 300], (Kind::Float, Device::Cpu)), Tensor::randn([300, 300], (Kind::Float, Device::Cpu)));
     if !cpu::has_bf16_matmul() {
         // Without the hardware: asking for bf16 names the setting, auto stays float32.
         let err = cpu::apply_matmul(MatmulPrecision::Bf16, Device::Cpu).unwrap_err().to_string();
         assert!(err.contains("matmul = \"bf16\"") && err.contains("\"fp32\""), "{err}");
         assert!(!cpu::apply_matmul(MatmulPrecision::Auto, Device::Cpu).unwrap());
+        // What the check found: libtorch, told to take bf16 anyway, keeps float32 products.
+        let full = a.mm(&w);
+        if cpu::set_matmul_bf16(true) {
+            let forced = a.mm(&w);
+            assert!(cpu::set_matmul_bf16(false));
+            assert!(relative(&forced, &full) < 1e-5, "bf16 changed the products ({}) on a CPU found without it", relative(&forced, &full));
+        }
         return;
     }
-    let (a, w) = (Tensor::randn([256, 300], (Kind::Float, Device::Cpu)), Tensor::randn([300, 300], (Kind::Float, Device::Cpu)));
     let (ab, wb) = (Tensor::randn([2, 256, 300], (Kind::Float, Device::Cpu)), Tensor::randn([2, 300, 300], (Kind::Float, Device::Cpu)));
     assert!(!cpu::apply_matmul(MatmulPrecision::Fp32, Device::Cpu).unwrap());
     let (full, full_b) = (a.mm(&w), ab.bmm(&wb));
