@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Every test: set up (idempotent), build, run the whole test suite, then the
 # benchmarks in their quick form (they print figures; they assert nothing on time),
-# built with the release profile so nothing is compiled twice.
+# built with the release profile and for the whole workspace so nothing is
+# compiled twice (`-p PACKAGE` would resolve the dependencies' features for
+# that package alone and rebuild them: 7 minutes on 2 cores).
 #
 #   bash deploy/test.sh
 #
@@ -17,16 +19,16 @@ cargo build --release --workspace --all-targets
 # The browser test drives the web labeler in Debian's chromium (installed here if missing).
 bash deploy/browser.sh
 cargo test --release --workspace
-cargo bench --profile release -p cdp-shared --bench envs -- --quick
+cargo bench --profile release --workspace --bench envs -- --quick
 # The PyTorch-eager column of the SAC benchmark appears after `deploy/setup.sh --torch-python`.
-cargo bench --profile release -p cdp-learner --bench sac -- --quick
+cargo bench --profile release --workspace --bench sac -- --quick
 # The whole learner step per phase against the updates that phase must make, alone.
-cargo bench --profile release -p cdp-learner --bench step -- --quick
+cargo bench --profile release --workspace --bench step -- --quick
 # SAC updates under libgomp's wait settings and on one thread, on free cores and beside a busy process.
-cargo bench --profile release -p cdp-learner --bench omp_wait -- --quick
+cargo bench --profile release --workspace --bench omp_wait -- --quick
 # iceoryx2 against memcpy, 1/2/4 actor processes against one process, the learner and the recorder beside actors.
-cargo bench --profile release -p cdp-tests --bench runtime -- --quick
+cargo bench --profile release --workspace --bench runtime -- --quick
 # The web labeler: an answer on the page to the learner.
-cargo bench --profile release -p cdp-tests --bench labeler -- --quick
+cargo bench --profile release --workspace --bench labeler -- --quick
 # Shared memory against the Zenoh bridge to another "host" (a private mount namespace, loopback TCP).
-cargo bench --profile release -p cdp-tests --bench hosts -- --quick
+cargo bench --profile release --workspace --bench hosts -- --quick

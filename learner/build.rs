@@ -16,8 +16,11 @@ fn main() {
     let lib = std::env::var("DEP_TCH_LIBTORCH_LIB").expect("torch-sys reports libtorch's lib directory (DEP_TCH_LIBTORCH_LIB)");
     precision_shim(Path::new(&lib));
     let cuda = Path::new(&lib).join("libtorch_cuda.so");
-    println!("cargo:rerun-if-changed={}", cuda.display());
     if cuda.is_file() {
+        // Only a file that exists: cargo counts a missing one as changed and
+        // would rerun this script, and rebuild the crate, on every command.
+        // Another libtorch is another DEP_TCH_LIBTORCH_LIB, watched above.
+        println!("cargo:rerun-if-changed={}", cuda.display());
         println!("cargo:rustc-link-search=native={lib}");
         println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
         println!("cargo:rustc-link-arg=-ltorch_cuda");
