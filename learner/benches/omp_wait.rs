@@ -1,7 +1,7 @@
 //! libgomp's wait policy for the learner's libtorch threads, on free cores and
 //! beside a process that keeps one core busy.
 //!
-//! `cargo bench --profile release -p cdp-learner --bench omp_wait [-- --quick]`
+//! `cargo bench --profile release --workspace --bench omp_wait [-- --quick]`
 //! measures SAC updates/s (batch 256, 2 x 300 networks, Nav2D's shapes) on
 //! every core (unless the case says otherwise), in a child process per case
 //! (libgomp reads its settings once, when it is loaded):

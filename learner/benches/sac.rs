@@ -1,7 +1,7 @@
 //! SAC update benchmark: our tch update against the same update in PyTorch
 //! eager from Python, and against this machine's matmul throughput.
 //!
-//! `cargo bench --profile release -p cdp-learner --bench sac [-- --quick]` prints, for batch 256
+//! `cargo bench --profile release --workspace --bench sac [-- --quick]` prints, for batch 256
 //! and 2 x 300 networks, at Nav2D's shapes (s ++ onehot(z): 2 + 10 inputs, 2
 //! actions) and HalfCheetah's (17 + 10, 6):
 //! 1. updates/s of `Sac::update` and of `benches/sac_reference.py` (PyTorch

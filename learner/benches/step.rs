@@ -1,6 +1,6 @@
 //! The whole learner step, phase by phase, against the updates that phase must make.
 //!
-//! `cargo bench --profile release -p cdp-learner --bench step [-- --quick] [-- --config FILE]`
+//! `cargo bench --profile release --workspace --bench step [-- --quick] [-- --config FILE]`
 //! runs the learning core as the in-process loop does (an env batch, the
 //! learner, the oracle teacher) on a run configuration (default
 //! `configs/nav2d.toml`, its networks and round cadence, on a shortened

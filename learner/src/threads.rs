@@ -7,7 +7,7 @@
 //! its share of an op spins for the next one; with a thread on every core,
 //! one busy process beside them leaves a working thread waiting for a core a
 //! spinning one holds. Measured on the 2-core development VM
-//! (`cargo bench -p cdp-learner --bench omp_wait`, docs/performance.md): SAC
+//! (`cargo bench --profile release --workspace --bench omp_wait`, docs/performance.md): SAC
 //! updates at Nav2D's shapes, 133/s on two threads and 100/s on one on free
 //! cores, but 25-56/s on two threads beside one busy process against 105/s on
 //! one; making the waiting threads sleep instead (`OMP_WAIT_POLICY=PASSIVE`)

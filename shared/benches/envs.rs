@@ -1,6 +1,6 @@
 //! Environment benchmark: raw MuJoCo against our HalfCheetah step, and Nav2D.
 //!
-//! `cargo bench --profile release -p cdp-shared --bench envs [-- --quick]` prints, in one run:
+//! `cargo bench --profile release --workspace --bench envs [-- --quick]` prints, in one run:
 //! 1. raw `mj_step` cost on half_cheetah.xml (the same control sequence, ctrl
 //!    written every 5 steps, a reset every 100 env steps, nothing else);
 //! 2. our `HalfCheetah::step` per env step (5 mj_steps + clipping, observation,

@@ -13,7 +13,7 @@
 //!    published 2 x 300 policy): `cdp-actor run` here against `cdp join` on
 //!    the other "host".
 //!
-//! `cargo bench --profile release -p cdp-tests --bench hosts [-- --quick]`.
+//! `cargo bench --profile release --workspace --bench hosts [-- --quick]`.
 //! Needs root (mount namespaces) and the workspace binaries. Figures only.
 
 use std::path::Path;

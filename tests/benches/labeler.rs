@@ -6,7 +6,7 @@
 //! as the page does, and times the answer's arrival on the labels stream.
 //! Baseline in the same run: the same HTTP round trip to /api/state alone.
 //!
-//! `cargo bench --profile release -p cdp-tests --bench labeler [-- --quick]`.
+//! `cargo bench --profile release --workspace --bench labeler [-- --quick]`.
 //! Needs the workspace binaries. Figures only; nothing here asserts on time.
 
 use std::io::BufRead;

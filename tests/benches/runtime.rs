@@ -12,7 +12,7 @@
 //!    transition stream's rate with it against without it, and what it
 //!    writes (messages/s, MB/s before compression, batches missed).
 //!
-//! `cargo bench --profile release -p cdp-tests --bench runtime [-- --quick]`.
+//! `cargo bench --profile release --workspace --bench runtime [-- --quick]`.
 //! Needs the workspace binaries (`cargo build --release --workspace`).
 //! Figures only; nothing here asserts on time.
 
