@@ -30,8 +30,7 @@
 /// ([`set_matmul_bf16`] changes a probe product). The flags alone are not
 /// enough: on an AMD EPYC with AVX512-BF16 (no AMX) the setting was accepted
 /// and every product stayed float32 (3e-7 from it, where bf16 inputs move a
-/// product by about 2e-3). Found once per process;
-/// leaves the setting off.
+/// product by about 2e-3). Found once per process; leaves the setting off.
 pub fn has_bf16_matmul() -> bool {
     static FOUND: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FOUND.get_or_init(|| cpu_flags_bf16() && bf16_takes_effect())
@@ -44,7 +43,7 @@ fn cpu_flags_bf16() -> bool {
 }
 
 /// A product of the learner's size with the setting on and off: rounding the
-/// inputs to bfloat16's 8-bit mantissa moves it by about 1e-3 (relative norm),
+/// inputs to bfloat16's 8-bit mantissa moves it by about 2e-3 (relative norm),
 /// float32 summation order by about 1e-7.
 fn bf16_takes_effect() -> bool {
     let input = |rows: i64, cols: i64, step: f64| (tch::Tensor::arange(rows * cols, (tch::Kind::Float, tch::Device::Cpu)) * step).sin().view([rows, cols]);
