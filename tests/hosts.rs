@@ -215,10 +215,10 @@ fn a_partition_heals_and_strangers_are_refused() {
     let args = |cmd: &[&str], config: &Path, run: &str, out: &str| {
         [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", run, "--out", &dir.join(out).display().to_string()])].concat()
     };
-    // Long enough that the run outlasts the partition (the hub's own actor goes on meanwhile).
-    // host_timeout 30 s: the 12 s cut is detected after Zenoh's 10 s lease, and the
-    // spoke's redial after the link is back can take seconds more on a loaded machine.
-    let longer = ["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"];
+    // Long enough that the run outlasts the partition by tens of seconds (the hub's own
+    // actor goes on meanwhile). host_timeout 30 s: the spoke's new session reaches the
+    // hub once the link is back, which can take seconds more on a loaded machine.
+    let longer = ["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"];
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &config, &run_id, "hub"), s(&longer)].concat()).unwrap();
@@ -243,10 +243,12 @@ fn a_partition_heals_and_strangers_are_refused() {
     ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
 
     assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete after the partition:\n{}", tail(&hub_log, 30));
-    // The learner's stop normally reaches the actors' host at once; if its link dropped just then
-    // (as on a loaded machine), the host leaves once the hub has been gone host_timeout (30 s),
-    // then stops its processes: allow both.
+    // The learner's stop reaches the actors' host, which finishes.
     assert!(wait(&mut actors, Duration::from_secs(60), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
+    // The hub's beats stopped with the cut: the spoke redialled with a fresh Zenoh session
+    // (a link that Zenoh itself redials can come back carrying nothing down to the spoke).
+    let spoke_bridge = std::fs::read_to_string(dir.join("act/logs/bridge.log")).unwrap();
+    assert!(spoke_bridge.contains("redialling with a fresh session") && spoke_bridge.matches("bridge up").count() >= 2, "{}", tail(&dir.join("act/logs/bridge.log"), 30));
     for (child, log, what) in [(&mut intruder, &intruder_log, "the wrong password"), (&mut other, &other_log, "another run"), (&mut old, &old_log, "another protocol")] {
         assert!(!wait(child, Duration::from_secs(60), what, log).unwrap(), "a host with {what} joined:\n{}", tail(log, 20));
         let text = std::fs::read_to_string(log).unwrap();

@@ -32,7 +32,9 @@
 //! - Authentication: Zenoh user/password (`[network] user`, `password_file`);
 //!   a hub reachable from other machines refuses to start without one.
 //! - Partitions: the spoke redials the hub until it answers; what was sent
-//!   while the link was down is lost and counted by the learner.
+//!   while the link was down is lost and counted by the learner. The hub
+//!   beats (`beat`, every 250 ms); a spoke that hears no beat for 3 s while
+//!   it still sees the hub opens a fresh Zenoh session (a half-open link).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -116,6 +118,11 @@ impl Keys {
     /// streams are ready (a join: the hub repeats the newest policy and control).
     fn token(&self, kind: &str, side: Side, name: &str) -> String {
         format!("cdp/{}/v{}/{kind}/{}/{name}", self.run, self.version, side.name())
+    }
+
+    /// The hub's beat: an empty message every [`BEAT`].
+    fn beat(&self) -> String {
+        format!("cdp/{}/v{}/beat", self.run, self.version)
     }
 
     /// Every token of every run and version.
@@ -412,8 +419,66 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         bail!("host name {:?} must be non-empty, without / * $ # ?", args.host);
     }
     let password = net.password()?;
+    let beats = Arc::new(Beats::new());
+    let mut redial = false;
+    loop {
+        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, redial)? {
+            SessionEnd::Stopped => return Ok(()),
+            SessionEnd::Redial => redial = true,
+        }
+    }
+}
+
+/// How often the hub says it is there (on `beat`, outside the streams).
+const BEAT: Duration = Duration::from_millis(250);
+
+/// A spoke that still sees the hub's liveliness token but has had no beat for
+/// this long redials with a fresh Zenoh session. A link redialled right after
+/// a partition can come back carrying the spoke's traffic up but nothing down
+/// (Zenoh's session close is not atomic: eclipse-zenoh/zenoh#1886); the
+/// spoke's actors would then run on a stale policy and never hear the stop.
+/// A fresh session is a new Zenoh peer, which that race cannot touch.
+const BEAT_STALE: Duration = Duration::from_secs(3);
+
+/// The hub's beats as a spoke hears them, kept across its sessions.
+struct Beats {
+    start: Instant,
+    /// Milliseconds from `start` to the newest beat; 0 before the first
+    /// (a hub that does not beat is never redialled for it).
+    newest_ms: AtomicU64,
+}
+
+impl Beats {
+    fn new() -> Self {
+        Self { start: Instant::now(), newest_ms: AtomicU64::new(0) }
+    }
+
+    fn heard(&self) {
+        self.newest_ms.store((self.start.elapsed().as_millis() as u64).max(1), Ordering::SeqCst);
+    }
+
+    /// When the newest beat came, `None` before the first.
+    fn newest(&self) -> Option<Instant> {
+        let ms = self.newest_ms.load(Ordering::SeqCst);
+        (ms > 0).then(|| self.start + Duration::from_millis(ms))
+    }
+}
+
+/// How one Zenoh session of a bridge ended.
+enum SessionEnd {
+    /// Stopped (signal) or the run is over.
+    Stopped,
+    /// A spoke's link carried nothing from the hub: open a fresh session.
+    Redial,
+}
+
+/// One Zenoh session of a bridge: open it, check the hub (a spoke), start a
+/// thread per stream, then watch the hosts until the run ends, a stop signal
+/// comes, or (a spoke) the link goes quiet and must be redialled.
+fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, password: Option<&str>, beats: &Arc<Beats>, redial: bool) -> Result<SessionEnd> {
+    let net = &settings.network;
     let dictionary = std::env::temp_dir().join(format!("cdp-bridge-{}", std::process::id())).join("users");
-    let session = open_session(net, args.side, password.as_deref(), &dictionary);
+    let session = open_session(net, args.side, password, &dictionary);
     let _ = std::fs::remove_dir_all(dictionary.parent().expect("a file in a folder"));
     let session = session?;
     let keys = Keys::new(&args.run_id, args.protocol);
@@ -423,8 +488,24 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         .declare_token(keys.token("knock", args.side, &args.host))
         .wait()
         .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
+    let beat = match args.side {
+        Side::Hub => Beat::Send(session.declare_publisher(keys.beat()).congestion_control(CongestionControl::Drop).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {}: {e}", keys.beat()))?),
+        Side::Spoke => {
+            let beats = beats.clone();
+            let subscriber = session.declare_subscriber(keys.beat()).callback(move |_| beats.heard()).wait();
+            Beat::Hear { _subscriber: subscriber.map_err(|e| anyhow!("declaring the Zenoh subscriber {}: {e}", keys.beat()))? }
+        }
+    };
     if args.side == Side::Spoke {
-        check_hub_config(&session, &keys, &text, net)?;
+        // A redial waits for the hub as long as the first dial would from the last beat.
+        let since = if redial { beats.newest().unwrap_or_else(Instant::now) } else { Instant::now() };
+        if let Err(e) = check_hub_config(&session, &keys, text, net, since) {
+            if redial && e.is::<HubSilent>() {
+                tracing::error!(hub = %net.hub, "{e:#}");
+                std::process::exit(HUB_GONE);
+            }
+            return Err(e);
+        }
     }
 
     // One thread per stream, so that a publisher blocked by backpressure
@@ -466,7 +547,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     // The hub answers with its configuration; a spoke compares it with its own.
     let _config_queryable = match args.side {
         Side::Hub => {
-            let text = text.clone();
+            let text = text.to_string();
             let key = keys.config();
             Some(
                 session
@@ -487,11 +568,13 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         .with(FifoChannel::new(256))
         .wait()
         .map_err(|e| anyhow!("watching the hosts' liveliness: {e}"))?;
-    tracing::info!(run = %args.run_id, side = args.side.name(), host = %args.host, endpoint = %if args.side == Side::Hub { net.listen_endpoint() } else { &net.hub }, "bridge up");
+    tracing::info!(run = %args.run_id, side = args.side.name(), host = %args.host, endpoint = %if args.side == Side::Hub { net.listen_endpoint() } else { &net.hub }, redial, "bridge up");
 
+    let opened = Instant::now();
     let mut joined: BTreeMap<String, Instant> = BTreeMap::new();
     let mut stop_seen: Option<Instant> = None;
     let mut last_repeat = Instant::now();
+    let mut last_beat = Instant::now();
     // A spoke: since when the hub's token is gone.
     let mut hub_away: Option<Instant> = None;
     let mut last_report = Instant::now();
@@ -501,14 +584,14 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
             last_report = Instant::now();
         }
         if stop_requested() {
-            break Ok(());
+            break Ok(SessionEnd::Stopped);
         }
         if let Some(e) = shared.failure.lock().expect("not poisoned").take() {
             break Err(e);
         }
         // The run is over: carry the last statuses for a moment, then end.
         if stop_seen.is_some_and(|t| t.elapsed() > LINGER) {
-            break Ok(());
+            break Ok(SessionEnd::Stopped);
         }
         if stop_seen.is_none() && shared.stop.load(Ordering::SeqCst) {
             stop_seen = Some(Instant::now());
@@ -517,6 +600,13 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
             // The stream threads repeat their newest message (control: the stop) on a join.
             shared.joins.fetch_add(1, Ordering::SeqCst);
             last_repeat = Instant::now();
+        }
+        if let Beat::Send(p) = &beat {
+            if last_beat.elapsed() > BEAT {
+                // Dropped under congestion, never blocking: a beat only says the link carries.
+                let _ = p.put(Vec::<u8>::new()).wait();
+                last_beat = Instant::now();
+            }
         }
         while let Some(s) = hosts.try_recv().map_err(|e| anyhow!("host liveliness: {e}"))? {
             let key = s.key_expr().as_str().to_string();
@@ -556,9 +646,20 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
             tracing::error!(hub = %net.hub, seconds = t.elapsed().as_secs_f64(), "the hub has been unreachable longer than network.host_timeout: giving up");
             std::process::exit(HUB_GONE);
         }
+        let hub_here = joined.keys().any(|k| parse_token(k).is_some_and(|t| t.3 == Side::Hub.name()));
+        let quiet = beats.newest().map(|t| t.elapsed());
+        if stop_seen.is_none() && hub_here && opened.elapsed() > BEAT_STALE && quiet.is_some_and(|q| q > BEAT_STALE) {
+            tracing::warn!(hub = %net.hub, quiet_s = quiet.unwrap_or_default().as_secs_f64(), "the hub is seen but nothing of it arrives (a half-open link): redialling with a fresh session");
+            break Ok(SessionEnd::Redial);
+        }
         std::thread::sleep(Duration::from_millis(20));
     };
     shared.done.store(true, Ordering::SeqCst);
+    if matches!(result, Ok(SessionEnd::Redial)) {
+        // Closing the session fails the puts of any thread blocked on the dead link.
+        drop((hosts, _config_queryable, _token, _node, beat, _knock));
+        session.close().wait().map_err(|e| anyhow!("closing the Zenoh session to redial: {e}"))?;
+    }
     // A thread blocked on a peer that is gone would hold the exit: give them a moment, then leave without them.
     let deadline = Instant::now() + Duration::from_secs(1);
     while Instant::now() < deadline && !threads.iter().all(|t| t.is_finished()) {
@@ -567,6 +668,9 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     tracing::info!(traffic = %shared.traffic(), hosts = joined.len(), "bridge stopped");
     if threads.iter().all(|t| t.is_finished()) {
         result
+    } else if matches!(result, Ok(SessionEnd::Redial)) {
+        // `cdp join` restarts a bridge that failed.
+        bail!("a stream thread stayed blocked after its Zenoh session closed; redialling in a new bridge process")
     } else {
         result?;
         // A thread still blocked on a peer that is gone: end the process without it.
@@ -574,10 +678,29 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     }
 }
 
+/// The beat's end in this host: the hub sends, a spoke hears.
+enum Beat {
+    Send(zenoh::pubsub::Publisher<'static>),
+    /// Held for its callback, which notes each beat.
+    Hear { _subscriber: zenoh::pubsub::Subscriber<()> },
+}
+
+/// No hub answered within `network.host_timeout`.
+#[derive(Debug)]
+struct HubSilent(String);
+
+impl std::fmt::Display for HubSilent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for HubSilent {}
+
 /// A spoke joins only a hub that runs the same configuration (same protocol
-/// version: the key carries it). Waits up to `network.host_timeout` for the hub.
-fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &NetworkConfig) -> Result<()> {
-    let start = Instant::now();
+/// version: the key carries it). Waits for the hub until `network.host_timeout`
+/// after `since`; a hub that stays silent is a [`HubSilent`] error.
+fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &NetworkConfig, since: Instant) -> Result<()> {
     loop {
         let replies = session.get(keys.config()).timeout(Duration::from_secs(2)).wait().map_err(|e| anyhow!("asking the hub for its configuration: {e}"))?;
         while let Ok(reply) = replies.recv() {
@@ -592,14 +715,13 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
         if stop_requested() {
             bail!("stopped while waiting for the hub");
         }
-        if start.elapsed().as_secs_f64() > net.host_timeout {
-            bail!(
+        if since.elapsed().as_secs_f64() > net.host_timeout {
+            return Err(HubSilent(format!(
                 "no hub of this run (protocol v{}) answered at {} within {} s (network.host_timeout): is `cdp run` up there, \
                  with the same --run-id, password and cdp version?",
-                keys.version,
-                net.hub,
-                net.host_timeout
-            );
+                keys.version, net.hub, net.host_timeout
+            ))
+            .into());
         }
         std::thread::sleep(Duration::from_millis(200));
     }
