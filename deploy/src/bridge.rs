@@ -658,7 +658,10 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
     if matches!(result, Ok(SessionEnd::Redial)) {
         // Closing the session fails the puts of any thread blocked on the dead link.
         drop((hosts, _config_queryable, _token, _node, beat, _knock));
-        session.close().wait().map_err(|e| anyhow!("closing the Zenoh session to redial: {e}"))?;
+        // A close over a dead link can time out (eclipse-zenoh/zenoh#2675); the new session does not need it.
+        if let Err(e) = session.close().wait() {
+            tracing::warn!(error = %e, "closing the Zenoh session to redial");
+        }
     }
     // A thread blocked on a peer that is gone would hold the exit: give them a moment, then leave without them.
     let deadline = Instant::now() + Duration::from_secs(1);

@@ -7,7 +7,7 @@
 //! room(per_round)      how many a round may ask: min(per round, budget - used - pending)
 //! ask(build)           new queries, ids from next_id on, pending and not yet sent
 //! take_unsent          each pending query handed out once ...
-//! resend_all           ... and again after a labeler restarted
+//! resend_all           ... and again after a labeler restarted (and after a restore)
 //! answer(id)           the query leaves the book; the label counts against the budget (skips too)
 //! expire(now)          those asked expire_after env steps ago or more leave unanswered
 //! ```
@@ -24,6 +24,12 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct Pending {
     query: Query,
+    /// Handed out by this process. Not saved: a restored book hands every
+    /// pending query out again, since an answer on its way to the process
+    /// that saved it (after the checkpoint, before the journal took it) was
+    /// lost with that process, and the labeler answers a query it has
+    /// answered already by sending that answer again.
+    #[serde(skip)]
     sent: bool,
 }
 
@@ -186,8 +192,11 @@ mod tests {
     fn a_book_restored_takes_back_the_journal_and_keeps_its_terms_from_the_config() {
         let mut b = QueryBook::new(10, 0);
         b.ask(2, |id| query(id, 0));
+        assert_eq!(b.take_unsent().len(), 2);
         b.answer(0).unwrap();
         let mut back: QueryBook = serde_json::from_str(&serde_json::to_string(&b).unwrap()).unwrap();
+        // Query 1 went out before the save; its answer may have died with the saver.
+        assert_eq!(back.take_unsent().iter().map(|q| q.id).collect::<Vec<_>>(), [1], "a restored book hands its pending queries out again");
         assert_eq!(back.room(10), 0, "terms are not part of the state");
         back.set_terms(10, 0);
         assert_eq!((back.labels_used(), back.pending(), back.room(10)), (1, 1, 8));

@@ -1,7 +1,8 @@
 //! Logging for every cdp process, through `tracing`.
 //!
 //! The filter comes from `RUST_LOG` in the usual `env_logger` syntax
-//! (`RUST_LOG=debug`, `RUST_LOG=cdp_learner=trace,info`); without it, `info`.
+//! (`RUST_LOG=debug`, `RUST_LOG=cdp_learner=trace,info`); without it, `info`
+//! ([`DEFAULT_FILTER`]).
 //! Logs go to stderr so that stdout stays free for a command's results.
 //!
 //! Warnings and errors are also kept (the newest [`CAPTURE_MAX`]) until the
@@ -30,9 +31,15 @@ struct Captured {
 
 static CAPTURED: Mutex<Captured> = Mutex::new(Captured { lines: VecDeque::new(), dropped: 0 });
 
+/// The filter without `RUST_LOG`: `info`, except Zenoh's routing tables,
+/// which warn "Invalid KE reached the system" once for every declaration a
+/// closing session drops (hundreds as a bridge ends; zenoh 1.10), and whose
+/// errors still show.
+pub const DEFAULT_FILTER: &str = "info,zenoh::net::routing::dispatcher::tables=error";
+
 /// Install the global subscriber. Call once, first thing in `main`.
 pub fn init() {
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(DEFAULT_FILTER));
     let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(true).with_filter(filter);
     // A second call (tests that start several mains) keeps the first subscriber.
     let _ = tracing_subscriber::registry().with(fmt).with(Capture).try_init();
