@@ -70,6 +70,9 @@ pub fn run(args: JoinArgs) -> Result<()> {
         bail!("{} has no [network] hub: nothing to join (set network.hub to the learner's host, tcp/HOST:PORT)", args.config.display());
     }
     cdp_shared::ipc::check_run_id(&args.run_id)?;
+    // This host's iceoryx2 files of the run go on every way out, a failed start too
+    // (declared before the processes' nodes exist; it removes nothing while one lives).
+    let _files = cdp_shared::ipc::RunFilesGuard(args.run_id.clone());
     let (actors, labeler) = parts(&args, &settings)?;
     let common = |extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
@@ -124,7 +127,6 @@ pub fn run(args: JoinArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(50));
     };
     stop_all(&mut procs, Duration::from_secs(3))?;
-    drop(cdp_shared::ipc::RunFilesGuard(args.run_id.clone()));
     result?;
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
     Ok(())
