@@ -50,7 +50,7 @@ use cdp_shared::wire::{BatchLayout, LogRecord};
 #[cfg(test)]
 use cdp_shared::wire::PROTOCOL_VERSION;
 use zenoh::handlers::FifoChannel;
-use zenoh::qos::CongestionControl;
+use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
@@ -489,7 +489,16 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
         .wait()
         .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
     let beat = match args.side {
-        Side::Hub => Beat::Send(session.declare_publisher(keys.beat()).congestion_control(CongestionControl::Drop).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {}: {e}", keys.beat()))?),
+        // Its own priority queue, ahead of the streams: a link busy with policies still carries it.
+        Side::Hub => Beat::Send(
+            session
+                .declare_publisher(keys.beat())
+                .congestion_control(CongestionControl::Drop)
+                .priority(Priority::InteractiveHigh)
+                .express(true)
+                .wait()
+                .map_err(|e| anyhow!("declaring the Zenoh publisher {}: {e}", keys.beat()))?,
+        ),
         Side::Spoke => {
             let beats = beats.clone();
             let subscriber = session.declare_subscriber(keys.beat()).callback(move |_| beats.heard()).wait();
