@@ -6,7 +6,8 @@
 //! start  cdp record -> OUT/run.mcap (runtime.record), and wait until it listens
 //!        (restarted, it continues the log in OUT/run.1.mcap, run.2.mcap, ...)
 //! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
-//! loop:  status stream -> one progress line every few seconds
+//! loop:  status stream -> one progress line every few seconds; a process silent
+//!                         15 s is `busy` if it uses CPU, `STALLED?` if not
 //!        a process fails -> restart it (runtime.max_restarts); a learner with
 //!                           --restart: its checkpoint and query journal, no label lost
 //!        a remote actor silent > network.host_timeout + 15 s (its host is gone)
@@ -63,7 +64,15 @@ struct Board {
     heard: std::collections::BTreeMap<String, Instant>,
     /// Processes gone for good (remote actors taken over here, finished ones): not stalled.
     gone: std::collections::BTreeSet<String>,
+    /// Each local process's CPU seconds at the last sample, and when.
+    cpu_seen: std::collections::BTreeMap<String, (f64, Instant)>,
+    /// Each local process's share of a core since the sample before.
+    cpu_share: std::collections::BTreeMap<String, f64>,
 }
+
+/// A silent process using at least this share of a core is computing (a long
+/// reward fit, a discriminator round), not stopped or blocked.
+const BUSY_SHARE: f64 = 0.25;
 
 /// Seconds without a process's status after which the progress line says so
 /// (a few status periods: runtime.status_every is 1 s by default).
@@ -101,14 +110,19 @@ impl Board {
         if l.eval_needed > 0 && l.eval_episodes > 0 {
             s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);
         }
-        let silent: Vec<String> = self
-            .heard
-            .iter()
-            .filter(|(name, t)| !self.gone.contains(*name) && t.elapsed().as_secs_f64() > STALL_AFTER_S)
-            .map(|(name, t)| format!("{name} ({:.0} s)", t.elapsed().as_secs_f64()))
-            .collect();
-        if !silent.is_empty() {
-            s += &format!(" | STALLED? no status from {}: stopped, or blocked? (see their logs)", silent.join(", "));
+        let (mut busy, mut stalled) = (Vec::new(), Vec::new());
+        for (name, t) in self.heard.iter().filter(|(name, t)| !self.gone.contains(*name) && t.elapsed().as_secs_f64() > STALL_AFTER_S) {
+            let quiet = t.elapsed().as_secs_f64();
+            match self.cpu_share.get(name).filter(|&&c| c >= BUSY_SHARE) {
+                Some(c) => busy.push(format!("{name} ({quiet:.0} s, {:.0}% of a core)", 100.0 * c)),
+                None => stalled.push(format!("{name} ({quiet:.0} s)")),
+            }
+        }
+        if !busy.is_empty() {
+            s += &format!(" | busy: no status from {} while it computes", busy.join(", "));
+        }
+        if !stalled.is_empty() {
+            s += &format!(" | STALLED? no status from {}: stopped, or blocked? (see their logs)", stalled.join(", "));
         }
         if let Some(r) = &self.recorder {
             s += &format!(" | log {:.1} MB", r.file_bytes as f64 / 1e6);
@@ -117,6 +131,26 @@ impl Board {
             }
         }
         s
+    }
+
+    /// Sample the CPU time of this host's processes (a silent one that
+    /// computes is told apart from a stopped one).
+    fn sample_cpu(&mut self, procs: &[Proc]) {
+        let now = Instant::now();
+        for p in procs {
+            let Some(cpu) = p.cpu_seconds() else {
+                self.cpu_seen.remove(p.name());
+                self.cpu_share.remove(p.name());
+                continue;
+            };
+            if let Some(&(before, at)) = self.cpu_seen.get(p.name()) {
+                let wall = now.duration_since(at).as_secs_f64();
+                if wall > 0.0 {
+                    self.cpu_share.insert(p.name().to_string(), ((cpu - before) / wall).max(0.0));
+                }
+            }
+            self.cpu_seen.insert(p.name().to_string(), (cpu, now));
+        }
     }
 
     /// Take one status message; returns whether it was the recorder's.
@@ -299,6 +333,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             board.take(s);
         }
         if last_line.elapsed().as_secs_f64() >= args.progress_every {
+            board.sample_cpu(&procs);
             eprintln!("{}", board.line(started, settings.runtime.actors));
             last_line = Instant::now();
         }
@@ -366,4 +401,45 @@ pub fn run(args: RunArgs) -> Result<()> {
     print!("{table}");
     tracing::info!(out = %out.display(), seconds = started.elapsed().as_secs_f64(), "run finished");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A silent process is told busy or stalled by the CPU it used; a heard one is neither.
+    #[test]
+    fn a_silent_process_is_busy_while_it_computes_and_stalled_when_it_does_not() {
+        let mut board = Board { learner: Some(LearnerStatus::default()), ..Default::default() };
+        let long_ago = Instant::now() - Duration::from_secs(40);
+        for name in ["learner", "labeler", "actor-0"] {
+            board.heard.insert(name.into(), long_ago);
+        }
+        board.heard.insert("actor-1".into(), Instant::now());
+        board.cpu_share.insert("learner".into(), 0.97);
+        board.cpu_share.insert("labeler".into(), 0.01);
+        let line = board.line(Instant::now(), 2);
+        assert!(line.contains("busy: no status from learner (40 s, 97% of a core) while it computes"), "{line}");
+        assert!(line.contains("STALLED? no status from actor-0 (40 s), labeler (40 s)"), "{line}");
+        assert!(!line.contains("actor-1 ("), "{line}");
+    }
+
+    /// A process's CPU time comes from /proc and grows while it computes.
+    #[test]
+    fn cpu_time_is_read_from_proc_and_grows_while_computing() {
+        let me = std::process::id();
+        let before = crate::procs::cpu_seconds_of(me).expect("this process's CPU time");
+        // Compute until /proc shows 0.1 s more (a loaded machine may give this thread little of a core).
+        let start = Instant::now();
+        let mut x = 0u64;
+        let mut after = before;
+        while after - before < 0.1 && start.elapsed() < Duration::from_secs(30) {
+            for _ in 0..100_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+            after = crate::procs::cpu_seconds_of(me).unwrap();
+        }
+        assert!(after - before >= 0.1, "30 s of a busy loop showed {} CPU seconds", after - before);
+        assert_eq!(crate::procs::cpu_seconds_of(u32::MAX), None, "no such process");
+    }
 }
