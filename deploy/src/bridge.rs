@@ -25,7 +25,7 @@
 //!   every lost batch from the sequence numbers, as it does locally.
 //! - Late joiners: iceoryx2 history does not cross hosts, so the hub repeats
 //!   the newest policy and control whenever a host (re)joins, and the
-//!   learner's stop every 200 ms while it lingers after the run.
+//!   learner's stop (control alone) every 200 ms while it lingers after the run.
 //! - Isolation: keys carry the run id and the protocol version; a host of
 //!   another run or version is named in the log and nothing of it crosses.
 //!   A spoke checks that the hub runs the same resolved configuration.
@@ -215,8 +215,8 @@ struct Out {
     remote: zenoh::pubsub::Publisher<'static>,
     /// The newest message, for hosts that join later (policy, control).
     newest: Option<Vec<u8>>,
-    /// `Shared::joins` when the newest was last repeated.
-    joins_seen: u64,
+    /// The repeat count (`Shared::repeats_for`) when the newest was last repeated.
+    repeats_seen: u64,
 }
 
 struct In {
@@ -227,11 +227,11 @@ struct In {
 
 impl Out {
     /// Forward what waits locally, at most [`TURN`] messages; repeat the
-    /// newest first if a host joined since.
+    /// newest first if a host joined since (control: or the stop is due again).
     fn pump(&mut self, shared: &Shared) -> Result<usize> {
-        let joins = shared.joins.load(Ordering::SeqCst);
-        if joins != self.joins_seen {
-            self.joins_seen = joins;
+        let repeats = shared.repeats_for(self.stream);
+        if repeats != self.repeats_seen {
+            self.repeats_seen = repeats;
             if let Some(bytes) = &self.newest {
                 self.remote.put(bytes.clone()).wait().map_err(|e| anyhow!("repeating {} over Zenoh: {e}", self.stream.name()))?;
             }
@@ -321,6 +321,8 @@ const STOP_REPEAT: Duration = Duration::from_millis(200);
 struct Shared {
     /// Hosts joined so far: a change makes policy and control repeat their newest.
     joins: AtomicU64,
+    /// Stop repeats due so far (the hub, lingering): a change makes control alone repeat.
+    stop_repeats: AtomicU64,
     /// The learner's stop passed (on control).
     stop: AtomicBool,
     /// The main loop is ending: threads leave.
@@ -335,6 +337,17 @@ struct Shared {
 }
 
 impl Shared {
+    /// What makes `stream` repeat its newest: joins, and for control the stop repeats too
+    /// (both only grow, so their sum changes whenever either does).
+    fn repeats_for(&self, stream: Stream) -> u64 {
+        let joins = self.joins.load(Ordering::SeqCst);
+        if stream == Stream::Control {
+            joins + self.stop_repeats.load(Ordering::SeqCst)
+        } else {
+            joins
+        }
+    }
+
     fn fail(&self, e: anyhow::Error) {
         self.failure.lock().expect("not poisoned").get_or_insert(e);
     }
@@ -364,7 +377,7 @@ fn carry(stream: Stream, side: Side, keys: &Keys, qos: Qos, session: &zenoh::Ses
             CongestionControl::Block
         };
         let remote = session.declare_publisher(key.clone()).congestion_control(congestion).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-        let mut out = Out { stream, local, remote, newest: None, joins_seen: 0 };
+        let mut out = Out { stream, local, remote, newest: None, repeats_seen: 0 };
         Box::new(move || if shared.hub_away.load(Ordering::SeqCst) { Ok(0) } else { out.pump(shared) })
     } else {
         let local = match stream {
@@ -606,8 +619,8 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
             stop_seen = Some(Instant::now());
         }
         if stop_seen.is_some() && args.side == Side::Hub && last_repeat.elapsed() > STOP_REPEAT {
-            // The stream threads repeat their newest message (control: the stop) on a join.
-            shared.joins.fetch_add(1, Ordering::SeqCst);
+            // The control thread repeats its newest message: the stop.
+            shared.stop_repeats.fetch_add(1, Ordering::SeqCst);
             last_repeat = Instant::now();
         }
         if let Beat::Send(p) = &beat {
@@ -775,6 +788,20 @@ mod tests {
         assert_eq!(up, ["transitions", "labels", "status", "events"]);
         let newest: Vec<&str> = Stream::ALL.iter().filter(|s| s.newest_matters()).map(|s| s.name()).collect();
         assert_eq!(newest, ["policy", "control"], "what a late joiner needs at once");
+    }
+
+    /// A join repeats the newest policy and control; a stop repeat, control alone.
+    #[test]
+    fn a_stop_repeat_resends_control_but_not_the_policy() {
+        let shared = Shared::default();
+        let before = (shared.repeats_for(Stream::Policy), shared.repeats_for(Stream::Control));
+        shared.stop_repeats.fetch_add(1, Ordering::SeqCst);
+        assert_eq!(shared.repeats_for(Stream::Policy), before.0, "the policy went again for a stop repeat");
+        assert_ne!(shared.repeats_for(Stream::Control), before.1);
+        let after_stop = shared.repeats_for(Stream::Control);
+        shared.joins.fetch_add(1, Ordering::SeqCst);
+        assert_ne!(shared.repeats_for(Stream::Policy), before.0, "a join repeats the policy");
+        assert_ne!(shared.repeats_for(Stream::Control), after_stop, "a join repeats control");
     }
 
     #[test]
