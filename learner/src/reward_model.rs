@@ -133,8 +133,11 @@ impl PreferenceData {
 pub struct FitReport {
     pub labels: usize,
     pub epochs: usize,
-    /// Mean over members of the last epoch's training accuracy (equal labels excluded).
+    /// Mean over members of the training accuracy (equal labels excluded) in
+    /// the epoch whose weights were kept: the last one, or in a guarded fit
+    /// the one with the lowest held-out loss.
     pub accuracy: f64,
+    /// The training loss (eq. 5) in that epoch.
     pub loss: f64,
     /// Whether this fit was guarded: labels held out, early stopping (the
     /// labels had contradicted one another in this fit or an earlier one).
@@ -344,7 +347,7 @@ impl RewardModel {
             let held_loss = tch::no_grad(|| bt_loss(&self.shared_returns(&pick(&data.seg0)), &self.shared_returns(&pick(&data.seg1)), &pick(&data.y0))).double_value(&[]);
             if held_loss < best {
                 (best, since) = (held_loss, 0);
-                kept = Some(self.snapshot());
+                kept = Some((self.snapshot(), report.accuracy, report.loss));
             } else {
                 since += 1;
             }
@@ -352,9 +355,9 @@ impl RewardModel {
                 break;
             }
         }
-        if let Some(kept) = kept {
-            self.restore(&kept)?;
-            report.held_out_loss = Some(best);
+        if let Some((weights, accuracy, loss)) = kept {
+            self.restore(&weights)?;
+            (report.accuracy, report.loss, report.held_out_loss) = (accuracy, loss, Some(best));
         }
         Ok(report)
     }
