@@ -597,8 +597,9 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
     let mut stop_seen: Option<Instant> = None;
     let mut last_repeat = Instant::now();
     let mut last_beat = Instant::now();
-    // A spoke: since when the hub's token is gone.
+    // A spoke: since when the hub's token is gone; whether this session sees it.
     let mut hub_away: Option<Instant> = None;
+    let mut hub_here = false;
     let mut last_report = Instant::now();
     let result = loop {
         if last_report.elapsed() > Duration::from_secs(10) {
@@ -649,6 +650,7 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
             }
             if side == Side::Hub.name() {
                 hub_away = (s.kind() == SampleKind::Delete).then(Instant::now);
+                hub_here = s.kind() == SampleKind::Put;
                 shared.hub_away.store(hub_away.is_some(), Ordering::SeqCst);
             }
             match s.kind() {
@@ -668,7 +670,6 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
             tracing::error!(hub = %net.hub, seconds = t.elapsed().as_secs_f64(), "the hub has been unreachable longer than network.host_timeout: giving up");
             std::process::exit(HUB_GONE);
         }
-        let hub_here = joined.keys().any(|k| parse_token(k).is_some_and(|t| t.3 == Side::Hub.name()));
         let quiet = beats.newest().map(|t| t.elapsed());
         if stop_seen.is_none() && hub_here && opened.elapsed() > BEAT_STALE && quiet.is_some_and(|q| q > BEAT_STALE) {
             tracing::warn!(hub = %net.hub, quiet_s = quiet.unwrap_or_default().as_secs_f64(), "the hub is seen but nothing of it arrives (a half-open link): redialling with a fresh session");
