@@ -264,6 +264,8 @@ fn a_partition_heals_and_strangers_are_refused() {
     eprintln!("partition: {lost} batches lost, {stale} stale");
     let bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap();
     assert!(bridge.contains("a host left the run") && bridge.matches("a host joined the run").count() >= 2, "the partition was not seen and healed:\n{bridge}");
+    // The spoke's fresh session joins under a name of its own, so its old session's token expiring later is not taken for it.
+    assert!(bridge.lines().any(|l| l.contains("a host joined the run") && l.contains("+r1")), "the redialled session did not join by its own name:\n{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{other_run}\"")), "{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{run_id}\" protocol v0")), "{bridge}");
     drop(hosts);

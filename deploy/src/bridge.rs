@@ -433,11 +433,11 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     }
     let password = net.password()?;
     let beats = Arc::new(Beats::new());
-    let mut redial = false;
+    let mut redials = 0;
     loop {
-        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, redial)? {
+        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, redials)? {
             SessionEnd::Stopped => return Ok(()),
-            SessionEnd::Redial => redial = true,
+            SessionEnd::Redial => redials += 1,
         }
     }
 }
@@ -477,6 +477,14 @@ impl Beats {
     }
 }
 
+/// The name a bridge's session goes by in its liveliness tokens: a redialled
+/// session takes a name of its own, so that the old session's token, which
+/// the other hosts may see expire after the new one's appeared, is not
+/// taken for the new session leaving.
+fn session_host_name(host: &str, redials: u32) -> String {
+    if redials == 0 { host.to_string() } else { format!("{host}+r{redials}") }
+}
+
 /// How one Zenoh session of a bridge ended.
 enum SessionEnd {
     /// Stopped (signal) or the run is over.
@@ -488,8 +496,11 @@ enum SessionEnd {
 /// One Zenoh session of a bridge: open it, check the hub (a spoke), start a
 /// thread per stream, then watch the hosts until the run ends, a stop signal
 /// comes, or (a spoke) the link goes quiet and must be redialled.
-fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, password: Option<&str>, beats: &Arc<Beats>, redial: bool) -> Result<SessionEnd> {
+/// `redials`: the sessions this bridge opened before this one.
+fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, password: Option<&str>, beats: &Arc<Beats>, redials: u32) -> Result<SessionEnd> {
     let net = &settings.network;
+    let redial = redials > 0;
+    let me = session_host_name(&args.host, redials);
     let dictionary = std::env::temp_dir().join(format!("cdp-bridge-{}", std::process::id())).join("users");
     let session = open_session(net, args.side, password, &dictionary);
     let _ = std::fs::remove_dir_all(dictionary.parent().expect("a file in a folder"));
@@ -498,7 +509,7 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
     // This host knocks first: a hub of another run or version names it in its log.
     let _knock = session
         .liveliness()
-        .declare_token(keys.token("knock", args.side, &args.host))
+        .declare_token(keys.token("knock", args.side, &me))
         .wait()
         .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
     let beat = match args.side {
@@ -562,7 +573,7 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
     let _node = ipc.node(&format!("bridge-{}", args.side.name()))?;
     let _token = session
         .liveliness()
-        .declare_token(keys.token("host", args.side, &args.host))
+        .declare_token(keys.token("host", args.side, &me))
         .wait()
         .map_err(|e| anyhow!("declaring this host's liveliness token: {e}"))?;
 
@@ -590,7 +601,7 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
         .with(FifoChannel::new(256))
         .wait()
         .map_err(|e| anyhow!("watching the hosts' liveliness: {e}"))?;
-    tracing::info!(run = %args.run_id, side = args.side.name(), host = %args.host, endpoint = %if args.side == Side::Hub { net.listen_endpoint() } else { &net.hub }, redial, "bridge up");
+    tracing::info!(run = %args.run_id, side = args.side.name(), host = %me, endpoint = %if args.side == Side::Hub { net.listen_endpoint() } else { &net.hub }, redial, "bridge up");
 
     let opened = Instant::now();
     let mut joined: BTreeMap<String, Instant> = BTreeMap::new();
@@ -645,7 +656,7 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
                 }
                 continue;
             }
-            if kind != "host" || (side == args.side.name() && name == args.host) {
+            if kind != "host" || (side == args.side.name() && name == me) {
                 continue;
             }
             if side == Side::Hub.name() {
@@ -780,6 +791,20 @@ mod tests {
         assert_eq!(parse_token(&k.token("knock", Side::Hub, "b")).map(|t| t.2), Some("knock"));
         assert_eq!(parse_token("cdp/r1/v5/transitions"), None);
         assert_eq!(parse_token("cdp/r1/v5/other/spoke/box"), None);
+    }
+
+    /// The old session's token expiring after a redial names the old session, not the new one.
+    #[test]
+    fn a_redialled_session_goes_by_a_name_of_its_own() {
+        let k = Keys::new("r1", PROTOCOL_VERSION);
+        let names: Vec<String> = (0..3).map(|n| session_host_name("box-7", n)).collect();
+        assert_eq!(names[0], "box-7");
+        assert!(names[1] != names[0] && names[2] != names[1], "{names:?}");
+        for n in &names {
+            let token = k.token("host", Side::Spoke, n);
+            assert_eq!(parse_token(&token).map(|t| t.4), Some(n.as_str()), "{token}");
+            assert!(zenoh::key_expr::KeyExpr::try_from(token.clone()).is_ok(), "{token} is not a Zenoh key");
+        }
     }
 
     /// What the processes of a spoke write goes up; what the learner writes comes down.
