@@ -64,10 +64,17 @@ struct Board {
     heard: std::collections::BTreeMap<String, Instant>,
     /// Processes gone for good (remote actors taken over here, finished ones): not stalled.
     gone: std::collections::BTreeSet<String>,
-    /// Each local process's CPU seconds at the last sample, and when.
-    cpu_seen: std::collections::BTreeMap<String, (f64, Instant)>,
-    /// Each local process's share of a core since the sample before.
-    cpu_share: std::collections::BTreeMap<String, f64>,
+    /// Each local process's CPU time, as last sampled.
+    cpu: std::collections::BTreeMap<String, CpuSample>,
+}
+
+/// One process's CPU time at a sample.
+#[derive(Debug, Clone, Copy)]
+struct CpuSample {
+    seconds: f64,
+    at: Instant,
+    /// Its share of a core since the sample before (none at the first).
+    share: Option<f64>,
 }
 
 /// A silent process using at least this share of a core is computing (a long
@@ -113,7 +120,7 @@ impl Board {
         let (mut busy, mut stalled) = (Vec::new(), Vec::new());
         for (name, t) in self.heard.iter().filter(|(name, t)| !self.gone.contains(*name) && t.elapsed().as_secs_f64() > STALL_AFTER_S) {
             let quiet = t.elapsed().as_secs_f64();
-            match self.cpu_share.get(name).filter(|&&c| c >= BUSY_SHARE) {
+            match self.cpu.get(name).and_then(|c| c.share).filter(|&c| c >= BUSY_SHARE) {
                 Some(c) => busy.push(format!("{name} ({quiet:.0} s, {:.0}% of a core)", 100.0 * c)),
                 None => stalled.push(format!("{name} ({quiet:.0} s)")),
             }
@@ -138,18 +145,17 @@ impl Board {
     fn sample_cpu(&mut self, procs: &[Proc]) {
         let now = Instant::now();
         for p in procs {
-            let Some(cpu) = p.cpu_seconds() else {
-                self.cpu_seen.remove(p.name());
-                self.cpu_share.remove(p.name());
+            let Some(seconds) = p.cpu_seconds() else {
+                self.cpu.remove(p.name());
                 continue;
             };
-            if let Some(&(before, at)) = self.cpu_seen.get(p.name()) {
-                let wall = now.duration_since(at).as_secs_f64();
-                if wall > 0.0 {
-                    self.cpu_share.insert(p.name().to_string(), ((cpu - before) / wall).max(0.0));
-                }
-            }
-            self.cpu_seen.insert(p.name().to_string(), (cpu, now));
+            let before = self.cpu.get(p.name()).copied();
+            // A sample taken at once after the one before keeps that one's share.
+            let share = before.and_then(|b| {
+                let wall = now.duration_since(b.at).as_secs_f64();
+                if wall > 0.0 { Some(((seconds - b.seconds) / wall).max(0.0)) } else { b.share }
+            });
+            self.cpu.insert(p.name().to_string(), CpuSample { seconds, at: now, share });
         }
     }
 
@@ -416,8 +422,9 @@ mod tests {
             board.heard.insert(name.into(), long_ago);
         }
         board.heard.insert("actor-1".into(), Instant::now());
-        board.cpu_share.insert("learner".into(), 0.97);
-        board.cpu_share.insert("labeler".into(), 0.01);
+        for (name, share) in [("learner", 0.97), ("labeler", 0.01)] {
+            board.cpu.insert(name.into(), CpuSample { seconds: 10.0, at: Instant::now(), share: Some(share) });
+        }
         let line = board.line(Instant::now(), 2);
         assert!(line.contains("busy: no status from learner (40 s, 97% of a core) while it computes"), "{line}");
         assert!(line.contains("STALLED? no status from actor-0 (40 s), labeler (40 s)"), "{line}");
