@@ -108,8 +108,13 @@ fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
     let n = last_region["reward"].as_array().unwrap().len();
     assert!(n > 100 && last_region["skill"].as_array().unwrap().len() == n && last_region["obs"].as_array().unwrap().len() == 2 * n, "{last_region}");
     assert_eq!(py["json"]["/events/evaluation"]["last"]["eval"], eval["eval"]);
-    let accuracy = py["json"]["/events/reward"]["last"]["accuracy"].as_f64().unwrap();
+    let last_reward = &py["json"]["/events/reward"]["last"];
+    let accuracy = last_reward["accuracy"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&accuracy));
+    // Whether the last fit was guarded, and how many labels it held out, as eval.json has it.
+    let last_fit = &events.iter().rev().find(|e| e["event"] == "reward_fitted").unwrap()["report"];
+    assert_eq!(last_reward["held_out"], last_fit["held_out"], "{last_reward} vs {last_fit}");
+    assert_eq!(last_reward["guarded"], last_fit["guarded"], "{last_reward} vs {last_fit}");
 
     let (ok, inspect, stderr) = inspect_json(&log);
     assert!(ok, "{stderr}");

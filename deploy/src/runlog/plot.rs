@@ -220,6 +220,9 @@ fn from_report(path: &Path) -> Result<Data> {
                 region_states: e["region_states"].as_u64().unwrap_or(0) as usize,
                 region_fraction: e["region_fraction"].as_f64().unwrap_or(f64::NAN),
                 true_accuracy: e["true_accuracy"].as_f64(),
+                guarded: e["report"]["guarded"].as_bool().unwrap_or(false) || e["report"]["held_out"].as_u64().is_some_and(|n| n > 0),
+                held_out: e["report"]["held_out"].as_u64().unwrap_or(0) as usize,
+                held_out_loss: e["report"]["held_out_loss"].as_f64(),
             }),
             _ => {}
         }

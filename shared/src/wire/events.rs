@@ -44,6 +44,17 @@ pub struct RewardRound {
     /// logs written before it existed).
     #[serde(default)]
     pub true_accuracy: Option<f64>,
+    /// Whether the fit was guarded: labels held out and the epoch with the
+    /// lowest held-out loss kept, because the labels had contradicted one
+    /// another (absent in logs written before it was recorded: false).
+    #[serde(default)]
+    pub guarded: bool,
+    /// Labels held out in a guarded fit (0 otherwise).
+    #[serde(default)]
+    pub held_out: usize,
+    /// The ensemble's loss (eq. 5) on those labels at the weights kept.
+    #[serde(default)]
+    pub held_out_loss: Option<f64>,
 }
 
 /// One training of the skill discriminator (paper eq. 2).
