@@ -31,11 +31,14 @@ struct Captured {
 
 static CAPTURED: Mutex<Captured> = Mutex::new(Captured { lines: VecDeque::new(), dropped: 0 });
 
-/// The filter without `RUST_LOG`: `info`, except Zenoh's routing tables,
-/// which warn "Invalid KE reached the system" once for every declaration a
-/// closing session drops (hundreds as a bridge ends; zenoh 1.10), and whose
-/// errors still show.
-pub const DEFAULT_FILTER: &str = "info,zenoh::net::routing::dispatcher::tables=error";
+/// The filter without `RUST_LOG`: `info`, except two Zenoh modules, whose
+/// errors still show: the routing tables, which warn "Invalid KE reached the
+/// system" once for every declaration a closing session drops (hundreds as a
+/// bridge ends; zenoh 1.10), and the peer router, whose one warning ("Gossip
+/// is disabled: cannot de-duplicate data traversing region gateways") comes
+/// at every session start of ours: gossip is off by design (every host
+/// dials the hub and no other), and a run has no region gateways.
+pub const DEFAULT_FILTER: &str = "info,zenoh::net::routing::dispatcher::tables=error,zenoh::net::routing::hat::peer=error";
 
 /// Install the global subscriber. Call once, first thing in `main`.
 pub fn init() {
