@@ -199,6 +199,7 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     let dir = scratch("runlog-bad");
     let log = dir.join("alone.mcap");
     let run_id = format!("test-alone-{}", std::process::id());
+    let _files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
     let mut child = Command::new(bin("cdp").unwrap())
         .args(["record", "--config", config_file(SMOKE).to_str().unwrap(), "--run-id", &run_id, "--out", log.to_str().unwrap()])
         .stdin(Stdio::null())

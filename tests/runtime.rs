@@ -2,6 +2,7 @@
 //! and the faults a run must survive, each on a real launcher, learner, labeler and
 //! actor processes talking over iceoryx2.
 
+use std::path::Path;
 use std::time::Duration;
 
 use cdp_shared::ipc::RunIpc;
@@ -364,8 +365,12 @@ fn ctrl_c_stops_every_process_and_exits_non_zero() {
     for p in procs.as_array().unwrap() {
         assert_eq!(p["exits"].as_array().unwrap().len(), 1, "{p}");
     }
+    // The run's iceoryx2 files are gone once the watch (the last node) is: none was left alive.
     drop(watch);
-    let live = RunIpc::new(&run_id).unwrap().live_nodes().unwrap();
-    assert!(live.is_empty(), "live iceoryx2 nodes after Ctrl-C: {live:?}");
+    let root = Path::new("/tmp/cdp_iox2").join(&run_id);
+    assert!(!root.exists(), "{} is left after Ctrl-C: {:?}", root.display(), std::fs::read_dir(&root).map(|d| d.flatten().map(|e| e.file_name()).collect::<Vec<_>>()));
+    let prefix = format!("cdp_{run_id}_");
+    let shm: Vec<String> = std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with(&prefix)).collect();
+    assert!(shm.is_empty(), "shared memory left after Ctrl-C: {shm:?}");
     assert!(!out.join("eval.json").exists());
 }

@@ -208,6 +208,8 @@ pub fn run(args: ReplayArgs) -> Result<()> {
 
     // The run's services, then the learner.
     let run_id = procs::default_run_id();
+    // The run is this replay's own: its iceoryx2 files go with it, on every way out.
+    let _files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("replayer")?;
     let spec = recorded.env.spec().context("the recorded env's shapes")?;
