@@ -1,7 +1,7 @@
 //! Helpers shared by the integration tests.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use anyhow::{bail, Context, Result};
@@ -94,12 +94,29 @@ pub fn config_file(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs").join(name)
 }
 
-/// A fresh output folder under the temp dir for test `tag`.
+/// A fresh output folder under the temp dir for test `tag`. A test
+/// process's folders stay after it (to look into a failure) until the next
+/// test process makes its first one, which removes those of every test
+/// process that has ended.
 pub fn scratch(tag: &str) -> PathBuf {
+    static STALE: std::sync::Once = std::sync::Once::new();
+    STALE.call_once(remove_stale_scratch);
     let dir = std::env::temp_dir().join(format!("cdp-test-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("creating a scratch folder");
     dir
+}
+
+/// Remove the scratch folders (`cdp-test-TAG-PID`) of test processes that have ended.
+fn remove_stale_scratch() {
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name.strip_prefix("cdp-test-").and_then(|rest| rest.rsplit('-').next()).and_then(|p| p.parse::<u32>().ok()) else { continue };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
 }
 
 /// Start `cdp run --config configs/CONFIG` with a run id and output folder of its own.

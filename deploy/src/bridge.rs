@@ -428,8 +428,9 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     if !net.enabled() {
         bail!("{} has no [network] hub: this run stays on one host and needs no bridge", args.config.display());
     }
-    if args.host.is_empty() || args.host.contains(['/', '*', '$', '#', '?']) {
-        bail!("host name {:?} must be non-empty, without / * $ # ?", args.host);
+    // `+` marks the session in a token's name (`session_host_name`).
+    if args.host.is_empty() || args.host.contains(['/', '*', '$', '#', '?', '+']) {
+        bail!("host name {:?} must be non-empty, without / * $ # ? +", args.host);
     }
     let password = net.password()?;
     let beats = Arc::new(Beats::new());
@@ -477,12 +478,18 @@ impl Beats {
     }
 }
 
-/// The name a bridge's session goes by in its liveliness tokens: a redialled
-/// session takes a name of its own, so that the old session's token, which
-/// the other hosts may see expire after the new one's appeared, is not
-/// taken for the new session leaving.
-fn session_host_name(host: &str, redials: u32) -> String {
-    if redials == 0 { host.to_string() } else { format!("{host}+r{redials}") }
+/// The name a bridge's session goes by in its liveliness tokens: the host,
+/// this bridge process (`cdp join` restarts one that failed) and, for a
+/// redialled session, its count. Each session has a name of its own, so that
+/// an old session's token, which the other hosts may see expire after the
+/// new one's appeared, is not taken for the new session leaving.
+fn session_host_name(host: &str, pid: u32, redials: u32) -> String {
+    if redials == 0 { format!("{host}+{pid}") } else { format!("{host}+{pid}+r{redials}") }
+}
+
+/// Whether a token's name is one of this bridge process's sessions.
+fn is_this_bridge(name: &str, host: &str, pid: u32) -> bool {
+    name.strip_prefix(&session_host_name(host, pid, 0)).is_some_and(|rest| rest.is_empty() || rest.starts_with("+r"))
 }
 
 /// How one Zenoh session of a bridge ended.
@@ -500,7 +507,7 @@ enum SessionEnd {
 fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, password: Option<&str>, beats: &Arc<Beats>, redials: u32) -> Result<SessionEnd> {
     let net = &settings.network;
     let redial = redials > 0;
-    let me = session_host_name(&args.host, redials);
+    let me = session_host_name(&args.host, std::process::id(), redials);
     let dictionary = std::env::temp_dir().join(format!("cdp-bridge-{}", std::process::id())).join("users");
     let session = open_session(net, args.side, password, &dictionary);
     let _ = std::fs::remove_dir_all(dictionary.parent().expect("a file in a folder"));
@@ -656,7 +663,8 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
                 }
                 continue;
             }
-            if kind != "host" || (side == args.side.name() && name == me) {
+            // This process's own sessions, the old ones included, are not other hosts.
+            if kind != "host" || (side == args.side.name() && is_this_bridge(name, &args.host, std::process::id())) {
                 continue;
             }
             if side == Side::Hub.name() {
@@ -797,14 +805,18 @@ mod tests {
     #[test]
     fn a_redialled_session_goes_by_a_name_of_its_own() {
         let k = Keys::new("r1", PROTOCOL_VERSION);
-        let names: Vec<String> = (0..3).map(|n| session_host_name("box-7", n)).collect();
-        assert_eq!(names[0], "box-7");
-        assert!(names[1] != names[0] && names[2] != names[1], "{names:?}");
+        let names: Vec<String> = (0..3).map(|n| session_host_name("box-7", 40, n)).collect();
+        let restarted = session_host_name("box-7", 41, 0);
+        assert!(names[1] != names[0] && names[2] != names[1] && !names.contains(&restarted), "{names:?} {restarted}");
         for n in &names {
             let token = k.token("host", Side::Spoke, n);
             assert_eq!(parse_token(&token).map(|t| t.4), Some(n.as_str()), "{token}");
             assert!(zenoh::key_expr::KeyExpr::try_from(token.clone()).is_ok(), "{token} is not a Zenoh key");
+            assert!(is_this_bridge(n, "box-7", 40), "{n}");
         }
+        // Another bridge process of the host (restarted), and another process whose pid starts alike, are not this one.
+        assert!(!is_this_bridge(&restarted, "box-7", 40));
+        assert!(!is_this_bridge(&session_host_name("box-7", 400, 0), "box-7", 40));
     }
 
     /// What the processes of a spoke write goes up; what the learner writes comes down.

@@ -231,129 +231,138 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     tracing::info!(run = %run_id, log = %args.log.display(), out = %args.out.display(), "replaying into a new learner");
 
     let mut tally = Tally::default();
-    let mut phase: Option<Phase> = None;
-    let mut next_seq: BTreeMap<(u32, u32), u64> = BTreeMap::new();
-    // Env steps published per phase code.
-    let mut fed: BTreeMap<u32, u64> = BTreeMap::new();
-    let started = Instant::now();
-    let mut first_time = None;
-    let check_learner = |learner: &mut Proc| -> Result<()> {
-        if let Some(exit) = learner.poll()? {
-            bail!("the learner ended ({}) while the log was replayed; the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
-        }
-        if stop_requested() {
-            bail!("interrupted");
-        }
-        Ok(())
-    };
-    scan(&args.log, |m| {
-        if m.topic != Topic::Transitions.name() {
-            return Ok(true);
-        }
-        let (mut h, payload) = BatchHeader::split_record(m.data).map_err(|e| anyhow!("a recorded batch: {e}"))?;
-        let batch_phase = Phase::from_code(h.phase).map_err(|e| anyhow!("a recorded batch: {e}"))?;
-        if batch_phase == Phase::Evaluation {
-            return Ok(false);
-        }
-        // As an actor: wait for the learner to be in the batch's phase.
+    // Until the learner evaluates: keep answering; then actors roll the new policy out.
+    let mut actors: Vec<Proc> = Vec::new();
+    // Every way out, an error or Ctrl-C too, stops the learner and the actors,
+    // so that none outlives the replay (and the run's files go with it).
+    let result = (|| -> Result<()> {
+        let mut phase: Option<Phase> = None;
+        let mut next_seq: BTreeMap<(u32, u32), u64> = BTreeMap::new();
+        // Env steps published per phase code.
+        let mut fed: BTreeMap<u32, u64> = BTreeMap::new();
+        let started = Instant::now();
+        let mut first_time = None;
+        let check_learner = |learner: &mut Proc| -> Result<()> {
+            if let Some(exit) = learner.poll()? {
+                bail!("the learner ended ({}) while the log was replayed; the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
+            }
+            if stop_requested() {
+                bail!("interrupted");
+            }
+            Ok(())
+        };
+        scan(&args.log, |m| {
+            if m.topic != Topic::Transitions.name() {
+                return Ok(true);
+            }
+            let (mut h, payload) = BatchHeader::split_record(m.data).map_err(|e| anyhow!("a recorded batch: {e}"))?;
+            let batch_phase = Phase::from_code(h.phase).map_err(|e| anyhow!("a recorded batch: {e}"))?;
+            if batch_phase == Phase::Evaluation {
+                return Ok(false);
+            }
+            // As an actor: wait for the learner to be in the batch's phase.
+            loop {
+                check_learner(&mut learner)?;
+                if let Some(c) = control.latest().context("a control message from the learner")? {
+                    phase = Some(c.phase);
+                }
+                labeler.answer(&mut tally)?;
+                match phase {
+                    Some(p) if p == batch_phase => break,
+                    Some(p) if phase_order(p) > phase_order(batch_phase) => {
+                        tally.skipped += 1;
+                        return Ok(true);
+                    }
+                    _ => std::thread::sleep(Duration::from_millis(1)),
+                }
+            }
+            if args.speed == Speed::Recorded {
+                let t0 = *first_time.get_or_insert(m.log_time);
+                let due = Duration::from_nanos(m.log_time.saturating_sub(t0));
+                if let Some(wait) = due.checked_sub(started.elapsed()) {
+                    std::thread::sleep(wait);
+                }
+            }
+            if payload.len() > words {
+                bail!("a recorded batch of {} words is larger than the run's batches ({words})", payload.len());
+            }
+            let seq = next_seq.entry((h.actor, h.incarnation)).or_insert(0);
+            // A log of an older protocol with this batch layout is sent in today's.
+            (h.protocol, h.seq, h.policy_version) = (cdp_shared::wire::PROTOCOL_VERSION, *seq, 0);
+            *seq += 1;
+            let mut sample = publisher.loan_slice_uninit(payload.len()).map_err(iox).context("loaning a batch")?.write_from_slice(&payload);
+            *sample.user_header_mut() = h;
+            sample.send().map_err(iox).context("publishing a replayed batch")?;
+            tally.replayed += 1;
+            *fed.entry(batch_phase.code()).or_insert(0) += u64::from(h.count);
+            Ok(true)
+        })?;
+        tracing::info!(replayed = tally.replayed, skipped = tally.skipped, "the log's transitions are out; waiting for the learner's evaluation phase");
+
+        // (steps, since when the learner has reported them without a break), and its last status.
+        let mut progress = (0u64, Instant::now());
+        let mut heard = Instant::now();
+        let busy_gap = Duration::from_secs_f64(BUSY_PERIODS * settings.runtime.status_every);
+        let mut took_all = false;
         loop {
-            check_learner(&mut learner)?;
             if let Some(c) = control.latest().context("a control message from the learner")? {
                 phase = Some(c.phase);
             }
+            while let Some(s) = status.next()? {
+                if let Ok(Status::Learner(l)) = s {
+                    let steps = l.explore_steps + l.skill_steps;
+                    if steps != progress.0 || heard.elapsed() > busy_gap {
+                        progress = (steps, Instant::now());
+                    }
+                    heard = Instant::now();
+                    let in_phase = if l.phase == Some(Phase::SkillLearning) { l.skill_steps } else { l.explore_steps };
+                    took_all = l.phase.is_some_and(|p| in_phase >= fed.get(&p.code()).copied().unwrap_or(0));
+                }
+            }
             labeler.answer(&mut tally)?;
-            match phase {
-                Some(p) if p == batch_phase => break,
-                Some(p) if phase_order(p) > phase_order(batch_phase) => {
-                    tally.skipped += 1;
-                    return Ok(true);
+            if let Some(exit) = learner.poll()? {
+                procs::stop_all(&mut actors, Duration::from_secs(5))?;
+                if !exit.success() {
+                    bail!("the learner failed ({}); the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
                 }
-                _ => std::thread::sleep(Duration::from_millis(1)),
+                break;
             }
-        }
-        if args.speed == Speed::Recorded {
-            let t0 = *first_time.get_or_insert(m.log_time);
-            let due = Duration::from_nanos(m.log_time.saturating_sub(t0));
-            if let Some(wait) = due.checked_sub(started.elapsed()) {
-                std::thread::sleep(wait);
+            if stop_requested() {
+                learner.signal(libc::SIGTERM);
+                procs::stop_all(&mut actors, Duration::from_secs(3))?;
+                bail!("interrupted");
             }
-        }
-        if payload.len() > words {
-            bail!("a recorded batch of {} words is larger than the run's batches ({words})", payload.len());
-        }
-        let seq = next_seq.entry((h.actor, h.incarnation)).or_insert(0);
-        (h.seq, h.policy_version) = (*seq, 0);
-        *seq += 1;
-        let mut sample = publisher.loan_slice_uninit(payload.len()).map_err(iox).context("loaning a batch")?.write_from_slice(&payload);
-        *sample.user_header_mut() = h;
-        sample.send().map_err(iox).context("publishing a replayed batch")?;
-        tally.replayed += 1;
-        *fed.entry(batch_phase.code()).or_insert(0) += u64::from(h.count);
-        Ok(true)
-    })?;
-    tracing::info!(replayed = tally.replayed, skipped = tally.skipped, "the log's transitions are out; waiting for the learner's evaluation phase");
-
-    // Until the learner evaluates: keep answering; then actors roll the new policy out.
-    let mut actors: Vec<Proc> = Vec::new();
-    // (steps, since when the learner has reported them without a break), and its last status.
-    let mut progress = (0u64, Instant::now());
-    let mut heard = Instant::now();
-    let busy_gap = Duration::from_secs_f64(BUSY_PERIODS * settings.runtime.status_every);
-    let mut took_all = false;
-    loop {
-        if let Some(c) = control.latest().context("a control message from the learner")? {
-            phase = Some(c.phase);
-        }
-        while let Some(s) = status.next()? {
-            if let Ok(Status::Learner(l)) = s {
-                let steps = l.explore_steps + l.skill_steps;
-                if steps != progress.0 || heard.elapsed() > busy_gap {
-                    progress = (steps, Instant::now());
+            if phase == Some(Phase::Evaluation) && actors.is_empty() {
+                for a in 0..settings.runtime.actors {
+                    let mut p = Proc::new(Role::Actor(a), [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), false);
+                    p.start(&args.out)?;
+                    actors.push(p);
                 }
-                heard = Instant::now();
-                let in_phase = if l.phase == Some(Phase::SkillLearning) { l.skill_steps } else { l.explore_steps };
-                took_all = l.phase.is_some_and(|p| in_phase >= fed.get(&p.code()).copied().unwrap_or(0));
+                tracing::info!(actors = actors.len(), "evaluation: actors roll the new policy out");
             }
-        }
-        labeler.answer(&mut tally)?;
-        if let Some(exit) = learner.poll()? {
-            procs::stop_all(&mut actors, Duration::from_secs(5))?;
-            if !exit.success() {
-                bail!("the learner failed ({}); the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
+            let patience = if took_all { STARVED } else { STARVED_UNSURE };
+            if phase != Some(Phase::Evaluation) && heard.elapsed() > STARVED_UNSURE {
+                learner.signal(libc::SIGTERM);
+                bail!("the learner has sent no status for {} s after every recorded batch; see {}", STARVED_UNSURE.as_secs(), learner.log_path(&args.out).display());
             }
-            break;
-        }
-        if stop_requested() {
-            learner.signal(libc::SIGTERM);
-            procs::stop_all(&mut actors, Duration::from_secs(3))?;
-            bail!("interrupted");
-        }
-        if phase == Some(Phase::Evaluation) && actors.is_empty() {
-            for a in 0..settings.runtime.actors {
-                let mut p = Proc::new(Role::Actor(a), [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), false);
-                p.start(&args.out)?;
-                actors.push(p);
+            // Starved only while it keeps reporting: a silent learner is busy in a round.
+            if phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience && heard.elapsed() <= busy_gap {
+                learner.signal(libc::SIGTERM);
+                bail!(
+                    "the log ran out before the learner's schedule did: it is still in {} after every recorded batch ({} replayed, {} skipped); \
+                     a log of a shorter or interrupted run cannot train this schedule (lower schedule.explore_steps / skill_steps with --set)",
+                    phase.map_or("its start".to_string(), |p| p.to_string()),
+                    tally.replayed,
+                    tally.skipped
+                );
             }
-            tracing::info!(actors = actors.len(), "evaluation: actors roll the new policy out");
+            std::thread::sleep(Duration::from_millis(5));
         }
-        let patience = if took_all { STARVED } else { STARVED_UNSURE };
-        if phase != Some(Phase::Evaluation) && heard.elapsed() > STARVED_UNSURE {
-            learner.signal(libc::SIGTERM);
-            bail!("the learner has sent no status for {} s after every recorded batch; see {}", STARVED_UNSURE.as_secs(), learner.log_path(&args.out).display());
-        }
-        // Starved only while it keeps reporting: a silent learner is busy in a round.
-        if phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience && heard.elapsed() <= busy_gap {
-            learner.signal(libc::SIGTERM);
-            bail!(
-                "the log ran out before the learner's schedule did: it is still in {} after every recorded batch ({} replayed, {} skipped); \
-                 a log of a shorter or interrupted run cannot train this schedule (lower schedule.explore_steps / skill_steps with --set)",
-                phase.map_or("its start".to_string(), |p| p.to_string()),
-                tally.replayed,
-                tally.skipped
-            );
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
+        Ok(())
+    })();
+    let stopped = procs::stop_all(&mut actors, Duration::from_secs(5)).and_then(|()| procs::stop_all(std::slice::from_mut(&mut learner), Duration::from_secs(5)));
+    result?;
+    stopped?;
     print!("{}", learner.stdout());
     let nearest = if tally.nearest > 0 { format!(", mean squared distance {:.4}", tally.nearest_distance / tally.nearest as f64) } else { String::new() };
     eprintln!(

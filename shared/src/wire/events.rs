@@ -44,12 +44,13 @@ pub struct RewardRound {
     /// logs written before it existed).
     #[serde(default)]
     pub true_accuracy: Option<f64>,
-    /// Whether the fit was guarded: labels held out and the epoch with the
-    /// lowest held-out loss kept, because the labels had contradicted one
-    /// another (absent in logs written before it was recorded: false).
+    /// Whether the fit was guarded: once the labels have contradicted one
+    /// another (in this fit or an earlier one), every fit holds labels out and
+    /// keeps the epoch with the lowest held-out loss (absent in logs written
+    /// before it was recorded: false).
     #[serde(default)]
     pub guarded: bool,
-    /// Labels held out in a guarded fit (0 otherwise).
+    /// Labels held out (0 unguarded, and in a guarded fit on too few labels to spare any).
     #[serde(default)]
     pub held_out: usize,
     /// The ensemble's loss (eq. 5) on those labels at the weights kept.

@@ -3,6 +3,13 @@
 
 use super::{BatchHeader, PolicyHeader, WireError, MAX_POLICY_DIMS, PROTOCOL_VERSION};
 
+/// The oldest protocol version whose batch header has this build's layout.
+/// The versions since changed only the small messages, which a run log keeps
+/// as JSON (new fields read as their defaults), so logs written by any of
+/// them stay readable (`cdp plot`, `cdp replay`). Set it to
+/// [`PROTOCOL_VERSION`] whenever [`BatchHeader`]'s fields change.
+pub const BATCH_LAYOUT_SINCE: u32 = 6;
+
 /// The headers as log records (MCAP, `deploy/src/runlog`): every field in
 /// declaration order, little-endian, no padding, then the `[f32]` payload
 /// little-endian. [`LogRecord::FIELDS`] names them for the log's schema.
@@ -101,9 +108,9 @@ impl LogRecord for BatchHeader {
 
     fn take(bytes: &[u8]) -> Result<Self, WireError> {
         need(bytes, 4, "transition batch")?;
-        // The layout after the version is that version's: refuse others first.
+        // The layout after the version is that version's: refuse other layouts first.
         let protocol = u32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
-        if protocol != PROTOCOL_VERSION {
+        if !(BATCH_LAYOUT_SINCE..=PROTOCOL_VERSION).contains(&protocol) {
             return Err(WireError::Protocol { got: protocol, expected: PROTOCOL_VERSION });
         }
         need(bytes, Self::BYTES, "transition batch")?;

@@ -179,10 +179,17 @@ mod tests {
         assert_eq!(u64::from_le_bytes(rec[8..16].try_into().unwrap()), u64::MAX - 1);
         assert_eq!(u32::from_le_bytes(rec[44..48].try_into().unwrap()), 4);
         assert_eq!(u32::from_le_bytes(rec[48..52].try_into().unwrap()), 7);
-        // A record of another version is refused before its layout is trusted.
+        // A record of another layout is refused before its layout is trusted;
+        // one of an older version with this layout (a run log) is read.
         let mut older = rec.clone();
-        older[0..4].copy_from_slice(&5u32.to_le_bytes());
+        older[0..4].copy_from_slice(&(BATCH_LAYOUT_SINCE - 1).to_le_bytes());
         assert_eq!(BatchHeader::split_record(&older).unwrap_err().reason(), "protocol");
+        let mut newer = rec.clone();
+        newer[0..4].copy_from_slice(&(PROTOCOL_VERSION + 1).to_le_bytes());
+        assert_eq!(BatchHeader::split_record(&newer).unwrap_err().reason(), "protocol");
+        let mut same_layout = rec.clone();
+        same_layout[0..4].copy_from_slice(&BATCH_LAYOUT_SINCE.to_le_bytes());
+        assert_eq!(BatchHeader::split_record(&same_layout).unwrap().0, BatchHeader { protocol: BATCH_LAYOUT_SINCE, ..b });
         assert_eq!(BatchHeader::split_record(&rec).unwrap(), (b, vec![1.5, -2.0]));
         let shape = PolicyShape { dims: vec![3, 4, 2], act_dim: 1, log_std_min: -5.0, log_std_max: 2.0 };
         let w: Vec<f32> = (0..shape.words()).map(|i| i as f32 * 0.5).collect();

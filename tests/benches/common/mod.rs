@@ -46,6 +46,7 @@ pub fn actor_config(dir: &Path, env: &str, actors: usize, envs: usize, batch_ste
     // Every host reads the same resolved file (the bridges compare it).
     let resolved = dir.join(format!("bench-{env}-{actors}-{batch_steps}-{}-resolved.toml", std::process::id()));
     let out = Command::new(cdp_tests::bin("cdp-learner")?).args(["resolve", "--config"]).arg(&path).arg("--write").arg(&resolved).output()?;
+    let _ = std::fs::remove_file(&path);
     anyhow::ensure!(out.status.success(), "resolving {}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
     Ok(resolved)
 }
@@ -194,6 +195,8 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
         }
     }
     let _ = std::fs::remove_file(config);
+    // What `cdp join` wrote for the "other host" (its logs, its config copy).
+    let _ = std::fs::remove_dir_all(dir.join(format!("bench-join-{run}")));
     Ok((rate, recorded))
 }
 
