@@ -57,8 +57,15 @@ case $which in
 esac
 bash deploy/setup.sh
 cargo build --release --workspace --bins
-# A private copy of the binary, so a rebuild while the runs go on cannot change them.
-bin=$(mktemp -d "${TMPDIR:-/tmp}/cdp-acceptance.XXXXXX")
+# A private copy of the binary, so a rebuild while the runs go on cannot
+# change them; named by this script's pid, so that the copies of scripts that
+# were killed (no EXIT trap runs on SIGKILL) go the next time.
+tmp=${TMPDIR:-/tmp}
+for old in "$tmp"/cdp-acceptance-*; do
+    [ -d "$old" ] && ! kill -0 "${old##*-}" 2>/dev/null && rm -rf "$old"
+done
+bin="$tmp/cdp-acceptance-$$"
+mkdir -p "$bin"
 trap 'rm -rf "$bin"' EXIT
 # A stop by signal runs the EXIT trap too (bash skips it for an untrapped signal).
 trap 'exit 143' TERM
