@@ -47,12 +47,20 @@ pub(super) struct Intake {
     refused_by: BTreeMap<&'static str, u64>,
     /// (actor, reason) already logged.
     logged: HashSet<(u32, &'static str)>,
+    /// Policy lag since the last status: sum and count.
     pub(super) lag_sum: f64,
     pub(super) lag_n: u64,
+    /// The same over the whole run (runtime.json).
+    run_lag: (f64, u64),
     pub(super) status: LearnerStatus,
 }
 
 impl Intake {
+    /// The mean policy lag over every batch of the run (0 before the first).
+    pub(super) fn run_lag_mean(&self) -> f64 {
+        if self.run_lag.1 > 0 { self.run_lag.0 / self.run_lag.1 as f64 } else { 0.0 }
+    }
+
     pub(super) fn new(shape: BatchShape, episode_len: usize, restart: bool, version_floor: u64) -> Self {
         Self {
             shape,
@@ -65,6 +73,7 @@ impl Intake {
             logged: HashSet::new(),
             lag_sum: 0.0,
             lag_n: 0,
+            run_lag: (0.0, 0),
             status: LearnerStatus::default(),
         }
     }
@@ -108,6 +117,7 @@ impl Intake {
             let lag = version.saturating_sub(h.policy_version);
             self.lag_sum += lag as f64;
             self.lag_n += 1;
+            self.run_lag = (self.run_lag.0 + lag as f64, self.run_lag.1 + 1);
             self.status.policy_lag_max = self.status.policy_lag_max.max(lag);
         }
         Taken::Batch(trs)
@@ -196,5 +206,11 @@ mod tests {
         let h = BatchHeader { policy_version: 5, ..h };
         assert!(matches!(i.take(&h, &p, Phase::Exploration, 8), Taken::Batch(_)));
         assert_eq!((i.lag_n, i.status.policy_lag_max), (1, 3));
+        // A status takes the period's lag; the run's goes on (lags 3 and 1: mean 2).
+        (i.lag_sum, i.lag_n) = (0.0, 0);
+        let (h, p) = batch(2, 1, 1);
+        let h = BatchHeader { policy_version: 7, ..h };
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 8), Taken::Batch(_)));
+        assert_eq!((i.lag_sum, i.lag_n, i.run_lag_mean()), (1.0, 1, 2.0));
     }
 }

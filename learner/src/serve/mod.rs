@@ -232,8 +232,10 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
             intake.status.done = true;
             let path = options.out_dir.join("runtime.json");
-            // The final status, and where the learner's time went (learner/src/profile.rs).
+            // The final status, its policy lag over the whole run (a status has
+            // the last period's), and where the learner's time went (learner/src/profile.rs).
             let mut runtime = serde_json::to_value(&intake.status)?;
+            runtime["policy_lag_mean"] = serde_json::json!(intake.run_lag_mean());
             runtime["profile"] = learner.profile().to_json();
             std::fs::write(&path, serde_json::to_vec_pretty(&runtime)?).with_context(|| format!("writing {}", path.display()))?;
             ports.report.status(&Status::Learner(intake.status.clone()))?;

@@ -69,8 +69,9 @@ pub struct LearnerStatus {
     pub budget: usize,
     pub pending_queries: usize,
     pub policy_version: u64,
-    /// Learner's policy version minus the version that chose each transition
-    /// received since the last status: mean and max.
+    /// Learner's policy version minus the version that chose each transition:
+    /// the mean over those received since the last status (in runtime.json:
+    /// over the run), the max over the run.
     pub policy_lag_mean: f64,
     pub policy_lag_max: u64,
     /// Batches lost to drop_oldest (gaps in the actors' sequence numbers).
