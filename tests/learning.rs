@@ -117,6 +117,10 @@ fn a_resumed_run_continues_exactly() {
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(whole_dir.join("eval.json")).unwrap()).unwrap();
     let recorded = RunConfig::from_toml(report["config"].as_str().expect("eval.json has config"), "eval.json").unwrap();
     assert_eq!(recorded, short_config());
+    // And the machine it ran on (matmul = "auto": bfloat16 inputs exactly where they take effect).
+    let machine = &report["machine"];
+    assert!(machine["cpu"].as_str().is_some_and(|c| !c.is_empty()) && machine["cores"].as_u64() >= Some(1) && machine["device"] == "Cpu", "{machine}");
+    assert_eq!(machine["bf16_matmul"], cdp_learner::cpu::has_bf16_matmul(), "{machine}");
     let dir = scratch("resume");
     let stopped = train(short_config(), &RunOptions { out_dir: Some(dir.clone()), stop_after_checkpoint_at: Some(2000), ..Default::default() });
     assert!(stopped.is_none(), "the first leg stops at its checkpoint");

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use cdp_tests::{bin, config_file, launch, run_bin, run_python_json, scratch, signal, Launched, StatusWatch};
+use cdp_tests::{bin, config_file, launch, run_bin, run_files, run_python_json, scratch, signal, Launched, StatusWatch};
 use serde_json::{json, Value};
 
 const SMOKE: &str = "nav2d_smoke.toml";
@@ -99,6 +99,7 @@ fn a_run_leaves_a_log_the_official_reader_accepts_with_every_stream() {
     assert_eq!(py["json"]["/status/recorder"]["last"]["batches_missed"], 0);
     // The learner's rounds, as eval.json lists them, each with a region snapshot; the evaluation itself.
     let eval = Launched::json(&out, "eval.json").unwrap();
+    assert!(eval["machine"]["device"] == "Cpu" && eval["machine"]["cores"].as_u64() >= Some(1), "{}", eval["machine"]);
     let events = eval["events"].as_array().unwrap();
     let rounds = |kind: &str| events.iter().filter(|e| e["event"] == kind).count() as u64;
     assert_eq!(py["counts"]["/events/reward"], rounds("reward_fitted"), "{}", py["counts"]);
@@ -192,8 +193,8 @@ fn a_killed_recorder_is_restarted_and_the_log_continues_in_a_next_segment() {
     assert!(ok && table.contains("evaluation: cdp on nav2d"), "the replay of both segments failed:\n{table}\n{stderr}");
 }
 
-/// `cdp record` alone (no run around it) writes a finished log on SIGTERM;
-/// truncated, damaged, empty and foreign files get clear errors or warnings, never a panic.
+/// `cdp record` alone (no run around it) writes a finished log on SIGTERM
+/// and, the run's last process, removes the run's iceoryx2 files; truncated, damaged, empty and foreign files get clear errors or warnings, never a panic.
 #[test]
 fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     let dir = scratch("runlog-bad");
@@ -226,8 +227,11 @@ fn the_recorder_runs_alone_and_bad_logs_get_clear_errors() {
     for _ in 0..2 {
         heard(&|| std::iter::from_fn(|| status_in.next().unwrap()).any(|s| matches!(s, Ok(Status::Recorder(_)))));
     }
+    // The test's node gone, the recorder is the run's last.
+    drop((status, status_in, events_in, node, ipc));
     signal(child.id(), libc::SIGTERM);
     assert!(child.wait().unwrap().success());
+    assert_eq!(run_files(&run_id), Vec::<String>::new(), "the recorder left the run's iceoryx2 files behind");
     let (ok, inspect, stderr) = inspect_json(&log);
     assert!(ok && inspect["complete"] == true, "{stderr} {inspect}");
     assert!(counts_of(&inspect)["/status/recorder"].as_u64().unwrap() >= 2, "{inspect}");

@@ -8,7 +8,7 @@ use std::time::Duration;
 use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::RuntimeConfig;
 use cdp_shared::wire::{BatchHeader, BatchLayout, BatchShape, Phase, TransitionRef};
-use cdp_tests::{launch, signal, Launched, StatusWatch};
+use cdp_tests::{launch, run_files, signal, Launched, StatusWatch};
 
 const SMOKE: &str = "nav2d_smoke.toml";
 /// A longer smoke schedule, so faults can be injected mid-run.
@@ -20,16 +20,6 @@ fn processes(out: &std::path::Path) -> serde_json::Value {
 
 fn proc_named<'a>(procs: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     procs.as_array().unwrap().iter().find(|p| p["name"] == name).unwrap_or_else(|| panic!("no process {name} in {procs}"))
-}
-
-/// What run `run_id` has left in /tmp/cdp_iox2 and /dev/shm.
-fn run_files(run_id: &str) -> Vec<String> {
-    let mut left: Vec<String> = std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n.starts_with(&format!("cdp_{run_id}_"))).collect();
-    let root = format!("/tmp/cdp_iox2/{run_id}");
-    if std::path::Path::new(&root).exists() {
-        left.push(root);
-    }
-    left
 }
 
 /// A child whose command line is refused (an unparsable --labeler-bind) ends

@@ -204,6 +204,16 @@ impl Drop for Launched {
     }
 }
 
+/// What run `run_id` has left in /tmp/cdp_iox2 and /dev/shm.
+pub fn run_files(run_id: &str) -> Vec<String> {
+    let mut left: Vec<String> = std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n.starts_with(&format!("cdp_{run_id}_"))).collect();
+    let root = format!("/tmp/cdp_iox2/{run_id}");
+    if std::path::Path::new(&root).exists() {
+        left.push(root);
+    }
+    left
+}
+
 /// Send `signal` to `pid`.
 pub fn signal(pid: u32, signal: libc::c_int) {
     // SAFETY: kill(2) with a pid from the run's node list.

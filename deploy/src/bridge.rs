@@ -433,6 +433,8 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         bail!("host name {:?} must be non-empty, without / * $ # ? +", args.host);
     }
     let password = net.password()?;
+    // Started alone, the bridge may be the run's last process on this machine: then nothing else removes the run's files.
+    let _files = cdp_shared::ipc::RunFilesGuard(args.run_id.clone());
     let beats = Arc::new(Beats::new());
     let mut redials = 0;
     loop {

@@ -36,6 +36,13 @@ pub fn has_bf16_matmul() -> bool {
     *FOUND.get_or_init(|| cpu_flags_bf16() && bf16_takes_effect())
 }
 
+/// The CPU's model name (`/proc/cpuinfo`), or "unknown".
+pub fn model_name() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let name = info.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string());
+    name.filter(|n| !n.is_empty()).unwrap_or_else(|| "unknown".into())
+}
+
 fn cpu_flags_bf16() -> bool {
     std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
         info.lines().find(|l| l.starts_with("flags")).is_some_and(|l| l.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16"))

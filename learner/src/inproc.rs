@@ -132,7 +132,7 @@ impl Rollout {
 /// `stop_after_checkpoint_at`). `progress` is called about every
 /// `progress_every` seconds.
 pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Progress, Phase)) -> Result<Option<RunSummary>> {
-    let (device, _) = crate::device::prepare(&config)?;
+    let (device, bf16) = crate::device::prepare(&config)?;
     if config.threads > 0 {
         tch::set_num_threads(config.threads);
     }
@@ -188,7 +188,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
     }
     let eval = evaluate(&learner, eval_seed(&config))?;
-    let summary = RunSummary::of(&learner, eval);
+    let summary = RunSummary::of(&learner, eval, crate::eval::Machine::here(device, bf16));
     if let Some(dir) = &options.out_dir {
         summary.write(dir)?;
     }

@@ -225,9 +225,9 @@ impl Topic {
 const EVALUATION_SCHEMA: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "cdp.Evaluation",
-  "description": "The run's eval.json: eval (the metrics of learner/src/eval.rs, per skill), progress, events, wall_seconds.",
+  "description": "The run's eval.json: eval (the metrics of learner/src/eval/, per skill), progress, events, wall_seconds, config, machine.",
   "type": "object",
-  "properties": {"eval": {"type": "object"}, "progress": {"type": "object"}, "events": {"type": "array"}, "wall_seconds": {"type": "number"}}
+  "properties": {"eval": {"type": "object"}, "progress": {"type": "object"}, "events": {"type": "array"}, "wall_seconds": {"type": "number"}, "config": {"type": ["string", "null"]}, "machine": {"type": ["object", "null"]}}
 }"#;
 
 const POLICY_COLUMNS: &[(&str, &str)] = &[(

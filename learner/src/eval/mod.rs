@@ -333,7 +333,7 @@ mod tests {
                 nav2d: None,
                 half_cheetah: None,
             };
-            (format!("{env}_{method}"), RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None })
+            (format!("{env}_{method}"), RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None, machine: None })
         };
         let runs = [run("nav2d", "cdp", -50.0), run("nav2d", "cdp", -60.0), run("half_cheetah", "cdp", 80.0), run("nav2d", "smm", -140.0)];
         let text = comparison(&runs);

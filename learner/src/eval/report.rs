@@ -23,11 +23,36 @@ pub struct RunSummary {
     /// in reports of older versions.
     #[serde(default)]
     pub config: Option<String>,
+    /// The machine that finished the run (a resumed run may have trained its
+    /// earlier steps elsewhere). Absent in reports of older versions.
+    #[serde(default)]
+    pub machine: Option<Machine>,
+}
+
+/// The machine a report comes from: what its speed and its float rounding depend on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Machine {
+    /// The CPU's model name (`/proc/cpuinfo`).
+    pub cpu: String,
+    /// The cores this process could use.
+    pub cores: usize,
+    /// The libtorch device the learner trained on (`Cpu`, `Cuda(0)`).
+    pub device: String,
+    /// Whether float32 matmuls on the CPU took bfloat16 inputs (the `matmul` setting).
+    pub bf16_matmul: bool,
+}
+
+impl Machine {
+    /// This machine, training on `device` with bfloat16 matmuls on or off.
+    pub fn here(device: tch::Device, bf16_matmul: bool) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self { cpu: crate::cpu::model_name(), cores, device: format!("{device:?}"), bf16_matmul }
+    }
 }
 
 impl RunSummary {
-    /// The report of `learner`'s finished run, evaluated as `eval`.
-    pub fn of(learner: &Learner, eval: EvalReport) -> Self {
+    /// The report of `learner`'s finished run, evaluated as `eval` on `machine`.
+    pub fn of(learner: &Learner, eval: EvalReport, machine: Machine) -> Self {
         Self {
             eval,
             progress: learner.progress(),
@@ -35,6 +60,7 @@ impl RunSummary {
             wall_seconds: learner.wall_seconds(),
             returns: TrainingReturns::of(learner),
             config: Some(learner.config().to_toml()),
+            machine: Some(machine),
         }
     }
 

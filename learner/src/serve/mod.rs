@@ -227,7 +227,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         if done {
             let rollouts = collector.rollouts(spec.obs_dim, spec.state_dim);
             let report = eval::score(&learner, &rollouts)?;
-            let summary = RunSummary::of(&learner, report);
+            let summary = RunSummary::of(&learner, report, crate::eval::Machine::here(device, bf16));
             let text = summary.write(&options.out_dir)?;
             ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
             intake.status.done = true;
