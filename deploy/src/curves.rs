@@ -25,7 +25,7 @@ use plotters::prelude::*;
 use serde_json::Value;
 
 use crate::runlog::plot::{chart, err, legend, place_legend, register_font};
-use crate::sweep::{named_cases, settings, stats};
+use crate::sweep::{named_cases, read_reports, settings, stats};
 
 /// Episodes in the running mean of a return curve.
 const SMOOTH: usize = 20;
@@ -111,7 +111,7 @@ impl Case {
 /// Draw the figure, return the table (Markdown).
 pub fn run(args: &CurvesArgs) -> Result<String> {
     if args.reports.is_empty() {
-        bail!("no reports given (eval.json files, e.g. docs/results/acceptance/teacher_*.json)");
+        bail!("no reports given (eval.json files or folders of them, e.g. docs/results/acceptance/teacher_*.json)");
     }
     if args.curves.is_empty() {
         bail!("no --curve given; the curves are {}", CURVES.map(|c| c.0).join(", "));
@@ -122,9 +122,7 @@ pub fn run(args: &CurvesArgs) -> Result<String> {
         }
     }
     let mut read = Vec::new();
-    for path in &args.reports {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    for (path, report) in read_reports(&args.reports)? {
         let by = settings(&report, &args.by).with_context(|| format!("in {}", path.display()))?;
         read.push((by, args.curves.iter().map(|c| curve(&report, c).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?));
     }

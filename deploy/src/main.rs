@@ -148,7 +148,8 @@ enum Command {
     /// (eval.per_skill.*.mean_x_velocity: every skill's velocity, each a dot;
     /// the mean and deviation over all of them).
     Sweep {
-        /// The reports (eval.json files).
+        /// The reports: eval.json files, or folders of them (a folder's *.json
+        /// and its subfolders' eval.json: docs/results/acceptance, runs/acceptance).
         #[arg(required = true)]
         reports: Vec<PathBuf>,
         /// The setting on the x axis (dotted, as in --set); several, comma-separated
@@ -175,7 +176,8 @@ enum Command {
     /// table (Markdown, on stdout) gives each case's last value, mean and
     /// standard deviation over seeds.
     Curves {
-        /// The reports (eval.json files).
+        /// The reports: eval.json files, or folders of them (a folder's *.json
+        /// and its subfolders' eval.json: docs/results/acceptance, runs/acceptance).
         #[arg(required = true)]
         reports: Vec<PathBuf>,
         /// The setting that tells cases apart (dotted, as in --set); several,

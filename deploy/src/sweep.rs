@@ -45,7 +45,7 @@ struct Cases {
 /// Draw the figure, print the table; returns the table.
 pub fn run(args: &SweepArgs) -> Result<String> {
     if args.reports.is_empty() {
-        bail!("no reports given (eval.json files, e.g. docs/results/acceptance/beta_nav_*.json)");
+        bail!("no reports given (eval.json files or folders of them, e.g. docs/results/acceptance/beta_nav_*.json)");
     }
     if args.y.is_empty() {
         bail!("no --y given: a figure of the reports, e.g. --y eval.nav2d.in_region");
@@ -56,11 +56,52 @@ pub fn run(args: &SweepArgs) -> Result<String> {
     Ok(table)
 }
 
+/// The reports named by `paths`, each with its path. A file is a report (an
+/// error if it is not JSON); a folder stands for its `*.json` and its
+/// subfolders' `eval.json` (a folder of reports such as
+/// docs/results/acceptance/, or of run folders such as runs/acceptance/), in
+/// name order, where JSON that is no run report (no `eval` object, e.g. a
+/// runtime.json) is passed over with a note on stderr.
+pub(crate) fn read_reports(paths: &[PathBuf]) -> Result<Vec<(PathBuf, Value)>> {
+    let read = |path: &std::path::Path| -> Result<Value> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
+    };
+    let mut out = Vec::new();
+    for path in paths {
+        if !path.is_dir() {
+            out.push((path.clone(), read(path)?));
+            continue;
+        }
+        let mut found = Vec::new();
+        for entry in std::fs::read_dir(path).with_context(|| format!("listing {}", path.display()))? {
+            let entry = entry.with_context(|| format!("listing {}", path.display()))?.path();
+            if entry.is_dir() {
+                found.extend(Some(entry.join("eval.json")).filter(|e| e.is_file()));
+            } else if entry.extension().is_some_and(|e| e == "json") {
+                found.push(entry);
+            }
+        }
+        found.sort();
+        let before = out.len();
+        for file in found {
+            let report = read(&file)?;
+            if report.get("eval").is_some_and(Value::is_object) {
+                out.push((file, report));
+            } else {
+                eprintln!("passed over {}: no `eval` object, not a run report", file.display());
+            }
+        }
+        if out.len() == before {
+            bail!("no run reports in {} (its *.json, its subfolders' eval.json)", path.display());
+        }
+    }
+    Ok(out)
+}
+
 fn gather(args: &SweepArgs) -> Result<Cases> {
     let mut read = Vec::new();
-    for path in &args.reports {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let report: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    for (path, report) in read_reports(&args.reports)? {
         let x = settings(&report, &args.x).with_context(|| format!("in {}", path.display()))?;
         let ys = args.y.iter().map(|y| figures(&report, y).with_context(|| format!("in {}", path.display()))).collect::<Result<Vec<_>>>()?;
         read.push((x, ys));
@@ -268,6 +309,32 @@ mod tests {
         assert!(format!("{:#}", figure(&r, "eval.nav2d.f1").unwrap_err()).contains("no \"f1\" there"));
         assert!(format!("{:#}", setting(&serde_json::json!({"config": null}), "seed").unwrap_err()).contains("no `config`"));
         assert_eq!(stats(&[1.0, 3.0, f64::NAN]), (2, 2.0, 2f64.sqrt()));
+    }
+
+    #[test]
+    fn a_folder_stands_for_its_reports_and_its_run_folders_reports() {
+        let dir = std::env::temp_dir().join(format!("cdp-sweep-folder-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let report = |beta: f64| serde_json::json!({"config": format!("[preference]\nbeta = {beta}\n"), "eval": {"nav2d": {"in_region": beta}}}).to_string();
+        std::fs::create_dir_all(dir.join("run_b/checkpoint")).unwrap();
+        std::fs::write(dir.join("a.json"), report(0.25)).unwrap();
+        std::fs::write(dir.join("run_b/eval.json"), report(0.5)).unwrap();
+        // Not reports: a runtime.json beside them (passed over), a checkpoint's meta.json and text (not read).
+        std::fs::write(dir.join("runtime.json"), r#"{"steps": 3}"#).unwrap();
+        std::fs::write(dir.join("run_b/checkpoint/meta.json"), "{}").unwrap();
+        std::fs::write(dir.join("notes.txt"), "not json").unwrap();
+        let read = read_reports(&[dir.clone()]).unwrap();
+        let names: Vec<_> = read.iter().map(|(p, _)| p.strip_prefix(&dir).unwrap().display().to_string()).collect();
+        assert_eq!(names, ["a.json", "run_b/eval.json"]);
+        let args = SweepArgs { reports: vec![dir.clone()], x: "preference.beta".into(), y: vec!["eval.nav2d.in_region".into()], out: dir.join("sweep.png") };
+        let cases = gather(&args).unwrap();
+        assert_eq!(cases.order, ["0.25", "0.5"]);
+        // A named file is read as a report whatever it holds; a folder without reports is an error.
+        assert!(format!("{:#}", read_reports(&[dir.join("notes.txt")]).unwrap_err()).contains("is not JSON"));
+        let empty = dir.join("run_b/checkpoint");
+        std::fs::remove_file(empty.join("meta.json")).unwrap();
+        assert!(format!("{:#}", read_reports(&[empty]).unwrap_err()).contains("no run reports in"));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
