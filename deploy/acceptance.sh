@@ -36,6 +36,10 @@
 # docs/results/acceptance/), e.g. to rerun the cases a change of the method
 # touches; a name the suite does not hold is refused.
 #
+# Every PROGRESS_EVERY seconds (default 600) each running run's newest
+# progress line (phase, env steps, percent) goes to stderr; its whole log is
+# runs/acceptance/NAME/log.txt.
+#
 # JOBS runs go side by side (default 2), one libtorch thread each. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
 # skipped and an interrupted one resumes from its checkpoint, so the script
@@ -48,6 +52,8 @@ cd "$repo"
 which=${1:-all}
 jobs=${2:-2}
 seeds=${SEEDS:-0 1 2}
+progress_every=${PROGRESS_EVERY:-600}
+[[ $progress_every =~ ^[1-9][0-9]*$ ]] || { echo "acceptance.sh: PROGRESS_EVERY='$progress_every' is not a whole number of seconds above 0" >&2; exit 2; }
 for s in $seeds; do
     case $s in 0|1|2) ;; *) echo "acceptance.sh: SEEDS holds '$s'; the seeds are 0, 1 and 2" >&2; exit 2 ;; esac
 done
@@ -182,8 +188,23 @@ run_one() {
     fi
     local resume=()
     [ -d "$dir/checkpoint" ] && resume=(--resume "$dir/checkpoint")
-    echo "[acceptance] $name: starting ${resume[*]}" >&2
+    echo "[acceptance] $name: starting${resume:+ ${resume[*]}} (log: $dir/log.txt)" >&2
     mkdir -p "$dir"
+    : >"$dir/log.txt"
+    # The newest progress line now and then (when it is new), until the run ends.
+    (
+        trap 'kill $nap 2>/dev/null; exit 0' TERM
+        last=
+        while :; do
+            sleep "$progress_every" & nap=$!
+            wait $nap
+            line=$(grep -o '[A-Za-z]*: env steps [0-9]*/[0-9]* ([0-9]*%)' "$dir/log.txt" | tail -n 1) || true
+            [ -n "$line" ] && [ "$line" != "$last" ] && echo "[acceptance] $name: $line" >&2
+            last=$line
+        done
+    ) &
+    reporter=$!
+    trap 'kill $reporter 2>/dev/null' RETURN
     if "$bin/cdp-learner" train --config "$config" "$@" --out "$dir" "${resume[@]}" --progress-every 60 >"$dir/table.txt" 2>"$dir/log.txt"; then
         mkdir -p docs/results/acceptance
         cp "$dir/eval.json" "docs/results/acceptance/$name.json"
@@ -194,7 +215,7 @@ run_one() {
     fi
 }
 export -f run_one
-export out bin
+export out bin progress_every
 
 # The runs CASES names, or every run of the suite.
 chosen() {
