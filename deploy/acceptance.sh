@@ -190,7 +190,8 @@ run_one() {
     [ -d "$dir/checkpoint" ] && resume=(--resume "$dir/checkpoint")
     echo "[acceptance] $name: starting${resume:+ ${resume[*]}} (log: $dir/log.txt)" >&2
     mkdir -p "$dir"
-    : >"$dir/log.txt"
+    # A resumed run's log goes on after the earlier legs'.
+    echo "[acceptance] $(date -u +%FT%TZ) starting${resume:+ ${resume[*]}}" >>"$dir/log.txt"
     # The newest progress line now and then (when it is new), until the run ends.
     (
         trap 'kill $nap 2>/dev/null; exit 0' TERM
@@ -205,7 +206,7 @@ run_one() {
     ) &
     reporter=$!
     trap 'kill $reporter 2>/dev/null' RETURN
-    if "$bin/cdp-learner" train --config "$config" "$@" --out "$dir" "${resume[@]}" --progress-every 60 >"$dir/table.txt" 2>"$dir/log.txt"; then
+    if "$bin/cdp-learner" train --config "$config" "$@" --out "$dir" "${resume[@]}" --progress-every 60 >"$dir/table.txt" 2>>"$dir/log.txt"; then
         mkdir -p docs/results/acceptance
         cp "$dir/eval.json" "docs/results/acceptance/$name.json"
         echo "[acceptance] $name: finished (docs/results/acceptance/$name.json)" >&2
