@@ -192,11 +192,12 @@ run_one() {
     mkdir -p "$dir"
     # A resumed run's log goes on after the earlier legs'.
     echo "[acceptance] $(date -u +%FT%TZ) starting${resume:+ ${resume[*]}}" >>"$dir/log.txt"
-    # The newest progress line now and then (when it is new), until the run ends.
+    # The newest progress line now and then (when it is new), until the run
+    # ends or this shell dies ($$: a Ctrl-C, which a background job ignores).
     (
         trap 'kill $nap 2>/dev/null; exit 0' TERM
         last=
-        while :; do
+        while kill -0 $$ 2>/dev/null; do
             sleep "$progress_every" & nap=$!
             wait $nap
             line=$(grep -o '[A-Za-z]*: env steps [0-9]*/[0-9]* ([0-9]*%)' "$dir/log.txt" | tail -n 1) || true

@@ -434,7 +434,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     }
     let password = net.password()?;
     // Started alone, the bridge may be the run's last process on this machine: then nothing else removes the run's files.
-    let _files = cdp_shared::ipc::RunFilesGuard(args.run_id.clone());
+    let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
     let beats = Arc::new(Beats::new());
     let mut redials = 0;
     loop {

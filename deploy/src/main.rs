@@ -82,8 +82,8 @@ enum Command {
     /// status of run RUN_ID and writes each message as it arrives (zstd
     /// chunks, flushed every runtime.record_flush_every seconds, so a killed
     /// recorder loses at most that much). Ends when the learner says stop,
-    /// or on SIGTERM / Ctrl-C, writing the file's summary; the run's last
-    /// process on this machine, it then removes the run's iceoryx2 files.
+    /// or on SIGTERM / Ctrl-C, writing the file's summary. Started alone, it
+    /// then removes the run's iceoryx2 files if it was the run's last process.
     Record {
         /// The run configuration (recorded whole as the log's metadata).
         #[arg(long)]
@@ -260,8 +260,8 @@ enum Command {
     /// Transitions, labels, status and events go to the hub; policy, control
     /// and queries come from it. Lossless under backpressure = "block";
     /// authenticated by network.user and the password; stops shortly after
-    /// the learner's stop, or on SIGTERM / Ctrl-C (the run's last process on
-    /// this machine, it then removes the run's iceoryx2 files).
+    /// the learner's stop, or on SIGTERM / Ctrl-C (started alone, it then
+    /// removes the run's iceoryx2 files if it was the run's last process here).
     Bridge {
         /// The run configuration (OUT/config.toml of `cdp run` / `cdp join`).
         #[arg(long)]

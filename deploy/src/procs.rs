@@ -142,6 +142,20 @@ pub(crate) fn describe(status: ExitStatus) -> String {
 /// be up before the first queries can expire.
 pub(crate) const HELPER_NICE: libc::c_int = 10;
 
+/// Set in every child's environment to the launcher's pid (`cdp run`,
+/// `join`, `replay`): a supervised process leaves the run's files to its
+/// launcher, which removes them once every child is reaped.
+const SUPERVISOR_ENV: &str = "CDP_SUPERVISOR_PID";
+
+/// For a process that may run alone (`cdp record`, `cdp bridge`): a guard
+/// that removes the run's iceoryx2 files when it ends as the run's last live
+/// process, or none under a launcher. A supervised one must not: between a
+/// child's exit and its restart, or before the others have made their nodes,
+/// it could find no live node and remove files the run goes on with.
+pub(crate) fn run_files_guard_if_alone(run_id: &str) -> Option<cdp_shared::ipc::RunFilesGuard> {
+    std::env::var_os(SUPERVISOR_ENV).is_none().then(|| cdp_shared::ipc::RunFilesGuard(run_id.to_string()))
+}
+
 /// Raise `pid`'s niceness by `by` (best effort: a failure is logged, the run goes on).
 fn lower_priority(pid: u32, by: libc::c_int) {
     // SAFETY: getpriority/setpriority(2) on a pid we just started; no memory is shared.
@@ -193,6 +207,7 @@ impl Proc {
         }
         let child = Command::new(binary(self.role.binary())?)
             .args(&args)
+            .env(SUPERVISOR_ENV, std::process::id().to_string())
             .stdin(Stdio::null())
             .stdout(if self.role == Role::Learner { Stdio::piped() } else { Stdio::null() })
             .stderr(log)
@@ -361,5 +376,22 @@ pub(crate) fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
             }
         }
         std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_process_no_launcher_started_holds_the_run_files_guard() {
+        // Nothing else in this test binary reads the variable.
+        let run = format!("guard-test-{}", std::process::id());
+        std::env::remove_var(SUPERVISOR_ENV);
+        assert!(run_files_guard_if_alone(&run).is_some());
+        std::env::set_var(SUPERVISOR_ENV, "1");
+        assert!(run_files_guard_if_alone(&run).is_none());
+        std::env::remove_var(SUPERVISOR_ENV);
+        assert!(!Path::new("/tmp/cdp_iox2").join(&run).exists(), "the alone guard left the run's folder");
     }
 }

@@ -56,21 +56,26 @@ pub fn run(args: &SweepArgs) -> Result<String> {
     Ok(table)
 }
 
-/// The reports named by `paths`, each with its path. A file is a report (an
-/// error if it is not JSON); a folder stands for its `*.json` and its
-/// subfolders' `eval.json` (a folder of reports such as
-/// docs/results/acceptance/, or of run folders such as runs/acceptance/), in
-/// name order, where JSON that is no run report (no `eval` object, e.g. a
-/// runtime.json) is passed over with a note on stderr.
+/// The reports named by `paths`, each with its path, each once (however
+/// many arguments name it). A file is a report (an error if it is not
+/// JSON); a folder stands for its `*.json` and its subfolders' `eval.json`
+/// (a folder of reports such as docs/results/acceptance/, or of run folders
+/// such as runs/acceptance/), in name order, where JSON that is no run report
+/// (no `eval` object, e.g. a runtime.json) is passed over and a folder with
+/// none (a run still going) is named on stderr. No report at all is an error.
 pub(crate) fn read_reports(paths: &[PathBuf]) -> Result<Vec<(PathBuf, Value)>> {
     let read = |path: &std::path::Path| -> Result<Value> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
     };
     let mut out = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    let mut first = |path: &std::path::Path| seen.insert(std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf()));
     for path in paths {
         if !path.is_dir() {
-            out.push((path.clone(), read(path)?));
+            if first(path) {
+                out.push((path.clone(), read(path)?));
+            }
             continue;
         }
         let mut found = Vec::new();
@@ -83,18 +88,22 @@ pub(crate) fn read_reports(paths: &[PathBuf]) -> Result<Vec<(PathBuf, Value)>> {
             }
         }
         found.sort();
-        let before = out.len();
+        let mut reports = 0;
         for file in found {
             let report = read(&file)?;
-            if report.get("eval").is_some_and(Value::is_object) {
-                out.push((file, report));
-            } else {
+            if !report.get("eval").is_some_and(Value::is_object) {
                 eprintln!("passed over {}: no `eval` object, not a run report", file.display());
+            } else if first(&file) {
+                out.push((file, report));
+                reports += 1;
             }
         }
-        if out.len() == before {
-            bail!("no run reports in {} (its *.json, its subfolders' eval.json)", path.display());
+        if reports == 0 {
+            eprintln!("no run reports in {} (its *.json, its subfolders' eval.json)", path.display());
         }
+    }
+    if out.is_empty() {
+        bail!("no run reports in {}", paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "));
     }
     Ok(out)
 }
@@ -333,7 +342,10 @@ mod tests {
         assert!(format!("{:#}", read_reports(&[dir.join("notes.txt")]).unwrap_err()).contains("is not JSON"));
         let empty = dir.join("run_b/checkpoint");
         std::fs::remove_file(empty.join("meta.json")).unwrap();
-        assert!(format!("{:#}", read_reports(&[empty]).unwrap_err()).contains("no run reports in"));
+        assert!(format!("{:#}", read_reports(&[empty.clone()]).unwrap_err()).contains("no run reports in"));
+        // A folder without reports beside one with them is passed over; a report named twice counts once.
+        let twice = read_reports(&[empty, dir.clone(), dir.join("a.json"), dir.join("run_b/../a.json")]).unwrap();
+        assert_eq!(twice.len(), 2);
         let _ = std::fs::remove_dir_all(&dir);
     }
 

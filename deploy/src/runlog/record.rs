@@ -8,8 +8,8 @@
 //!         every runtime.record_flush_every s: close the chunk (a kill loses at most this)
 //!         every runtime.status_every s: a recorder status (rates, bytes, gaps)
 //! end:    control says stop (then 1 s more for the last words), or SIGTERM/SIGINT:
-//!         drain, keep the last policy weights, write the summary; if no other
-//!         process of the run is left (started alone), remove the run's iceoryx2 files
+//!         drain, keep the last policy weights, write the summary; started
+//!         alone and the run's last process, remove the run's iceoryx2 files
 //! ```
 //!
 //! Transitions are never dropped by the recorder: with `backpressure = block`
@@ -92,7 +92,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let config = std::fs::read_to_string(&args.config).with_context(|| format!("reading {}", args.config.display()))?;
     let qos = rt.qos(0, 0);
     // Started alone, the recorder may be the run's last process: then nothing else removes the run's files.
-    let _files = cdp_shared::ipc::RunFilesGuard(args.run_id.clone());
+    let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
     let ipc = RunIpc::new(&args.run_id)?;
     let node = ipc.node("recorder")?;
     let transitions = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?;
