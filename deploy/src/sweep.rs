@@ -88,14 +88,19 @@ pub(crate) fn read_reports(paths: &[PathBuf]) -> Result<Vec<(PathBuf, Value)>> {
             }
         }
         found.sort();
+        // Reports of this folder, those read before (named twice) included.
         let mut reports = 0;
         for file in found {
+            if !first(&file) {
+                reports += 1;
+                continue;
+            }
             let report = read(&file)?;
-            if !report.get("eval").is_some_and(Value::is_object) {
-                eprintln!("passed over {}: no `eval` object, not a run report", file.display());
-            } else if first(&file) {
+            if report.get("eval").is_some_and(Value::is_object) {
                 out.push((file, report));
                 reports += 1;
+            } else {
+                eprintln!("passed over {}: no `eval` object, not a run report", file.display());
             }
         }
         if reports == 0 {
