@@ -40,7 +40,10 @@
 # progress line (phase, env steps, percent) goes to stderr; its whole log is
 # runs/acceptance/NAME/log.txt.
 #
-# JOBS runs go side by side (default 2), one libtorch thread each. Every run
+# JOBS runs go side by side (default 2), THREADS libtorch threads each
+# (default 1; e.g. JOBS=1 THREADS=2 gives one run both cores of a 2-core
+# machine: it finishes sooner, two side by side finish more in all). A run
+# may resume on another THREADS than it started with. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
 # skipped and an interrupted one resumes from its checkpoint, so the script
 # can be stopped and started again. Each finished run's report is also copied
@@ -53,6 +56,8 @@ which=${1:-all}
 jobs=${2:-2}
 seeds=${SEEDS:-0 1 2}
 progress_every=${PROGRESS_EVERY:-600}
+threads=${THREADS:-1}
+[[ $threads =~ ^[1-9][0-9]*$ ]] || { echo "acceptance.sh: THREADS='$threads' is not a whole number of libtorch threads above 0" >&2; exit 2; }
 [[ $progress_every =~ ^[1-9][0-9]*$ ]] || { echo "acceptance.sh: PROGRESS_EVERY='$progress_every' is not a whole number of seconds above 0" >&2; exit 2; }
 for s in $seeds; do
     case $s in 0|1|2) ;; *) echo "acceptance.sh: SEEDS holds '$s'; the seeds are 0, 1 and 2" >&2; exit 2 ;; esac
@@ -83,7 +88,7 @@ mkdir -p "$out"
 # One line per run: NAME CONFIG [--set KEY=VALUE ...]
 list() {
     local c=configs/nav2d.toml h=configs/half_cheetah.toml
-    local every="--set schedule.checkpoint_every=10000 --set threads=1"
+    local every="--set schedule.checkpoint_every=10000 --set threads=$threads"
     if [ "$which" = nav2d ] || [ "$which" = all ]; then
         for seed in $seeds; do
             for m in cdp edl; do

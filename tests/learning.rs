@@ -130,6 +130,12 @@ fn a_resumed_run_continues_exactly() {
     assert_eq!(serde_json::to_value(&whole.eval).unwrap(), serde_json::to_value(&resumed.eval).unwrap());
     assert_eq!(whole.progress, resumed.progress);
     assert_eq!(serde_json::to_value(&whole.events).unwrap(), serde_json::to_value(&resumed.events).unwrap(), "events survive the checkpoint");
+    // It may go on on another number of threads: the same schedule, counts and
+    // labels (its floats may round otherwise).
+    let mut threads = short_config();
+    threads.threads = if short_config().threads == 2 { 1 } else { 2 };
+    let moved = train(threads, &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }).unwrap();
+    assert_eq!((moved.progress.explore_steps, moved.progress.skill_steps, moved.progress.updates, moved.progress.labels_used), (whole.progress.explore_steps, whole.progress.skill_steps, whole.progress.updates, whole.progress.labels_used));
     // A checkpoint of another configuration is refused, naming the difference.
     let mut other = short_config();
     other.preference.beta = 0.5;

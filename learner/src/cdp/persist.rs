@@ -27,12 +27,20 @@ impl Learner {
         let (t, mut meta) = checkpoint::read(dir, self.device)?;
         let saved = meta["config"].as_str().with_context(|| format!("checkpoint {} has no configuration", dir.display()))?;
         let saved = RunConfig::from_toml(saved, "the checkpoint's configuration")?;
-        if saved != self.config {
+        // The thread count is how the run is executed, not what it learns: a
+        // run may go on on another number of threads (a freed core, another
+        // machine); its products then sum in another order, so it is no longer
+        // bit for bit the run that would have gone on as it was.
+        let same_threads = RunConfig { threads: self.config.threads, ..saved.clone() };
+        if same_threads != self.config {
             bail!(
                 "checkpoint {} was written by a run with another configuration:\n{}",
                 dir.display(),
                 crate::config::diff(&saved, &self.config)
             );
+        }
+        if saved.threads != self.config.threads {
+            tracing::info!(checkpoint = %dir.display(), before = saved.threads, now = self.config.threads, "resuming on another number of libtorch threads");
         }
         let ctx = || format!("restoring the checkpoint {}", dir.display());
         self.explore_sac.load_state("explore_sac", &t).with_context(ctx)?;

@@ -210,6 +210,7 @@ pub struct RunConfig {
     pub device: String,
     /// libtorch intra-op threads; 0: every core in process, and in a served
     /// run the cores the actors leave, from their measured CPU use (`threads`).
+    /// The one setting a run may resume from its checkpoint with changed.
     pub threads: i32,
     /// Precision of float32 matmuls on the CPU: auto, fp32 or bf16.
     #[serde(default)]
