@@ -134,13 +134,15 @@ fn a_resumed_run_continues_exactly() {
     // labels (its floats may round otherwise).
     let mut threads = short_config();
     threads.threads = if short_config().threads == 2 { 1 } else { 2 };
-    let moved = train(threads, &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }).unwrap();
+    let moved = train(threads.clone(), &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }).unwrap();
     assert_eq!((moved.progress.explore_steps, moved.progress.skill_steps, moved.progress.updates, moved.progress.labels_used), (whole.progress.explore_steps, whole.progress.skill_steps, whole.progress.updates, whole.progress.labels_used));
-    // A checkpoint of another configuration is refused, naming the difference.
-    let mut other = short_config();
+    // A checkpoint of another configuration is refused, naming the difference
+    // (and not the thread count, which may differ).
+    let mut other = threads.clone();
     other.preference.beta = 0.5;
     let err = run(other, &RunOptions { resume: Some(dir.join("checkpoint")), ..Default::default() }, |_, _| {}).unwrap_err();
-    assert!(format!("{err:#}").contains("preference.beta: 0.75 -> 0.5"), "{err:#}");
+    let msg = format!("{err:#}");
+    assert!(msg.contains("preference.beta: 0.75 -> 0.5") && !msg.contains("  threads:"), "{msg}");
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&whole_dir);
 }

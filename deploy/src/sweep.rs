@@ -69,11 +69,13 @@ pub(crate) fn read_reports(paths: &[PathBuf]) -> Result<Vec<(PathBuf, Value)>> {
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
     };
     let mut out = Vec::new();
-    let mut seen = std::collections::HashSet::new();
-    let mut first = |path: &std::path::Path| seen.insert(std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf()));
+    // Each file once, however often it is named: canonical path -> whether it is a run report.
+    let mut seen: std::collections::HashMap<PathBuf, bool> = std::collections::HashMap::new();
+    let key = |path: &std::path::Path| std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
     for path in paths {
         if !path.is_dir() {
-            if first(path) {
+            if let std::collections::hash_map::Entry::Vacant(slot) = seen.entry(key(path)) {
+                slot.insert(true);
                 out.push((path.clone(), read(path)?));
             }
             continue;
@@ -91,17 +93,21 @@ pub(crate) fn read_reports(paths: &[PathBuf]) -> Result<Vec<(PathBuf, Value)>> {
         // Reports of this folder, those read before (named twice) included.
         let mut reports = 0;
         for file in found {
-            if !first(&file) {
-                reports += 1;
-                continue;
-            }
-            let report = read(&file)?;
-            if report.get("eval").is_some_and(Value::is_object) {
-                out.push((file, report));
-                reports += 1;
-            } else {
-                eprintln!("passed over {}: no `eval` object, not a run report", file.display());
-            }
+            let is_report = match seen.get(&key(&file)) {
+                Some(&known) => known,
+                None => {
+                    let report = read(&file)?;
+                    let is_report = report.get("eval").is_some_and(Value::is_object);
+                    if is_report {
+                        out.push((file.clone(), report));
+                    } else {
+                        eprintln!("passed over {}: no `eval` object, not a run report", file.display());
+                    }
+                    seen.insert(key(&file), is_report);
+                    is_report
+                }
+            };
+            reports += usize::from(is_report);
         }
         if reports == 0 {
             eprintln!("no run reports in {} (its *.json, its subfolders' eval.json)", path.display());

@@ -34,9 +34,9 @@ impl Learner {
         let same_threads = RunConfig { threads: self.config.threads, ..saved.clone() };
         if same_threads != self.config {
             bail!(
-                "checkpoint {} was written by a run with another configuration:\n{}",
+                "checkpoint {} was written by a run with another configuration (the number of threads may differ; these may not):\n{}",
                 dir.display(),
-                crate::config::diff(&saved, &self.config)
+                crate::config::diff(&same_threads, &self.config)
             );
         }
         if saved.threads != self.config.threads {
