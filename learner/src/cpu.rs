@@ -36,6 +36,11 @@ pub fn has_bf16_matmul() -> bool {
     *FOUND.get_or_init(|| cpu_flags_bf16() && bf16_takes_effect())
 }
 
+/// The cores this process may run on (its CPU affinity), at least 1.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// The CPU's model name (`/proc/cpuinfo`), or "unknown".
 pub fn model_name() -> String {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();

@@ -27,6 +27,7 @@
 //! (early stopping; a teacher that never contradicts itself never meets it).
 
 use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
+pub use cdp_shared::wire::FitReport;
 use std::collections::HashMap;
 
 use anyhow::{ensure, Result};
@@ -125,38 +126,6 @@ impl PreferenceData {
         self.seg0.extend_from_slice(seg0);
         self.seg1.extend_from_slice(seg1);
         self.y0.push(y0);
-    }
-}
-
-/// What one round of fitting did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct FitReport {
-    pub labels: usize,
-    pub epochs: usize,
-    /// Mean over members of the training accuracy (equal labels excluded) in
-    /// the epoch whose weights were kept: the last one, or in a guarded fit
-    /// the one with the lowest held-out loss.
-    pub accuracy: f64,
-    /// The training loss (eq. 5) in that epoch.
-    pub loss: f64,
-    /// Whether this fit was guarded: labels held out, early stopping (the
-    /// labels had contradicted one another in this fit or an earlier one).
-    #[serde(default)]
-    pub guarded: bool,
-    /// Labels held out for early stopping (0 while unguarded, and in a guarded
-    /// fit on fewer than `1 / holdout` labels).
-    #[serde(default)]
-    pub held_out: usize,
-    /// The ensemble's loss (eq. 5) on the held-out labels, at the weights kept.
-    #[serde(default)]
-    pub held_out_loss: Option<f64>,
-}
-
-impl FitReport {
-    /// Whether this fit was guarded (reports written before `guarded` was
-    /// recorded tell it by the labels they held out).
-    pub fn guarded(&self) -> bool {
-        self.guarded || self.held_out > 0
     }
 }
 

@@ -177,7 +177,7 @@ mod tests {
     /// A process spinning on one core beside the learner takes a thread from it.
     #[test]
     fn a_busy_process_beside_takes_a_thread() {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let cores = crate::cpu::cores();
         if CpuTimes::now().is_none() || cores < 2 {
             panic!("this test needs /proc/stat and 2 cores or more ({cores} here)");
         }

@@ -30,7 +30,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cdp_shared::env::{EnvConfig, EnvSpec};
 use cdp_shared::region::RegionRule;
 use cdp_shared::runtime::ProcessSettings;
-use cdp_shared::wire::{BatchHeader, LogRecord, Phase, RegionSnapshot, RewardRound};
+use cdp_shared::wire::{BatchHeader, FitReport, LogRecord, Phase, RegionSnapshot, RewardRound};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -210,20 +210,24 @@ fn from_report(path: &Path) -> Result<Data> {
     for e in report["events"].as_array().into_iter().flatten() {
         match e["event"].as_str() {
             Some("queries_asked") => asked_at = e["at_step"].as_u64().unwrap_or(0),
-            Some("reward_fitted") => rounds.push(RewardRound {
-                round: e["round"].as_u64().unwrap_or(0) as usize,
-                at_step: asked_at,
-                labels_used: e["labels_used"].as_u64().unwrap_or(0) as usize,
-                accuracy: e["report"]["accuracy"].as_f64().unwrap_or(f64::NAN),
-                loss: e["report"]["loss"].as_f64().unwrap_or(f64::NAN),
-                epochs: e["report"]["epochs"].as_u64().unwrap_or(0) as usize,
-                region_states: e["region_states"].as_u64().unwrap_or(0) as usize,
-                region_fraction: e["region_fraction"].as_f64().unwrap_or(f64::NAN),
-                true_accuracy: e["true_accuracy"].as_f64(),
-                guarded: e["report"]["guarded"].as_bool().unwrap_or(false) || e["report"]["held_out"].as_u64().is_some_and(|n| n > 0),
-                held_out: e["report"]["held_out"].as_u64().unwrap_or(0) as usize,
-                held_out_loss: e["report"]["held_out_loss"].as_f64(),
-            }),
+            Some("reward_fitted") => {
+                let round = e["round"].as_u64().unwrap_or(0);
+                let fit: FitReport = serde_json::from_value(e["report"].clone()).with_context(|| format!("the report of reward round {round} in {}", path.display()))?;
+                rounds.push(RewardRound {
+                    round: round as usize,
+                    at_step: asked_at,
+                    labels_used: e["labels_used"].as_u64().unwrap_or(0) as usize,
+                    accuracy: fit.accuracy,
+                    loss: fit.loss,
+                    epochs: fit.epochs,
+                    region_states: e["region_states"].as_u64().unwrap_or(0) as usize,
+                    region_fraction: e["region_fraction"].as_f64().unwrap_or(f64::NAN),
+                    true_accuracy: e["true_accuracy"].as_f64(),
+                    guarded: fit.guarded(),
+                    held_out: fit.held_out,
+                    held_out_loss: fit.held_out_loss,
+                });
+            }
             _ => {}
         }
     }

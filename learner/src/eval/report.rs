@@ -45,8 +45,7 @@ pub struct Machine {
 impl Machine {
     /// This machine, training on `device` with bfloat16 matmuls on or off.
     pub fn here(device: tch::Device, bf16_matmul: bool) -> Self {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        Self { cpu: crate::cpu::model_name(), cores, device: format!("{device:?}"), bf16_matmul }
+        Self { cpu: crate::cpu::model_name(), cores: crate::cpu::cores(), device: format!("{device:?}"), bf16_matmul }
     }
 }
 

@@ -74,7 +74,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
     let rt = config.runtime.clone();
     // The actors share this machine: the learner takes the cores they leave,
     // measured from their CPU use (learner/src/threads.rs).
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cores = crate::cpu::cores();
     let mut threads = ThreadPlan::new(config.threads, cores);
     tracing::info!(threads = threads.threads(), cores, actors = rt.actors, configured = config.threads, "libtorch threads");
     config.schedule.num_envs = rt.actors * rt.envs_per_actor;

@@ -44,18 +44,47 @@ pub struct RewardRound {
     /// logs written before it existed).
     #[serde(default)]
     pub true_accuracy: Option<f64>,
-    /// Whether the fit was guarded: once the labels have contradicted one
-    /// another (in this fit or an earlier one), every fit holds labels out and
-    /// keeps the epoch with the lowest held-out loss (absent in logs written
-    /// before it was recorded: false).
+    /// The fit's [`FitReport::guarded`] (false in logs written before it was
+    /// recorded), [`FitReport::held_out`] and [`FitReport::held_out_loss`].
     #[serde(default)]
     pub guarded: bool,
-    /// Labels held out (0 unguarded, and in a guarded fit on too few labels to spare any).
     #[serde(default)]
     pub held_out: usize,
-    /// The ensemble's loss (eq. 5) on those labels at the weights kept.
     #[serde(default)]
     pub held_out_loss: Option<f64>,
+}
+
+/// What one fit of the reward model did (paper eq. 5), as the learner
+/// reports it and a run's report keeps it under `reward_fitted` events.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct FitReport {
+    pub labels: usize,
+    pub epochs: usize,
+    /// Mean over members of the training accuracy (equal labels excluded) in
+    /// the epoch whose weights were kept: the last one, or in a guarded fit
+    /// the one with the lowest held-out loss.
+    pub accuracy: f64,
+    /// The training loss (eq. 5) in that epoch.
+    pub loss: f64,
+    /// Whether this fit was guarded: labels held out, early stopping (the
+    /// labels had contradicted one another in this fit or an earlier one).
+    #[serde(default)]
+    pub guarded: bool,
+    /// Labels held out for early stopping (0 while unguarded, and in a guarded
+    /// fit on fewer than `1 / holdout` labels).
+    #[serde(default)]
+    pub held_out: usize,
+    /// The ensemble's loss (eq. 5) on the held-out labels, at the weights kept.
+    #[serde(default)]
+    pub held_out_loss: Option<f64>,
+}
+
+impl FitReport {
+    /// Whether this fit was guarded (reports written before `guarded` was
+    /// recorded tell it by the labels they held out).
+    pub fn guarded(&self) -> bool {
+        self.guarded || self.held_out > 0
+    }
 }
 
 /// One training of the skill discriminator (paper eq. 2).
