@@ -8,9 +8,15 @@
 #   exploration    cdp, smm_prior, smm exploration phases on Nav2D, seeds 0 1 2
 #   half_cheetah   cdp on run_back, beta 0.5, discriminator on the velocity prior,
 #                  the preferred latent f_psi, and the raw state (configs/half_cheetah.toml)
-#   generalise     cdp on Nav2D beyond the shipped config: both reward shapes, goals
-#                  (0.75, 0.75) and (-0.5, 0.5), beta 0.5 and 0.8, seeds 0 1 2 (every
-#                  case's seed 0 first); 50k exploration + 50k skill-learning steps
+#   generalise     cdp on Nav2D beyond the shipped config: 4 goals (the reward shape
+#                  alternating distance / gaussian), the true region the top 20% and
+#                  the top 10% of the room (the start outside it in every case),
+#                  each under both region rules: quantile over the room (beta 0.8,
+#                  0.9) and the paper's eq. 6, min-max over the buffer, at the beta
+#                  whose true region is the same (`cdp-learner region --beta-under`);
+#                  edl beside them (no preferences: each seed is rescored against
+#                  every case's region, `cdp-learner rescore`); seeds 0 1 2;
+#                  50k exploration + 50k skill-learning steps
 #   cheetah_tasks  cdp on HalfCheetah run and run_back with one config
 #                  (configs/half_cheetah.toml), seeds 0 1 2
 #   cheetah_long   cdp on run_back with each discriminator input (prior,
@@ -85,6 +91,40 @@ cp "$(bash deploy/bin-dir.sh)/cdp-learner" "$bin/"
 out=runs/acceptance
 mkdir -p "$out"
 
+# The generalisation study's cases, one per line: NAME RULE BETA TASK-OVERRIDES.
+# Each goal's region at the top 20% and 10% of the room, under the quantile
+# rule and under min-max at the beta that gives the same true region.
+gen_cases() {
+    local goal shape top q task b
+    for spec in "0.75,0.75 distance" "-0.5,0.8 gaussian" "0.0,-0.75 distance" "-0.8,-0.4 gaussian"; do
+        read -r goal shape <<<"$spec"
+        task="--set env.goal=[$goal] --set env.reward=$shape"
+        for top in 20 10; do
+            q=$(awk "BEGIN { print 1 - $top / 100 }")
+            # shellcheck disable=SC2086
+            b=$("$bin/cdp-learner" region --config configs/nav2d.toml $task --set preference.beta="$q" --beta-under min_max)
+            echo "quantile_${shape}_g${goal/,/_}_top${top} quantile $q $task"
+            echo "min_max_${shape}_g${goal/,/_}_top${top} min_max $b $task"
+        done
+    done
+}
+
+# Every case's rescored edl report of the generalisation study, from each
+# finished gen_edl_sN (the same skills, scored against the case's region).
+rescore_edl() {
+    local seed case rule beta task
+    for seed in $seeds; do
+        local edl="docs/results/acceptance/gen_edl_s$seed.json"
+        [ -f "$edl" ] || continue
+        gen_cases | while read -r case rule beta task; do
+            # shellcheck disable=SC2086
+            "$bin/cdp-learner" rescore "$edl" $task --set preference.region="$rule" --set preference.beta="$beta" \
+                --out "docs/results/acceptance/gen_edl_${case}_s$seed.json" >/dev/null
+        done
+        echo "[acceptance] gen_edl_s$seed: rescored against every case's region (docs/results/acceptance/gen_edl_*_s$seed.json)" >&2
+    done
+}
+
 # One line per run: NAME CONFIG [--set KEY=VALUE ...]
 list() {
     local c=configs/nav2d.toml h=configs/half_cheetah.toml
@@ -110,12 +150,9 @@ list() {
     fi
     if [ "$which" = generalise ] || [ "$which" = all ]; then
         for seed in $seeds; do
-            for shape in distance gaussian; do
-                for goal in "0.75,0.75" "-0.5,0.5"; do
-                    for beta in 0.5 0.8; do
-                        echo "gen_${shape}_g${goal/,/_}_b${beta}_s$seed $c $every --set seed=$seed --set schedule.skill_steps=50000 --set env.reward=$shape --set env.goal=[$goal] --set preference.beta=$beta"
-                    done
-                done
+            echo "gen_edl_s$seed $c $every --set seed=$seed --set schedule.skill_steps=50000 --set method=edl"
+            gen_cases | while read -r case rule beta task; do
+                echo "gen_${case}_s$seed $c $every --set seed=$seed --set schedule.skill_steps=50000 $task --set preference.region=$rule --set preference.beta=$beta$([ "$rule" = min_max ] && echo " --set preference.reference=buffer")"
             done
         done
     fi
@@ -239,5 +276,10 @@ chosen() {
     grep -E "^($(tr ' ' '|' <<<"$CASES" | sed 's/|*$//')) " <<<"$all"
 }
 runs=$(chosen)
-xargs -P "$jobs" -L 1 bash -c 'run_one "$@"' _ <<<"$runs"
+status=0
+xargs -P "$jobs" -L 1 bash -c 'run_one "$@"' _ <<<"$runs" || status=$?
+if [ "$which" = generalise ] || [ "$which" = all ]; then
+    rescore_edl
+fi
 "$bin/cdp-learner" report "$out"/*/eval.json
+exit $status

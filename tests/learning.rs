@@ -33,7 +33,9 @@ fn cdp_beats_edl(config: RunConfig, task: &str) {
     let cdp = summary.eval;
     let mut edl_config = config;
     edl_config.method = Method::Edl;
-    let edl = train(edl_config, &RunOptions::default()).unwrap().eval;
+    let edl_summary = train(edl_config, &RunOptions::default()).unwrap();
+    check_rescore(&edl_summary, &summary, task);
+    let edl = edl_summary.eval;
     let (c, e) = (cdp.nav2d.as_ref().unwrap(), edl.nav2d.as_ref().unwrap());
     println!("{task}: cdp: in_region {:.3}, F1 {:?}, distinct {}; edl: in_region {:.3}; true region {:.3}", c.in_region, c.region_f1, c.distinct_skills, e.in_region, c.true_region_fraction);
     assert!(c.in_region >= 0.5, "{task}: CDP skills should end in the preferred region: {:.3}", c.in_region);
@@ -41,6 +43,38 @@ fn cdp_beats_edl(config: RunConfig, task: &str) {
     assert!(c.region_f1.unwrap() >= 0.5, "{task}: S_hat should overlap the true region: {:?}", c.region_f1);
     assert!(c.distinct_skills >= 5, "{task}: skills should not collapse: {}", c.distinct_skills);
     assert!(cdp.explore_oracle_return > edl.explore_oracle_return, "{task}: guided exploration earns more oracle return");
+    // The null baselines on the same region: the start lies outside it, so a
+    // policy that never moves scores 0, and random actions rarely end there.
+    assert_eq!(c.start_in_region, Some(false), "{task}: the test's region must leave the start out");
+    let (still, random) = (c.null_still_in_region.unwrap(), c.null_random_in_region.unwrap());
+    assert!(still == 0.0 && random < 0.2, "{task}: standing still {still}, random {random}");
+    assert!(c.in_region >= random + 0.4, "{task}: CDP {:.3} should clear random actions {random:.3}", c.in_region);
+    let (cov, ideal, still_cov) = (c.coverage.unwrap(), c.coverage_ideal.unwrap(), c.null_still_coverage.unwrap());
+    assert!(cov > still_cov + 0.1 && cov <= 1.0 && ideal >= cov - 0.2, "{task}: coverage {cov:.3} (ideal {ideal:.3}, standing still {still_cov:.3})");
+    assert!(c.mean_distance_moved.unwrap() > 0.3 && c.distinct_in_region.unwrap() >= 3, "{task}: {c:?}");
+}
+
+/// `cdp-learner rescore`: EDL's report scored against its own task gives its
+/// own figures back; against another goal, the figures of that goal's region,
+/// the skills unchanged. A CDP report, or a change beyond the task, is refused.
+fn check_rescore(edl: &RunSummary, cdp: &RunSummary, task: &str) {
+    use cdp_learner::eval::rescore;
+    let same = rescore(edl, "edl", &[]).unwrap();
+    assert_eq!(same.eval.nav2d, edl.eval.nav2d, "{task}: a rescore on the same task changes nothing");
+    let moved = rescore(edl, "edl", &["env.goal=[-0.7, -0.7]".into(), "preference.region=\"min_max\"".into(), "preference.beta=0.6".into()]).unwrap();
+    let (a, b) = (edl.eval.nav2d.as_ref().unwrap(), moved.eval.nav2d.as_ref().unwrap());
+    assert_ne!(a.true_region_fraction, b.true_region_fraction, "{task}");
+    assert_eq!((a.skill_spread, a.distinct_skills), (b.skill_spread, b.distinct_skills), "{task}: the skills stay as they were");
+    assert!(moved.config.as_deref().unwrap().contains("-0.7") && moved.rescored_from.as_deref().unwrap().contains("env.goal"), "{task}");
+    let by_hand = edl.eval.per_skill.iter().flat_map(|s| s.finals.clone().unwrap()).filter(|p| {
+        let t = cdp_shared::env::Nav2dConfig { goal: [-0.7, -0.7], ..Default::default() }.task();
+        t.region(0.6, cdp_shared::region::RegionRule::MinMax).contains(p[0], p[1])
+    }).count() as f64 / (edl.eval.skills * edl.eval.episodes_per_skill) as f64;
+    assert!((b.in_region - by_hand).abs() < 1e-12, "{task}: {} vs {by_hand}", b.in_region);
+    let err = format!("{:#}", rescore(cdp, "cdp", &["preference.beta=0.5".into()]).unwrap_err());
+    assert!(err.contains("preferences"), "{err}");
+    let err = format!("{:#}", rescore(edl, "edl", &["seed=3".into()]).unwrap_err());
+    assert!(err.contains("only the task") && err.contains("seed"), "{err}");
 }
 
 /// The reward model against the truth after its last fit, each skill's drawn
@@ -56,10 +90,14 @@ fn check_report_of(summary: &RunSummary, dir: &std::path::Path, task: &str) {
     for s in &summary.eval.per_skill {
         let path = s.path.as_ref().unwrap();
         assert!(path.len() == 100 && path.iter().all(|p| p.len() == 2), "skill {}: {} steps", s.skill, path.len());
-        // Nav2D is deterministic from the origin: every episode of a skill is
-        // this one, so the path ends at the skill's final centroid.
-        let end = path.last().unwrap();
-        assert!((0..2).all(|j| (f64::from(end[j]) - s.final_centroid[j]).abs() < 0.01), "skill {}: its path ends at {end:?}, its episodes at {:?}", s.skill, s.final_centroid);
+        // The path is the skill's first episode: it ends at its first final
+        // state. The episodes start perturbed around the origin, each its own.
+        let (end, finals, starts) = (path.last().unwrap(), s.finals.as_ref().unwrap(), s.starts.as_ref().unwrap());
+        assert!((0..2).all(|j| (f64::from(end[j]) - finals[0][j]).abs() < 1e-3), "skill {}: its path ends at {end:?}, its first episode at {:?}", s.skill, finals[0]);
+        assert_eq!((finals.len(), starts.len()), (summary.eval.episodes_per_skill, summary.eval.episodes_per_skill));
+        assert!(starts.iter().all(|p| p[0].abs() <= 0.05 && p[1].abs() <= 0.05) && starts.windows(2).all(|w| w[0] != w[1]), "skill {}: starts {starts:?}", s.skill);
+        let (moved, sd) = s.distance_moved.unwrap();
+        assert!(moved >= 0.0 && sd >= 0.0, "skill {}: {moved} {sd}", s.skill);
     }
     let plots = dir.join("plots");
     let (ok, listed, stderr) = cdp_tests::run_bin("cdp", &["plot", dir.join("eval.json").to_str().unwrap(), "--out", plots.to_str().unwrap()]).unwrap();

@@ -112,9 +112,11 @@ impl Actor {
         e.t[i] = 0;
     }
 
-    /// A new phase: every env starts over (reseeded for evaluation).
+    /// A new phase: every env starts over (reseeded for evaluation, whose starts the env may perturb).
     fn enter(&mut self, control: &Control) -> Result<()> {
-        if control.phase == Phase::Evaluation {
+        let evaluation = control.phase == Phase::Evaluation;
+        self.envs.env.set_evaluation(evaluation);
+        if evaluation {
             self.envs.env.reseed(control.eval_seed ^ u64::from(self.id.actor).wrapping_mul(0x2545_F491_4F6C_DD1D));
         }
         self.envs.env.reset_all(&mut self.envs.obs).context("resetting the envs")?;

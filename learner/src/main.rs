@@ -13,6 +13,7 @@ use cdp_learner::config::RunConfig;
 use cdp_learner::device::{self, DeviceChoice};
 use cdp_learner::cdp::Phase;
 use cdp_learner::{eval, inproc};
+use cdp_shared::region::RegionRule;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -92,6 +93,40 @@ enum Command {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+    /// Score a finished Nav2D run's skills against another task's true region,
+    /// from its report alone.
+    ///
+    /// For runs that learned no preference (edl, smm): their skills do not
+    /// depend on the task, so one run is the baseline of every goal, reward
+    /// shape, beta and region rule of a study. Only those fields may change
+    /// (env.goal, env.reward, env.sigma, preference.beta, preference.region).
+    /// Writes a report like eval.json whose configuration carries the
+    /// changes and whose Nav2D figures (in_region, coverage, null baselines)
+    /// are scored against the new region; the old task's returns are dropped.
+    Rescore {
+        /// An eval.json of a Nav2D run without preferences.
+        report: PathBuf,
+        /// A task field to change, TOML value: --set env.goal=[-0.5,0.8] --set preference.beta=0.9.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Where to write the rescored report (JSON); its table goes to stdout.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Describe a Nav2D configuration's true preferred region: its share of
+    /// the room, whether the start lies in it (then a policy that never moves
+    /// is inside), how far from the start it begins and ends, and the beta
+    /// that gives the same region under the other rule.
+    Region {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Print only the beta that gives this region under RULE (quantile or
+        /// min_max), for scripts.
+        #[arg(long, value_name = "RULE")]
+        beta_under: Option<String>,
+    },
     /// Report the libtorch build, CUDA availability, and check a matmul on the device.
     Device {
         /// auto (GPU if available), cpu, cuda or cuda:N.
@@ -156,6 +191,40 @@ fn run() -> Result<()> {
                 runs.push((name, summary));
             }
             print!("{}", eval::comparison(&runs));
+        }
+        Command::Rescore { report, sets, out } => {
+            let source = report.display().to_string();
+            let text = std::fs::read_to_string(&report).with_context(|| format!("reading {source}"))?;
+            let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{source} is not an eval.json of cdp-learner train"))?;
+            let rescored = eval::rescore(&summary, &source, &sets)?;
+            let json = serde_json::to_string_pretty(&rescored)?;
+            std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
+            print!("{}", eval::table(&rescored.eval));
+        }
+        Command::Region { config, sets, beta_under } => {
+            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let cdp_shared::env::EnvConfig::Nav2d(nav) = &cfg.env else { anyhow::bail!("{} is not a Nav2D configuration: only Nav2D has a true region over a room", config.display()) };
+            let (beta, rule) = (cfg.preference.beta, cfg.preference.region);
+            let region = nav.task().region(beta, rule);
+            let other = match rule {
+                RegionRule::Quantile => RegionRule::MinMax,
+                RegionRule::MinMax => RegionRule::Quantile,
+            };
+            match beta_under {
+                Some(name) => {
+                    let r: RegionRule = serde_json::from_value(serde_json::Value::String(name.clone())).map_err(|_| anyhow::anyhow!("--beta-under {name}: the rules are quantile and min_max"))?;
+                    println!("{:.4}", region.beta_under(r));
+                }
+                None => {
+                    let (near, far) = eval::nav2d::reach(&region).unwrap_or((f64::NAN, f64::NAN));
+                    println!(
+                        "true region at beta {beta} ({rule:?}): {:.3} of the room; the start (0, 0) is {}; its cells lie {near:.2} to {far:.2} from the start; the same region under {other:?}: beta {:.4}",
+                        region.area_fraction(cdp_shared::env::nav2d::REGION_GRID),
+                        if region.contains(0.0, 0.0) { "INSIDE it (standing still scores in_region 1)" } else { "outside it" },
+                        region.beta_under(other)
+                    );
+                }
+            }
         }
         Command::Device { device } => {
             let report = device::report(device)?;

@@ -1,14 +1,20 @@
-//! Evaluation: deterministic rollouts of every skill and the metrics below.
+//! Evaluation: rollouts of every skill with its deterministic policy and the metrics below.
 //!
 //! Each skill z runs `eval_episodes` episodes with `a = tanh(mu(s, z))`, all
-//! in one batch of `K * eval_episodes` envs. Then, from those rollouts:
+//! in one batch of `K * eval_episodes` envs, in the env's evaluation mode
+//! (Nav2D's starts perturbed by `env.eval_start_noise`, so a skill's episodes
+//! differ). Then, from those rollouts:
 //!
-//! - Nav2D: `in_region` (fraction of final states in the true preferred region
-//!   at beta, read by the run's `preference.region` rule over the whole room:
-//!   `cdp_shared::env::Nav2dTask::region`), `skill_spread` (mean pairwise distance of the skills' final-state
-//!   centroids), `distinct_skills` (the most skills whose centroids are pairwise
-//!   more than 0.1 apart), region precision / recall / F1 of S_hat against the
-//!   true region on a 101 x 101 grid, and the true region's area fraction.
+//! - Nav2D (`nav2d.rs`): `in_region` (fraction of final states in the true
+//!   preferred region at beta, read by the run's `preference.region` rule over
+//!   the whole room: `cdp_shared::env::Nav2dTask::region`) beside what a
+//!   policy that never moves and a uniform-random one score on the same
+//!   region, whether the start lies in it, how much of it the skills cover,
+//!   the distinct skills inside it, each skill's distance moved;
+//!   `skill_spread` (mean pairwise distance of the skills' final-state
+//!   centroids), `distinct_skills` (the most skills whose centroids are
+//!   pairwise more than 0.1 apart), region precision / recall / F1 of S_hat
+//!   against the true region on a 101 x 101 grid, and the true region's area fraction.
 //! - HalfCheetah: per-skill mean x-velocity, `velocity_var` (variance across
 //!   skills of the per-step x-velocity, averaged over steps), the skills
 //!   moving backwards, forwards and in the task's direction (mean |v_x| of at
@@ -33,10 +39,13 @@ pub const STANDING: f64 = 0.05;
 /// HalfCheetah: mean x-velocities more than this apart are distinct speeds (m/s).
 pub const DISTINCT_SPEED: f64 = 0.3;
 
+pub mod nav2d;
 mod report;
+mod rescore;
 mod table;
 
 pub use report::*;
+pub use rescore::{rescore, TASK_FIELDS};
 pub use table::{comparison, table};
 
 /// The most of `speeds` that are pairwise more than `d` apart: in one
@@ -82,6 +91,8 @@ pub fn max_separated(c: &[Vec<f64>], d: f64) -> usize {
 pub struct EvalRollouts {
     pub episodes_per_skill: usize,
     pub episode_len: usize,
+    /// Observation each episode started from, `[n][obs_dim]`.
+    pub start_obs: Vec<f32>,
     /// Observation after each step, `[episode_len][n][obs_dim]`.
     pub next_obs: Vec<f32>,
     /// Full env state after each step, `[episode_len][n][state_dim]`.
@@ -105,7 +116,9 @@ pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts>
     let z: Vec<usize> = (0..n).map(|i| i / e).collect();
     let mut obs = vec![0.0; n * spec.obs_dim];
     let mut out = StepBatch::new(&spec, n);
+    env.set_evaluation(true);
     env.reset_all(&mut obs)?;
+    let start_obs = obs.clone();
     let mut visited: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.obs_dim);
     let mut states: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.state_dim);
     let mut rewards: Vec<f32> = Vec::with_capacity(spec.episode_len * n);
@@ -117,7 +130,7 @@ pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts>
         rewards.extend_from_slice(&out.reward);
         obs.copy_from_slice(&out.obs);
     }
-    Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, next_obs: visited, states, rewards })
+    Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, start_obs, next_obs: visited, states, rewards })
 }
 
 /// The metrics of `rollouts` under the learner's models.
@@ -128,6 +141,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     let n = k * e;
     ensure!(
         rollouts.episode_len == spec.episode_len
+            && rollouts.start_obs.len() == n * spec.obs_dim
             && rollouts.next_obs.len() == n * spec.episode_len * spec.obs_dim
             && rollouts.states.len() == n * spec.episode_len * spec.state_dim
             && rollouts.rewards.len() == n * spec.episode_len,
@@ -156,7 +170,19 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         let sd = spec.state_dim;
         let round = |v: f32| (v * 1000.0).round() / 1000.0;
         let path = (0..l).map(|t| config.env.drawn(&states[(t * n + s * e) * sd..(t * n + s * e + 1) * sd]).into_iter().map(round).collect()).collect();
-        per_skill.push(SkillEval { skill: s, final_centroid: centroid, discrim_acc: acc, in_region: None, mean_x_velocity: None, mean_return: Some(ret), target: None, path: Some(path) });
+        per_skill.push(SkillEval {
+            skill: s,
+            final_centroid: centroid,
+            discrim_acc: acc,
+            in_region: None,
+            mean_x_velocity: None,
+            mean_return: Some(ret),
+            target: None,
+            path: Some(path),
+            distance_moved: None,
+            starts: None,
+            finals: None,
+        });
         if let Some(t) = &targets {
             let w = t.len() / k;
             per_skill[s].target = Some(t[s * w..(s + 1) * w].to_vec());
@@ -168,31 +194,25 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     match &config.env {
         EnvConfig::Nav2d(c) => {
             let region = c.task().region(config.preference.beta, config.preference.region);
-            for s in per_skill.iter_mut() {
-                let inside = (s.skill * e..(s.skill + 1) * e).filter(|&i| region.contains(f64::from(last[i * d]), f64::from(last[i * d + 1]))).count();
-                s.in_region = Some(inside as f64 / e as f64);
+            let xy = |v: &[f32], i: usize| [f64::from(v[i * d]), f64::from(v[i * d + 1])];
+            let episodes = nav2d::Nav2dEpisodes {
+                skills: k,
+                episodes_per_skill: e,
+                starts: (0..n).map(|i| xy(&rollouts.start_obs, i)).collect(),
+                finals: (0..n).map(|i| xy(last, i)).collect(),
+            };
+            let random = nav2d::random_policy_finals(c, eval_seed(config))?;
+            let (mut metrics, skills) = nav2d::score(&episodes, &region, &random);
+            for (s, figures) in per_skill.iter_mut().zip(&skills) {
+                let rows = s.skill * e..(s.skill + 1) * e;
+                s.in_region = Some(figures.in_region);
+                s.distance_moved = Some(figures.distance_moved);
+                s.starts = Some(episodes.starts[rows.clone()].to_vec());
+                s.finals = Some(episodes.finals[rows].to_vec());
             }
-            let in_region = per_skill.iter().filter_map(|s| s.in_region).sum::<f64>() / k as f64;
-            let cents: Vec<Vec<f64>> = per_skill.iter().map(|s| s.final_centroid.clone()).collect();
-            let mut pair_sum = 0.0;
-            for i in 0..k {
-                for j in i + 1..k {
-                    pair_sum += cents[i].iter().zip(&cents[j]).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
-                }
-            }
-            let (p, r, f1) = region_scores(learner, &region, config.preference.beta);
-            let rank = reward_rank_correlation(learner, &c.task());
-            nav2d = Some(Nav2dMetrics {
-                in_region,
-                skill_spread: if k > 1 { pair_sum / (k * (k - 1) / 2) as f64 } else { 0.0 },
-                distinct_skills: max_separated(&cents, DISTINCT),
-                true_region_fraction: region.area_fraction(REGION_GRID),
-                region_precision: p,
-                region_recall: r,
-                region_f1: f1,
-                reward_rank_correlation: rank,
-                mean_distance_from_start: Some(cents.iter().map(|c| c.iter().map(|x| x * x).sum::<f64>().sqrt()).sum::<f64>() / k as f64),
-            });
+            (metrics.region_precision, metrics.region_recall, metrics.region_f1) = region_scores(learner, &region, config.preference.beta);
+            metrics.reward_rank_correlation = reward_rank_correlation(learner, &c.task());
+            nav2d = Some(metrics);
         }
         EnvConfig::HalfCheetah(c) => {
             let sd = spec.state_dim;
@@ -333,7 +353,7 @@ mod tests {
                 nav2d: None,
                 half_cheetah: None,
             };
-            (format!("{env}_{method}"), RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None, machine: None })
+            (format!("{env}_{method}"), RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None, machine: None, rescored_from: None })
         };
         let runs = [run("nav2d", "cdp", -50.0), run("nav2d", "cdp", -60.0), run("half_cheetah", "cdp", 80.0), run("nav2d", "smm", -140.0)];
         let text = comparison(&runs);

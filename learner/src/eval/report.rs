@@ -27,6 +27,10 @@ pub struct RunSummary {
     /// earlier steps elsewhere). Absent in reports of older versions.
     #[serde(default)]
     pub machine: Option<Machine>,
+    /// Set by `cdp-learner rescore`: the report this one was scored from
+    /// against another task, and the fields changed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rescored_from: Option<String>,
 }
 
 /// The machine a report comes from: what its speed and its float rounding depend on.
@@ -60,6 +64,7 @@ impl RunSummary {
             returns: TrainingReturns::of(learner),
             config: Some(learner.config().to_toml()),
             machine: Some(machine),
+            rescored_from: None,
         }
     }
 
@@ -119,6 +124,17 @@ pub struct SkillEval {
     /// [x, y], HalfCheetah [x-velocity]. Absent in reports of older versions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path: Option<Vec<Vec<f32>>>,
+    /// Nav2D: mean and sample sd over the skill's episodes of the distance
+    /// from the episode's start to its final state. Absent in older reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_moved: Option<(f64, f64)>,
+    /// Nav2D: the (x, y) each episode started from and ended at, in episode
+    /// order: what `cdp-learner rescore` scores against another region.
+    /// Absent in older reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub starts: Option<Vec<[f64; 2]>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub finals: Option<Vec<[f64; 2]>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -140,6 +156,36 @@ pub struct Nav2dMetrics {
     /// start (0, 0): how far the skills go (the paper's beta study). Absent in older reports.
     #[serde(default)]
     pub mean_distance_from_start: Option<f64>,
+    /// Whether the start (0, 0) lies in the true region: then a policy that
+    /// never moves scores in_region 1. The figures below are absent in older reports.
+    #[serde(default)]
+    pub start_in_region: Option<bool>,
+    /// in_region of a policy that does not move (its final states are the evaluation's starts).
+    #[serde(default)]
+    pub null_still_in_region: Option<f64>,
+    /// in_region of uniform-random actions over 1000 episodes from the same starts.
+    #[serde(default)]
+    pub null_random_in_region: Option<f64>,
+    /// Share of the true region's cells (51 x 51 grid over the room) within
+    /// 0.2 of some skill's final state.
+    #[serde(default)]
+    pub coverage: Option<f64>,
+    /// The same for K points placed greedily to cover the most of the region:
+    /// what K skills spread through it could reach.
+    #[serde(default)]
+    pub coverage_ideal: Option<f64>,
+    /// The coverage of a policy that does not move, and of K random episodes (averaged).
+    #[serde(default)]
+    pub null_still_coverage: Option<f64>,
+    #[serde(default)]
+    pub null_random_coverage: Option<f64>,
+    /// The most skills with their final centroid in the true region and
+    /// pairwise more than 0.1 apart.
+    #[serde(default)]
+    pub distinct_in_region: Option<usize>,
+    /// Mean over skills of the mean distance from an episode's start to its final state.
+    #[serde(default)]
+    pub mean_distance_moved: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

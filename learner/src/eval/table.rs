@@ -35,16 +35,34 @@ pub fn table(r: &EvalReport) -> String {
     }
     if let Some(n) = &r.nav2d {
         let inside = r.per_skill.iter().filter(|k| k.in_region == Some(1.0)).count();
+        let start = match n.start_in_region {
+            Some(true) => "the start lies INSIDE it, so standing still also scores 1",
+            Some(false) => "the start lies outside it",
+            None => "start not recorded",
+        };
         s += &format!(
-            "in_region {:.3}: {inside} of {} skills end in the true region, which covers {:.3} of the room \
-             (Nav2D's start, dynamics and evaluation policy are deterministic: a skill's episodes are identical)\n",
+            "in_region {:.3}: {inside} of {} skills end in the true region on every episode; the region covers {:.3} of the room, {start}\n",
             n.in_region, r.skills, n.true_region_fraction
         );
         s += &format!(
-            "skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}; mean distance from the start {}\n",
+            "null baselines' in_region: standing still {}, uniform-random actions {}\n",
+            opt(n.null_still_in_region),
+            opt(n.null_random_in_region)
+        );
+        s += &format!(
+            "coverage of the region {} (K points spread greedily: {}; standing still {}, random {}); distinct skills inside it {}\n",
+            opt(n.coverage),
+            opt(n.coverage_ideal),
+            opt(n.null_still_coverage),
+            opt(n.null_random_coverage),
+            n.distinct_in_region.map_or("-".to_string(), |v| v.to_string())
+        );
+        s += &format!(
+            "skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}; mean distance from the start {}; mean distance moved {}\n",
             n.skill_spread,
             n.distinct_skills,
-            opt(n.mean_distance_from_start)
+            opt(n.mean_distance_from_start),
+            opt(n.mean_distance_moved)
         );
         s += &format!(
             "region precision {} recall {} F1 {}; r_hat's rank correlation with the true reward over the room {}\n",

@@ -117,6 +117,11 @@ pub trait VecEnv: Send {
     /// Deterministic envs have nothing to reseed. A training loop reseeds at
     /// each checkpoint boundary, so a run resumed there continues exactly.
     fn reseed(&mut self, _seed: u64) {}
+    /// Whether the episodes from the next reset on are evaluation episodes
+    /// (`true`) or training ones. An env whose evaluation episodes start
+    /// elsewhere than its training ones (Nav2D's `eval_start_noise`) draws
+    /// those starts from its generator; the others ignore it.
+    fn set_evaluation(&mut self, _on: bool) {}
 }
 
 /// Which environment, with its settings: the `[env]` table of a run's config.
@@ -185,7 +190,11 @@ impl EnvConfig {
             return Err(EnvError::Config { env: self.name().into(), message: "num_envs must be at least 1".into() });
         }
         Ok(match self {
-            Self::Nav2d(c) => Box::new(Nav2d::new(c.clone(), num_envs)?),
+            Self::Nav2d(c) => {
+                let mut env = Nav2d::new(c.clone(), num_envs)?;
+                env.reseed(seed);
+                Box::new(env)
+            }
             Self::HalfCheetah(c) => Box::new(HalfCheetah::new(c.clone(), num_envs, seed)?),
         })
     }

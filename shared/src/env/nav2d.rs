@@ -7,7 +7,12 @@
 //! s' = clip(s + step_size * a, -1, 1)        step_size = 0.05
 //! ```
 //!
-//! Episodes last `episode_len` (100) steps and end by truncation only. The
+//! Episodes last `episode_len` (100) steps and end by truncation only.
+//! Evaluation episodes (after [`VecEnv::set_evaluation`]) start at a point
+//! drawn uniformly from `[-eval_start_noise, eval_start_noise]^2` (0.05, one
+//! full step, by default), so that a deterministic skill's episodes differ
+//! and its figures have a spread; training episodes always start at (0, 0).
+//! The
 //! true reward, seen only by the oracle teacher and the metrics, is
 //! `-||s' - g||` (`distance`) or `exp(-||s' - g||^2 / (2 sigma^2))`
 //! (`gaussian`), with goal g = (0.75, 0.75) by default. The *true preferred
@@ -15,6 +20,8 @@
 //! the whole room by the run's [`RegionRule`] (min-max, or the fraction of
 //! the room with a lower reward), exceeds beta ([`Nav2dTask::region`]).
 
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ensure, ConfigError};
@@ -50,11 +57,15 @@ pub struct Nav2dConfig {
     pub episode_len: usize,
     /// Distance moved by a full-scale action in one step. Default 0.05.
     pub step_size: f64,
+    /// Evaluation episodes start uniformly in [-eval_start_noise, eval_start_noise]^2
+    /// around (0, 0), so a skill's episodes differ (training ones start at (0, 0)).
+    /// 0 makes the evaluation deterministic: a skill's episodes are copies. Default 0.05.
+    pub eval_start_noise: f64,
 }
 
 impl Default for Nav2dConfig {
     fn default() -> Self {
-        Self { goal: [0.75, 0.75], reward: Nav2dRewardShape::Distance, sigma: 0.3, episode_len: 100, step_size: 0.05 }
+        Self { goal: [0.75, 0.75], reward: Nav2dRewardShape::Distance, sigma: 0.3, episode_len: 100, step_size: 0.05, eval_start_noise: 0.05 }
     }
 }
 
@@ -64,7 +75,13 @@ impl Nav2dConfig {
         ensure(self.goal.iter().all(|g| g.is_finite() && g.abs() <= ROOM), "env.goal", format!("{:?}", self.goal), "must lie inside the room [-1, 1]^2")?;
         ensure(self.sigma.is_finite() && self.sigma > 0.0, "env.sigma", self.sigma, "must be a positive number")?;
         ensure(self.episode_len >= 1, "env.episode_len", self.episode_len, "must be at least 1")?;
-        ensure(self.step_size.is_finite() && self.step_size > 0.0, "env.step_size", self.step_size, "must be a positive number")
+        ensure(self.step_size.is_finite() && self.step_size > 0.0, "env.step_size", self.step_size, "must be a positive number")?;
+        ensure(
+            self.eval_start_noise.is_finite() && (0.0..=0.5).contains(&self.eval_start_noise),
+            "env.eval_start_noise",
+            self.eval_start_noise,
+            "must lie in [0, 0.5] (a half-width around the start (0, 0))",
+        )
     }
 
     /// The oracle's task: goal and reward shape.
@@ -159,6 +176,24 @@ impl TrueRegion {
         self.task.reward(x, y) > self.threshold
     }
 
+    /// The beta at which `rule` gives this region again (the same threshold
+    /// on the true reward): how one target reads under the other rule.
+    pub fn beta_under(&self, rule: RegionRule) -> f64 {
+        match rule {
+            RegionRule::MinMax => {
+                let (lo, hi) = self.task.reward_range();
+                (self.threshold - lo) / (hi - lo)
+            }
+            RegionRule::Quantile => {
+                // The quantile rule's threshold is the grid's reward at rank
+                // floor(beta n): the rank of the first grid reward at or above this one.
+                let grid: Vec<f64> = Nav2dTask::grid(REGION_GRID).map(|(x, y)| self.task.reward(x, y)).collect();
+                let below = grid.iter().filter(|&&r| r < self.threshold).count();
+                (below as f64 + 0.5) / grid.len() as f64
+            }
+        }
+    }
+
     /// Fraction of the room (on the `n x n` grid) inside the region.
     pub fn area_fraction(&self, n: usize) -> f64 {
         let inside = Nav2dTask::grid(n).filter(|&(x, y)| self.contains(x, y)).count();
@@ -173,6 +208,10 @@ pub struct Nav2d {
     spec: EnvSpec,
     /// (x, y) of each env, row-major.
     pos: Vec<f64>,
+    /// Whether episodes are evaluation episodes (perturbed starts).
+    evaluation: bool,
+    /// Each env's generator of evaluation starts.
+    rng: Vec<StdRng>,
     /// Steps taken in the current episode of each env.
     t: Vec<usize>,
     clipped: Vec<f32>,
@@ -191,12 +230,22 @@ impl Nav2d {
             prior_index: None,
             obs_box: Some(vec![(-ROOM, ROOM); 2]),
         };
-        Ok(Self { task: config.task(), config, spec, pos: vec![0.0; 2 * num_envs], t: vec![0; num_envs], clipped: Vec::new() })
+        let rng = (0..num_envs).map(|i| StdRng::seed_from_u64(i as u64)).collect();
+        Ok(Self { task: config.task(), config, spec, pos: vec![0.0; 2 * num_envs], evaluation: false, rng, t: vec![0; num_envs], clipped: Vec::new() })
     }
 
-    /// The true reward and region of this room.
-    pub fn task(&self) -> Nav2dTask {
-        self.task
+    /// Where env `i`'s next episode starts: (0, 0), or in evaluation a draw around it.
+    fn start(&mut self, i: usize) -> [f64; 2] {
+        start(self.config.eval_start_noise, self.evaluation, &mut self.rng[i])
+    }
+}
+
+/// (0, 0), or with `evaluation` a uniform draw from `[-noise, noise]^2`.
+fn start(noise: f64, evaluation: bool, rng: &mut StdRng) -> [f64; 2] {
+    if evaluation && noise > 0.0 {
+        [rng.random_range(-noise..=noise), rng.random_range(-noise..=noise)]
+    } else {
+        [0.0, 0.0]
     }
 }
 
@@ -211,10 +260,24 @@ impl VecEnv for Nav2d {
 
     fn reset_all(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
         check_len(&self.spec, "obs", obs.len(), self.pos.len())?;
-        self.pos.fill(0.0);
+        for i in 0..self.num_envs() {
+            let s = self.start(i);
+            self.pos[2 * i..2 * i + 2].copy_from_slice(&s);
+            obs[2 * i] = s[0] as f32;
+            obs[2 * i + 1] = s[1] as f32;
+        }
         self.t.fill(0);
-        obs.fill(0.0);
         Ok(())
+    }
+
+    fn set_evaluation(&mut self, on: bool) {
+        self.evaluation = on;
+    }
+
+    fn reseed(&mut self, seed: u64) {
+        for (i, rng) in self.rng.iter_mut().enumerate() {
+            *rng = StdRng::seed_from_u64(seed.wrapping_add(i as u64));
+        }
     }
 
     fn step(&mut self, actions: &[f32], out: &mut StepBatch) -> Result<(), EnvError> {
@@ -235,11 +298,12 @@ impl VecEnv for Nav2d {
             self.t[i] += 1;
             out.truncated[i] = self.t[i] >= self.config.episode_len;
             if out.truncated[i] {
-                p.fill(0.0);
+                let s = start(self.config.eval_start_noise, self.evaluation, &mut self.rng[i]);
+                self.pos[2 * i..2 * i + 2].copy_from_slice(&s);
                 self.t[i] = 0;
             }
-            out.obs[2 * i] = p[0] as f32;
-            out.obs[2 * i + 1] = p[1] as f32;
+            out.obs[2 * i] = self.pos[2 * i] as f32;
+            out.obs[2 * i + 1] = self.pos[2 * i + 1] as f32;
         }
         Ok(())
     }
@@ -328,16 +392,63 @@ mod tests {
     }
 
     #[test]
+    fn a_region_reads_back_under_either_rule() {
+        for (goal, shape) in [([0.75, 0.75], Nav2dRewardShape::Distance), ([-0.8, -0.4], Nav2dRewardShape::Gaussian)] {
+            let task = Nav2dConfig { goal, reward: shape, ..Default::default() }.task();
+            for beta in [0.8, 0.9] {
+                let q = task.region(beta, RegionRule::Quantile);
+                let m = task.region(q.beta_under(RegionRule::MinMax), RegionRule::MinMax);
+                let same = Nav2dTask::grid(REGION_GRID).filter(|&(x, y)| q.contains(x, y) == m.contains(x, y)).count();
+                assert!(same as f64 >= 0.999 * (REGION_GRID * REGION_GRID) as f64, "{goal:?} {beta}: {same}");
+                assert!((q.beta_under(RegionRule::Quantile) - beta).abs() < 1e-3, "{}", q.beta_under(RegionRule::Quantile));
+                let back = task.region(m.beta_under(RegionRule::Quantile), RegionRule::Quantile);
+                assert!((back.area_fraction(REGION_GRID) - q.area_fraction(REGION_GRID)).abs() < 0.002);
+            }
+        }
+    }
+
+    #[test]
     fn bad_configs_are_named() {
         for (cfg, needle) in [
             (Nav2dConfig { goal: [1.5, 0.0], ..Default::default() }, "goal"),
             (Nav2dConfig { sigma: 0.0, ..Default::default() }, "sigma"),
             (Nav2dConfig { episode_len: 0, ..Default::default() }, "episode_len"),
             (Nav2dConfig { step_size: f64::NAN, ..Default::default() }, "step_size"),
+            (Nav2dConfig { eval_start_noise: -0.1, ..Default::default() }, "eval_start_noise"),
         ] {
             let err = Nav2d::new(cfg, 1).err().expect("invalid config accepted").to_string();
             assert!(err.contains(needle), "{err}");
         }
+    }
+
+    #[test]
+    fn evaluation_starts_are_perturbed_reproducibly_and_training_starts_are_not() {
+        let (mut env, mut out, mut obs) = room(Nav2dConfig { episode_len: 2, ..Default::default() }, 3);
+        env.reset_all(&mut obs).unwrap();
+        assert_eq!(obs, [0.0; 6], "training episodes start at the origin");
+        env.set_evaluation(true);
+        env.reseed(11);
+        env.reset_all(&mut obs).unwrap();
+        let first = obs.clone();
+        assert!(first.iter().all(|v| v.abs() <= 0.05) && first.iter().any(|&v| v != 0.0), "{first:?}");
+        assert_ne!(first[0..2], first[2..4], "each env draws its own start");
+        // The episode after a truncation starts at a new draw, also in evaluation.
+        env.step(&[0.0; 6], &mut out).unwrap();
+        assert_eq!(out.next_obs, first, "a zero action stays at the start");
+        env.step(&[0.0; 6], &mut out).unwrap();
+        assert!(out.truncated[0] && out.obs != first && out.obs.iter().all(|v| v.abs() <= 0.05));
+        // The same seed gives the same starts; training mode gives the origin again.
+        env.reseed(11);
+        env.reset_all(&mut obs).unwrap();
+        assert_eq!(obs, first);
+        env.set_evaluation(false);
+        env.reset_all(&mut obs).unwrap();
+        assert_eq!(obs, [0.0; 6]);
+        // No noise: evaluation starts at the origin too.
+        let (mut still, _, mut obs) = room(Nav2dConfig { eval_start_noise: 0.0, ..Default::default() }, 2);
+        still.set_evaluation(true);
+        still.reset_all(&mut obs).unwrap();
+        assert_eq!(obs, [0.0; 4]);
     }
 
     #[test]
