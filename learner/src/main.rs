@@ -206,6 +206,7 @@ fn run() -> Result<()> {
             let cdp_shared::env::EnvConfig::Nav2d(nav) = &cfg.env else { anyhow::bail!("{} is not a Nav2D configuration: only Nav2D has a true region over a room", config.display()) };
             let (beta, rule) = (cfg.preference.beta, cfg.preference.region);
             let region = nav.task().region(beta, rule);
+            let name = |r: RegionRule| serde_json::to_value(r).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
             let other = match rule {
                 RegionRule::Quantile => RegionRule::MinMax,
                 RegionRule::MinMax => RegionRule::Quantile,
@@ -217,10 +218,20 @@ fn run() -> Result<()> {
                 }
                 None => {
                     let (near, far) = eval::nav2d::reach(&region).unwrap_or((f64::NAN, f64::NAN));
+                    let seed = eval::eval_seed(&cfg);
+                    let share = |ps: &[[f64; 2]]| ps.iter().filter(|p| region.contains(p[0], p[1])).count() as f64 / ps.len() as f64;
+                    let random = eval::nav2d::random_policy_finals(nav, seed)?;
+                    let still = eval::nav2d::evaluation_starts(nav, seed)?;
                     println!(
-                        "true region at beta {beta} ({rule:?}): {:.3} of the room; the start (0, 0) is {}; its cells lie {near:.2} to {far:.2} from the start; the same region under {other:?}: beta {:.4}",
+                        "true region at beta {beta} ({}): {:.3} of the room; the start (0, 0) is {}; its cells lie {near:.2} to {far:.2} from the start; \
+                         in_region of a policy that never moves {:.3}, of uniform-random actions {:.3} ({} episodes from the evaluation's starts); the same region under {}: beta {:.4}",
+                        name(rule),
                         region.area_fraction(cdp_shared::env::nav2d::REGION_GRID),
                         if region.contains(0.0, 0.0) { "INSIDE it (standing still scores in_region 1)" } else { "outside it" },
+                        share(&still),
+                        share(&random),
+                        random.len(),
+                        name(other),
                         region.beta_under(other)
                     );
                 }

@@ -118,22 +118,38 @@ impl Cover {
     }
 }
 
+/// `NULL_EPISODES` evaluation envs seeded by `seed`, reset: the envs and their starts.
+fn null_envs(config: &Nav2dConfig, seed: u64) -> anyhow::Result<(Box<dyn cdp_shared::env::VecEnv>, Vec<f32>)> {
+    let mut env = EnvConfig::Nav2d(config.clone()).build(NULL_EPISODES, seed)?;
+    env.set_evaluation(true);
+    let mut obs = vec![0.0; NULL_EPISODES * 2];
+    env.reset_all(&mut obs)?;
+    Ok((env, obs))
+}
+
+fn points(flat: &[f32]) -> Vec<[f64; 2]> {
+    flat.chunks(2).map(|p| [f64::from(p[0]), f64::from(p[1])]).collect()
+}
+
+/// `NULL_EPISODES` evaluation starts (the env's `eval_start_noise`) seeded by
+/// `seed`: where a policy that never moves ends.
+pub fn evaluation_starts(config: &Nav2dConfig, seed: u64) -> anyhow::Result<Vec<[f64; 2]>> {
+    Ok(points(&null_envs(config, seed)?.1))
+}
+
 /// The final states of `NULL_EPISODES` uniform-random episodes from the
 /// evaluation's starts (the env's `eval_start_noise`), seeded by `seed`.
 pub fn random_policy_finals(config: &Nav2dConfig, seed: u64) -> anyhow::Result<Vec<[f64; 2]>> {
     let n = NULL_EPISODES;
-    let mut env = EnvConfig::Nav2d(config.clone()).build(n, seed)?;
-    env.set_evaluation(true);
+    let (mut env, _) = null_envs(config, seed)?;
     let spec = env.spec().clone();
-    let mut obs = vec![0.0; n * 2];
     let mut out = StepBatch::new(&spec, n);
-    env.reset_all(&mut obs)?;
     let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_0F_4A11);
     for _ in 0..spec.episode_len {
         let actions: Vec<f32> = (0..n * 2).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
         env.step(&actions, &mut out)?;
     }
-    Ok(out.next_obs.chunks(2).map(|p| [f64::from(p[0]), f64::from(p[1])]).collect())
+    Ok(points(&out.next_obs))
 }
 
 /// Every figure above for `episodes` against `region`, and per skill.
