@@ -30,11 +30,11 @@ fn cdp_beats_edl(config: RunConfig, task: &str) {
     let dir = scratch(&format!("cdp-beats-edl-{}", task.len()));
     let summary = train(config.clone(), &RunOptions { out_dir: Some(dir.clone()), ..Default::default() }).unwrap();
     check_report_of(&summary, &dir, task);
-    let cdp = summary.eval;
     let mut edl_config = config;
     edl_config.method = Method::Edl;
     let edl_summary = train(edl_config, &RunOptions::default()).unwrap();
     check_rescore(&edl_summary, &summary, task);
+    let cdp = summary.eval;
     let edl = edl_summary.eval;
     let (c, e) = (cdp.nav2d.as_ref().unwrap(), edl.nav2d.as_ref().unwrap());
     println!("{task}: cdp: in_region {:.3}, F1 {:?}, distinct {}; edl: in_region {:.3}; true region {:.3}", c.in_region, c.region_f1, c.distinct_skills, e.in_region, c.true_region_fraction);
@@ -116,13 +116,13 @@ fn cdp_concentrates_skills_in_the_preferred_region_and_edl_does_not() {
 }
 
 /// The same claim where no config ships: the gaussian reward around a goal
-/// at the left, and another beta.
+/// at the left, and another beta (the top 20% of the room: the start lies outside it).
 #[test]
 fn cdp_beats_edl_at_another_goal_reward_shape_and_beta() {
     let c = ci_config()
-        .with_overrides(&["env.reward=\"gaussian\"".into(), "env.goal=[-0.6, 0.4]".into(), "preference.beta=0.6".into()])
+        .with_overrides(&["env.reward=\"gaussian\"".into(), "env.goal=[-0.6, 0.4]".into(), "preference.beta=0.8".into()])
         .unwrap();
-    cdp_beats_edl(c, "gaussian at (-0.6, 0.4), beta 0.6");
+    cdp_beats_edl(c, "gaussian at (-0.6, 0.4), beta 0.8");
 }
 
 /// A shorter schedule for the exactness tests.

@@ -243,6 +243,29 @@ impl Mlp {
     pub fn params(&self) -> Vec<Tensor> {
         self.layers.iter().flat_map(|(w, b)| [w.shallow_clone(), b.shallow_clone()]).collect()
     }
+
+    /// Take inputs in new units and compute the same function: where the
+    /// network took `x_old`, it now takes `x_new` with `x_old = x_new * scale
+    /// + shift` (per input component), by `b += shift w`, `w = diag(scale) w`.
+    pub fn change_input_units(&self, scale: &Tensor, shift: &Tensor) {
+        let (w, b) = &self.layers[0];
+        tch::no_grad(|| {
+            let _ = b.shallow_clone().g_add_(&shift.unsqueeze(0).matmul(w).squeeze_dim(0));
+            let _ = w.shallow_clone().g_mul_(&scale.unsqueeze(1));
+        });
+    }
+
+    /// Give outputs in new units: where the network gave `y_old`, it now
+    /// gives `y_new = y_old * scale + shift` (per output component). Exact
+    /// for an identity output activation, which this requires.
+    pub fn change_output_units(&self, scale: &Tensor, shift: &Tensor) {
+        assert!(matches!(self.out, Activation::Identity), "output units change only through an identity output");
+        let (w, b) = self.layers.last().expect("at least one layer");
+        tch::no_grad(|| {
+            let _ = w.shallow_clone().g_mul_(&scale.unsqueeze(0));
+            let _ = b.shallow_clone().g_mul_(scale).g_add_(shift);
+        });
+    }
 }
 
 impl Layers for Mlp {

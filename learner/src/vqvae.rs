@@ -12,7 +12,11 @@
 //! Codes that no sample picked during a chunk of iterations are restarted at a
 //! random encoded sample of the current batch, so all K skills get a region
 //! (a standard VQ-VAE remedy for codebook collapse; set `restart_dead_codes =
-//! false` for the plain method). Weights persist across discovery rounds.
+//! false` for the plain method). Weights persist across discovery rounds; with
+//! `keep_units`, a round's new normalisation is taken as a change of units,
+//! under which the encoder's first and the decoder's last layer are
+//! re-expressed, so that a code still decodes to the same state when the
+//! round's training begins.
 
 use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
 use std::collections::HashMap;
@@ -46,11 +50,17 @@ pub struct VqVaeConfig {
     pub clamp: f64,
     /// Restart codes no sample used during the last 100 iterations.
     pub restart_dead_codes: bool,
+    /// At each round after the first, re-express the encoder's input and the
+    /// decoder's output in the units of the round's normalisation, so each
+    /// code decodes to the same state as at the end of the last round
+    /// (false: the weights persist in normalised coordinates whose units the
+    /// new statistics change, as in the reference code).
+    pub keep_units: bool,
 }
 
 impl Default for VqVaeConfig {
     fn default() -> Self {
-        Self { code_dim: 10, hidden: vec![32, 32], commitment: 0.3, lr: 1e-3, iterations: 1000, batch_size: 256, clamp: 5.0, restart_dead_codes: true }
+        Self { code_dim: 10, hidden: vec![32, 32], commitment: 0.3, lr: 1e-3, iterations: 1000, batch_size: 256, clamp: 5.0, restart_dead_codes: true, keep_units: false }
     }
 }
 
@@ -137,9 +147,23 @@ impl VqVae {
     pub fn fit(&mut self, data: &Tensor, rng: &mut impl Rng) -> Result<VqReport> {
         let n = data.size()[0];
         ensure!(n > 0, "no states to train the discriminator on");
+        let (mean, std) = tch::no_grad(|| (data.mean_dim(0, false, Kind::Float), data.std_dim(0, false, false) + 1e-6));
+        if self.initialised && self.config.keep_units {
+            // The weights persist across rounds, but this round's statistics
+            // change the units they work in: re-express the encoder's input
+            // and the decoder's output in the new units, so each state encodes
+            // and each code decodes to the same state as at the end of the
+            // last round (up to the clamp), and training continues from there
+            // instead of from codes moved by the change of units.
+            //   x_old = (x - m0) / s0 = x_new * s1 / s0 + (m1 - m0) / s0
+            //   y_new = (y_old * s0 + m0 - m1) / s1
+            let (m0, s0) = (&self.mean, &self.std);
+            self.enc.change_input_units(&(&std / s0), &((&mean - m0) / s0));
+            self.dec.change_output_units(&(s0 / &std), &((m0 - &mean) / &std));
+        }
         tch::no_grad(|| {
-            self.mean.copy_(&data.mean_dim(0, false, Kind::Float));
-            self.std.copy_(&(data.std_dim(0, false, false) + 1e-6));
+            self.mean.copy_(&mean);
+            self.std.copy_(&std);
         });
         let x_all = self.normalise(data);
         let device = data.device();
@@ -247,6 +271,35 @@ mod tests {
     /// Four well-separated clusters and eight codes: every cluster gets a
     /// skill, no skill straddles two clusters, every decoded centre sits in a
     /// cluster, and log q is highest for the skill a sample is classified as.
+    /// With keep_units, a round on data of other statistics changes the
+    /// units, not the discriminator: before its first step every code decodes to the same
+    /// state and every state gets the same skill as after the last round.
+    #[test]
+    fn a_new_rounds_normalisation_keeps_what_the_codes_decode_to() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<f32> = (0..1000).flat_map(|_| [rng.random_range(-1.0..1.0f32), rng.random_range(-0.5..0.5f32)]).collect();
+        let data = Tensor::from_slice(&pts).reshape([1000, 2]);
+        let mut vq = VqVae::new(2, 6, VqVaeConfig { iterations: 300, keep_units: true, ..Default::default() }, Device::Cpu, &mut rng);
+        vq.fit(&data, &mut rng).unwrap();
+        // States well inside the clamp of both normalisations below.
+        let inner = data.narrow(0, 0, 200) * 0.3;
+        let (centres, encoded) = (vq.centres(), vq.enc.forward(&vq.normalise(&inner)));
+        // The next round's data: a corner of the first, so its mean and std differ.
+        let corner = data.narrow(0, 0, 400) * 0.5 + 0.3;
+        vq.config.iterations = 0;
+        vq.fit(&corner, &mut rng).unwrap();
+        assert!(!vq.mean.allclose(&data.mean_dim(0, false, Kind::Float), 1e-2, 1e-2, false), "the statistics changed: {}", vq.mean);
+        assert!(vq.centres().allclose(&centres, 1e-4, 1e-4, false), "{} vs {}", vq.centres(), centres);
+        assert!(vq.enc.forward(&vq.normalise(&inner)).allclose(&encoded, 1e-4, 1e-4, false), "a state encodes elsewhere in the new units");
+        // Without keep_units the same round moves the codes.
+        let mut plain = VqVae::new(2, 6, VqVaeConfig { iterations: 300, ..Default::default() }, Device::Cpu, &mut ChaCha8Rng::seed_from_u64(3));
+        plain.fit(&data, &mut ChaCha8Rng::seed_from_u64(4)).unwrap();
+        let before = plain.centres();
+        plain.config.iterations = 0;
+        plain.fit(&corner, &mut rng).unwrap();
+        assert!(!plain.centres().allclose(&before, 1e-2, 1e-2, false));
+    }
+
     #[test]
     fn discovers_separated_clusters() {
         for seed in [5u64, 6, 7] {

@@ -30,7 +30,7 @@ pub fn rescore(summary: &RunSummary, source: &str, sets: &[String]) -> Result<Ru
     let new = old.with_overrides(sets)?;
     let changed = diff(&old, &new);
     for line in changed.lines() {
-        let field = line.split(':').next().unwrap_or(line);
+        let field = line.trim().split(':').next().unwrap_or(line).trim();
         ensure!(TASK_FIELDS.contains(&field), "rescore may change only the task ({}), not '{line}'", TASK_FIELDS.join(", "));
     }
     let EnvConfig::Nav2d(new_nav) = &new.env else { unreachable!("the env's name is not a task field") };
