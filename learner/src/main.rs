@@ -187,7 +187,9 @@ fn run() -> Result<()> {
             for f in &files {
                 let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
                 let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an eval.json of cdp-learner train", f.display()))?;
-                let name = f.parent().and_then(|p| p.file_name()).map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned());
+                // A run folder's eval.json is named by its folder, a copied report (NAME.json) by its file.
+                let named_by = if f.file_name().is_some_and(|n| n == "eval.json") { f.parent().and_then(|p| p.file_name()) } else { f.file_stem() };
+                let name = named_by.map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned());
                 runs.push((name, summary));
             }
             print!("{}", eval::comparison(&runs));

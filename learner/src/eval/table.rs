@@ -93,19 +93,22 @@ pub fn table(r: &EvalReport) -> String {
 pub fn comparison(runs: &[(String, RunSummary)]) -> String {
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     let mut s = format!(
-        "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}\n",
-        "run", "method", "env", "seed?", "in_region", "discrim", "distinct", "F1", "direction", "explore R"
+        "{:<28} {:>9} {:>13} {:>8} {:>9} {:>8} {:>13} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}\n",
+        "run", "method", "env", "seed?", "in_region", "start in", "still/random", "coverage", "discrim", "distinct", "F1", "direction", "explore R"
     );
     for (name, r) in runs {
         let e = &r.eval;
         let seed = name.rsplit_once("_s").and_then(|(_, s)| s.parse::<u64>().ok()).map_or("-".into(), |s| s.to_string());
         s += &format!(
-            "{:<28} {:>9} {:>13} {:>8} {:>9} {:>9.3} {:>9} {:>9} {:>10} {:>9.2}\n",
+            "{:<28} {:>9} {:>13} {:>8} {:>9} {:>8} {:>13} {:>9} {:>9.3} {:>9} {:>9} {:>10} {:>9.2}\n",
             name,
             e.method,
             e.env,
             seed,
             opt(e.nav2d.as_ref().map(|n| n.in_region)),
+            e.nav2d.as_ref().and_then(|n| n.start_in_region).map_or("-", |i| if i { "YES" } else { "no" }),
+            e.nav2d.as_ref().and_then(|n| Some(format!("{:.2}/{:.2}", n.null_still_in_region?, n.null_random_in_region?))).unwrap_or_else(|| "-".into()),
+            e.nav2d.as_ref().and_then(|n| Some(format!("{:.2}/{:.2}", n.coverage?, n.coverage_ideal?))).unwrap_or_else(|| "-".into()),
             e.discrim_acc,
             e.nav2d.as_ref().map(|n| n.distinct_skills).or(e.half_cheetah.as_ref().and_then(|c| c.distinct_speeds)).map_or("-".into(), |d| d.to_string()),
             opt(e.nav2d.as_ref().and_then(|n| n.region_f1)),
