@@ -205,8 +205,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
             let (mut metrics, skills) = nav2d::score(&episodes, &region, &random);
             for (s, figures) in per_skill.iter_mut().zip(&skills) {
                 let rows = s.skill * e..(s.skill + 1) * e;
-                s.in_region = Some(figures.in_region);
-                s.distance_moved = Some(figures.distance_moved);
+                s.take_nav2d(figures);
                 s.starts = Some(episodes.starts[rows.clone()].to_vec());
                 s.finals = Some(episodes.finals[rows].to_vec());
             }

@@ -137,6 +137,14 @@ pub struct SkillEval {
     pub finals: Option<Vec<[f64; 2]>>,
 }
 
+impl SkillEval {
+    /// This skill's Nav2D figures (in-region fraction, distance moved) from `figures`.
+    pub fn take_nav2d(&mut self, figures: &super::nav2d::Nav2dSkill) {
+        self.in_region = Some(figures.in_region);
+        self.distance_moved = Some(figures.distance_moved);
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Nav2dMetrics {
     pub in_region: f64,

@@ -35,6 +35,7 @@ pub fn rescore(summary: &RunSummary, source: &str, sets: &[String]) -> Result<Ru
     }
     let EnvConfig::Nav2d(new_nav) = &new.env else { unreachable!("the env's name is not a task field") };
     let (k, e) = (summary.eval.skills, summary.eval.episodes_per_skill);
+    ensure!(summary.eval.per_skill.len() == k, "{source}: {} skills recorded, not {k}", summary.eval.per_skill.len());
     let mut starts = Vec::with_capacity(k * e);
     let mut finals = Vec::with_capacity(k * e);
     for s in &summary.eval.per_skill {
@@ -43,7 +44,6 @@ pub fn rescore(summary: &RunSummary, source: &str, sets: &[String]) -> Result<Ru
         starts.extend_from_slice(a);
         finals.extend_from_slice(b);
     }
-    ensure!(summary.eval.per_skill.len() == k, "{source}: {} skills recorded, not {k}", summary.eval.per_skill.len());
     let episodes = Nav2dEpisodes { skills: k, episodes_per_skill: e, starts, finals };
     let region = new_nav.task().region(new.preference.beta, new.preference.region);
     let random = random_policy_finals(new_nav, eval_seed(&new))?;
@@ -53,7 +53,7 @@ pub fn rescore(summary: &RunSummary, source: &str, sets: &[String]) -> Result<Ru
     out.eval.eval_return = None;
     out.eval.explore_oracle_return = f64::NAN;
     for (s, figures) in out.eval.per_skill.iter_mut().zip(&skills) {
-        s.in_region = Some(figures.in_region);
+        s.take_nav2d(figures);
         s.mean_return = None;
     }
     out.config = Some(new.to_toml());
