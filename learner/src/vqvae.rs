@@ -2,12 +2,20 @@
 //!
 //! ```text
 //! x_n   = clamp((x - mean) / std, -5, 5)          dataset normalisation (stats of the round's data)
-//! z_e   = enc(x_n)                                 d -> 32 -> 32 -> code_dim
+//!         or clamp(((x - mean) / std) P, -5, 5)    with `project = n`: P [d, n] the round's top n
+//!                                                  principal axes, whitened (units of variance 1)
+//! z_e   = enc(x_n)                                 d (or n) -> 32 -> 32 -> code_dim
 //! k     = argmin_k || z_e - e_k ||^2               nearest of K codes
 //! z_q   = z_e + sg[e_k - z_e]                      straight-through estimator
 //! L     = || x_n - dec(z_q) ||^2 + || sg[z_e] - e_k ||^2 + beta || z_e - sg[e_k] ||^2     (eq. 2)
 //! log q(x | z) = -|| x_n - dec(e_z) ||^2          fixed-variance Gaussian decoder
 //! ```
+//!
+//! What the rewards (eq. 3, eq. 12 c) take of q is `reward`: log q(x|z) as
+//! above (the reference code), the same per unit of x_n (divided by its
+//! dimension), or the skill posterior log q(z|x) - log p(z) = log q(x|z) -
+//! log sum_z' q(x|z') + log K (uniform p(z)), which drops the part of log q
+//! that is the same for every skill.
 //!
 //! Codes that no sample picked during a chunk of iterations are restarted at a
 //! random encoded sample of the current batch, so all K skills get a region
@@ -56,11 +64,42 @@ pub struct VqVaeConfig {
     /// (false: the weights persist in normalised coordinates whose units the
     /// new statistics change, as in the reference code).
     pub keep_units: bool,
+    /// 0: the codes model the standardised input itself. n > 0: its top n
+    /// principal axes over each round's data, whitened: for a wide input
+    /// (f_psi's 256 units) whose variance a few directions hold.
+    pub project: i64,
+    /// What the rewards take of q: log_q, log_q_per_unit or log_posterior.
+    pub reward: QReward,
+}
+
+/// What the skill rewards (eq. 3, eq. 12 c) take of the discriminator.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QReward {
+    /// log q(x|z) = -|| x_n - dec(e_z) ||^2, summed over x_n's units.
+    #[default]
+    LogQ,
+    /// log q(x|z) divided by x_n's units.
+    LogQPerUnit,
+    /// log q(z|x) - log p(z): log q(x|z) - log sum_z' q(x|z') + log K.
+    LogPosterior,
 }
 
 impl Default for VqVaeConfig {
     fn default() -> Self {
-        Self { code_dim: 10, hidden: vec![32, 32], commitment: 0.3, lr: 1e-3, iterations: 1000, batch_size: 256, clamp: 5.0, restart_dead_codes: true, keep_units: false }
+        Self {
+            code_dim: 10,
+            hidden: vec![32, 32],
+            commitment: 0.3,
+            lr: 1e-3,
+            iterations: 1000,
+            batch_size: 256,
+            clamp: 5.0,
+            restart_dead_codes: true,
+            keep_units: false,
+            project: 0,
+            reward: QReward::LogQ,
+        }
     }
 }
 
@@ -71,6 +110,8 @@ impl VqVaeConfig {
         ensure_positive("discriminator.lr", self.lr)?;
         ensure(self.commitment >= 0.0 && self.commitment.is_finite(), "discriminator.commitment", self.commitment, "must be a non-negative number")?;
         ensure_positive("discriminator.clamp", self.clamp)?;
+        ensure(self.project >= 0, "discriminator.project", self.project, "must be 0 (no projection) or a number of principal axes")?;
+        ensure(!(self.keep_units && self.project > 0), "discriminator.keep_units", self.keep_units, "cannot be combined with discriminator.project (a new round's axes are not a change of units)")?;
         ensure(self.batch_size >= 1, "discriminator.batch_size", self.batch_size, "must be at least 1")
     }
 }
@@ -96,31 +137,79 @@ pub struct VqVae {
     codebook: Tensor,
     mean: Tensor,
     std: Tensor,
+    /// The whitened principal axes `[input_dim, project]` (with `project > 0`).
+    axes: Option<Tensor>,
     opt: Adam,
     initialised: bool,
 }
 
 impl VqVae {
     /// K = `codes` skills over inputs of `input_dim`.
-    pub fn new(input_dim: i64, codes: i64, config: VqVaeConfig, device: Device, rng: &mut impl Rng) -> Self {
+    pub fn new(input_dim: i64, codes: i64, config: VqVaeConfig, device: Device, rng: &mut impl Rng) -> Result<Self> {
+        ensure!(
+            config.project <= input_dim,
+            "discriminator.project = {} asks for more principal axes than the discriminator's input has units ({input_dim})",
+            config.project
+        );
         let vs = VarStore::new(device);
-        let enc_dims = [&[input_dim][..], &config.hidden, &[config.code_dim]].concat();
+        let units = if config.project > 0 { config.project } else { input_dim };
+        let enc_dims = [&[units][..], &config.hidden, &[config.code_dim]].concat();
         let dec_dims: Vec<i64> = enc_dims.iter().rev().copied().collect();
         let enc = Mlp::new(&(vs.root() / "enc"), &enc_dims, Activation::Relu, Activation::Identity, rng);
         let dec = Mlp::new(&(vs.root() / "dec"), &dec_dims, Activation::Relu, Activation::Identity, rng);
         let codebook = vs.root().var_copy("codebook", &crate::nn::gaussian(rng, &[codes, config.code_dim], device));
         let mean = vs.root().zeros_no_train("mean", &[input_dim]);
         let std = vs.root().ones_no_train("std", &[input_dim]);
+        let axes = (config.project > 0).then(|| vs.root().zeros_no_train("axes", &[input_dim, config.project]));
         let opt = Adam::new(&vs, config.lr);
-        Self { config, codes, vs, enc, dec, codebook, mean, std, opt, initialised: false }
+        Ok(Self { config, codes, vs, enc, dec, codebook, mean, std, axes, opt, initialised: false })
     }
 
     pub fn codes(&self) -> i64 {
         self.codes
     }
 
+    /// The units x_n has, the space log q is a distance in.
+    pub fn units(&self) -> i64 {
+        self.axes.as_ref().map_or(self.mean.size()[0], |a| a.size()[1])
+    }
+
+    fn standardise(&self, x: &Tensor) -> Tensor {
+        (x - &self.mean) / &self.std
+    }
+
     fn normalise(&self, x: &Tensor) -> Tensor {
-        ((x - &self.mean) / &self.std).clamp(-self.config.clamp, self.config.clamp)
+        let x = self.standardise(x);
+        let x = match &self.axes {
+            Some(axes) => x.matmul(axes),
+            None => x,
+        };
+        x.clamp(-self.config.clamp, self.config.clamp)
+    }
+
+    /// The round's top `project` principal axes of the standardised data
+    /// `[N, d]`, each scaled to give its component variance 1, and signed to
+    /// point the way the last round's axis did (so that weights carried over
+    /// from that round see the same directions, where the axes stay put).
+    fn fit_axes(&mut self, data: &Tensor) {
+        let Some(axes) = &mut self.axes else { return };
+        tch::no_grad(|| {
+            let x = (data - &self.mean) / &self.std;
+            let n = x.size()[0].max(2) as f64;
+            let cov = x.tr().matmul(&x) / (n - 1.0);
+            let (values, vectors) = cov.to_kind(Kind::Double).linalg_eigh("L"); // ascending
+            let p = axes.size()[1];
+            let d = values.size()[0];
+            let top = vectors.narrow(1, d - p, p).flip([1]).to_kind(Kind::Float);
+            let scale = values.narrow(0, d - p, p).flip([0]).clamp_min(1e-6).sqrt().reciprocal().to_kind(Kind::Float);
+            let mut new = top * scale.unsqueeze(0);
+            if self.initialised {
+                let sign = (&new * &*axes).sum_dim_intlist(0, true, Kind::Float).sign();
+                let sign = sign.where_self(&sign.ne(0.0), &sign.ones_like());
+                new *= sign;
+            }
+            axes.copy_(&new);
+        });
     }
 
     /// Index of the nearest code for each encoded row `[N, code_dim]`.
@@ -165,6 +254,7 @@ impl VqVae {
             self.mean.copy_(&mean);
             self.std.copy_(&std);
         });
+        self.fit_axes(data);
         let x_all = self.normalise(data);
         let device = data.device();
         let bs = self.config.batch_size as i64;
@@ -203,6 +293,19 @@ impl VqVae {
         Ok(VqReport { samples: n as usize, recon_loss: recon_sum / self.config.iterations.max(1) as f64, codes_used, restarts })
     }
 
+    /// What the rewards take of q (`reward`) for inputs `[N, d]` and skills
+    /// `[N]` (int64): `[N]`, no gradients.
+    pub fn reward(&self, x: &Tensor, z: &Tensor) -> Tensor {
+        match self.config.reward {
+            QReward::LogQ => self.log_q(x, z),
+            QReward::LogQPerUnit => self.log_q(x, z) / self.units() as f64,
+            QReward::LogPosterior => tch::no_grad(|| {
+                let all = self.log_q_all(x);
+                all.gather(1, &z.unsqueeze(1), false).squeeze_dim(1) - all.logsumexp([1], false) + (self.codes as f64).ln()
+            }),
+        }
+    }
+
     /// log q(x | z) for inputs `[N, d]` and skills `[N]` (int64): `[N]`, no gradients.
     pub fn log_q(&self, x: &Tensor, z: &Tensor) -> Tensor {
         tch::no_grad(|| {
@@ -224,9 +327,18 @@ impl VqVae {
         self.log_q_all(x).argmax(-1, false)
     }
 
-    /// The decoded centre dec(e_z) of every skill, in input units: `[K, d]`.
+    /// The decoded centre dec(e_z) of every skill, in input units: `[K, d]`
+    /// (with principal axes, the centre's place along them, back in input units).
     pub fn centres(&self) -> Tensor {
-        tch::no_grad(|| self.dec.forward(&self.codebook) * &self.std + &self.mean)
+        tch::no_grad(|| {
+            let decoded = self.dec.forward(&self.codebook);
+            let standardised = match &self.axes {
+                // Components c = x P back to the standardised input: c P^+.
+                Some(axes) => decoded.matmul(&axes.pinverse(1e-10)),
+                None => decoded,
+            };
+            standardised * &self.std + &self.mean
+        })
     }
 
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
@@ -279,7 +391,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let pts: Vec<f32> = (0..1000).flat_map(|_| [rng.random_range(-1.0..1.0f32), rng.random_range(-0.5..0.5f32)]).collect();
         let data = Tensor::from_slice(&pts).reshape([1000, 2]);
-        let mut vq = VqVae::new(2, 6, VqVaeConfig { iterations: 300, keep_units: true, ..Default::default() }, Device::Cpu, &mut rng);
+        let mut vq = VqVae::new(2, 6, VqVaeConfig { iterations: 300, keep_units: true, ..Default::default() }, Device::Cpu, &mut rng).unwrap();
         vq.fit(&data, &mut rng).unwrap();
         // States well inside the clamp of both normalisations below.
         let inner = data.narrow(0, 0, 200) * 0.3;
@@ -292,7 +404,7 @@ mod tests {
         assert!(vq.centres().allclose(&centres, 1e-4, 1e-4, false), "{} vs {}", vq.centres(), centres);
         assert!(vq.enc.forward(&vq.normalise(&inner)).allclose(&encoded, 1e-4, 1e-4, false), "a state encodes elsewhere in the new units");
         // Without keep_units the same round moves the codes.
-        let mut plain = VqVae::new(2, 6, VqVaeConfig { iterations: 300, ..Default::default() }, Device::Cpu, &mut ChaCha8Rng::seed_from_u64(3));
+        let mut plain = VqVae::new(2, 6, VqVaeConfig { iterations: 300, ..Default::default() }, Device::Cpu, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
         plain.fit(&data, &mut ChaCha8Rng::seed_from_u64(4)).unwrap();
         let before = plain.centres();
         plain.config.iterations = 0;
@@ -312,7 +424,7 @@ mod tests {
                 })
                 .collect();
             let data = Tensor::from_slice(&pts).reshape([2000, 2]);
-            let mut vq = VqVae::new(2, 8, VqVaeConfig::default(), Device::Cpu, &mut rng);
+            let mut vq = VqVae::new(2, 8, VqVaeConfig::default(), Device::Cpu, &mut rng).unwrap();
             let report = vq.fit(&data, &mut rng).unwrap();
             assert!(report.codes_used >= 4, "seed {seed}: {report:?}");
             let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();
@@ -335,5 +447,73 @@ mod tests {
             let best = vq.log_q_all(&data.narrow(0, 0, 8)).max_dim(-1, false).0;
             assert!(lq.allclose(&best, 1e-5, 1e-5, false));
         }
+    }
+
+    /// Four clusters in a plane of a 10-dimensional input, with a little
+    /// noise off it: on its top 2 whitened principal axes the codes find the
+    /// clusters, log q is a distance over 2 units, and the decoded centres,
+    /// mapped back, sit at the clusters in the input's own units.
+    #[test]
+    fn principal_axes_keep_the_clusters() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let plane = [[0.6f32, -0.2, 0.5, 0.1, 0.3, -0.4, 0.2, 0.1, 0.0, 0.2], [0.1, 0.5, -0.3, 0.4, -0.2, 0.1, 0.5, -0.3, 0.3, 0.0]];
+        let corners = [[-1.0f32, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]];
+        let embed = |a: f32, b: f32| -> Vec<f32> { (0..10).map(|j| a * plane[0][j] + b * plane[1][j]).collect() };
+        let pts: Vec<f32> = (0..2000)
+            .flat_map(|i| {
+                let c = corners[i % 4];
+                let (a, b) = (c[0] + rng.random_range(-0.1..0.1), c[1] + rng.random_range(-0.1..0.1));
+                embed(a, b).into_iter().map(|v| v + rng.random_range(-0.01..0.01)).collect::<Vec<_>>()
+            })
+            .collect();
+        let data = Tensor::from_slice(&pts).reshape([2000, 10]);
+        let config = VqVaeConfig { project: 2, ..Default::default() };
+        let mut vq = VqVae::new(10, 8, config, Device::Cpu, &mut rng).unwrap();
+        assert_eq!(vq.units(), 2);
+        let report = vq.fit(&data, &mut rng).unwrap();
+        assert!(report.codes_used >= 4, "{report:?}");
+        // The projected data are white: variance 1 along each axis.
+        let x = vq.normalise(&data);
+        let var: Vec<f64> = Vec::try_from(x.var_dim(0, true, false).to_kind(Kind::Double)).unwrap();
+        assert!(var.iter().all(|v| (v - 1.0).abs() < 0.05), "{var:?}");
+        let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();
+        let mut cluster_of_skill = [None; 8];
+        for (i, &l) in label.iter().enumerate() {
+            let seen = cluster_of_skill[l as usize].get_or_insert(i % 4);
+            assert_eq!(*seen, i % 4, "skill {l} straddles clusters");
+        }
+        let decoded: Vec<Vec<f32>> = Vec::try_from(vq.centres()).unwrap();
+        for (k, d) in decoded.iter().enumerate().filter(|(k, _)| cluster_of_skill[*k].is_some()) {
+            let c = corners[cluster_of_skill[k].unwrap()];
+            let err = embed(c[0], c[1]).iter().zip(d).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+            assert!(err < 0.3, "decoded centre of skill {k} is {err} from its cluster");
+        }
+        // A wider projection than the input, and one with keep_units, are refused.
+        assert!(VqVae::new(10, 8, VqVaeConfig { project: 11, ..Default::default() }, Device::Cpu, &mut rng).is_err());
+        assert!(VqVaeConfig { project: 2, keep_units: true, ..Default::default() }.validate().is_err());
+    }
+
+    /// The reward forms: per unit is log q over the units; the posterior is
+    /// log q(z|x) + log K, a distribution over z (its exp / K sums to 1).
+    #[test]
+    fn the_reward_forms_of_q() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let pts: Vec<f32> = (0..500).flat_map(|_| [rng.random_range(-1.0..1.0f32), rng.random_range(-1.0..1.0f32), rng.random_range(-1.0..1.0f32)]).collect();
+        let data = Tensor::from_slice(&pts).reshape([500, 3]);
+        let mut vq = VqVae::new(3, 5, VqVaeConfig { iterations: 200, ..Default::default() }, Device::Cpu, &mut rng).unwrap();
+        vq.fit(&data, &mut rng).unwrap();
+        let x = data.narrow(0, 0, 20);
+        let z = Tensor::from_slice(&(0..20).map(|i| i % 5).collect::<Vec<i64>>());
+        let log_q = vq.log_q(&x, &z);
+        assert!(vq.reward(&x, &z).equal(&log_q));
+        vq.config.reward = QReward::LogQPerUnit;
+        assert!(vq.reward(&x, &z).allclose(&(&log_q / 3.0), 1e-6, 1e-6, false));
+        vq.config.reward = QReward::LogPosterior;
+        let total = Tensor::zeros([20], (Kind::Float, Device::Cpu));
+        let total = (0..5).fold(total, |t, k| t + (vq.reward(&x, &Tensor::full([20], k, (Kind::Int64, Device::Cpu))) - 5f64.ln()).exp());
+        assert!(total.allclose(&Tensor::ones([20], (Kind::Float, Device::Cpu)), 1e-5, 1e-5, false), "{total}");
+        let all = vq.log_q_all(&x);
+        let by_hand = all.gather(1, &z.unsqueeze(1), false).squeeze_dim(1) - all.logsumexp([1], false) + 5f64.ln();
+        assert!(vq.reward(&x, &z).allclose(&by_hand, 1e-6, 1e-6, false));
     }
 }

@@ -260,7 +260,7 @@ impl Learner {
             explore_sac: Sac::new(obs + k, act, config.explore_sac.clone(), device, &mut init),
             skill_sac: Sac::new(obs + k, act, config.skill_sac.clone(), device, &mut init),
             density: Density::new(obs, k, &config.density, device, &mut init),
-            disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device, &mut init),
+            disc: VqVae::new(disc_dim, k, config.discriminator.clone(), device, &mut init)?,
             reward_model,
             reference_states,
             prefs: PreferenceData::default(),
@@ -367,6 +367,17 @@ impl Learner {
     /// Which skill each state `[N, obs_dim]` looks like to the discriminator.
     pub fn classify(&self, states: &Tensor) -> Tensor {
         self.disc.classify(&self.disc_input(states))
+    }
+
+    /// log q(s|z) of states `[N, obs_dim]` under every skill: `[N, K]`; none
+    /// before the discriminator is trained.
+    pub fn log_q_all(&self, states: &Tensor) -> Option<Tensor> {
+        self.st.disc_fitted.then(|| self.disc.log_q_all(&self.disc_input(states)))
+    }
+
+    /// Units of the space log q is a squared distance in.
+    pub fn disc_units(&self) -> i64 {
+        self.disc.units()
     }
 
     /// Each skill's decoded discriminator centre `[K, d]` in the units of the

@@ -33,14 +33,14 @@ impl Learner {
         self.rhat_rows.values(rows, |block| Ok(model.reward(&replay.next_obs_at(block, device))))
     }
 
-    /// log q(s'|z) at rows of the phase's buffer with each row's own z, from
+    /// log q(s'|z) (as `discriminator.reward` takes it) at rows of the phase's buffer with each row's own z, from
     /// the cache (rows not current are computed now, in blocks).
     fn logq_at(&mut self, rows: &[usize], skill: bool) -> Result<Vec<f32>> {
         let (input, prior, model, disc, device) = (self.config.discovery.input, self.spec.prior_index, &self.reward_model, &self.disc, self.device);
         let (replay, cache) = if skill { (&self.skill_replay, &mut self.skill_logq_rows) } else { (&self.replay, &mut self.logq_rows) };
         cache.values(rows, |block| {
             let x = disc_input_of(input, prior, model, &replay.next_obs_at(block, device));
-            Ok(disc.log_q(&x, &replay.skills_at(block, device)))
+            Ok(disc.reward(&x, &replay.skills_at(block, device)))
         })
     }
 
@@ -59,7 +59,7 @@ impl Learner {
     #[cfg(test)]
     pub(super) fn fresh_logq(&self, rows: &[usize], skill: bool) -> Result<Vec<f32>> {
         let replay = if skill { &self.skill_replay } else { &self.replay };
-        blocked(rows, |block| Ok(self.disc.log_q(&self.disc_input(&replay.next_obs_at(block, self.device)), &replay.skills_at(block, self.device))))
+        blocked(rows, |block| Ok(self.disc.reward(&self.disc_input(&replay.next_obs_at(block, self.device)), &replay.skills_at(block, self.device))))
     }
 
     /// r_hat(s') of rows, computed afresh in blocks, bypassing the cache (for tests).

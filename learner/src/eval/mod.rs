@@ -23,7 +23,9 @@
 //!   skills a person watching can tell apart by speed, where `discrim_acc`
 //!   also counts differences of posture).
 //! - Both: `discrim_acc`, the accuracy of argmax_z q(s|z) on the skills' final
-//!   states (and on every visited state, `discrim_acc_all_steps`).
+//!   states (and on every visited state, `discrim_acc_all_steps`), and
+//!   `skill_reward` (`skill_reward.rs`): how much of log q(s|z) on the
+//!   visited states is the same for every skill.
 
 use anyhow::{ensure, Context, Result};
 use cdp_shared::env::nav2d::{TrueRegion, REGION_GRID};
@@ -38,10 +40,15 @@ const DISTINCT: f64 = 0.1;
 pub const STANDING: f64 = 0.05;
 /// HalfCheetah: mean x-velocities more than this apart are distinct speeds (m/s).
 pub const DISTINCT_SPEED: f64 = 0.3;
+/// The most visited states the skill-reward figures are over (evenly strided).
+const SKILL_REWARD_STATES: usize = 20_000;
+/// States per discriminator pass of those figures (bounded memory: `[chunk, K, units]`).
+const SKILL_REWARD_CHUNK: usize = 2048;
 
 pub mod nav2d;
 mod report;
 mod rescore;
+pub mod skill_reward;
 mod table;
 
 pub use report::*;
@@ -159,6 +166,7 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
     let all_t = Tensor::from_slice(&visited).reshape([(l * n) as i64, d as i64]).to_device(learner.device());
     let all_z = z_t.repeat([l as i64]);
     let all_acc = learner.classify(&all_t).eq_tensor(&all_z).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    let skill_reward = skill_reward_figures(learner, &all_t, &z, n)?;
 
     let targets: Option<Vec<f64>> = learner.skill_targets().map(|t| Vec::try_from(t.to_device(Device::Cpu).to_kind(Kind::Double).flatten(0, -1))).transpose()?;
     let mut per_skill = Vec::with_capacity(k);
@@ -253,7 +261,26 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         per_skill,
         nav2d,
         half_cheetah,
+        skill_reward,
     })
+}
+
+/// The skill-reward figures over the visited states `[L * n, obs_dim]` (step
+/// by step, episode `i` with skill `z[i]`), at most [`SKILL_REWARD_STATES`]
+/// of them, evenly strided; none before a discriminator is trained.
+fn skill_reward_figures(learner: &Learner, visited: &Tensor, z: &[usize], n: usize) -> Result<Option<skill_reward::SkillRewardFigures>> {
+    let total = visited.size()[0] as usize;
+    let stride = total.div_ceil(SKILL_REWARD_STATES).max(1);
+    let rows: Vec<usize> = (0..total).step_by(stride).collect();
+    let mut log_q = Vec::with_capacity(rows.len());
+    for block in rows.chunks(SKILL_REWARD_CHUNK) {
+        let index = Tensor::from_slice(&block.iter().map(|&r| r as i64).collect::<Vec<_>>()).to_device(visited.device());
+        let Some(all) = learner.log_q_all(&visited.index_select(0, &index)) else { return Ok(None) };
+        let all: Vec<Vec<f64>> = Vec::try_from(all.to_device(Device::Cpu).to_kind(Kind::Double)).context("log q of the visited states")?;
+        log_q.extend(all);
+    }
+    let own: Vec<usize> = rows.iter().map(|&r| z[r % n]).collect();
+    Ok(skill_reward::figures(&log_q, &own, learner.disc_units() as usize))
 }
 
 /// Precision, recall and F1 of the estimated region against the true one on a 101 x 101 grid.
@@ -351,6 +378,7 @@ mod tests {
                 per_skill: Vec::new(),
                 nav2d: None,
                 half_cheetah: None,
+                skill_reward: None,
             };
             (format!("{env}_{method}"), RunSummary { eval, progress: Default::default(), events: Vec::new(), wall_seconds: 0.0, returns: Default::default(), config: None, machine: None, rescored_from: None })
         };

@@ -242,4 +242,8 @@ pub struct EvalReport {
     pub per_skill: Vec<SkillEval>,
     pub nav2d: Option<Nav2dMetrics>,
     pub half_cheetah: Option<CheetahMetrics>,
+    /// How much of log q(s|z) on the visited states every skill gets alike
+    /// (`skill_reward.rs`). Absent in reports of older versions.
+    #[serde(default)]
+    pub skill_reward: Option<super::skill_reward::SkillRewardFigures>,
 }
