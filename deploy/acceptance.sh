@@ -24,7 +24,9 @@
 #   beta_nav       the beta study on Nav2D: cdp at beta 0.25 0.5 0.75 0.9, the
 #                  default goal and reward, 50k + 50k steps, seeds 0 1 2
 #   beta_cheetah   the beta study on HalfCheetah run_back (velocity prior,
-#                  configs/half_cheetah.toml): beta 0.1 0.3 0.5 0.7 0.9, seeds 0 1 2
+#                  configs/half_cheetah.toml): beta 0.1 0.3 0.5 0.7 0.9 under the
+#                  paper's eq. 6 (min-max over the buffer) and under the
+#                  quantile rule, seeds 0 1 2
 #   plr_nav        Nav2D cdp with the preferred latent f_psi (eq. 13) as the
 #                  discriminator's input beside the raw state, 50k + 50k, seeds 0 1 2
 #   teachers       Nav2D cdp with each simulated teacher (stochastic, myopic,
@@ -181,8 +183,10 @@ list() {
     fi
     if [ "$which" = beta_cheetah ] || [ "$which" = all ]; then
         for seed in $seeds; do
-            for beta in 0.1 0.3 0.5 0.7 0.9; do
-                echo "beta_cheetah_b${beta}_s$seed $h $every --set seed=$seed --set env.task=run_back --set preference.beta=$beta"
+            for rule in min_max quantile; do
+                for beta in 0.1 0.3 0.5 0.7 0.9; do
+                    echo "beta_cheetah_${rule}_b${beta}_s$seed $h $every --set seed=$seed --set env.task=run_back --set preference.region=$rule --set preference.beta=$beta"
+                done
             done
         done
     fi

@@ -66,7 +66,7 @@ fn smoke_run_every_process_labels_flow_and_the_evaluation_has_metrics() {
     let total: u64 = shares.iter().sum();
     assert!(shares.iter().all(|&n| n * 6 >= total), "unfair intake {shares:?}: {rt}");
     assert!(rt["policy_version"].as_u64().unwrap() >= 2, "{rt}");
-    for zero in ["batches_lost", "batches_refused", "transitions_dropped"] {
+    for zero in ["batches_lost", "batches_refused", "transitions_dropped", "batches_duplicated", "batches_fenced"] {
         assert_eq!(rt[zero], 0, "{zero}: {rt}");
     }
     let eval = &Launched::json(&out, "eval.json").unwrap()["eval"];

@@ -111,8 +111,11 @@ impl Board {
             actor_rate,
             actor_cores
         );
-        if l.batches_lost + l.batches_refused + l.transitions_dropped > 0 {
-            s += &format!(" | lost {} refused {} dropped {}", l.batches_lost, l.batches_refused, l.transitions_dropped);
+        if l.batches_lost + l.batches_refused + l.transitions_dropped + l.batches_duplicated + l.batches_fenced > 0 {
+            s += &format!(
+                " | lost {} refused {} dropped {} duplicated {} fenced {}",
+                l.batches_lost, l.batches_refused, l.transitions_dropped, l.batches_duplicated, l.batches_fenced
+            );
         }
         if l.eval_needed > 0 && l.eval_episodes > 0 {
             s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);

@@ -151,7 +151,7 @@ pub fn print(r: &Report, with_config: bool) {
         println!();
         let n = |k: &str| l.get(k).map_or("-".to_string(), |v| v.to_string().trim_matches('"').to_string());
         println!(
-            "final learner status: phase {}, env steps {} + {}, updates {}, labels {}/{}, policy v{}, batches lost {} refused {}, done {}",
+            "final learner status: phase {}, env steps {} + {}, updates {}, labels {}/{}, policy v{}, batches lost {} refused {} duplicated {} fenced {}, done {}",
             n("phase"),
             n("explore_steps"),
             n("skill_steps"),
@@ -161,6 +161,8 @@ pub fn print(r: &Report, with_config: bool) {
             n("policy_version"),
             n("batches_lost"),
             n("batches_refused"),
+            n("batches_duplicated"),
+            n("batches_fenced"),
             n("done")
         );
     }

@@ -85,6 +85,12 @@ pub fn table(r: &EvalReport) -> String {
             c.mean_distance_covered.map_or("-".to_string(), |d| format!("{d:.1}"))
         );
     }
+    if let Some(q) = &r.skill_reward {
+        s += &format!(
+            "skill reward log q(s|z) over {} visited states, {} units: reconstruction {:.3} per unit; sd across skills {:.3}, across states {:.3}; {:.3} of its variation is the same for every skill\n",
+            q.states, q.units, q.recon_per_unit, q.spread_across_skills, q.spread_across_states, q.z_independent_share
+        );
+    }
     s
 }
 

@@ -5,7 +5,12 @@
 //! header   protocol, obs/act/state dims, skill count K    -> refused (reason)
 //! payload  length the header implies                      -> refused "length"
 //! rows     every t < episode_len, every z < K             -> refused "t" / "z"
+//! owner    an older incarnation of an actor id than the
+//!          newest seen (one superseded by a restart or a
+//!          takeover, still sending)                       -> counted fenced, ignored
 //! sequence gap in (actor, incarnation) seq numbers        -> counted lost, batch kept
+//!          a number seen before                           -> counted duplicated, ignored
+//!          a missing number arriving late                 -> no longer lost, batch kept
 //! phase    collected in another phase than the learner's  -> counted stale, ignored
 //! lag      learner's policy version - the batch's         -> mean and max in status
 //! ```
@@ -15,6 +20,11 @@
 //! One whose header passed (only its payload is wrong) and that is the next
 //! of its actor's sequence moves the sequence on, so it is not also counted
 //! lost. Each cause is logged once per actor, naming it; repeats are counted.
+//!
+//! So one actor id feeds the learner from one process at a time: once a
+//! batch of incarnation i of an id arrived, nothing of an incarnation below
+//! i is taken, however late it comes (a host cut off by a partition whose
+//! actors were started elsewhere meanwhile).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
@@ -26,7 +36,7 @@ use crate::replay::Transition;
 pub(super) enum Taken<'a> {
     /// Refused: nothing of it is used.
     Refused,
-    /// Of an earlier phase: ignored.
+    /// Of an earlier phase, an older incarnation or a number seen before: ignored.
     Stale,
     /// Its transitions, checked.
     Batch(Vec<Transition<'a>>),
@@ -40,8 +50,10 @@ pub(super) struct Intake {
     restart: bool,
     /// Policy versions above this one were chosen by this learner incarnation's weights.
     version_floor: u64,
-    /// Next expected sequence number per (actor, incarnation).
-    next_seq: HashMap<(u32, u32), u64>,
+    /// The sequence numbers seen per (actor, incarnation).
+    seqs: HashMap<(u32, u32), Sequence>,
+    /// The newest incarnation seen per actor id.
+    owner: HashMap<u32, u32>,
     /// Batches taken per (actor, incarnation).
     pub(super) taken: HashMap<(u32, u32), u64>,
     refused_by: BTreeMap<&'static str, u64>,
@@ -67,7 +79,8 @@ impl Intake {
             episode_len: episode_len as u32,
             restart,
             version_floor,
-            next_seq: HashMap::new(),
+            seqs: HashMap::new(),
+            owner: HashMap::new(),
             taken: HashMap::new(),
             refused_by: BTreeMap::new(),
             logged: HashSet::new(),
@@ -81,34 +94,37 @@ impl Intake {
     /// Check one batch `h` + `payload` received while the learner is in
     /// `phase` at policy `version`.
     pub(super) fn take<'a>(&mut self, h: &BatchHeader, payload: &'a [f32], phase: Phase, version: u64) -> Taken<'a> {
+        let key = (h.actor, h.incarnation);
         let trs = match self.check(h, payload) {
             Ok(trs) => trs,
             Err((reason, why)) => {
                 if h.check(self.shape).is_ok() {
-                    let expected = self.next_seq.entry((h.actor, h.incarnation)).or_insert(if self.restart { h.seq } else { 0 });
-                    if *expected == h.seq {
-                        *expected += 1;
-                    }
+                    // Its number is used up: not lost, and not new if it comes again.
+                    self.note_seq(key, h.seq);
                 }
                 self.status.batches_refused += 1;
                 *self.refused_by.entry(reason).or_insert(0) += 1;
                 self.status.batches_refused_by = self.refused_by.iter().map(|(r, n)| (r.to_string(), *n)).collect();
-                if self.logged.insert((h.actor, reason)) {
-                    tracing::error!(
-                        actor = h.actor,
-                        incarnation = h.incarnation,
-                        "refused a transition batch ({reason}): {why} (this actor's further batches refused for it are counted, not logged)"
-                    );
-                }
+                self.log_once(h, reason, || format!("refused a transition batch ({reason}): {why}"));
                 return Taken::Refused;
             }
         };
-        // Every actor incarnation counts from 0: a batch lost before its first one
-        // counts too (for a restarted learner, from the first batch it sees).
-        let expected = self.next_seq.entry((h.actor, h.incarnation)).or_insert(if self.restart { h.seq } else { 0 });
-        self.status.batches_lost += h.seq.saturating_sub(*expected);
-        *expected = h.seq + 1;
-        *self.taken.entry((h.actor, h.incarnation)).or_insert(0) += 1;
+        let newest = *self.owner.entry(h.actor).and_modify(|i| *i = (*i).max(h.incarnation)).or_insert(h.incarnation);
+        if h.incarnation < newest {
+            self.status.batches_fenced += 1;
+            self.log_once(h, "fenced", || {
+                format!("ignored a batch of incarnation {} of actor {}: incarnation {newest} of it runs now (the older one is still sending)", h.incarnation, h.actor)
+            });
+            return Taken::Stale;
+        }
+        if !self.note_seq(key, h.seq) {
+            self.status.batches_duplicated += 1;
+            self.log_once(h, "duplicated", || {
+                format!("ignored batch {} of actor {} incarnation {}: its number came before (a duplicate, or two processes sending as one actor)", h.seq, h.actor, h.incarnation)
+            });
+            return Taken::Stale;
+        }
+        *self.taken.entry(key).or_insert(0) += 1;
         if Phase::from_code(h.phase).ok() != Some(phase) {
             self.status.batches_stale += 1;
             return Taken::Stale;
@@ -121,6 +137,33 @@ impl Intake {
             self.status.policy_lag_max = self.status.policy_lag_max.max(lag);
         }
         Taken::Batch(trs)
+    }
+
+    /// The numbers seen of `key`, made at its first batch `seq`: every
+    /// incarnation counts from 0, so a batch lost before its first one counts
+    /// too (for a restarted learner, from the first batch it sees).
+    fn sequence(&mut self, key: (u32, u32), seq: u64) -> &mut Sequence {
+        let restart = self.restart;
+        self.seqs.entry(key).or_insert_with(|| Sequence::new(if restart { seq } else { 0 }))
+    }
+
+    /// Note batch number `seq` of `key` and count the numbers it skips as
+    /// lost (one that was counted lost and comes late, no longer); false for
+    /// a number seen before.
+    fn note_seq(&mut self, key: (u32, u32), seq: u64) -> bool {
+        match self.sequence(key, seq).mark(seq) {
+            Arrival::Next { skipped } => self.status.batches_lost += skipped,
+            Arrival::Late => self.status.batches_lost -= 1,
+            Arrival::Again => return false,
+        }
+        true
+    }
+
+    /// Log `what` once per actor and cause; repeats are only counted.
+    fn log_once(&mut self, h: &BatchHeader, cause: &'static str, what: impl FnOnce() -> String) {
+        if self.logged.insert((h.actor, cause)) {
+            tracing::error!(actor = h.actor, incarnation = h.incarnation, "{} (this actor's further batches of this kind are counted, not logged)", what());
+        }
     }
 
     /// The batch's transitions, or (reason, what is wrong).
@@ -142,6 +185,62 @@ impl Intake {
             trs.push(tr);
         }
         Ok(trs)
+    }
+}
+
+/// The sequence numbers of one (actor, incarnation) seen so far: the next
+/// one expected and the gaps before it (numbers not yet seen, counted lost).
+struct Sequence {
+    next: u64,
+    /// Gaps as start -> end (exclusive), at most [`GAPS_KEPT`] of them: a
+    /// number of an older gap than those, arriving, counts as seen before.
+    gaps: BTreeMap<u64, u64>,
+}
+
+/// Gaps a sequence remembers (a batch that arrives later than this many
+/// losses after it is taken as a duplicate, and stays counted lost).
+const GAPS_KEPT: usize = 1024;
+
+/// How a batch's number relates to those seen before.
+#[derive(Debug, PartialEq, Eq)]
+enum Arrival {
+    /// At or past the next expected, `skipped` numbers past it.
+    Next { skipped: u64 },
+    /// A number of a gap: counted lost before, here now.
+    Late,
+    /// A number seen before.
+    Again,
+}
+
+impl Sequence {
+    fn new(first: u64) -> Self {
+        Self { next: first, gaps: BTreeMap::new() }
+    }
+
+    fn mark(&mut self, seq: u64) -> Arrival {
+        if seq >= self.next {
+            let skipped = seq - self.next;
+            if skipped > 0 {
+                self.gaps.insert(self.next, seq);
+                if self.gaps.len() > GAPS_KEPT {
+                    self.gaps.pop_first();
+                }
+            }
+            self.next = seq + 1;
+            return Arrival::Next { skipped };
+        }
+        let Some((&start, &end)) = self.gaps.range(..=seq).next_back() else { return Arrival::Again };
+        if seq >= end {
+            return Arrival::Again;
+        }
+        self.gaps.remove(&start);
+        if start < seq {
+            self.gaps.insert(start, seq);
+        }
+        if seq + 1 < end {
+            self.gaps.insert(seq + 1, end);
+        }
+        Arrival::Late
     }
 }
 
@@ -194,6 +293,57 @@ mod tests {
         let (h, p) = batch(9, 5, 1);
         assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
         assert_eq!(i.status.batches_lost, 4);
+        // A refused number that comes again is not new.
+        let (h, p) = batch(2, 0, 0);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Stale));
+        assert_eq!((i.status.batches_duplicated, i.status.batches_lost), (1, 4));
+    }
+
+    /// Numbers arriving out of order, twice, and after a gap: each batch is
+    /// taken once, and only what never came counts lost.
+    #[test]
+    fn duplicates_are_dropped_and_late_batches_uncount_their_loss() {
+        let mut i = Intake::new(SHAPE, 100, false, 0);
+        let mut take = |i: &mut Intake, seq| matches!(i.take(&batch(seq, 1, 1).0, &batch(seq, 1, 1).1, Phase::Exploration, 0), Taken::Batch(_));
+        assert!(take(&mut i, 0));
+        assert!(take(&mut i, 4), "after a gap of 3");
+        assert_eq!(i.status.batches_lost, 3);
+        assert!(take(&mut i, 2), "late");
+        assert_eq!(i.status.batches_lost, 2);
+        assert!(!take(&mut i, 2), "2 again");
+        assert!(!take(&mut i, 4), "4 again");
+        assert!(!take(&mut i, 0), "0 again");
+        assert_eq!(i.status.batches_duplicated, 3);
+        assert!(take(&mut i, 1) && take(&mut i, 3) && take(&mut i, 5));
+        assert_eq!((i.status.batches_lost, i.taken[&(1, 0)]), (0, 6));
+        // The next expected number never moves back: 6 is still new.
+        assert!(take(&mut i, 6));
+        assert_eq!(i.status.batches_lost, 0);
+    }
+
+    /// Once an actor's incarnation 1 sent, its incarnation 0 is fenced off:
+    /// an old process still sending after its id was started elsewhere.
+    #[test]
+    fn an_older_incarnation_is_fenced_off() {
+        let mut i = Intake::new(SHAPE, 100, false, 0);
+        let of = |inc: u32, seq| {
+            let (h, p) = batch(seq, 1, 1);
+            (BatchHeader { incarnation: inc, ..h }, p)
+        };
+        let (h, p) = of(0, 0);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
+        let (h, p) = of(1, 0);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
+        for seq in 1..4 {
+            let (h, p) = of(0, seq);
+            assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Stale));
+        }
+        let (h, p) = of(1, 1);
+        assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
+        assert_eq!((i.status.batches_fenced, i.status.batches_lost, i.status.batches_duplicated), (3, 0, 0));
+        // Another actor id is not touched.
+        let (h, p) = of(0, 0);
+        assert!(matches!(i.take(&BatchHeader { actor: 2, ..h }, &p, Phase::Exploration, 0), Taken::Batch(_)));
     }
 
     #[test]

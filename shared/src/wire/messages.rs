@@ -74,8 +74,14 @@ pub struct LearnerStatus {
     /// over the run), the max over the run.
     pub policy_lag_mean: f64,
     pub policy_lag_max: u64,
-    /// Batches lost to drop_oldest (gaps in the actors' sequence numbers).
+    /// Batches lost to drop_oldest or a broken link (gaps in the actors'
+    /// sequence numbers, less those that came late).
     pub batches_lost: u64,
+    /// Batches whose sequence number came before (a re-send), ignored.
+    pub batches_duplicated: u64,
+    /// Batches of an older incarnation of an actor id than one already
+    /// heard (a process still sending after its id was started again), ignored.
+    pub batches_fenced: u64,
     /// Batches refused (another protocol version, other shapes or skill
     /// count, a payload of the wrong length, t or z out of range).
     pub batches_refused: u64,
