@@ -166,6 +166,15 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let lab_log = dir.join("labeler.txt");
     let mut labeler = hosts.spawn(2, &lab_log, &cdp, &[s(&["join", "--labeler"]), common("lab")].concat()).unwrap();
 
+    // A second join of actor 0, on the labeler's host, while the first runs it: refused, nothing started.
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2")).unwrap();
+    let twin_log = dir.join("twin.txt");
+    let mut twin = hosts.spawn(2, &twin_log, &cdp, &[s(&["join", "--actors", "0"]), common("twin")].concat()).unwrap();
+    assert!(!wait(&mut twin, Duration::from_secs(90), "the second join of actor 0", &twin_log).unwrap(), "a second join of actor 0 ran:\n{}", tail(&twin_log, 20));
+    let twin_text = std::fs::read_to_string(&twin_log).unwrap();
+    assert!(twin_text.contains("another host runs it"), "{}", tail(&twin_log, 20));
+    assert!(!dir.join("twin/logs/actor-0.log").exists(), "the refused join started its actor");
+
     let ok = wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap();
     assert!(ok, "the hub's run failed:\n{}", tail(&hub_log, 40));
     for (child, what, log) in [(&mut actors, "the actors' host", &act_log), (&mut labeler, "the labeler's host", &lab_log)] {
@@ -180,6 +189,7 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
         assert!(seen.iter().any(|&(a, _)| a == id), "no batch of remote actor {id} reached the learner: {rt}");
     }
     assert!(!seen.iter().any(|&(_, inc)| inc == 7), "the actor on a host without a bridge reached the learner: {rt}");
+    assert!(seen.iter().all(|&(_, inc)| inc == 0), "an actor ran as a second incarnation: {rt}");
     assert_eq!(rt["batches_lost"], 0, "block backpressure lost batches across hosts: {rt}");
     assert!(rt["labels_used"].as_u64().unwrap() > 0, "no answer of the remote labeler arrived: {rt}");
     // The hub's recorder logged the remote actors' transitions and the remote labeler's answers.
@@ -272,9 +282,9 @@ fn a_partition_heals_and_strangers_are_refused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A host that dies mid-run: the hub hears nothing from its actor for
-/// network.host_timeout + 15 s, runs that actor itself (its next
-/// incarnation), and the run completes.
+/// A host that dies mid-run: its actor's owner token is gone for
+/// network.host_timeout + 15 s, the hub takes the id over and runs that
+/// actor itself (its next incarnation), and the run completes.
 #[test]
 fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
     let dir = scratch("takeover");

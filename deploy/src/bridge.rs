@@ -120,6 +120,21 @@ impl Keys {
         format!("cdp/{}/v{}/{kind}/{}/{name}", self.run, self.version, side.name())
     }
 
+    /// The liveliness token of the owner of an actor id: `owner/<id>/<incarnation>/<host>`.
+    fn owner(&self, actor: u32, incarnation: u32, host: &str) -> String {
+        format!("cdp/{}/v{}/owner/{actor}/{incarnation}/{host}", self.run, self.version)
+    }
+
+    /// Every owner token of this run and version.
+    fn owners(&self) -> String {
+        format!("cdp/{}/v{}/owner/*/*/*", self.run, self.version)
+    }
+
+    /// The hub answers actor claims here (`owners.rs`).
+    fn claim(&self) -> String {
+        format!("cdp/{}/v{}/claim", self.run, self.version)
+    }
+
     /// The hub's beat: an empty message every [`BEAT`].
     fn beat(&self) -> String {
         format!("cdp/{}/v{}/beat", self.run, self.version)
@@ -138,6 +153,13 @@ fn parse_token(key: &str) -> Option<(&str, &str, &str, &str, &str)> {
         (Some("cdp"), Some(run), Some(v), Some(kind @ ("knock" | "host")), Some(side), Some(name), None) => Some((run, v, kind, side, name)),
         _ => None,
     }
+}
+
+/// An owner token's parts: (actor, incarnation, host).
+fn parse_owner(key: &str) -> Option<(u32, u32, &str)> {
+    let mut p = key.rsplitn(4, '/');
+    let (host, incarnation, actor) = (p.next()?, p.next()?.parse().ok()?, p.next()?.parse().ok()?);
+    p.next()?.ends_with("/owner").then_some((actor, incarnation, host))
 }
 
 /// The Zenoh session of one host: peer mode, no scouting (only the
@@ -212,6 +234,9 @@ fn says_stop(stream: Stream, bytes: &[u8]) -> bool {
 struct Out {
     stream: Stream,
     local: Outgoing,
+    /// A spoke's transitions: the actor ids this session may send, with the
+    /// incarnation each was granted (an actor restarted here runs above it).
+    owned: Option<Arc<BTreeMap<u32, u32>>>,
     remote: zenoh::pubsub::Publisher<'static>,
     /// The newest message, for hosts that join later (policy, control).
     newest: Option<Vec<u8>>,
@@ -239,7 +264,17 @@ impl Out {
         let mut n = 0;
         while n < TURN {
             let bytes = match &self.local {
-                Outgoing::Batches(s) => s.receive().map_err(iox)?.map(|m| m.user_header().record(m.payload())),
+                Outgoing::Batches(s) => match s.receive().map_err(iox)? {
+                    Some(m) if !self.owned.as_ref().is_none_or(|o| o.get(&m.user_header().actor).is_some_and(|&i| m.user_header().incarnation >= i)) => {
+                        let h = m.user_header();
+                        if shared.unowned.fetch_add(1, Ordering::Relaxed) == 0 {
+                            tracing::error!(actor = h.actor, incarnation = h.incarnation, "a transition batch of an actor id this host does not hold: not carried (this and every further one counted in the bridge status)");
+                        }
+                        n += 1;
+                        continue;
+                    }
+                    m => m.map(|m| m.user_header().record(m.payload())),
+                },
                 Outgoing::Policy(s) => s.receive().map_err(iox)?.map(|m| m.user_header().record(m.payload())),
                 Outgoing::Messages(s) => s.receive().map_err(iox)?.map(|m| m.payload().to_vec()),
             };
@@ -332,6 +367,8 @@ struct Shared {
     hub_away: AtomicBool,
     /// Messages carried, per stream (in `Stream::ALL` order).
     moved: [AtomicU64; 7],
+    /// Transition batches not carried: their actor id is not this host's.
+    unowned: AtomicU64,
     /// The first error of a thread after start-up.
     failure: Mutex<Option<anyhow::Error>>,
 }
@@ -359,7 +396,17 @@ impl Shared {
 
 /// One stream's thread: open its local end and its Zenoh end, say ready,
 /// then carry messages until the main loop ends.
-fn carry(stream: Stream, side: Side, keys: &Keys, qos: Qos, session: &zenoh::Session, shared: &Shared, ready: &std::sync::mpsc::Sender<Result<()>>) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn carry(
+    stream: Stream,
+    side: Side,
+    keys: &Keys,
+    qos: Qos,
+    session: &zenoh::Session,
+    shared: &Shared,
+    owned: Option<Arc<BTreeMap<u32, u32>>>,
+    ready: &std::sync::mpsc::Sender<Result<()>>,
+) -> Result<()> {
     let ipc = RunIpc::new(&keys.run)?;
     let node = ipc.node(&format!("bridge-{}-{}", side.name(), stream.name()))?;
     let key = keys.stream(stream);
@@ -377,7 +424,8 @@ fn carry(stream: Stream, side: Side, keys: &Keys, qos: Qos, session: &zenoh::Ses
             CongestionControl::Block
         };
         let remote = session.declare_publisher(key.clone()).congestion_control(congestion).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-        let mut out = Out { stream, local, remote, newest: None, repeats_seen: 0 };
+        let owned = if stream == Stream::Transitions { owned } else { None };
+        let mut out = Out { stream, local, owned, remote, newest: None, repeats_seen: 0 };
         Box::new(move || if shared.hub_away.load(Ordering::SeqCst) { Ok(0) } else { out.pump(shared) })
     } else {
         let local = match stream {
@@ -410,6 +458,10 @@ pub struct BridgeArgs {
     /// The protocol version it speaks: PROTOCOL_VERSION, except where a test
     /// plays a peer of another version.
     pub protocol: u32,
+    /// A spoke: the actor ids its host runs, claimed from the hub before any starts.
+    pub actors: Vec<u32>,
+    /// A spoke: where to write the incarnation granted to each (JSON, for `cdp join`).
+    pub grants: Option<PathBuf>,
 }
 
 /// This machine's host name and the launcher's pid (for the logs of the
@@ -436,11 +488,19 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     // Started alone, the bridge may be the run's last process on this machine: then nothing else removes the run's files.
     let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
     let beats = Arc::new(Beats::new());
+    // The hub's book of actor owners outlives its sessions.
+    let grace = Duration::from_secs_f64(net.host_timeout + crate::owners::TAKEOVER_SLACK_S);
+    let book = Arc::new(Mutex::new(crate::owners::OwnerBook::new(&args.host, grace)));
     let mut redials = 0;
     loop {
-        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, redials)? {
-            SessionEnd::Stopped => return Ok(()),
-            SessionEnd::Redial => redials += 1,
+        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, &book, redials) {
+            Ok(SessionEnd::Stopped) => return Ok(()),
+            Ok(SessionEnd::Redial) => redials += 1,
+            Err(e) if e.is::<OwnedElsewhere>() => {
+                tracing::error!("{e:#}");
+                std::process::exit(OWNED_ELSEWHERE);
+            }
+            Err(e) => return Err(e),
         }
     }
 }
@@ -506,7 +566,15 @@ enum SessionEnd {
 /// thread per stream, then watch the hosts until the run ends, a stop signal
 /// comes, or (a spoke) the link goes quiet and must be redialled.
 /// `redials`: the sessions this bridge opened before this one.
-fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, password: Option<&str>, beats: &Arc<Beats>, redials: u32) -> Result<SessionEnd> {
+fn bridge_session(
+    args: &BridgeArgs,
+    settings: &ProcessSettings,
+    text: &str,
+    password: Option<&str>,
+    beats: &Arc<Beats>,
+    book: &Arc<Mutex<crate::owners::OwnerBook>>,
+    redials: u32,
+) -> Result<SessionEnd> {
     let net = &settings.network;
     let redial = redials > 0;
     let me = session_host_name(&args.host, std::process::id(), redials);
@@ -549,6 +617,29 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
             return Err(e);
         }
     }
+    // A spoke's actor ids, each granted by the hub before anything of it leaves this host.
+    let owned = match args.side {
+        Side::Spoke if !args.actors.is_empty() => {
+            let since = if redial { beats.newest().unwrap_or_else(Instant::now) } else { Instant::now() };
+            let grants = claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &args.actors, net, since)?;
+            if let (Some(path), false) = (&args.grants, redial) {
+                let text = serde_json::to_string(&grants)?;
+                std::fs::write(path, text).with_context(|| format!("writing the granted incarnations to {}", path.display()))?;
+            }
+            Some(Arc::new(grants))
+        }
+        _ => None,
+    };
+    let _owner_tokens = match &owned {
+        Some(grants) => grants
+            .iter()
+            .map(|(&a, &i)| {
+                let key = keys.owner(a, i, &session_host_name(&args.host, std::process::id(), 0));
+                session.liveliness().declare_token(key.clone()).wait().map_err(|e| anyhow!("declaring the owner token {key}: {e}"))
+            })
+            .collect::<Result<Vec<_>>>()?,
+        None => Vec::new(),
+    };
 
     // One thread per stream, so that a publisher blocked by backpressure
     // (transitions) never holds up another stream (control, queries). Each
@@ -560,9 +651,9 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
     let qos = settings.runtime.qos(words, 1 << 16);
     let mut threads = Vec::new();
     for stream in Stream::ALL {
-        let (session, shared, ready, keys, side) = (session.clone(), shared.clone(), ready_tx.clone(), keys.clone(), args.side);
+        let (session, shared, ready, keys, side, owned) = (session.clone(), shared.clone(), ready_tx.clone(), keys.clone(), args.side, owned.clone());
         let thread = std::thread::Builder::new().name(format!("bridge-{}", stream.name())).spawn(move || {
-            let result = carry(stream, side, &keys, qos, &session, &shared, &ready);
+            let result = carry(stream, side, &keys, qos, &session, &shared, owned, &ready);
             if let Err(e) = result {
                 let e = e.context(format!("carrying {}", stream.name()));
                 // Before it was ready the error goes to the start-up; later, to the main loop.
@@ -603,6 +694,46 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
         }
         Side::Spoke => None,
     };
+    // The hub grants actor ids (`owners.rs`) and watches their owners' tokens.
+    let (_claim_queryable, owner_tokens) = match args.side {
+        Side::Hub => {
+            let key = keys.claim();
+            let claims = book.clone();
+            let queryable = session
+                .declare_queryable(key.clone())
+                .callback(move |q| {
+                    let answer = match q.payload().map(|p| serde_json::from_slice::<crate::owners::ClaimRequest>(&p.to_bytes())) {
+                        Some(Ok(request)) => {
+                            let mut book = claims.lock().expect("not poisoned");
+                            let now = Instant::now();
+                            let answers: Vec<(u32, crate::owners::Claim)> = request.actors.iter().map(|&a| (a, book.claim(a, &request.host, now))).collect();
+                            tracing::info!(host = %request.host, ?answers, "actor claim");
+                            serde_json::to_string(&answers).unwrap_or_default()
+                        }
+                        _ => String::new(),
+                    };
+                    let _ = q.reply(q.key_expr().clone(), answer).wait();
+                })
+                .wait()
+                .map_err(|e| anyhow!("declaring the Zenoh queryable {key}: {e}"))?;
+            let tokens = session
+                .liveliness()
+                .declare_subscriber(keys.owners())
+                .history(true)
+                .with(FifoChannel::new(256))
+                .wait()
+                .map_err(|e| anyhow!("watching the actor owners' liveliness: {e}"))?;
+            (Some(queryable), Some(tokens))
+        }
+        Side::Spoke => (None, None),
+    };
+    // Its view of the owners, on this host's status stream (the launcher takes
+    // over what the hub was granted; the recorder logs it); the hub also reads
+    // the actors' statuses there, for the incarnations their restarts reached.
+    let qos_small = settings.runtime.qos(0, 0);
+    let status_out = ipc.publisher::<cdp_shared::wire::Status>(&_node, &qos_small)?;
+    let status_in = if args.side == Side::Hub { Some(ipc.subscribe::<cdp_shared::wire::Status>(&_node, &qos_small)?) } else { None };
+    let mut last_status = Instant::now() - Duration::from_secs(10);
     let hosts = session
         .liveliness()
         .declare_subscriber(Keys::any_token())
@@ -670,6 +801,16 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
                 continue;
             }
             if side == Side::Hub.name() {
+                if let (SampleKind::Put, Some(_), Some(grants)) = (s.kind(), hub_away, &owned) {
+                    // Back after its link was down: this host may have been taken
+                    // over meanwhile. Nothing leaves (hub_away still holds the
+                    // threads) until the hub grants every id again, as it was.
+                    let ids: Vec<u32> = grants.keys().copied().collect();
+                    let again = claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &ids, net, Instant::now())?;
+                    if again != **grants {
+                        bail!(OwnedElsewhere(format!("the hub granted this host's actors as {again:?} after its link came back, not as {grants:?}")));
+                    }
+                }
                 hub_away = (s.kind() == SampleKind::Delete).then(Instant::now);
                 hub_here = s.kind() == SampleKind::Put;
                 shared.hub_away.store(hub_away.is_some(), Ordering::SeqCst);
@@ -687,6 +828,47 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
                 }
             }
         }
+        if let Some(tokens) = &owner_tokens {
+            let mut book = book.lock().expect("not poisoned");
+            while let Some(s) = tokens.try_recv().map_err(|e| anyhow!("owner liveliness: {e}"))? {
+                if let Some((actor, incarnation, host)) = parse_owner(s.key_expr().as_str()) {
+                    book.token(actor, incarnation, host, s.kind() == SampleKind::Put, Instant::now());
+                }
+            }
+        }
+        if let Some(inbox) = &status_in {
+            let mut book = book.lock().expect("not poisoned");
+            while let Some(m) = inbox.next()? {
+                if let Ok(cdp_shared::wire::Status::Actor(a)) = m {
+                    book.seen(a.actor, a.incarnation);
+                }
+            }
+        }
+        if last_status.elapsed() > Duration::from_secs(1) {
+            let owners = match (args.side, &owned) {
+                (Side::Hub, _) => {
+                    let mut book = book.lock().expect("not poisoned");
+                    for (actor, incarnation) in book.take_over_due(Instant::now()) {
+                        tracing::warn!(actor, incarnation, "a remote actor's owner has been away longer than network.host_timeout + 15 s: the hub runs it from now on");
+                    }
+                    book.owners()
+                }
+                (Side::Spoke, Some(grants)) => {
+                    grants.iter().map(|(&actor, &incarnation)| cdp_shared::wire::ActorOwner { actor, incarnation, host: me.clone(), alive: true }).collect()
+                }
+                (Side::Spoke, None) => Vec::new(),
+            };
+            let status = cdp_shared::wire::BridgeStatus {
+                side: args.side.name().into(),
+                host: args.host.clone(),
+                pid: std::process::id(),
+                owners,
+                redials,
+                batches_unowned: shared.unowned.load(Ordering::Relaxed),
+            };
+            status_out.send(&cdp_shared::wire::Status::Bridge(status))?;
+            last_status = Instant::now();
+        }
         if let Some(t) = hub_away.filter(|t| t.elapsed().as_secs_f64() > net.host_timeout) {
             tracing::error!(hub = %net.hub, seconds = t.elapsed().as_secs_f64(), "the hub has been unreachable longer than network.host_timeout: giving up");
             std::process::exit(HUB_GONE);
@@ -701,7 +883,7 @@ fn bridge_session(args: &BridgeArgs, settings: &ProcessSettings, text: &str, pas
     shared.done.store(true, Ordering::SeqCst);
     if matches!(result, Ok(SessionEnd::Redial)) {
         // Closing the session fails the puts of any thread blocked on the dead link.
-        drop((hosts, _config_queryable, _token, _node, beat, _knock));
+        drop((hosts, _config_queryable, _claim_queryable, owner_tokens, _owner_tokens, _token, status_out, status_in, _node, beat, _knock));
         // A close over a dead link can time out (eclipse-zenoh/zenoh#2675); the new session does not need it.
         if let Err(e) = session.close().wait() {
             tracing::warn!(error = %e, "closing the Zenoh session to redial");
@@ -774,6 +956,72 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
     }
 }
 
+/// Claim `actors` for this host (`host`: the bridge's name across its
+/// redials) from the hub, waiting while an id's last owner may still be
+/// running it; the incarnation granted to each. A refusal (another host runs
+/// an id) is an error naming it; so is a hub silent for `network.host_timeout`
+/// after `since`.
+fn claim_actors(session: &zenoh::Session, keys: &Keys, host: &str, actors: &[u32], net: &NetworkConfig, since: Instant) -> Result<BTreeMap<u32, u32>> {
+    use crate::owners::{Claim, ClaimRequest};
+    let mut granted = BTreeMap::new();
+    let mut waiting: Vec<u32> = actors.to_vec();
+    let mut heard = since;
+    let mut said_wait = false;
+    while !waiting.is_empty() {
+        let request = serde_json::to_string(&ClaimRequest { host: host.to_string(), actors: waiting.clone() })?;
+        let replies = session.get(keys.claim()).payload(request).timeout(Duration::from_secs(2)).wait().map_err(|e| anyhow!("claiming actors {waiting:?} from the hub: {e}"))?;
+        let mut answered = false;
+        while let Ok(reply) = replies.recv() {
+            let Ok(sample) = reply.result() else { continue };
+            let answers: Vec<(u32, Claim)> = serde_json::from_slice(&sample.payload().to_bytes()).context("the hub's answer to an actor claim")?;
+            answered = true;
+            heard = Instant::now();
+            for (actor, claim) in answers {
+                match claim {
+                    Claim::Granted(incarnation) => {
+                        granted.insert(actor, incarnation);
+                        waiting.retain(|&a| a != actor);
+                    }
+                    Claim::Wait(why) if !said_wait => {
+                        tracing::warn!("waiting for the hub to grant actor {actor}: {why}");
+                        said_wait = true;
+                    }
+                    Claim::Wait(_) => {}
+                    Claim::Refused(why) => bail!(OwnedElsewhere(format!("the hub refused this host actor {actor}: {why}"))),
+                }
+            }
+            break;
+        }
+        if stop_requested() {
+            bail!("stopped while claiming actors {waiting:?} from the hub");
+        }
+        if !answered && heard.elapsed().as_secs_f64() > net.host_timeout {
+            return Err(HubSilent(format!("the hub at {} did not answer the claim of actors {waiting:?} within {} s (network.host_timeout)", net.hub, net.host_timeout)).into());
+        }
+        if !waiting.is_empty() {
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    }
+    tracing::info!(?granted, "the hub granted this host its actors (id: incarnation)");
+    Ok(granted)
+}
+
+/// The hub refused an actor id: another host runs it.
+#[derive(Debug)]
+struct OwnedElsewhere(String);
+
+impl std::fmt::Display for OwnedElsewhere {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for OwnedElsewhere {}
+
+/// The exit status of a spoke's bridge refused one of its actor ids: `cdp
+/// join` stops (another host runs it; starting it here would run it twice).
+pub const OWNED_ELSEWHERE: i32 = 4;
+
 /// A resolved configuration's settings: its lines without comments and
 /// blank lines (the header names the file it was resolved from, which may
 /// lie in another folder on every host).
@@ -801,6 +1049,20 @@ mod tests {
         assert_eq!(parse_token(&k.token("knock", Side::Hub, "b")).map(|t| t.2), Some("knock"));
         assert_eq!(parse_token("cdp/r1/v5/transitions"), None);
         assert_eq!(parse_token("cdp/r1/v5/other/spoke/box"), None);
+    }
+
+    #[test]
+    fn owner_tokens_name_actor_incarnation_and_host() {
+        let k = Keys::new("r1", PROTOCOL_VERSION);
+        let key = k.owner(3, 2, "box-7+40");
+        assert_eq!(parse_owner(&key), Some((3, 2, "box-7+40")));
+        assert!(zenoh::key_expr::KeyExpr::try_from(key.clone()).is_ok(), "{key}");
+        let pattern = zenoh::key_expr::KeyExpr::try_from(k.owners()).unwrap();
+        assert!(pattern.intersects(&zenoh::key_expr::KeyExpr::try_from(key).unwrap()));
+        // Host tokens and stream keys are not owners, nor is a malformed id.
+        assert_eq!(parse_owner(&k.token("host", Side::Spoke, "box")), None);
+        assert_eq!(parse_owner("cdp/r1/v8/owner/x/2/box"), None);
+        assert_eq!(parse_owner("cdp/r1/v8/transitions"), None);
     }
 
     /// The old session's token expiring after a redial names the old session, not the new one.

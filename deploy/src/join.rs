@@ -2,8 +2,10 @@
 //!
 //! ```text
 //! cdp-learner resolve -> OUT/config.toml (must equal the hub's: the bridge checks)
-//! start  cdp bridge --side spoke, and wait until it has joined the hub
-//! start  cdp-actor run for each actor id of this host, cdp-labeler run if asked
+//! start  cdp bridge --side spoke --actors IDS, and wait until it has joined the
+//!        hub and the hub granted it every id (refused: another host runs one; exit)
+//! start  cdp-actor run for each actor id of this host, at its granted incarnation,
+//!        cdp-labeler run if asked
 //! loop:  a process fails -> restart it (runtime.max_restarts)
 //!        every actor and the labeler finished (the learner said stop) -> stop the bridge, exit 0
 //!        Ctrl-C -> SIGTERM to all
@@ -12,7 +14,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
 
@@ -80,14 +82,29 @@ pub fn run(args: JoinArgs) -> Result<()> {
         v
     };
     let host = crate::bridge::host_name();
-    let mut procs = vec![Proc::new(Role::Bridge, [common(&["bridge", "--side", "spoke"]), vec!["--host".into(), host.clone()]].concat(), true)];
+    let grants_file = out.join("grants.json");
+    let _ = std::fs::remove_file(&grants_file);
+    let mut bridge_args = [common(&["bridge", "--side", "spoke"]), vec!["--host".into(), host.clone()]].concat();
+    if !actors.is_empty() {
+        let ids: Vec<String> = actors.iter().map(usize::to_string).collect();
+        bridge_args.extend(["--actors".into(), ids.join(","), "--grants".into(), grants_file.display().to_string()]);
+    }
+    let mut procs = vec![Proc::new(Role::Bridge, bridge_args, true)];
     procs[0].start(&out)?;
     wait_for_bridge(&mut procs[0], &args.run_id, &out, settings.network.host_timeout)?;
+    let grants: std::collections::BTreeMap<u32, u32> = if actors.is_empty() {
+        Default::default()
+    } else {
+        let text = std::fs::read_to_string(&grants_file).with_context(|| format!("reading the incarnations the hub granted ({})", grants_file.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("reading {}", grants_file.display()))?
+    };
     if labeler {
         procs.push(labeler_proc(&common, args.human.as_deref()));
     }
     for &a in &actors {
-        procs.push(actor_proc(&common, a));
+        let mut p = actor_proc(&common, a);
+        p.first_incarnation = *grants.get(&(a as u32)).with_context(|| format!("the hub granted no incarnation for actor {a} ({})", grants_file.display()))?;
+        procs.push(p);
     }
     for p in procs[1..].iter_mut() {
         p.start(&out)?;
@@ -103,6 +120,14 @@ pub fn run(args: JoinArgs) -> Result<()> {
             let Some(exit) = p.poll()? else { continue };
             if exit.success() {
                 tracing::info!(name = %p.name(), "finished");
+            } else if p.role() == Role::Bridge && exit.code() == Some(crate::bridge::OWNED_ELSEWHERE) {
+                failure = Some(anyhow::anyhow!(
+                    "the hub refused this host one of its actor ids (another host runs it, or the hub took it over while this host was away); \
+                     this host's processes are stopped so that no actor runs twice. The end of {}:\n{}",
+                    p.log_path(&out).display(),
+                    p.log_tail(&out, 10)
+                ));
+                break;
             } else if p.role() == Role::Bridge && exit.code() == Some(crate::bridge::HUB_GONE) {
                 failure = Some(anyhow::anyhow!(
                     "the hub {} stayed unreachable longer than network.host_timeout ({} s); this host's processes are stopped. The end of {}:\n{}",
@@ -142,14 +167,23 @@ fn wait_for_bridge(bridge: &mut Proc, run_id: &str, out: &std::path::Path, host_
             return Ok(());
         }
         if let Some(exit) = bridge.poll()? {
+            if exit.code() == Some(crate::bridge::OWNED_ELSEWHERE) {
+                bail!(
+                    "the hub refused this host an actor id: another host runs it (so starting it here would run it twice). The end of {}:\n{}",
+                    bridge.log_path(out).display(),
+                    bridge.log_tail(out, 5)
+                );
+            }
             bail!("the bridge could not join the hub ({}); the end of {}:\n{}", procs::describe(exit), bridge.log_path(out).display(), bridge.log_tail(out, 15));
         }
         if stop_requested() {
             bail!("interrupted while joining");
         }
-        if start.elapsed().as_secs_f64() > host_timeout + 30.0 {
+        // The hub's answer (host_timeout), then the claims, which wait out an id's last owner (host_timeout + slack).
+        let limit = 2.0 * host_timeout + crate::owners::TAKEOVER_SLACK_S + 30.0;
+        if start.elapsed().as_secs_f64() > limit {
             bridge.signal(libc::SIGKILL);
-            bail!("the bridge did not join the hub within {:.0} s; see {}", host_timeout + 30.0, bridge.log_path(out).display());
+            bail!("the bridge did not join the hub within {limit:.0} s; see {}", bridge.log_path(out).display());
         }
         std::thread::sleep(Duration::from_millis(50));
     }

@@ -10,8 +10,9 @@
 //!                         15 s is `busy` if it uses CPU, `STALLED?` if not
 //!        a process fails -> restart it (runtime.max_restarts); a learner with
 //!                           --restart: its checkpoint and query journal, no label lost
-//!        a remote actor silent > network.host_timeout + 15 s (its host is gone)
-//!                        -> run that actor here; a silent remote labeler is reported
+//!        a remote actor id the hub's bridge took over (its owner's liveliness
+//!        token gone for network.host_timeout + 15 s) -> run that actor here, at
+//!        the incarnation granted; a silent remote labeler is reported
 //!        the learner exits 0 -> the others stop on its word; print its table
 //!        restarts used up    -> stop the others; the error names the process and its log
 //!        Ctrl-C              -> SIGTERM to all, SIGKILL after a grace period
@@ -28,7 +29,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::{Inbox, RunIpc};
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
-use cdp_shared::wire::{self, ActorStatus, LabelerStatus, LearnerStatus, RecorderStatus, Status};
+use cdp_shared::wire::{self, ActorStatus, BridgeStatus, LabelerStatus, LearnerStatus, RecorderStatus, Status};
 
 use crate::procs::{actor_proc, default_run_id, describe, labeler_proc, resolve_config, stop_all, Proc, Role};
 
@@ -60,6 +61,8 @@ struct Board {
     actors: std::collections::BTreeMap<u32, ActorStatus>,
     labeler: Option<LabelerStatus>,
     recorder: Option<RecorderStatus>,
+    /// The hub bridge's newest view of the remote actors' owners.
+    bridge: Option<BridgeStatus>,
     /// When each process's newest status came, by its name (`learner`, `actor-N`, ...).
     heard: std::collections::BTreeMap<String, Instant>,
     /// Processes gone for good (remote actors taken over here, finished ones): not stalled.
@@ -185,24 +188,26 @@ impl Board {
                 self.recorder = Some(r);
                 return true;
             }
+            // A spoke's bridge status crosses too: the hub's alone grants.
+            Ok(Status::Bridge(b)) if b.side == "hub" => self.bridge = Some(b),
+            Ok(Status::Bridge(_)) => {}
             Err(e) => tracing::warn!("unreadable status message: {e}"),
         }
         false
     }
 }
 
-/// The parts of a run on other hosts, watched through their status messages.
-/// An actor whose host has gone silent is started here in its place, so the
-/// run completes; a silent labeler is reported (it may be a person on a web
-/// page, which is not ours to replace: `cdp join --labeler` anywhere takes up
-/// its queries).
+/// The parts of a run on other hosts. An actor id whose owner the hub's
+/// bridge gave up on (`owners.rs`: its liveliness token gone for
+/// `network.host_timeout` + 15 s, by which time the owner's bridge sends
+/// nothing of it) is started here, at the incarnation the book granted the
+/// hub, so the run completes; a silent labeler is reported (it may be a
+/// person on a web page, which is not ours to replace: `cdp join --labeler`
+/// anywhere takes up its queries).
 struct Remote {
     actors: Vec<usize>,
     labeler: bool,
-    /// Silence after which a host counts as gone: `network.host_timeout` plus
-    /// the slack for the host's own `cdp join` to give up on the hub first
-    /// (it waits host_timeout once Zenoh's 10 s lease has seen the link
-    /// down), so that the same actor never runs twice.
+    /// Silence after which the labeler's host is reported.
     gone_after: Duration,
     taken: std::collections::BTreeSet<usize>,
     labeler_reported: bool,
@@ -213,33 +218,33 @@ impl Remote {
         Self {
             actors: net.remote_actors.clone(),
             labeler: net.remote_labeler,
-            gone_after: Duration::from_secs_f64(net.host_timeout + TAKEOVER_SLACK_S),
+            gone_after: Duration::from_secs_f64(net.host_timeout + crate::owners::TAKEOVER_SLACK_S),
             taken: Default::default(),
             labeler_reported: false,
         }
     }
 
-    /// Start here every remote actor heard from once and silent since
-    /// `gone_after`; report a labeler silent as long.
-    fn take_over_silent(&mut self, board: &Board, common: &dyn Fn(&[&str]) -> Vec<String>, procs: &mut Vec<Proc>, out: &Path) -> Result<()> {
-        for &a in &self.actors {
-            let silent = board.heard.get(&format!("actor-{a}")).map(Instant::elapsed);
-            if self.taken.contains(&a) || silent.is_none_or(|s| s < self.gone_after) {
-                continue;
+    /// Start here every remote actor id the hub's bridge now owns; report a
+    /// labeler silent for `gone_after`.
+    fn take_over(&mut self, board: &Board, common: &dyn Fn(&[&str]) -> Vec<String>, procs: &mut Vec<Proc>, out: &Path) -> Result<()> {
+        if let Some(bridge) = &board.bridge {
+            for owner in bridge.owners.iter().filter(|o| o.host == bridge.host) {
+                let a = owner.actor as usize;
+                if !self.actors.contains(&a) || self.taken.contains(&a) {
+                    continue;
+                }
+                tracing::warn!(
+                    actor = a,
+                    incarnation = owner.incarnation,
+                    "a remote actor's host has been away longer than network.host_timeout + 15 s: running the actor on this host from now on"
+                );
+                let mut p = actor_proc(common, a);
+                p.first_incarnation = owner.incarnation;
+                p.taken_over = true;
+                p.start(out)?;
+                procs.push(p);
+                self.taken.insert(a);
             }
-            let last = board.actors.get(&(a as u32)).map_or(0, |s| s.incarnation);
-            tracing::warn!(
-                actor = a,
-                silent_s = silent.unwrap_or_default().as_secs_f64(),
-                last_incarnation = last,
-                "a remote actor's host has been silent longer than network.host_timeout: running the actor on this host from now on"
-            );
-            let mut p = actor_proc(common, a);
-            p.first_incarnation = last + 1;
-            p.taken_over = true;
-            p.start(out)?;
-            procs.push(p);
-            self.taken.insert(a);
         }
         let labeler_silent = board.heard.get("labeler").map(Instant::elapsed);
         if self.labeler && !self.labeler_reported && labeler_silent.is_some_and(|s| s >= self.gone_after) {
@@ -253,9 +258,6 @@ impl Remote {
         Ok(())
     }
 }
-
-/// Seconds added to `network.host_timeout` before a silent host's actors are taken over.
-const TAKEOVER_SLACK_S: f64 = 15.0;
 
 /// Start the recorder and wait until it listens (its first status), so no
 /// stream's first messages go unrecorded.
@@ -368,7 +370,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         if let Some(o) = outcome {
             break o;
         }
-        if let Err(e) = remote.take_over_silent(&board, &common, &mut procs, &out) {
+        if let Err(e) = remote.take_over(&board, &common, &mut procs, &out) {
             break Err(e);
         }
         std::thread::sleep(Duration::from_millis(50));

@@ -16,6 +16,7 @@ mod bridge;
 mod curves;
 mod join;
 mod launch;
+mod owners;
 mod procs;
 mod runlog;
 mod sweep;
@@ -279,6 +280,14 @@ enum Command {
         /// peers of other versions).
         #[arg(long, hide = true, default_value_t = cdp_shared::wire::PROTOCOL_VERSION)]
         protocol: u32,
+        /// A spoke: the actor ids this host runs (comma-separated), each
+        /// claimed from the hub before it starts; the hub refuses an id
+        /// another host holds, so no actor runs twice.
+        #[arg(long, value_delimiter = ',')]
+        actors: Vec<u32>,
+        /// A spoke: write the incarnation the hub granted each actor id here (JSON).
+        #[arg(long)]
+        grants: Option<PathBuf>,
     },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
@@ -322,7 +331,12 @@ fn run() -> Result<()> {
             let human = (labeler_kind == LabelerKind::Human).then_some(labeler_bind);
             join::run(join::JoinArgs { config, run_id, out, sets, actors, labeler, human })
         }
-        Command::Bridge { config, run_id, side, host, protocol } => bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol }),
+        Command::Bridge { config, run_id, side, host, protocol, actors, grants } => {
+            if side == bridge::Side::Hub && (!actors.is_empty() || grants.is_some()) {
+                anyhow::bail!("--actors and --grants are a spoke's: the hub grants actor ids, it does not claim them");
+            }
+            bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol, actors, grants })
+        }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
         Command::Plot { log, out } => {
             for p in runlog::plot::plot(&log, &out)? {

@@ -12,6 +12,7 @@
 //! /status/actor      json       actor status                          ActorStatus
 //! /status/labeler    json       labeler status                        LabelerStatus
 //! /status/recorder   json       recorder status                       RecorderStatus
+//! /status/bridge     json       a bridge's actor owners (across hosts) BridgeStatus
 //! /events/reward     json       reward-model fit (accuracy, labels)    RewardRound
 //! /events/discovery  json       discriminator training                 DiscoveryRound
 //! /events/region     json       buffer states with r_hat and skill     RegionSnapshot
@@ -45,7 +46,7 @@ pub mod record;
 pub mod replay;
 pub mod write;
 
-use cdp_shared::wire::{self, ActorStatus, BatchHeader, Control, DiscoveryRound, LabelerMsg, LabelerStatus, LearnerStatus, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RecorderStatus, RegionSnapshot, RewardRound};
+use cdp_shared::wire::{self, ActorStatus, BatchHeader, BridgeStatus, Control, DiscoveryRound, LabelerMsg, LabelerStatus, LearnerStatus, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RecorderStatus, RegionSnapshot, RewardRound};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -99,6 +100,7 @@ pub enum Topic {
     StatusActor,
     StatusLabeler,
     StatusRecorder,
+    StatusBridge,
     RewardRound,
     Discovery,
     Region,
@@ -139,7 +141,7 @@ impl PolicyInfo {
 }
 
 impl Topic {
-    pub const ALL: [Topic; 16] = [
+    pub const ALL: [Topic; 17] = [
         Topic::Transitions,
         Topic::Policy,
         Topic::PolicyWeights,
@@ -150,6 +152,7 @@ impl Topic {
         Topic::StatusActor,
         Topic::StatusLabeler,
         Topic::StatusRecorder,
+        Topic::StatusBridge,
         Topic::RewardRound,
         Topic::Discovery,
         Topic::Region,
@@ -170,6 +173,7 @@ impl Topic {
             Topic::StatusActor => "/status/actor",
             Topic::StatusLabeler => "/status/labeler",
             Topic::StatusRecorder => "/status/recorder",
+            Topic::StatusBridge => "/status/bridge",
             Topic::RewardRound => "/events/reward",
             Topic::Discovery => "/events/discovery",
             Topic::Region => "/events/region",
@@ -211,6 +215,7 @@ impl Topic {
             Topic::StatusActor => ("cdp.ActorStatus", "jsonschema", json::<ActorStatus>()),
             Topic::StatusLabeler => ("cdp.LabelerStatus", "jsonschema", json::<LabelerStatus>()),
             Topic::StatusRecorder => ("cdp.RecorderStatus", "jsonschema", json::<RecorderStatus>()),
+            Topic::StatusBridge => ("cdp.BridgeStatus", "jsonschema", json::<BridgeStatus>()),
             Topic::RewardRound => ("cdp.RewardRound", "jsonschema", json::<RewardRound>()),
             Topic::Discovery => ("cdp.DiscoveryRound", "jsonschema", json::<DiscoveryRound>()),
             Topic::Region => ("cdp.RegionSnapshot", "jsonschema", json::<RegionSnapshot>()),

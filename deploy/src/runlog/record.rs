@@ -235,6 +235,7 @@ fn write_status(log: &mut LogWriter, status: &Status) -> Result<()> {
         Status::Actor(s) => (Topic::StatusActor, json(s)),
         Status::Labeler(s) => (Topic::StatusLabeler, json(s)),
         Status::Recorder(s) => (Topic::StatusRecorder, json(s)),
+        Status::Bridge(s) => (Topic::StatusBridge, json(s)),
     };
     log.write(topic, now_ns(), &body)
 }

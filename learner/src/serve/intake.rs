@@ -304,7 +304,7 @@ mod tests {
     #[test]
     fn duplicates_are_dropped_and_late_batches_uncount_their_loss() {
         let mut i = Intake::new(SHAPE, 100, false, 0);
-        let mut take = |i: &mut Intake, seq| matches!(i.take(&batch(seq, 1, 1).0, &batch(seq, 1, 1).1, Phase::Exploration, 0), Taken::Batch(_));
+        let take = |i: &mut Intake, seq| matches!(i.take(&batch(seq, 1, 1).0, &batch(seq, 1, 1).1, Phase::Exploration, 0), Taken::Batch(_));
         assert!(take(&mut i, 0));
         assert!(take(&mut i, 4), "after a gap of 3");
         assert_eq!(i.status.batches_lost, 3);

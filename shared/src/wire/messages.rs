@@ -53,6 +53,37 @@ pub enum Status {
     Actor(ActorStatus),
     Labeler(LabelerStatus),
     Recorder(RecorderStatus),
+    Bridge(BridgeStatus),
+}
+
+/// A bridge's view of which host owns each remote actor id (across hosts).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct BridgeStatus {
+    /// "hub" or "spoke".
+    pub side: String,
+    /// This host's name (the owner of the ids the hub took over, on the hub).
+    pub host: String,
+    pub pid: u32,
+    /// Every actor id granted so far (the hub), or held by this host (a spoke).
+    pub owners: Vec<ActorOwner>,
+    /// Zenoh sessions this bridge opened after its first (redials).
+    pub redials: u32,
+    /// Transition batches this bridge did not carry because their actor id
+    /// was not this host's to send (a spoke not yet, or no longer, its owner).
+    pub batches_unowned: u64,
+}
+
+/// Who runs one actor id, as the hub granted it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ActorOwner {
+    pub actor: u32,
+    /// The incarnation the owner's first actor process of this id runs as.
+    pub incarnation: u32,
+    /// The owning host's name (the hub's own for an id it took over).
+    pub host: String,
+    /// Whether the owner holds its liveliness token now (false: its link is
+    /// down or it is gone; the id is granted again after `network.host_timeout` + 15 s).
+    pub alive: bool,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]

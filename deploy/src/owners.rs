@@ -1,0 +1,217 @@
+//! Who runs each remote actor id: one owner at a time, granted by the hub.
+//!
+//! ```text
+//! a spoke's bridge, before its actors start   claim(id, host)   -> granted incarnation i
+//!                                                                  | wait (the id's last owner went
+//!                                                                  |   silent less than `grace` ago)
+//!                                                                  | refused (another host holds it)
+//! the owner, while its Zenoh session lives     liveliness token  cdp/<run>/v<p>/owner/<id>/<i>/<host>
+//! its token gone for `grace`                   the hub takes the id over (next incarnation)
+//! ```
+//!
+//! The book is the hub bridge's: it alone grants, so two hosts never hold
+//! one id. A spoke sends an id's transitions only while its session holds
+//! the grant (from the claim on, and again only after a re-claim when it
+//! redials), so an actor cut off by a partition never sends once its id may
+//! have gone elsewhere; and the learner takes nothing of an incarnation
+//! older than one it heard (`learner/src/serve/intake.rs`). Every new grant
+//! is a new incarnation, above any the hub has seen of the id, so a
+//! restarted host's actors start fresh episodes and their own random streams.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use cdp_shared::wire::ActorOwner;
+use serde::{Deserialize, Serialize};
+
+/// Seconds added to `network.host_timeout` before an id whose owner is away
+/// goes to another host (the hub itself, or a host that claims it).
+pub const TAKEOVER_SLACK_S: f64 = 15.0;
+
+/// What a spoke asks the hub for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ClaimRequest {
+    /// The claiming bridge's name (host and pid; the same across its redials).
+    pub host: String,
+    pub actors: Vec<u32>,
+}
+
+/// The hub's answer for one actor id.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Claim {
+    /// Run it as this incarnation.
+    Granted(u32),
+    /// Not yet: why (ask again).
+    Wait(String),
+    /// Never while the run lasts: why.
+    Refused(String),
+}
+
+struct Entry {
+    incarnation: u32,
+    host: String,
+    /// The owner's token is alive.
+    alive: bool,
+    /// Since when it is not (or, before it first appears, since the grant).
+    lost_at: Option<Instant>,
+}
+
+/// The hub's book of owners.
+pub struct OwnerBook {
+    /// This hub's own name: the owner of the ids it took over.
+    hub: String,
+    /// How long an id's owner must be silent before the id goes to another host.
+    grace: Duration,
+    entries: BTreeMap<u32, Entry>,
+    /// The newest incarnation seen of each id in any status (restarts by a
+    /// host's own `cdp join` included).
+    seen: BTreeMap<u32, u32>,
+}
+
+impl OwnerBook {
+    pub fn new(hub: &str, grace: Duration) -> Self {
+        Self { hub: hub.to_string(), grace, entries: BTreeMap::new(), seen: BTreeMap::new() }
+    }
+
+    /// The first incarnation of a new grant of `actor`: above every one granted or seen.
+    fn next_incarnation(&self, actor: u32) -> u32 {
+        let granted = self.entries.get(&actor).map(|e| e.incarnation);
+        match granted.max(self.seen.get(&actor).copied()) {
+            Some(i) => i + 1,
+            None => 0,
+        }
+    }
+
+    /// `host` asks for `actor` at `now`.
+    pub fn claim(&mut self, actor: u32, host: &str, now: Instant) -> Claim {
+        if let Some(e) = self.entries.get(&actor) {
+            if e.host == host {
+                // Its own grant, asked again after a redial: still its.
+                return Claim::Granted(e.incarnation);
+            }
+            if e.host == self.hub {
+                return Claim::Refused(format!("actor {actor} was taken over by the hub (incarnation {}) while its host was away", e.incarnation));
+            }
+            if e.alive {
+                return Claim::Refused(format!("actor {actor} runs on {} (incarnation {})", e.host, e.incarnation));
+            }
+            let away = e.lost_at.map_or(Duration::MAX, |t| now.saturating_duration_since(t));
+            if away < self.grace {
+                return Claim::Wait(format!(
+                    "actor {actor} ran on {} (incarnation {}) until {:.0} s ago; it goes to another host after {:.0} s",
+                    e.host,
+                    e.incarnation,
+                    away.as_secs_f64(),
+                    self.grace.as_secs_f64()
+                ));
+            }
+        }
+        let incarnation = self.next_incarnation(actor);
+        // Counted as away until its token appears: a claimant that dies before declaring it loses the id too.
+        self.entries.insert(actor, Entry { incarnation, host: host.to_string(), alive: false, lost_at: Some(now) });
+        Claim::Granted(incarnation)
+    }
+
+    /// An owner token appeared (`alive`) or went away.
+    pub fn token(&mut self, actor: u32, incarnation: u32, host: &str, alive: bool, now: Instant) {
+        match self.entries.get_mut(&actor) {
+            Some(e) if e.host == host && e.incarnation == incarnation => {
+                e.alive = alive;
+                e.lost_at = if alive { None } else { Some(now) };
+            }
+            // A token of a grant this book never made (this hub's bridge restarted): adopt it.
+            None if alive => {
+                self.entries.insert(actor, Entry { incarnation, host: host.to_string(), alive, lost_at: None });
+            }
+            // An old owner's token, expiring after the id went elsewhere.
+            _ => {}
+        }
+    }
+
+    /// A status of incarnation `incarnation` of `actor` was heard.
+    pub fn seen(&mut self, actor: u32, incarnation: u32) {
+        let s = self.seen.entry(actor).or_insert(incarnation);
+        *s = (*s).max(incarnation);
+    }
+
+    /// Take over every id whose owner has been away `grace` or longer: the
+    /// ids and the incarnations they run as here.
+    pub fn take_over_due(&mut self, now: Instant) -> Vec<(u32, u32)> {
+        let due: Vec<u32> = self
+            .entries
+            .iter()
+            .filter(|(_, e)| e.host != self.hub && !e.alive && e.lost_at.is_some_and(|t| now.saturating_duration_since(t) >= self.grace))
+            .map(|(&a, _)| a)
+            .collect();
+        due.into_iter()
+            .map(|actor| {
+                let incarnation = self.next_incarnation(actor);
+                self.entries.insert(actor, Entry { incarnation, host: self.hub.clone(), alive: true, lost_at: None });
+                (actor, incarnation)
+            })
+            .collect()
+    }
+
+    pub fn owners(&self) -> Vec<ActorOwner> {
+        self.entries.iter().map(|(&actor, e)| ActorOwner { actor, incarnation: e.incarnation, host: e.host.clone(), alive: e.alive }).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GRACE: Duration = Duration::from_secs(30);
+
+    #[test]
+    fn one_owner_at_a_time_and_a_new_incarnation_for_each_grant() {
+        let t0 = Instant::now();
+        let mut book = OwnerBook::new("hub", GRACE);
+        assert_eq!(book.claim(2, "a", t0), Claim::Granted(0));
+        book.token(2, 0, "a", true, t0);
+        // Another host, while a's token lives: refused; a itself, after a redial: the same grant.
+        assert!(matches!(book.claim(2, "b", t0), Claim::Refused(why) if why.contains("runs on a")));
+        assert_eq!(book.claim(2, "a", t0 + Duration::from_secs(5)), Claim::Granted(0));
+        // a's token goes: b waits out the grace, then gets the next incarnation.
+        book.token(2, 0, "a", false, t0 + Duration::from_secs(10));
+        assert!(matches!(book.claim(2, "b", t0 + Duration::from_secs(20)), Claim::Wait(_)));
+        assert_eq!(book.claim(2, "b", t0 + Duration::from_secs(41)), Claim::Granted(1));
+        // a's restarts had reached incarnation 3: the next grant goes above.
+        book.seen(2, 3);
+        book.token(2, 1, "b", false, t0 + Duration::from_secs(50));
+        assert_eq!(book.claim(2, "c", t0 + Duration::from_secs(90)), Claim::Granted(4));
+        // An old owner's token expiring late changes nothing.
+        book.token(2, 0, "a", false, t0 + Duration::from_secs(91));
+        assert_eq!(book.owners()[0], ActorOwner { actor: 2, incarnation: 4, host: "c".into(), alive: false });
+    }
+
+    #[test]
+    fn the_hub_takes_over_an_id_whose_owner_stays_away_and_keeps_it() {
+        let t0 = Instant::now();
+        let mut book = OwnerBook::new("hub", GRACE);
+        assert_eq!(book.claim(0, "a", t0), Claim::Granted(0));
+        assert_eq!(book.claim(1, "a", t0), Claim::Granted(0));
+        book.token(0, 0, "a", true, t0);
+        // Actor 1's token never appeared (its host died after the grant).
+        assert_eq!(book.take_over_due(t0 + Duration::from_secs(29)), vec![]);
+        assert_eq!(book.take_over_due(t0 + GRACE), vec![(1, 1)]);
+        book.token(0, 0, "a", false, t0 + Duration::from_secs(40));
+        assert_eq!(book.take_over_due(t0 + Duration::from_secs(60)), vec![]);
+        assert_eq!(book.take_over_due(t0 + Duration::from_secs(70)), vec![(0, 1)]);
+        // Taken over for good: its old host, back, is refused; nothing is taken over twice.
+        assert!(matches!(book.claim(0, "a", t0 + Duration::from_secs(80)), Claim::Refused(why) if why.contains("taken over")));
+        assert_eq!(book.take_over_due(t0 + Duration::from_secs(500)), vec![]);
+        assert!(book.owners().iter().all(|o| o.host == "hub" && o.alive));
+    }
+
+    /// A hub bridge that restarted learns the owners from their tokens.
+    #[test]
+    fn tokens_of_grants_made_before_are_adopted() {
+        let t0 = Instant::now();
+        let mut book = OwnerBook::new("hub", GRACE);
+        book.token(3, 2, "a", true, t0);
+        assert!(matches!(book.claim(3, "b", t0), Claim::Refused(_)));
+        assert_eq!(book.claim(3, "a", t0), Claim::Granted(2));
+    }
+}
