@@ -131,7 +131,8 @@ fn a_stalled_then_killed_labeler_leaves_queries_pending_and_its_successor_answer
 }
 
 /// A learner stopped with SIGSTOP shows as stalled on the progress line (not
-/// as a frozen line), and once continued the run completes.
+/// as a frozen line), and once continued the run completes. Its actors,
+/// held up by backpressure meanwhile, go on reporting: blocked, not silent.
 #[test]
 fn a_stopped_learner_shows_as_stalled_and_the_run_completes_once_continued() {
     let run = launch("stall", SMOKE, &LONGER).unwrap();
@@ -139,11 +140,20 @@ fn a_stopped_learner_shows_as_stalled_and_the_run_completes_once_continued() {
     watch.until(Duration::from_secs(60), |l| l.explore_steps > 500).unwrap();
     let pid = run.pid_of("learner", Duration::from_secs(30)).unwrap();
     signal(pid, libc::SIGSTOP);
-    std::thread::sleep(Duration::from_secs(20));
+    // The actors fill their queues within a few seconds, then block.
+    std::thread::sleep(Duration::from_secs(8));
+    let during = watch.actor_statuses(Duration::from_secs(12)).unwrap();
     signal(pid, libc::SIGCONT);
     let (ok, _, stderr) = run.finish().unwrap();
     assert!(ok, "{stderr}");
     assert!(stderr.lines().any(|l| l.contains("STALLED? no status from") && l.contains("learner (")), "the progress line did not show the stall:\n{stderr}");
+    for actor in [0, 1] {
+        let of: Vec<_> = during.iter().filter(|s| s.actor == actor).collect();
+        assert!(of.len() >= 5, "actor {actor} sent {} statuses in 12 s of a stopped learner: {during:?}", of.len());
+        // Each period waited through (the first may have begun as the wait did).
+        assert!(of[1..].iter().all(|s| s.env_steps == of[0].env_steps && s.blocked_s > 0.25), "actor {actor} was not blocked throughout: {of:?}");
+    }
+    assert!(!stderr.lines().any(|l| l.contains("STALLED?") && l.contains("actor-")), "a blocked actor read as silent:\n{stderr}");
 }
 
 /// What a crashed run left in shared memory does not block a new run of the

@@ -241,6 +241,23 @@ impl StatusWatch {
         Ok(Self { _node: node, sub, learner: None, _files: cdp_shared::ipc::RunFilesGuard(run_id.to_string()) })
     }
 
+    /// Every actor status that arrives within `for_`, in order.
+    pub fn actor_statuses(&mut self, for_: std::time::Duration) -> Result<Vec<cdp_shared::wire::ActorStatus>> {
+        let start = std::time::Instant::now();
+        let mut seen = Vec::new();
+        while start.elapsed() < for_ {
+            while let Some(s) = self.sub.next()? {
+                match s {
+                    Ok(cdp_shared::wire::Status::Actor(a)) => seen.push(a),
+                    Ok(cdp_shared::wire::Status::Learner(l)) => self.learner = Some(l),
+                    _ => {}
+                }
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        Ok(seen)
+    }
+
     /// Read status messages until `pred` holds for the learner's newest one.
     pub fn until(&mut self, timeout: std::time::Duration, pred: impl Fn(&cdp_shared::wire::LearnerStatus) -> bool) -> Result<cdp_shared::wire::LearnerStatus> {
         let start = std::time::Instant::now();

@@ -15,7 +15,9 @@
 //! `actor << 48 | incarnation << 40 | counter`, so a restarted actor never
 //! continues an episode of its predecessor.
 
-use std::time::Instant;
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
@@ -39,7 +41,8 @@ struct Ports {
     batches: BatchPublisher,
     policy: PolicySubscriber,
     control: Inbox<Control>,
-    report: Reporter,
+    /// Shared with the hook that reports while a send is blocked.
+    report: Rc<Reporter>,
 }
 
 /// The envs and the per-env episode bookkeeping.
@@ -72,6 +75,8 @@ pub struct Actor {
     connected: bool,
     seq: u64,
     stats: ActorStatus,
+    /// The counters as of the last batch sent, for the status a blocked send reports.
+    stats_view: Rc<RefCell<ActorStatus>>,
     blocked: f64,
 }
 
@@ -93,7 +98,7 @@ impl Actor {
         let shape = BatchShape::of(spec, settings.skills);
         let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
         let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
-        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats, blocked: 0.0, settings })
+        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats_view: Rc::new(RefCell::new(stats.clone())), stats, blocked: 0.0, settings })
     }
 
     /// Start a fresh episode in env `i`, with a skill for `phase`.
@@ -201,6 +206,7 @@ impl Actor {
         let mut header = BatchHeader::new(self.id.actor, self.seq, version, self.layout.count as u32, self.shape, phase);
         header.incarnation = self.id.incarnation;
         *sample.user_header_mut() = header;
+        self.stats_view.borrow_mut().clone_from(&self.stats);
         let t0 = Instant::now();
         // Only until the connection stands is a copy kept, off the hot path after.
         let kept = (!self.connected).then(|| (header, sample.payload().to_vec()));
@@ -241,8 +247,28 @@ impl Actor {
             batches: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
             policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to the policy")?,
             control: ipc.subscribe(&node, &qos)?,
-            report: Reporter::new(ipc, &node, &qos, &format!("actor-{}", self.id.actor))?,
+            report: Rc::new(Reporter::new(ipc, &node, &qos, &format!("actor-{}", self.id.actor))?),
         };
+        // A send that backpressure holds up (the learner busy, or paused, or a
+        // remote hub's link down) still says every status period that this
+        // actor lives and waits: it reads as blocked, not as silent.
+        {
+            let (report, view) = (ports.report.clone(), self.stats_view.clone());
+            let every = Duration::from_secs_f64(self.settings.runtime.status_every);
+            let mut last = Instant::now();
+            cdp_shared::ipc::while_blocked(move |blocked| {
+                if last.elapsed() >= every {
+                    let mut s = view.borrow().clone();
+                    s.env_steps_per_s = 0.0;
+                    s.cpu_cores = 0.0;
+                    s.blocked_s = blocked.min(last.elapsed()).as_secs_f64();
+                    if let Err(e) = report.status(&Status::Actor(s)) {
+                        tracing::warn!("sending a status while blocked: {e:#}");
+                    }
+                    last = Instant::now();
+                }
+            });
+        }
         tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");
         let mut last_status = (Instant::now(), 0u64, cdp_shared::runtime::process_cpu_seconds());
         loop {

@@ -378,6 +378,13 @@ impl RunIpc {
             // the learner's threads keep busy every yield takes a time slice from them.
             .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
                 std::thread::sleep(blocked_send_sleep(info.retries));
+                WHILE_BLOCKED.with(|hook| {
+                    if let Ok(mut hook) = hook.try_borrow_mut() {
+                        if let Some(f) = hook.as_mut() {
+                            f(info.elapsed_time);
+                        }
+                    }
+                });
                 iceoryx2::port::BackpressureAction::Retry
             })
             .create()
@@ -476,6 +483,20 @@ pub fn wait_for(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
 /// instead of 1 000).
 pub fn blocked_send_sleep(retries: u64) -> Duration {
     Duration::from_micros(100u64 << retries.min(7)).min(Duration::from_millis(8))
+}
+
+thread_local! {
+    /// What this thread does between the retries of a transitions send that
+    /// backpressure holds up (`while_blocked`).
+    static WHILE_BLOCKED: std::cell::RefCell<Option<Box<dyn FnMut(Duration)>>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Call `f` with the time blocked so far after each retry of a transitions
+/// send on this thread that backpressure holds up (every few ms): an actor
+/// waiting for the learner keeps its status flowing, so that it reads as
+/// alive and blocked, not as silent.
+pub fn while_blocked(f: impl FnMut(Duration) + 'static) {
+    WHILE_BLOCKED.with(|hook| *hook.borrow_mut() = Some(Box::new(f)));
 }
 
 #[cfg(test)]
