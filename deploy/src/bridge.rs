@@ -311,10 +311,20 @@ impl In {
             if says_stop(self.stream, &bytes) {
                 shared.stop.store(true, Ordering::SeqCst);
             }
-            match &self.local {
-                Incoming::Batches(p) => send_record(p, &bytes).with_context(what)?,
-                Incoming::Policy(p) => send_record(p, &bytes).with_context(what)?,
-                Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).with_context(what)?,
+            let sent = match &self.local {
+                Incoming::Batches(p) => send_record(p, &bytes),
+                Incoming::Policy(p) => send_record(p, &bytes),
+                Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).map_err(Into::into).map_err(Carry::Local),
+            };
+            match sent {
+                Ok(()) => {}
+                // One bad record from another host stops nothing else: counted, skipped.
+                Err(Carry::Malformed(e)) => {
+                    if shared.malformed.fetch_add(1, Ordering::Relaxed) == 0 {
+                        tracing::error!("{}: {e:#} (skipped; this and every further one counted in the bridge status)", what());
+                    }
+                }
+                Err(Carry::Local(e)) => return Err(e.context(what())),
             }
             n += 1;
         }
@@ -330,12 +340,23 @@ pub const HUB_GONE: i32 = 3;
 fn send_record<H: LogRecord + Default + std::fmt::Debug + cdp_shared::ipc::ZeroCopySend>(
     publisher: &cdp_shared::ipc::Publisher<cdp_shared::ipc::Service, [f32], H>,
     bytes: &[u8],
-) -> Result<()> {
-    let (h, words) = H::split_record(bytes)?;
-    let mut m = publisher.loan_slice_uninit(words.len()).map_err(iox)?.write_from_slice(&words);
-    *m.user_header_mut() = h;
-    m.send().map_err(iox)?;
-    Ok(())
+) -> std::result::Result<(), Carry> {
+    let (h, words) = H::split_record(bytes).map_err(|e| Carry::Malformed(e.into()))?;
+    let local = || -> Result<()> {
+        let mut m = publisher.loan_slice_uninit(words.len()).map_err(iox)?.write_from_slice(&words);
+        *m.user_header_mut() = h;
+        m.send().map_err(iox)?;
+        Ok(())
+    };
+    local().map_err(Carry::Local)
+}
+
+/// Why a message that arrived was not published here.
+enum Carry {
+    /// It does not decode (another host sent something broken).
+    Malformed(anyhow::Error),
+    /// This host's service failed.
+    Local(anyhow::Error),
 }
 
 /// Messages one stream moves per loop turn at most, so that a stream in
@@ -369,6 +390,8 @@ struct Shared {
     moved: [AtomicU64; 7],
     /// Transition batches not carried: their actor id is not this host's.
     unowned: AtomicU64,
+    /// Messages from other hosts that did not decode, skipped.
+    malformed: AtomicU64,
     /// The first error of a thread after start-up.
     failure: Mutex<Option<anyhow::Error>>,
 }
@@ -621,7 +644,14 @@ fn bridge_session(
     let owned = match args.side {
         Side::Spoke if !args.actors.is_empty() => {
             let since = if redial { beats.newest().unwrap_or_else(Instant::now) } else { Instant::now() };
-            let grants = claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &args.actors, net, since)?;
+            let patience = Duration::from_secs_f64(net.host_timeout);
+            let grants = match claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &args.actors, &net.hub, patience, since) {
+                Err(e) if redial && e.is::<HubSilent>() => {
+                    tracing::error!(hub = %net.hub, "{e:#}");
+                    std::process::exit(HUB_GONE);
+                }
+                grants => grants?,
+            };
             if let (Some(path), false) = (&args.grants, redial) {
                 let text = serde_json::to_string(&grants)?;
                 std::fs::write(path, text).with_context(|| format!("writing the granted incarnations to {}", path.display()))?;
@@ -668,6 +698,9 @@ fn bridge_session(
     for _ in Stream::ALL {
         ready_rx.recv().context("a bridge thread ended while starting")??;
     }
+    // From here on a thread's error fails its send on the closed channel and
+    // goes to the main loop (`Shared::fail`), which ends the session.
+    drop(ready_rx);
     // Every local end is open: the node that tells `cdp join` the bridge is up.
     let ipc = RunIpc::new(&args.run_id)?;
     let _node = ipc.node(&format!("bridge-{}", args.side.name()))?;
@@ -761,7 +794,10 @@ fn bridge_session(
             break Ok(SessionEnd::Stopped);
         }
         if let Some(e) = shared.failure.lock().expect("not poisoned").take() {
-            break Err(e);
+            // A stream thread gave up (a local service failed, a send over a
+            // dead link): the session ends and a fresh one takes over.
+            tracing::warn!("a stream thread failed: {e:#}; redialling with a fresh session");
+            break Ok(SessionEnd::Redial);
         }
         // The run is over: carry the last statuses for a moment, then end.
         if stop_seen.is_some_and(|t| t.elapsed() > LINGER) {
@@ -782,6 +818,7 @@ fn bridge_session(
                 last_beat = Instant::now();
             }
         }
+        let mut redial_now = false;
         while let Some(s) = hosts.try_recv().map_err(|e| anyhow!("host liveliness: {e}"))? {
             let key = s.key_expr().as_str().to_string();
             let Some((run, version, kind, side, name)) = parse_token(&key) else { continue };
@@ -805,10 +842,18 @@ fn bridge_session(
                     // Back after its link was down: this host may have been taken
                     // over meanwhile. Nothing leaves (hub_away still holds the
                     // threads) until the hub grants every id again, as it was.
+                    // A link that came back carrying nothing down (no answer
+                    // within BEAT_STALE) is redialled, and the fresh session claims.
                     let ids: Vec<u32> = grants.keys().copied().collect();
-                    let again = claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &ids, net, Instant::now())?;
-                    if again != **grants {
-                        bail!(OwnedElsewhere(format!("the hub granted this host's actors as {again:?} after its link came back, not as {grants:?}")));
+                    match claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &ids, &net.hub, BEAT_STALE, Instant::now()) {
+                        Ok(again) if again == **grants => {}
+                        Ok(again) => bail!(OwnedElsewhere(format!("the hub granted this host's actors as {again:?} after its link came back, not as {grants:?}"))),
+                        Err(e) if e.is::<HubSilent>() => {
+                            tracing::warn!("{e:#} after its link came back: redialling with a fresh session");
+                            redial_now = true;
+                            break;
+                        }
+                        Err(e) => return Err(e),
                     }
                 }
                 hub_away = (s.kind() == SampleKind::Delete).then(Instant::now);
@@ -865,6 +910,7 @@ fn bridge_session(
                 owners,
                 redials,
                 batches_unowned: shared.unowned.load(Ordering::Relaxed),
+                malformed: shared.malformed.load(Ordering::Relaxed),
             };
             status_out.send(&cdp_shared::wire::Status::Bridge(status))?;
             last_status = Instant::now();
@@ -872,6 +918,9 @@ fn bridge_session(
         if let Some(t) = hub_away.filter(|t| t.elapsed().as_secs_f64() > net.host_timeout) {
             tracing::error!(hub = %net.hub, seconds = t.elapsed().as_secs_f64(), "the hub has been unreachable longer than network.host_timeout: giving up");
             std::process::exit(HUB_GONE);
+        }
+        if redial_now {
+            break Ok(SessionEnd::Redial);
         }
         let quiet = beats.newest().map(|t| t.elapsed());
         if stop_seen.is_none() && hub_here && opened.elapsed() > BEAT_STALE && quiet.is_some_and(|q| q > BEAT_STALE) {
@@ -959,9 +1008,9 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
 /// Claim `actors` for this host (`host`: the bridge's name across its
 /// redials) from the hub, waiting while an id's last owner may still be
 /// running it; the incarnation granted to each. A refusal (another host runs
-/// an id) is an error naming it; so is a hub silent for `network.host_timeout`
-/// after `since`.
-fn claim_actors(session: &zenoh::Session, keys: &Keys, host: &str, actors: &[u32], net: &NetworkConfig, since: Instant) -> Result<BTreeMap<u32, u32>> {
+/// an id) is an [`OwnedElsewhere`] error naming it; a hub silent for
+/// `patience` after `since` is a [`HubSilent`] one.
+fn claim_actors(session: &zenoh::Session, keys: &Keys, host: &str, actors: &[u32], hub: &str, patience: Duration, since: Instant) -> Result<BTreeMap<u32, u32>> {
     use crate::owners::{Claim, ClaimRequest};
     let mut granted = BTreeMap::new();
     let mut waiting: Vec<u32> = actors.to_vec();
@@ -995,8 +1044,8 @@ fn claim_actors(session: &zenoh::Session, keys: &Keys, host: &str, actors: &[u32
         if stop_requested() {
             bail!("stopped while claiming actors {waiting:?} from the hub");
         }
-        if !answered && heard.elapsed().as_secs_f64() > net.host_timeout {
-            return Err(HubSilent(format!("the hub at {} did not answer the claim of actors {waiting:?} within {} s (network.host_timeout)", net.hub, net.host_timeout)).into());
+        if !answered && heard.elapsed() > patience {
+            return Err(HubSilent(format!("the hub at {hub} did not answer the claim of actors {waiting:?} within {:.0} s", patience.as_secs_f64())).into());
         }
         if !waiting.is_empty() {
             std::thread::sleep(Duration::from_millis(500));

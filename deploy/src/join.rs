@@ -6,7 +6,8 @@
 //!        hub and the hub granted it every id (refused: another host runs one; exit)
 //! start  cdp-actor run for each actor id of this host, at its granted incarnation,
 //!        cdp-labeler run if asked
-//! loop:  a process fails -> restart it (runtime.max_restarts)
+//! loop:  a process fails -> restart it (runtime.max_restarts; the bridge
+//!                           restarts while the run lives, unless it keeps failing at once)
 //!        every actor and the labeler finished (the learner said stop) -> stop the bridge, exit 0
 //!        Ctrl-C -> SIGTERM to all
 //! ```
@@ -111,6 +112,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
     }
     tracing::info!(run = %args.run_id, host = %host, hub = %settings.network.hub, ?actors, labeler, "joined; logs in {}", out.join("logs").display());
 
+    let (mut bridge_started, mut quick_failures) = (Instant::now(), 0);
     let result = loop {
         if stop_requested() {
             break Err(anyhow::anyhow!("interrupted"));
@@ -137,6 +139,25 @@ pub fn run(args: JoinArgs) -> Result<()> {
                     p.log_tail(&out, 10)
                 ));
                 break;
+            } else if p.role() == Role::Bridge {
+                // A link's trouble, not this host's: the bridge starts again
+                // while the run lives, without using up runtime.max_restarts,
+                // unless it keeps failing as soon as it starts.
+                quick_failures = if bridge_started.elapsed() < BRIDGE_QUICK_FAILURE { quick_failures + 1 } else { 1 };
+                if quick_failures > BRIDGE_QUICK_FAILURES {
+                    failure = Some(anyhow::anyhow!(
+                        "the bridge failed {quick_failures} times within {} s of its start ({}); the end of {}:\n{}",
+                        BRIDGE_QUICK_FAILURE.as_secs(),
+                        procs::describe(exit),
+                        p.log_path(&out).display(),
+                        p.log_tail(&out, 10)
+                    ));
+                    break;
+                }
+                tracing::warn!(how = %procs::describe(exit), "the bridge ended; starting it again (see {})", p.log_path(&out).display());
+                std::thread::sleep(Duration::from_secs(1));
+                p.start(&out)?;
+                bridge_started = Instant::now();
             } else if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {
                 failure = Some(e);
                 break;
@@ -156,6 +177,11 @@ pub fn run(args: JoinArgs) -> Result<()> {
     tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
     Ok(())
 }
+
+/// A bridge that ends this soon after its start failed at once...
+const BRIDGE_QUICK_FAILURE: Duration = Duration::from_secs(10);
+/// ... and after this many such failures in a row, the host gives up.
+const BRIDGE_QUICK_FAILURES: usize = 5;
 
 /// Wait until the bridge has checked the hub and opened this host's services
 /// (its node appears), so the processes started next find them.

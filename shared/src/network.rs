@@ -27,15 +27,17 @@ pub struct NetworkConfig {
     pub remote_labeler: bool,
     /// The user name every host presents (Zenoh user/password authentication).
     pub user: String,
-    /// A file holding the password (its first line), the same on every host;
-    /// "" reads the environment variable CDP_NETWORK_PASSWORD instead. Required
+    /// A file holding the password (its first line, without the spaces and
+    /// tabs around it), the same on every host; "" reads the environment
+    /// variable CDP_NETWORK_PASSWORD instead (trimmed alike). Required
     /// unless every endpoint is on loopback: a hub reachable from other
     /// machines refuses peers without it.
     pub password_file: String,
     /// Seconds a joining host waits for the hub to answer before it gives up.
-    /// The hub, in turn, runs a remote actor itself once it has heard nothing
-    /// from it for host_timeout + 15 s (by then that host's `cdp join` has
-    /// given up on the hub, so one actor never runs twice).
+    /// The hub, in turn, runs a remote actor itself once the actor's owner
+    /// token has been gone for host_timeout + 15 s (its host's bridge stops
+    /// carrying the actor as soon as it loses the hub, so one actor never
+    /// sends twice).
     pub host_timeout: f64,
     /// Seconds a blocked sender waits for its peer to take a message before
     /// the link is closed and redialled (what was in flight is then lost and
@@ -106,7 +108,9 @@ impl NetworkConfig {
             let text = std::fs::read_to_string(&path).with_context(|| format!("reading the password file {} (network.password_file)", path.display()))?;
             text.lines().next().map(str::to_string)
         };
-        let password = password.filter(|p| !p.is_empty());
+        // Trimmed on every host alike: a stray space or a Windows line end
+        // in one host's file would otherwise fail every login there.
+        let password = password.map(|p| p.trim().to_string()).filter(|p| !p.is_empty());
         if password.is_none() && !self.loopback_only() {
             bail!(
                 "network.hub {:?} is reachable from other machines, and no password was given: \
@@ -165,6 +169,13 @@ mod tests {
         std::fs::write(&file, "s3cret\n").unwrap();
         let with_file = NetworkConfig { password_file: file.display().to_string(), ..net("tcp/10.0.0.2:7447") };
         assert_eq!(with_file.password().unwrap().as_deref(), Some("s3cret"));
+        // The same password however the file's line ends or is padded.
+        for text in ["  s3cret \r\n", "\ts3cret", "s3cret"] {
+            std::fs::write(&file, text).unwrap();
+            assert_eq!(with_file.password().unwrap().as_deref(), Some("s3cret"), "{text:?}");
+        }
+        std::fs::write(&file, "   \n").unwrap();
+        assert!(format!("{:#}", with_file.password().unwrap_err()).contains("no password was given"));
         // Without a file the environment decides; this test's process does not set it.
         if std::env::var(PASSWORD_ENV).is_err() {
             let e = format!("{:#}", net("tcp/10.0.0.2:7447").password().unwrap_err());

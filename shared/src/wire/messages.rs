@@ -71,6 +71,8 @@ pub struct BridgeStatus {
     /// Transition batches this bridge did not carry because their actor id
     /// was not this host's to send (a spoke not yet, or no longer, its owner).
     pub batches_unowned: u64,
+    /// Messages from other hosts that did not decode, skipped (each stream goes on).
+    pub malformed: u64,
 }
 
 /// Who runs one actor id, as the hub granted it.
