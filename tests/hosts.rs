@@ -135,6 +135,24 @@ fn wait_for_line(log: &Path, timeout: Duration, pred: impl Fn(&str) -> bool) -> 
     bail!("no such line in {} within {timeout:?}; its end:\n{}", log.display(), tail(log, 20))
 }
 
+/// `text` without its terminal colour codes (ESC [ ... m).
+fn strip_colours(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 /// The env steps of the newest progress line of a `cdp run`.
 fn env_steps(line: &str) -> Option<u64> {
     line.split("env steps ").nth(1)?.split('/').next()?.parse().ok()
@@ -274,8 +292,13 @@ fn a_partition_heals_and_strangers_are_refused() {
     eprintln!("partition: {lost} batches lost, {stale} stale");
     let bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap();
     assert!(bridge.contains("a host left the run") && bridge.matches("a host joined the run").count() >= 2, "the partition was not seen and healed:\n{bridge}");
-    // The spoke's fresh session joins under a name of its own, so its old session's token expiring later is not taken for it.
-    assert!(bridge.lines().any(|l| l.contains("a host joined the run") && l.contains("+r1")), "the redialled session did not join by its own name:\n{bridge}");
+    // The spoke's fresh session (a redial, "+r1", or a restarted bridge, another pid) joins under a
+    // name of its own, so its old session's token expiring later is not taken for it.
+    let plain = strip_colours(&bridge);
+    let joins: Vec<&str> = plain.lines().filter(|l| l.contains("a host joined the run")).filter_map(|l| l.split("host=").nth(1)).collect();
+    assert!(joins.len() >= 2 && joins[1..].iter().all(|j| *j != joins[0]), "the new session did not join by its own name:\n{bridge}");
+    // The host got its actor back at once, as it was: no second incarnation, no wait for the grace.
+    assert!(!bridge.contains("Wait(") && !bridge.contains("Granted(1)"), "the healed host was not given its actor back as it was:\n{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{other_run}\"")), "{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{run_id}\" protocol v0")), "{bridge}");
     drop(hosts);

@@ -645,7 +645,7 @@ fn bridge_session(
         Side::Spoke if !args.actors.is_empty() => {
             let since = if redial { beats.newest().unwrap_or_else(Instant::now) } else { Instant::now() };
             let patience = Duration::from_secs_f64(net.host_timeout);
-            let grants = match claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &args.actors, &net.hub, patience, since) {
+            let grants = match claim_actors(&session, &keys, &args.host, &args.actors, &net.hub, patience, since) {
                 Err(e) if redial && e.is::<HubSilent>() => {
                     tracing::error!(hub = %net.hub, "{e:#}");
                     std::process::exit(HUB_GONE);
@@ -664,7 +664,7 @@ fn bridge_session(
         Some(grants) => grants
             .iter()
             .map(|(&a, &i)| {
-                let key = keys.owner(a, i, &session_host_name(&args.host, std::process::id(), 0));
+                let key = keys.owner(a, i, &me);
                 session.liveliness().declare_token(key.clone()).wait().map_err(|e| anyhow!("declaring the owner token {key}: {e}"))
             })
             .collect::<Result<Vec<_>>>()?,
@@ -845,7 +845,7 @@ fn bridge_session(
                     // A link that came back carrying nothing down (no answer
                     // within BEAT_STALE) is redialled, and the fresh session claims.
                     let ids: Vec<u32> = grants.keys().copied().collect();
-                    match claim_actors(&session, &keys, &session_host_name(&args.host, std::process::id(), 0), &ids, &net.hub, BEAT_STALE, Instant::now()) {
+                    match claim_actors(&session, &keys, &args.host, &ids, &net.hub, BEAT_STALE, Instant::now()) {
                         Ok(again) if again == **grants => {}
                         Ok(again) => bail!(OwnedElsewhere(format!("the hub granted this host's actors as {again:?} after its link came back, not as {grants:?}"))),
                         Err(e) if e.is::<HubSilent>() => {
@@ -1005,8 +1005,8 @@ fn check_hub_config(session: &zenoh::Session, keys: &Keys, ours: &str, net: &Net
     }
 }
 
-/// Claim `actors` for this host (`host`: the bridge's name across its
-/// redials) from the hub, waiting while an id's last owner may still be
+/// Claim `actors` for this host (`host`: `cdp join`'s name, the same across
+/// its bridge's restarts and redials) from the hub, waiting while an id's last owner may still be
 /// running it; the incarnation granted to each. A refusal (another host runs
 /// an id) is an [`OwnedElsewhere`] error naming it; a hub silent for
 /// `patience` after `since` is a [`HubSilent`] one.

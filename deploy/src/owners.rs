@@ -5,7 +5,7 @@
 //!                                                                  | wait (the id's last owner went
 //!                                                                  |   silent less than `grace` ago)
 //!                                                                  | refused (another host holds it)
-//! the owner, while its Zenoh session lives     liveliness token  cdp/<run>/v<p>/owner/<id>/<i>/<host>
+//! the owner, while its Zenoh session lives     liveliness token  cdp/<run>/v<p>/owner/<id>/<i>/<host>+<session>
 //! its token gone for `grace`                   the hub takes the id over (next incarnation)
 //! ```
 //!
@@ -31,7 +31,8 @@ pub const TAKEOVER_SLACK_S: f64 = 15.0;
 /// What a spoke asks the hub for.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ClaimRequest {
-    /// The claiming bridge's name (host and pid; the same across its redials).
+    /// The claiming host's name (`cdp join`'s: the machine and its pid, the
+    /// same across its bridge's restarts and redials).
     pub host: String,
     pub actors: Vec<u32>,
 }
@@ -50,11 +51,25 @@ pub enum Claim {
 
 struct Entry {
     incarnation: u32,
+    /// The owner: the claiming host's name (`cdp join`'s, the same across
+    /// its bridge's restarts and redials).
     host: String,
-    /// The owner's token is alive.
-    alive: bool,
-    /// Since when it is not (or, before it first appears, since the grant).
+    /// The owner's sessions whose tokens are alive (a new session's token
+    /// can appear before an old one's expires).
+    sessions: std::collections::BTreeSet<String>,
+    /// Since when none is (or, before the first appears, since the grant).
     lost_at: Option<Instant>,
+}
+
+impl Entry {
+    fn alive(&self) -> bool {
+        !self.sessions.is_empty()
+    }
+}
+
+/// The claiming host's name in a session's name (`host+pid[+rN]`).
+pub fn owner_of(session: &str) -> &str {
+    session.split('+').next().unwrap_or(session)
 }
 
 /// The hub's book of owners.
@@ -93,7 +108,7 @@ impl OwnerBook {
             if e.host == self.hub {
                 return Claim::Refused(format!("actor {actor} was taken over by the hub (incarnation {}) while its host was away", e.incarnation));
             }
-            if e.alive {
+            if e.alive() {
                 return Claim::Refused(format!("actor {actor} runs on {} (incarnation {})", e.host, e.incarnation));
             }
             let away = e.lost_at.map_or(Duration::MAX, |t| now.saturating_duration_since(t));
@@ -109,20 +124,26 @@ impl OwnerBook {
         }
         let incarnation = self.next_incarnation(actor);
         // Counted as away until its token appears: a claimant that dies before declaring it loses the id too.
-        self.entries.insert(actor, Entry { incarnation, host: host.to_string(), alive: false, lost_at: Some(now) });
+        self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions: Default::default(), lost_at: Some(now) });
         Claim::Granted(incarnation)
     }
 
-    /// An owner token appeared (`alive`) or went away.
-    pub fn token(&mut self, actor: u32, incarnation: u32, host: &str, alive: bool, now: Instant) {
+    /// The owner token of `session` (`host+pid[+rN]`) appeared (`alive`) or went away.
+    pub fn token(&mut self, actor: u32, incarnation: u32, session: &str, alive: bool, now: Instant) {
+        let host = owner_of(session);
         match self.entries.get_mut(&actor) {
             Some(e) if e.host == host && e.incarnation == incarnation => {
-                e.alive = alive;
-                e.lost_at = if alive { None } else { Some(now) };
+                if alive {
+                    e.sessions.insert(session.to_string());
+                } else {
+                    e.sessions.remove(session);
+                }
+                e.lost_at = if e.alive() { None } else { Some(now) };
             }
             // A token of a grant this book never made (this hub's bridge restarted): adopt it.
             None if alive => {
-                self.entries.insert(actor, Entry { incarnation, host: host.to_string(), alive, lost_at: None });
+                let sessions = [session.to_string()].into_iter().collect();
+                self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions, lost_at: None });
             }
             // An old owner's token, expiring after the id went elsewhere.
             _ => {}
@@ -141,20 +162,21 @@ impl OwnerBook {
         let due: Vec<u32> = self
             .entries
             .iter()
-            .filter(|(_, e)| e.host != self.hub && !e.alive && e.lost_at.is_some_and(|t| now.saturating_duration_since(t) >= self.grace))
+            .filter(|(_, e)| e.host != self.hub && !e.alive() && e.lost_at.is_some_and(|t| now.saturating_duration_since(t) >= self.grace))
             .map(|(&a, _)| a)
             .collect();
         due.into_iter()
             .map(|actor| {
                 let incarnation = self.next_incarnation(actor);
-                self.entries.insert(actor, Entry { incarnation, host: self.hub.clone(), alive: true, lost_at: None });
+                let sessions = [self.hub.clone()].into_iter().collect();
+                self.entries.insert(actor, Entry { incarnation, host: self.hub.clone(), sessions, lost_at: None });
                 (actor, incarnation)
             })
             .collect()
     }
 
     pub fn owners(&self) -> Vec<ActorOwner> {
-        self.entries.iter().map(|(&actor, e)| ActorOwner { actor, incarnation: e.incarnation, host: e.host.clone(), alive: e.alive }).collect()
+        self.entries.iter().map(|(&actor, e)| ActorOwner { actor, incarnation: e.incarnation, host: e.host.clone(), alive: e.alive() }).collect()
     }
 }
 
@@ -169,20 +191,25 @@ mod tests {
         let t0 = Instant::now();
         let mut book = OwnerBook::new("hub", GRACE);
         assert_eq!(book.claim(2, "a", t0), Claim::Granted(0));
-        book.token(2, 0, "a", true, t0);
+        book.token(2, 0, "a+40", true, t0);
         // Another host, while a's token lives: refused; a itself, after a redial: the same grant.
         assert!(matches!(book.claim(2, "b", t0), Claim::Refused(why) if why.contains("runs on a")));
         assert_eq!(book.claim(2, "a", t0 + Duration::from_secs(5)), Claim::Granted(0));
+        // A's bridge restarted: its new session's token appears before the old one's expires.
+        book.token(2, 0, "a+41", true, t0 + Duration::from_secs(6));
+        book.token(2, 0, "a+40", false, t0 + Duration::from_secs(7));
+        assert!(matches!(book.claim(2, "b", t0 + Duration::from_secs(60)), Claim::Refused(_)), "a lives on in its new session");
         // a's token goes: b waits out the grace, then gets the next incarnation.
-        book.token(2, 0, "a", false, t0 + Duration::from_secs(10));
+        book.token(2, 0, "a+41", false, t0 + Duration::from_secs(10));
         assert!(matches!(book.claim(2, "b", t0 + Duration::from_secs(20)), Claim::Wait(_)));
         assert_eq!(book.claim(2, "b", t0 + Duration::from_secs(41)), Claim::Granted(1));
         // a's restarts had reached incarnation 3: the next grant goes above.
         book.seen(2, 3);
-        book.token(2, 1, "b", false, t0 + Duration::from_secs(50));
+        book.token(2, 1, "b+7", true, t0 + Duration::from_secs(45));
+        book.token(2, 1, "b+7", false, t0 + Duration::from_secs(50));
         assert_eq!(book.claim(2, "c", t0 + Duration::from_secs(90)), Claim::Granted(4));
         // An old owner's token expiring late changes nothing.
-        book.token(2, 0, "a", false, t0 + Duration::from_secs(91));
+        book.token(2, 0, "a+41", false, t0 + Duration::from_secs(91));
         assert_eq!(book.owners()[0], ActorOwner { actor: 2, incarnation: 4, host: "c".into(), alive: false });
     }
 
@@ -192,11 +219,11 @@ mod tests {
         let mut book = OwnerBook::new("hub", GRACE);
         assert_eq!(book.claim(0, "a", t0), Claim::Granted(0));
         assert_eq!(book.claim(1, "a", t0), Claim::Granted(0));
-        book.token(0, 0, "a", true, t0);
+        book.token(0, 0, "a+40+r1", true, t0);
         // Actor 1's token never appeared (its host died after the grant).
         assert_eq!(book.take_over_due(t0 + Duration::from_secs(29)), vec![]);
         assert_eq!(book.take_over_due(t0 + GRACE), vec![(1, 1)]);
-        book.token(0, 0, "a", false, t0 + Duration::from_secs(40));
+        book.token(0, 0, "a+40+r1", false, t0 + Duration::from_secs(40));
         assert_eq!(book.take_over_due(t0 + Duration::from_secs(60)), vec![]);
         assert_eq!(book.take_over_due(t0 + Duration::from_secs(70)), vec![(0, 1)]);
         // Taken over for good: its old host, back, is refused; nothing is taken over twice.
@@ -210,7 +237,7 @@ mod tests {
     fn tokens_of_grants_made_before_are_adopted() {
         let t0 = Instant::now();
         let mut book = OwnerBook::new("hub", GRACE);
-        book.token(3, 2, "a", true, t0);
+        book.token(3, 2, "a+40", true, t0);
         assert!(matches!(book.claim(3, "b", t0), Claim::Refused(_)));
         assert_eq!(book.claim(3, "a", t0), Claim::Granted(2));
     }

@@ -450,6 +450,13 @@ impl EnsembleMlp {
         self.out.apply(self.b[l].baddbmm(h, &self.w[l], 1.0, 1.0))
     }
 
+    /// The last layer's weights of a one-output ensemble, `[M, hidden_last]`.
+    pub fn head_weights(&self) -> Tensor {
+        let w = self.w.last().expect("at least one layer");
+        assert_eq!(w.size()[2], 1, "head_weights of an ensemble with {} outputs", w.size()[2]);
+        w.squeeze_dim(2)
+    }
+
     /// Size of [`EnsembleMlp::features`].
     pub fn feature_dim(&self) -> i64 {
         self.w.last().expect("at least one layer").size()[1]

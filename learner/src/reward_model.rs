@@ -148,6 +148,20 @@ pub struct RewardModel {
     opt: Adam,
 }
 
+/// Which of the reward model's features the preferred latent f_psi is
+/// (`discovery.latent`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LatentForm {
+    /// The last hidden layer, averaged over the ensemble's members (eq. 13).
+    #[default]
+    HiddenMean,
+    /// Each member's last hidden units times that member's output weights:
+    /// what each unit adds to r_m (before the tanh), the members side by
+    /// side. Units that do not bear on the preference weigh nothing.
+    Contributions,
+}
+
 impl RewardModel {
     pub fn new(obs_dim: usize, config: RewardModelConfig, device: Device, rng: &mut impl Rng) -> Self {
         let dims = [&[obs_dim as i64][..], &config.hidden, &[1]].concat();
@@ -177,6 +191,30 @@ impl RewardModel {
     /// every member's r_m is built on.
     pub fn features(&self, states: &Tensor) -> Tensor {
         tch::no_grad(|| self.members.features_shared(states).mean_dim(0, false, Kind::Float))
+    }
+
+    /// f_psi in the given `form`, `[N, latent_dim(form)]`.
+    pub fn latent(&self, states: &Tensor, form: LatentForm) -> Tensor {
+        match form {
+            LatentForm::HiddenMean => self.features(states),
+            LatentForm::Contributions => tch::no_grad(|| {
+                // What each hidden unit adds to its member's r_m before the tanh:
+                // h_m(s)_j w_mj, every member's units side by side.
+                let h = self.members.features_shared(states); // [M, N, H]
+                let w = self.members.head_weights(); // [M, H]
+                let c = h * w.unsqueeze(1);
+                let (m, n, hd) = (c.size()[0], c.size()[1], c.size()[2]);
+                c.permute([1, 0, 2]).reshape([n, m * hd])
+            }),
+        }
+    }
+
+    /// Size of f_psi in `form`.
+    pub fn latent_dim(&self, form: LatentForm) -> i64 {
+        match form {
+            LatentForm::HiddenMean => self.feature_dim(),
+            LatentForm::Contributions => self.config.ensemble as i64 * self.feature_dim(),
+        }
     }
 
     /// r_hat over many states, in chunks (bounded memory).
@@ -354,6 +392,23 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// The contributions of a member's units, summed with its bias, are its
+    /// output before the tanh: f_psi in that form is r_m taken apart.
+    #[test]
+    fn contributions_add_up_to_each_members_output() {
+        let cfg = RewardModelConfig { hidden: vec![8, 8], ..Default::default() };
+        let model = RewardModel::new(3, cfg, Device::Cpu, &mut ChaCha8Rng::seed_from_u64(9));
+        let x = Tensor::from_slice(&[0.3f32, -0.7, 0.1, 0.9, 0.2, -0.4, -0.5, 0.5, 0.0, 0.8, -0.9, 0.6, 0.1, 0.1, -0.2]).reshape([5, 3]);
+        let c = model.latent(&x, LatentForm::Contributions);
+        assert_eq!((c.size(), model.latent_dim(LatentForm::Contributions)), (vec![5, 24], 24));
+        let per_member = c.reshape([5, 3, 8]).sum_dim_intlist(2, false, Kind::Float).tr().unsqueeze(2); // [M, N, 1]
+        let h = model.members.features_shared(&x);
+        let bias = model.members.head(&h.zeros_like()).atanh();
+        let out = model.members.forward_shared(&x);
+        assert!((per_member + bias).tanh().allclose(&out, 1e-5, 1e-5, false), "{out}");
+        assert!(model.latent(&x, LatentForm::HiddenMean).equal(&model.features(&x)));
+    }
 
     #[test]
     fn bt_loss_and_gradient_by_hand() {

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::checkpoint;
-use crate::config::{DiscriminatorInput, Method, RunConfig};
+use crate::config::{DiscoveryConfig, DiscriminatorInput, Method, RunConfig};
 use crate::density::Density;
 use crate::profile::{Part, Profile};
 use crate::query_book::QueryBook;
@@ -219,7 +219,7 @@ impl Learner {
         let disc_dim = match config.discovery.input {
             DiscriminatorInput::State => obs,
             DiscriminatorInput::Prior => 1,
-            DiscriminatorInput::PreferredLatent => reward_model.feature_dim(),
+            DiscriminatorInput::PreferredLatent => reward_model.latent_dim(config.discovery.latent),
         };
         Ok(Self {
             st: LearnerState {

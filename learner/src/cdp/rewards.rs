@@ -11,19 +11,19 @@ use super::*;
 use crate::row_cache::blocked;
 
 /// What the discriminator sees of states `[N, obs_dim]`: the state, the env's
-/// prior feature (column `prior_index`), or f_psi(s) (eq. 13).
-fn disc_input_of(input: DiscriminatorInput, prior_index: Option<usize>, reward_model: &RewardModel, states: &Tensor) -> Tensor {
-    match input {
+/// prior feature (column `prior_index`), or f_psi(s) (eq. 13) in `discovery.latent`'s form.
+fn disc_input_of(discovery: &DiscoveryConfig, prior_index: Option<usize>, reward_model: &RewardModel, states: &Tensor) -> Tensor {
+    match discovery.input {
         DiscriminatorInput::State => states.shallow_clone(),
         DiscriminatorInput::Prior => states.select(1, prior_index.expect("checked in Learner::new") as i64).unsqueeze(1),
-        DiscriminatorInput::PreferredLatent => reward_model.features(states),
+        DiscriminatorInput::PreferredLatent => reward_model.latent(states, discovery.latent),
     }
 }
 
 impl Learner {
     /// What the discriminator sees of states `[N, obs_dim]`.
     pub(super) fn disc_input(&self, states: &Tensor) -> Tensor {
-        disc_input_of(self.config.discovery.input, self.spec.prior_index, &self.reward_model, states)
+        disc_input_of(&self.config.discovery, self.spec.prior_index, &self.reward_model, states)
     }
 
     /// r_hat(s') at exploration buffer rows, from the cache (rows not current
@@ -36,10 +36,10 @@ impl Learner {
     /// log q(s'|z) (as `discriminator.reward` takes it) at rows of the phase's buffer with each row's own z, from
     /// the cache (rows not current are computed now, in blocks).
     fn logq_at(&mut self, rows: &[usize], skill: bool) -> Result<Vec<f32>> {
-        let (input, prior, model, disc, device) = (self.config.discovery.input, self.spec.prior_index, &self.reward_model, &self.disc, self.device);
+        let (discovery, prior, model, disc, device) = (&self.config.discovery, self.spec.prior_index, &self.reward_model, &self.disc, self.device);
         let (replay, cache) = if skill { (&self.skill_replay, &mut self.skill_logq_rows) } else { (&self.replay, &mut self.logq_rows) };
         cache.values(rows, |block| {
-            let x = disc_input_of(input, prior, model, &replay.next_obs_at(block, device));
+            let x = disc_input_of(discovery, prior, model, &replay.next_obs_at(block, device));
             Ok(disc.reward(&x, &replay.skills_at(block, device)))
         })
     }

@@ -193,6 +193,11 @@ pub struct DiscoveryConfig {
     /// discriminator's input rather than as often as exploration visited each
     /// place (`balance.rs`), so that the K codes cover the whole region.
     pub balance: bool,
+    /// With `input = "preferred_latent"`: hidden_mean (the last hidden layer
+    /// averaged over the ensemble, eq. 13) or contributions (each member's
+    /// hidden units times its output weights, the members side by side).
+    #[serde(default)]
+    pub latent: crate::reward_model::LatentForm,
 }
 
 /// A whole run. Every table may be left out to take its defaults; the
@@ -318,7 +323,7 @@ impl RunConfig {
             env,
             preference: PreferenceConfig::default(),
             reward: RewardCoefficients { c_pref: 1.0, c_dens: 1.0, c_div: 1.0, normalise: false },
-            discovery: DiscoveryConfig { input: DiscriminatorInput::State, max_states: 100_000, balance: false },
+            discovery: DiscoveryConfig { input: DiscriminatorInput::State, max_states: 100_000, balance: false, latent: Default::default() },
             reward_model: RewardModelConfig::default(),
             discriminator: VqVaeConfig::default(),
             density: DensityConfig::default(),
