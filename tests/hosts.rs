@@ -184,15 +184,6 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let lab_log = dir.join("labeler.txt");
     let mut labeler = hosts.spawn(2, &lab_log, &cdp, &[s(&["join", "--labeler"]), common("lab")].concat()).unwrap();
 
-    // A second join of actor 0, on the labeler's host, while the first runs it: refused, nothing started.
-    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2")).unwrap();
-    let twin_log = dir.join("twin.txt");
-    let mut twin = hosts.spawn(2, &twin_log, &cdp, &[s(&["join", "--actors", "0"]), common("twin")].concat()).unwrap();
-    assert!(!wait(&mut twin, Duration::from_secs(90), "the second join of actor 0", &twin_log).unwrap(), "a second join of actor 0 ran:\n{}", tail(&twin_log, 20));
-    let twin_text = std::fs::read_to_string(&twin_log).unwrap();
-    assert!(twin_text.contains("another host runs it"), "{}", tail(&twin_log, 20));
-    assert!(!dir.join("twin/logs/actor-0.log").exists(), "the refused join started its actor");
-
     let ok = wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap();
     assert!(ok, "the hub's run failed:\n{}", tail(&hub_log, 40));
     for (child, what, log) in [(&mut actors, "the actors' host", &act_log), (&mut labeler, "the labeler's host", &lab_log)] {

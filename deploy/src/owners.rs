@@ -59,6 +59,8 @@ struct Entry {
     sessions: std::collections::BTreeSet<String>,
     /// Since when none is (or, before the first appears, since the grant).
     lost_at: Option<Instant>,
+    /// Granted, its first token not seen yet: the owner is starting.
+    pending: bool,
 }
 
 impl Entry {
@@ -111,6 +113,10 @@ impl OwnerBook {
             if e.alive() {
                 return Claim::Refused(format!("actor {actor} runs on {} (incarnation {})", e.host, e.incarnation));
             }
+            let since_grant = e.lost_at.map_or(Duration::MAX, |t| now.saturating_duration_since(t));
+            if e.pending && since_grant < self.grace {
+                return Claim::Refused(format!("actor {actor} was granted to {} (incarnation {}), which is starting it", e.host, e.incarnation));
+            }
             let away = e.lost_at.map_or(Duration::MAX, |t| now.saturating_duration_since(t));
             if away < self.grace {
                 return Claim::Wait(format!(
@@ -124,7 +130,7 @@ impl OwnerBook {
         }
         let incarnation = self.next_incarnation(actor);
         // Counted as away until its token appears: a claimant that dies before declaring it loses the id too.
-        self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions: Default::default(), lost_at: Some(now) });
+        self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions: Default::default(), lost_at: Some(now), pending: true });
         Claim::Granted(incarnation)
     }
 
@@ -135,6 +141,7 @@ impl OwnerBook {
             Some(e) if e.host == host && e.incarnation == incarnation => {
                 if alive {
                     e.sessions.insert(session.to_string());
+                    e.pending = false;
                 } else {
                     e.sessions.remove(session);
                 }
@@ -143,7 +150,7 @@ impl OwnerBook {
             // A token of a grant this book never made (this hub's bridge restarted): adopt it.
             None if alive => {
                 let sessions = [session.to_string()].into_iter().collect();
-                self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions, lost_at: None });
+                self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions, lost_at: None, pending: false });
             }
             // An old owner's token, expiring after the id went elsewhere.
             _ => {}
@@ -169,7 +176,7 @@ impl OwnerBook {
             .map(|actor| {
                 let incarnation = self.next_incarnation(actor);
                 let sessions = [self.hub.clone()].into_iter().collect();
-                self.entries.insert(actor, Entry { incarnation, host: self.hub.clone(), sessions, lost_at: None });
+                self.entries.insert(actor, Entry { incarnation, host: self.hub.clone(), sessions, lost_at: None, pending: false });
                 (actor, incarnation)
             })
             .collect()
@@ -191,6 +198,8 @@ mod tests {
         let t0 = Instant::now();
         let mut book = OwnerBook::new("hub", GRACE);
         assert_eq!(book.claim(2, "a", t0), Claim::Granted(0));
+        // Granted, its token not up yet: a's, not another's to wait for.
+        assert!(matches!(book.claim(2, "b", t0), Claim::Refused(why) if why.contains("starting it")));
         book.token(2, 0, "a+40", true, t0);
         // Another host, while a's token lives: refused; a itself, after a redial: the same grant.
         assert!(matches!(book.claim(2, "b", t0), Claim::Refused(why) if why.contains("runs on a")));
