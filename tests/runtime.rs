@@ -160,9 +160,13 @@ fn a_stopped_learner_shows_as_stalled_and_the_run_completes_once_continued() {
             continue;
         }
         reporting += 1;
-        assert!(of.len() >= 5, "actor {actor} sent {} statuses in 12 s of a stopped learner: {during:?}", of.len());
-        // Each period waited through (the first may have begun as the wait did).
-        assert!(of[1..].iter().all(|s| s.env_steps == of[0].env_steps && s.blocked_s > 0.25), "actor {actor} was not blocked throughout: {of:?}");
+        // From its first status without a step on (a loaded machine may take
+        // longer than 8 s to fill its queue), every period is waited through
+        // at the same step count.
+        let Some(first) = of.iter().position(|s| s.env_steps_per_s == 0.0) else { panic!("actor {actor} never blocked: {of:?}") };
+        let blocked = &of[first..];
+        assert!(blocked.len() >= 5, "actor {actor} sent {} statuses while blocked: {of:?}", blocked.len());
+        assert!(blocked[1..].iter().all(|s| s.env_steps == blocked[0].env_steps && s.blocked_s > 0.25), "actor {actor} was not blocked throughout: {of:?}");
     }
     assert!(reporting >= 1, "no blocked actor reported while the learner was stopped: {during:?}");
 }
