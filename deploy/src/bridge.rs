@@ -963,17 +963,27 @@ enum Beat {
     Hear { _subscriber: zenoh::pubsub::Subscriber<()> },
 }
 
-/// No hub answered within `network.host_timeout`.
-#[derive(Debug)]
-struct HubSilent(String);
+/// An error kind a caller tells apart (`anyhow::Error::is`), carrying its message.
+macro_rules! error_kind {
+    ($(#[$doc:meta])* $name:ident) => {
+        $(#[$doc])*
+        #[derive(Debug)]
+        struct $name(String);
 
-impl std::fmt::Display for HubSilent {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(&self.0)
+            }
+        }
+
+        impl std::error::Error for $name {}
+    };
 }
 
-impl std::error::Error for HubSilent {}
+error_kind!(
+    /// No hub answered within the time allowed.
+    HubSilent
+);
 
 /// A spoke joins only a hub that runs the same configuration (same protocol
 /// version: the key carries it). Waits for the hub until `network.host_timeout`
@@ -1055,17 +1065,10 @@ fn claim_actors(session: &zenoh::Session, keys: &Keys, host: &str, actors: &[u32
     Ok(granted)
 }
 
-/// The hub refused an actor id: another host runs it.
-#[derive(Debug)]
-struct OwnedElsewhere(String);
-
-impl std::fmt::Display for OwnedElsewhere {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for OwnedElsewhere {}
+error_kind!(
+    /// The hub refused an actor id: another host runs it.
+    OwnedElsewhere
+);
 
 /// The exit status of a spoke's bridge refused one of its actor ids: `cdp
 /// join` stops (another host runs it; starting it here would run it twice).
