@@ -53,8 +53,9 @@
 # machine: it finishes sooner, two side by side finish more in all). A run
 # may resume on another THREADS than it started with. Every run
 # writes runs/acceptance/NAME/ (eval.json, checkpoint/); a finished run is
-# skipped and an interrupted one resumes from its checkpoint, so the script
-# can be stopped and started again. Each finished run's report is also copied
+# skipped (so is one whose report is committed in docs/results/acceptance/,
+# unless CASES names it) and an interrupted one resumes from its checkpoint,
+# so the script can be stopped and started again, here or on a new machine. Each finished run's report is also copied
 # to docs/results/acceptance/NAME.json (to be committed). The summary is
 # `cdp-learner report`.
 set -euo pipefail
@@ -232,6 +233,12 @@ run_one() {
         echo "[acceptance] $name: done already" >&2
         return 0
     fi
+    # Finished on an earlier machine: its committed report stands, unless
+    # CASES names the run (to run it again after a change of the method).
+    if [ -f "docs/results/acceptance/$name.json" ] && ! grep -qw -- "$name" <<<"${CASES:-}"; then
+        echo "[acceptance] $name: done already (docs/results/acceptance/$name.json; name it in CASES to run it again)" >&2
+        return 0
+    fi
     local resume=()
     [ -d "$dir/checkpoint" ] && resume=(--resume "$dir/checkpoint")
     echo "[acceptance] $name: starting${resume:+ ${resume[*]}} (log: $dir/log.txt)" >&2
@@ -285,5 +292,16 @@ xargs -P "$jobs" -L 1 bash -c 'run_one "$@"' _ <<<"$runs" || status=$?
 if [ "$which" = generalise ] || [ "$which" = all ]; then
     rescore_edl
 fi
-"$bin/cdp-learner" report "$out"/*/eval.json
+# The summary: each chosen run's report, from this machine or committed.
+reports=()
+while read -r name _; do
+    if [ -f "$out/$name/eval.json" ]; then
+        reports+=("$out/$name/eval.json")
+    elif [ -f "docs/results/acceptance/$name.json" ]; then
+        reports+=("docs/results/acceptance/$name.json")
+    fi
+done <<<"$runs"
+if [ ${#reports[@]} -gt 0 ]; then
+    "$bin/cdp-learner" report "${reports[@]}"
+fi
 exit $status

@@ -7,6 +7,7 @@
 //! hub      10.201.0.1   cdp run   (learner, recorder, bridge)
 //! actors   10.201.0.2   cdp join --actors 0,1
 //! labeler  10.201.0.3   cdp join --labeler
+//! twin     10.201.0.4   cdp join --actors 0 (a second join of actor 0: refused)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -164,7 +165,7 @@ fn env_steps(line: &str) -> Option<u64> {
 #[test]
 fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let dir = scratch("hosts");
-    let hosts = Hosts::new("a", &["act", "lab"]).unwrap();
+    let hosts = Hosts::new("a", &["act", "lab", "twin"]).unwrap();
     let password = dir.join("password");
     std::fs::write(&password, "correct horse\n").unwrap();
     let config = networked_config(&dir, "config.toml", "remote_actors = [0, 1]\nremote_labeler = true", &password).unwrap();
@@ -184,6 +185,17 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let lab_log = dir.join("labeler.txt");
     let mut labeler = hosts.spawn(2, &lab_log, &cdp, &[s(&["join", "--labeler"]), common("lab")].concat()).unwrap();
 
+    // A second join of actor 0, on a fourth host, while the first runs it: refused, nothing started.
+    // (At once after the grant: the smoke run is over some 12 s later, and a claim the hub
+    // has not answered by then goes unanswered.)
+    wait_for_line(&dir.join("hub/logs/bridge.log"), Duration::from_secs(120), |l| l.contains("actor claim") && l.contains("Granted")).unwrap();
+    let twin_log = dir.join("twin.txt");
+    let mut twin = hosts.spawn(3, &twin_log, &cdp, &[s(&["join", "--actors", "0"]), common("twin")].concat()).unwrap();
+    assert!(!wait(&mut twin, Duration::from_secs(90), "the second join of actor 0", &twin_log).unwrap(), "a second join of actor 0 ran:\n{}", tail(&twin_log, 20));
+    let twin_text = std::fs::read_to_string(&twin_log).unwrap();
+    assert!(twin_text.contains("another host runs it"), "{}", tail(&twin_log, 20));
+    assert!(!dir.join("twin/logs/actor-0.log").exists(), "the refused join started its actor");
+
     let ok = wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap();
     assert!(ok, "the hub's run failed:\n{}", tail(&hub_log, 40));
     for (child, what, log) in [(&mut actors, "the actors' host", &act_log), (&mut labeler, "the labeler's host", &lab_log)] {
@@ -201,6 +213,11 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     assert!(seen.iter().all(|&(_, inc)| inc == 0), "an actor ran as a second incarnation: {rt}");
     assert_eq!(rt["batches_lost"], 0, "block backpressure lost batches across hosts: {rt}");
     assert!(rt["labels_used"].as_u64().unwrap() > 0, "no answer of the remote labeler arrived: {rt}");
+    // Per host: the hub's line first (no actor of its own here), then the actors' host's.
+    let lines = rt["hosts"].as_array().unwrap_or_else(|| panic!("no hosts in runtime.json: {rt}"));
+    let remote = lines.iter().find(|h| h["actors"] == serde_json::json!([0, 1])).unwrap_or_else(|| panic!("no host ran actors 0 and 1: {rt}"));
+    assert!(remote["batches_sent"].as_u64() > Some(0) && remote["batches_taken"].as_u64() > Some(0) && remote["batches_lost"] == 0, "{remote}");
+    eprintln!("per host: {}", rt["hosts"]);
     // The hub's recorder logged the remote actors' transitions and the remote labeler's answers.
     let (ok, report, err) = run_bin("cdp", &["inspect", "--json", &dir.join("hub/run.mcap").display().to_string()]).unwrap();
     assert!(ok, "{err}");
@@ -213,9 +230,11 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A 10 s partition of the actors' link mid-run heals without a restart and
-/// the run completes; a host with the wrong password, and one of another
-/// run, are refused, each with its reason.
+/// A 12 s partition of the actors' link mid-run heals without a restart and
+/// the run completes; a second one across the run's end heals too, and the
+/// spoke, which missed the stop, hears it then and finishes with success; a
+/// host with the wrong password, and one of another run, are refused, each
+/// with its reason.
 #[test]
 fn a_partition_heals_and_strangers_are_refused() {
     let dir = scratch("partition");
@@ -235,9 +254,10 @@ fn a_partition_heals_and_strangers_are_refused() {
         [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", run, "--out", &dir.join(out).display().to_string()])].concat()
     };
     // Long enough that the run outlasts the partition by tens of seconds (the hub's own
-    // actor goes on meanwhile). host_timeout 30 s: the spoke's new session reaches the
-    // hub once the link is back, which can take seconds more on a loaded machine.
-    let longer = ["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"];
+    // actor goes on meanwhile). host_timeout 60 s: the spoke's new session reaches the
+    // hub once the link is back, which can take seconds more on a loaded machine, and
+    // the second cut lasts from the evaluation until the hub waits for the spoke.
+    let longer = ["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=60.0"];
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &config, &run_id, "hub"), s(&longer)].concat()).unwrap();
@@ -261,9 +281,21 @@ fn a_partition_heals_and_strangers_are_refused() {
     std::thread::sleep(Duration::from_secs(12));
     ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
 
+    // Cut again from the skill-learning phase on, across the run's end (the hub's own
+    // actor finishes the run): the hub's bridge waits for the spoke, which hears the
+    // stop once its link is back.
+    wait_for_line(&hub_log, Duration::from_secs(240), |l| l.contains("] skill learning:")).unwrap();
+    ip(&["-n", &hosts.names[1], "link", "set", "s0", "down"]).unwrap();
+    let hub_bridge_log = dir.join("hub/logs/bridge.log");
+    let waited = wait_for_line(&hub_bridge_log, Duration::from_secs(90), |l| l.contains("repeating the stop until these hosts hear it"));
+    ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
+    waited.unwrap();
+
     assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete after the partition:\n{}", tail(&hub_log, 30));
-    // The learner's stop reaches the actors' host, which finishes.
+    // The learner's stop reaches the actors' host, cut off when it was sent, which finishes.
     assert!(wait(&mut actors, Duration::from_secs(60), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
+    let hub_bridge = std::fs::read_to_string(&hub_bridge_log).unwrap();
+    assert!(!hub_bridge.contains("did not hear the stop"), "the hub ended before the spoke heard the stop:\n{}", tail(&hub_bridge_log, 30));
     // The hub's beats stopped with the cut: the spoke redialled with a fresh Zenoh session
     // (a link that Zenoh itself redials can come back carrying nothing down to the spoke).
     let spoke_bridge = std::fs::read_to_string(dir.join("act/logs/bridge.log")).unwrap();
@@ -280,7 +312,10 @@ fn a_partition_heals_and_strangers_are_refused() {
     // What the partition cost is counted, never silently taken as whole episodes.
     let lost = rt["batches_lost"].as_u64().unwrap();
     let stale = rt["batches_stale"].as_u64().unwrap();
-    eprintln!("partition: {lost} batches lost, {stale} stale");
+    eprintln!("partition: {lost} batches lost, {stale} stale; per host: {}", rt["hosts"]);
+    let spoke = rt["hosts"].as_array().and_then(|h| h.iter().find(|h| h["actors"] == serde_json::json!([1]))).unwrap_or_else(|| panic!("no host line of actor 1: {rt}"));
+    assert!(spoke["redials"].as_u64() >= Some(1), "the spoke's redials are not counted: {spoke}");
+    assert_eq!(spoke["batches_lost"].as_u64().unwrap() + rt["hosts"][0]["batches_lost"].as_u64().unwrap(), lost, "{rt}");
     let bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap();
     assert!(bridge.contains("a host left the run") && bridge.matches("a host joined the run").count() >= 2, "the partition was not seen and healed:\n{bridge}");
     // The spoke's fresh session (a redial, "+r1", or a restarted bridge, another pid) joins under a

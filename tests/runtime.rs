@@ -160,14 +160,14 @@ fn a_stopped_learner_shows_as_stalled_and_the_run_completes_once_continued() {
             continue;
         }
         reporting += 1;
-        // From its first status that spent most of its period blocked (a
-        // loaded machine may take longer than 8 s to fill its queue, and the
-        // status before it may still count the last steps), every period is
-        // waited through at the same step count.
-        let Some(first) = of.iter().position(|s| s.blocked_s > 0.25) else { panic!("actor {actor} never blocked: {of:?}") };
-        let blocked = &of[first..];
+        // Its last stretch at one step count (a loaded machine may take longer
+        // than 8 s to fill its queue, and the stretch's first status may
+        // still count the last steps): every period after that one is spent
+        // blocked, and reported.
+        let last = of.last().expect("not empty").env_steps;
+        let blocked: Vec<_> = of.iter().skip_while(|s| s.env_steps != last).collect();
         assert!(blocked.len() >= 5, "actor {actor} sent {} statuses while blocked: {of:?}", blocked.len());
-        assert!(blocked.iter().all(|s| s.env_steps == blocked[0].env_steps && s.blocked_s > 0.25), "actor {actor} was not blocked throughout: {of:?}");
+        assert!(blocked[1..].iter().all(|s| s.blocked_s > 0.25), "actor {actor} was not blocked throughout: {of:?}");
     }
     assert!(reporting >= 1, "no blocked actor reported while the learner was stopped: {during:?}");
 }

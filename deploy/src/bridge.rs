@@ -5,7 +5,7 @@
 //!
 //! ```text
 //! stream        direction       zenoh key (under cdp/<run>/v<protocol>/)
-//! transitions   spoke -> hub    transitions   a BatchHeader log record + payload
+//! transitions   spoke -> hub    transitions/<actor id>   a BatchHeader log record + payload
 //! labels        spoke -> hub    labels        bytes as in iceoryx2
 //! status        spoke -> hub    status
 //! events        spoke -> hub    events
@@ -18,6 +18,10 @@
 //! some actors or the labeler (`cdp join`). Because each stream crosses in
 //! one direction only, a bridge never reads back what it wrote.
 //!
+//! - A lane per remote actor: each remote actor id's transitions have a key,
+//!   a thread and an iceoryx2 publisher of their own at the hub, so each
+//!   has a queue at the learner as deep as a local actor's, and one whose
+//!   queue is full holds up no other.
 //! - Lossless: every Zenoh publisher blocks under congestion and never gives
 //!   up on a slow peer, so with `runtime.backpressure = "block"` a slow
 //!   learner stalls the remote actors exactly as it stalls local ones. With
@@ -25,7 +29,8 @@
 //!   every lost batch from the sequence numbers, as it does locally.
 //! - Late joiners: iceoryx2 history does not cross hosts, so the hub repeats
 //!   the newest policy and control whenever a host (re)joins, and the
-//!   learner's stop (control alone) every 200 ms while it lingers after the run.
+//!   learner's stop (control alone) every 200 ms while it lingers after the
+//!   run: until every spoke that may come back has heard it (`farewell.rs`).
 //! - Isolation: keys carry the run id and the protocol version; a host of
 //!   another run or version is named in the log and nothing of it crosses.
 //!   A spoke checks that the hub runs the same resolved configuration.
@@ -108,6 +113,11 @@ impl Keys {
         format!("cdp/{}/v{}/{}", self.run, self.version, s.name())
     }
 
+    /// The transitions of one remote actor id.
+    fn lane(&self, actor: u32) -> String {
+        format!("{}/{actor}", self.stream(Stream::Transitions))
+    }
+
     /// The hub answers queries here with its resolved configuration.
     fn config(&self) -> String {
         format!("cdp/{}/v{}/config", self.run, self.version)
@@ -150,7 +160,7 @@ impl Keys {
 fn parse_token(key: &str) -> Option<(&str, &str, &str, &str, &str)> {
     let mut p = key.split('/');
     match (p.next(), p.next(), p.next(), p.next(), p.next(), p.next(), p.next()) {
-        (Some("cdp"), Some(run), Some(v), Some(kind @ ("knock" | "host")), Some(side), Some(name), None) => Some((run, v, kind, side, name)),
+        (Some("cdp"), Some(run), Some(v), Some(kind @ ("knock" | "host" | "stopped")), Some(side), Some(name), None) => Some((run, v, kind, side, name)),
         _ => None,
     }
 }
@@ -238,6 +248,8 @@ struct Out {
     /// incarnation each was granted (an actor restarted here runs above it).
     owned: Option<Arc<BTreeMap<u32, u32>>>,
     remote: zenoh::pubsub::Publisher<'static>,
+    /// A spoke's transitions: each owned id's lane (`Keys::lane`).
+    lanes: BTreeMap<u32, zenoh::pubsub::Publisher<'static>>,
     /// The newest message, for hosts that join later (policy, control).
     newest: Option<Vec<u8>>,
     /// The repeat count (`Shared::repeats_for`) when the newest was last repeated.
@@ -263,20 +275,26 @@ impl Out {
         }
         let mut n = 0;
         while n < TURN {
-            let bytes = match &self.local {
+            let (bytes, lane) = match &self.local {
                 Outgoing::Batches(s) => match s.receive().map_err(iox)? {
-                    Some(m) if !self.owned.as_ref().is_none_or(|o| o.get(&m.user_header().actor).is_some_and(|&i| m.user_header().incarnation >= i)) => {
-                        let h = m.user_header();
-                        if shared.unowned.fetch_add(1, Ordering::Relaxed) == 0 {
-                            tracing::error!(actor = h.actor, incarnation = h.incarnation, "a transition batch of an actor id this host does not hold: not carried (this and every further one counted in the bridge status)");
+                    Some(m) => {
+                        let h = *m.user_header();
+                        let held = self.owned.as_ref().is_some_and(|o| o.get(&h.actor).is_some_and(|&i| h.incarnation >= i));
+                        match self.lanes.get(&h.actor).filter(|_| held) {
+                            Some(lane) => (Some(h.record(m.payload())), Some(lane)),
+                            None => {
+                                if shared.unowned.fetch_add(1, Ordering::Relaxed) == 0 {
+                                    tracing::error!(actor = h.actor, incarnation = h.incarnation, "a transition batch of an actor id this host does not hold: not carried (this and every further one counted in the bridge status)");
+                                }
+                                n += 1;
+                                continue;
+                            }
                         }
-                        n += 1;
-                        continue;
                     }
-                    m => m.map(|m| m.user_header().record(m.payload())),
+                    None => (None, None),
                 },
-                Outgoing::Policy(s) => s.receive().map_err(iox)?.map(|m| m.user_header().record(m.payload())),
-                Outgoing::Messages(s) => s.receive().map_err(iox)?.map(|m| m.payload().to_vec()),
+                Outgoing::Policy(s) => (s.receive().map_err(iox)?.map(|m| m.user_header().record(m.payload())), None),
+                Outgoing::Messages(s) => (s.receive().map_err(iox)?.map(|m| m.payload().to_vec()), None),
             };
             let Some(bytes) = bytes else { return Ok(n) };
             if self.stream.newest_matters() {
@@ -285,7 +303,7 @@ impl Out {
             if says_stop(self.stream, &bytes) {
                 shared.stop.store(true, Ordering::SeqCst);
             }
-            self.remote.put(bytes).wait().map_err(|e| anyhow!("sending {} over Zenoh: {e}", self.stream.name()))?;
+            lane.unwrap_or(&self.remote).put(bytes).wait().map_err(|e| anyhow!("sending {} over Zenoh: {e}", self.stream.name()))?;
             n += 1;
         }
         Ok(n)
@@ -417,11 +435,13 @@ impl Shared {
     }
 }
 
-/// One stream's thread: open its local end and its Zenoh end, say ready,
-/// then carry messages until the main loop ends.
+/// One stream's thread (the hub's transitions: one remote actor id's lane):
+/// open its local end and its Zenoh end, say ready, then carry messages
+/// until the main loop ends.
 #[allow(clippy::too_many_arguments)]
 fn carry(
     stream: Stream,
+    lane: Option<u32>,
     side: Side,
     keys: &Keys,
     qos: Qos,
@@ -431,8 +451,11 @@ fn carry(
     ready: &std::sync::mpsc::Sender<Result<()>>,
 ) -> Result<()> {
     let ipc = RunIpc::new(&keys.run)?;
-    let node = ipc.node(&format!("bridge-{}-{}", side.name(), stream.name()))?;
-    let key = keys.stream(stream);
+    let node = match lane {
+        Some(actor) => ipc.node(&format!("bridge-{}-{}-{actor}", side.name(), stream.name()))?,
+        None => ipc.node(&format!("bridge-{}-{}", side.name(), stream.name()))?,
+    };
+    let key = lane.map_or_else(|| keys.stream(stream), |actor| keys.lane(actor));
     let index = Stream::ALL.iter().position(|s| *s == stream).expect("a stream of ALL");
     let leaves = stream.from_hub() == (side == Side::Hub);
     let mut pump: Box<dyn FnMut() -> Result<usize>> = if leaves {
@@ -446,9 +469,16 @@ fn carry(
         } else {
             CongestionControl::Block
         };
-        let remote = session.declare_publisher(key.clone()).congestion_control(congestion).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-        let owned = if stream == Stream::Transitions { owned } else { None };
-        let mut out = Out { stream, local, owned, remote, newest: None, repeats_seen: 0 };
+        let publisher = |key: String| session.declare_publisher(key.clone()).congestion_control(congestion).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"));
+        let remote = publisher(key.clone())?;
+        let (owned, lanes) = match (stream, owned) {
+            (Stream::Transitions, Some(owned)) => {
+                let lanes = owned.keys().map(|&a| Ok((a, publisher(keys.lane(a))?))).collect::<Result<BTreeMap<_, _>>>()?;
+                (Some(owned), lanes)
+            }
+            _ => (None, BTreeMap::new()),
+        };
+        let mut out = Out { stream, local, owned, remote, lanes, newest: None, repeats_seen: 0 };
         Box::new(move || if shared.hub_away.load(Ordering::SeqCst) { Ok(0) } else { out.pump(shared) })
     } else {
         let local = match stream {
@@ -680,12 +710,24 @@ fn bridge_session(
     let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
     let qos = settings.runtime.qos(words, 1 << 16);
     let mut threads = Vec::new();
-    for stream in Stream::ALL {
+    // The hub takes each remote actor id's transitions on a lane of its own.
+    let lanes: Vec<(Stream, Option<u32>)> = Stream::ALL
+        .into_iter()
+        .flat_map(|stream| match (stream, args.side) {
+            (Stream::Transitions, Side::Hub) => net.remote_actors.iter().map(|&a| (stream, Some(a as u32))).collect(),
+            _ => vec![(stream, None)],
+        })
+        .collect();
+    for &(stream, lane) in &lanes {
         let (session, shared, ready, keys, side, owned) = (session.clone(), shared.clone(), ready_tx.clone(), keys.clone(), args.side, owned.clone());
-        let thread = std::thread::Builder::new().name(format!("bridge-{}", stream.name())).spawn(move || {
-            let result = carry(stream, side, &keys, qos, &session, &shared, owned, &ready);
+        let name = lane.map_or_else(|| format!("bridge-{}", stream.name()), |a| format!("bridge-{}-{a}", stream.name()));
+        let thread = std::thread::Builder::new().name(name).spawn(move || {
+            let result = carry(stream, lane, side, &keys, qos, &session, &shared, owned, &ready);
             if let Err(e) = result {
-                let e = e.context(format!("carrying {}", stream.name()));
+                let e = e.context(match lane {
+                    Some(actor) => format!("carrying actor {actor}'s {}", stream.name()),
+                    None => format!("carrying {}", stream.name()),
+                });
                 // Before it was ready the error goes to the start-up; later, to the main loop.
                 if let Err(std::sync::mpsc::SendError(Err(e))) = ready.send(Err(e)) {
                     shared.fail(e);
@@ -695,7 +737,7 @@ fn bridge_session(
         threads.push(thread.context("starting a bridge thread")?);
     }
     drop(ready_tx);
-    for _ in Stream::ALL {
+    for _ in &lanes {
         ready_rx.recv().context("a bridge thread ended while starting")??;
     }
     // From here on a thread's error fails its send on the closed channel and
@@ -779,6 +821,11 @@ fn bridge_session(
     let opened = Instant::now();
     let mut joined: BTreeMap<String, Instant> = BTreeMap::new();
     let mut stop_seen: Option<Instant> = None;
+    // The hub: the spokes that may not have heard the stop yet (`farewell.rs`).
+    // A spoke: its token saying it heard the stop.
+    let mut farewell = crate::farewell::Farewell::default();
+    let mut _stopped_token = None;
+    let mut last_waiting: Vec<String> = Vec::new();
     let mut last_repeat = Instant::now();
     let mut last_beat = Instant::now();
     // A spoke: since when the hub's token is gone; whether this session sees it.
@@ -799,12 +846,30 @@ fn bridge_session(
             tracing::warn!("a stream thread failed: {e:#}; redialling with a fresh session");
             break Ok(SessionEnd::Redial);
         }
-        // The run is over: carry the last statuses for a moment, then end.
-        if stop_seen.is_some_and(|t| t.elapsed() > LINGER) {
-            break Ok(SessionEnd::Stopped);
+        // The run is over: carry the last statuses for a moment, then end;
+        // the hub not before every spoke that may come back heard the stop.
+        if let Some(t) = stop_seen.filter(|t| t.elapsed() > LINGER) {
+            let patience = Duration::from_secs_f64(net.host_timeout);
+            let waiting = if args.side == Side::Hub { farewell.waiting_for(Instant::now(), patience) } else { Vec::new() };
+            if waiting.is_empty() {
+                break Ok(SessionEnd::Stopped);
+            }
+            if t.elapsed() > patience {
+                tracing::warn!(?waiting, "the run is over, but these hosts did not hear the stop within network.host_timeout; ending anyway (they give up by themselves)");
+                break Ok(SessionEnd::Stopped);
+            }
+            if waiting != last_waiting {
+                tracing::info!(?waiting, "the run is over; repeating the stop until these hosts hear it (at most network.host_timeout)");
+                last_waiting = waiting;
+            }
         }
         if stop_seen.is_none() && shared.stop.load(Ordering::SeqCst) {
             stop_seen = Some(Instant::now());
+            if args.side == Side::Spoke {
+                // The hub waits for this before it ends (`farewell.rs`).
+                let token = session.liveliness().declare_token(keys.token("stopped", args.side, &me)).wait();
+                _stopped_token = Some(token.map_err(|e| anyhow!("declaring this host's stopped token: {e}"))?);
+            }
         }
         if stop_seen.is_some() && args.side == Side::Hub && last_repeat.elapsed() > STOP_REPEAT {
             // The control thread repeats its newest message: the stop.
@@ -834,7 +899,17 @@ fn bridge_session(
                 continue;
             }
             // This process's own sessions, the old ones included, are not other hosts.
-            if kind != "host" || (side == args.side.name() && is_this_bridge(name, &args.host, std::process::id())) {
+            if kind == "knock" || (side == args.side.name() && is_this_bridge(name, &args.host, std::process::id())) {
+                continue;
+            }
+            if side == Side::Spoke.name() {
+                match (kind, s.kind()) {
+                    ("stopped", SampleKind::Put) => farewell.acknowledged(name),
+                    ("host", up) => farewell.host(name, up == SampleKind::Put, Instant::now()),
+                    _ => {}
+                }
+            }
+            if kind != "host" {
                 continue;
             }
             if side == Side::Hub.name() {

@@ -69,6 +69,8 @@ struct Board {
     gone: std::collections::BTreeSet<String>,
     /// Each local process's CPU time, as last sampled.
     cpu: std::collections::BTreeMap<String, CpuSample>,
+    /// What each host's actors sent, for runtime.json's `hosts`.
+    hosts: crate::hosts::HostBook,
 }
 
 /// One process's CPU time at a sample.
@@ -119,6 +121,9 @@ impl Board {
                 " | lost {} refused {} dropped {} duplicated {} fenced {}",
                 l.batches_lost, l.batches_refused, l.transitions_dropped, l.batches_duplicated, l.batches_fenced
             );
+        }
+        if l.queries_resent + l.answers_duplicated > 0 {
+            s += &format!(" | queries resent {} answers duplicated {}", l.queries_resent, l.answers_duplicated);
         }
         if l.eval_needed > 0 && l.eval_episodes > 0 {
             s += &format!(" | eval episodes {}/{}", l.eval_episodes, l.eval_needed);
@@ -174,6 +179,7 @@ impl Board {
             }
             Ok(Status::Actor(a)) => {
                 self.heard.insert(format!("actor-{}", a.actor), Instant::now());
+                self.hosts.actor(&a);
                 self.actors.insert(a.actor, a);
             }
             Ok(Status::Labeler(l)) => {
@@ -189,8 +195,12 @@ impl Board {
                 return true;
             }
             // A spoke's bridge status crosses too: the hub's alone grants.
-            Ok(Status::Bridge(b)) if b.side == "hub" => self.bridge = Some(b),
-            Ok(Status::Bridge(_)) => {}
+            Ok(Status::Bridge(b)) => {
+                self.hosts.bridge(&b);
+                if b.side == "hub" {
+                    self.bridge = Some(b);
+                }
+            }
             Err(e) => tracing::warn!("unreadable status message: {e}"),
         }
         false
@@ -375,8 +385,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    // The others stop on the learner's word; give them a moment, then make sure.
-    let grace = if result.is_ok() { Duration::from_secs(10) } else { Duration::from_secs(3) };
+    // The others stop on the learner's word; give them a moment, then make
+    // sure. Across hosts the hub's bridge repeats the stop until every spoke
+    // heard it, for up to network.host_timeout (`farewell.rs`).
+    let linger = if net.enabled() { net.host_timeout + 5.0 } else { 0.0 };
+    let grace = if result.is_ok() { Duration::from_secs_f64(linger.max(10.0)) } else { Duration::from_secs(3) };
     let wait_start = Instant::now();
     while result.is_ok() && wait_start.elapsed() < grace && procs.iter().any(Proc::running) {
         for p in procs.iter_mut() {
@@ -393,6 +406,9 @@ pub fn run(args: RunArgs) -> Result<()> {
             Role::Actor(a) => board.actors.get(&(a as u32)).and_then(|s| serde_json::to_value(s).ok()),
             Role::Bridge => None,
         };
+    }
+    if result.is_ok() {
+        add_hosts(&out.join("runtime.json"), &board)?;
     }
     let record = out.join("processes.json");
     std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
@@ -412,6 +428,16 @@ pub fn run(args: RunArgs) -> Result<()> {
     print!("{table}");
     tracing::info!(out = %out.display(), seconds = started.elapsed().as_secs_f64(), "run finished");
     Ok(())
+}
+
+/// runtime.json (the learner's) gets `hosts`: per host, its actors' batches
+/// sent, taken, lost and duplicated, their policy lag, its bridge's redials.
+fn add_hosts(path: &Path, board: &Board) -> Result<()> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading the learner's {}", path.display()))?;
+    let mut runtime: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("reading the learner's {}", path.display()))?;
+    let learner: LearnerStatus = serde_json::from_value(runtime.clone()).with_context(|| format!("the learner's status in {}", path.display()))?;
+    runtime["hosts"] = serde_json::to_value(board.hosts.summary(&learner))?;
+    std::fs::write(path, serde_json::to_vec_pretty(&runtime)?).with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

@@ -14,6 +14,8 @@
 
 mod bridge;
 mod curves;
+mod farewell;
+mod hosts;
 mod join;
 mod launch;
 mod owners;

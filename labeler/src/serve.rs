@@ -119,11 +119,13 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
             idle = false;
             match q {
                 Ok(q) if seen.insert(q.id) => answerer.offer(q),
-                // Sent again: by a restarted learner that lost our answer, or after our Hello.
+                // Sent again: by a restarted learner that lost our answer, after our
+                // Hello, or unanswered for a while (the query or the answer lost between hosts).
                 Ok(q) => {
                     if let Some(&answer) = given.get(&q.id) {
                         tracing::info!(query = q.id, ?answer, "the learner asks again: sending the answer again");
                         labels.send(&LabelerMsg::Answer { query: q.id, answer }).with_context(|| format!("sending the answer to query {} again", q.id))?;
+                        status.answers_resent += 1;
                     }
                 }
                 Err(e) => tracing::error!("refused a query: {e}"),

@@ -8,7 +8,11 @@
 //! ask(build)           new queries, ids from next_id on, pending and not yet sent
 //! take_unsent          each pending query handed out once ...
 //! resend_all           ... and again after a labeler restarted (and after a restore)
-//! answer(id)           the query leaves the book; the label counts against the budget (skips too)
+//! resend_overdue       ... and again while unanswered, every `after` (a query or its answer
+//!                      lost on a link between hosts: the labeler answers a query once, and
+//!                      sends its answer again when the query comes again)
+//! answer(id)           the query leaves the book; the label counts against the budget (skips too);
+//!                      a second answer to it is a duplicate, told apart from a wrong id
 //! expire(now)          those asked expire_after env steps ago or more leave unanswered
 //! ```
 //!
@@ -16,7 +20,9 @@
 //! the expiry come from the configuration (`preference.budget`,
 //! `preference.expire_after`) each time the book is made or restored.
 
-use anyhow::{Context, Result};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
 use cdp_shared::wire::Query;
 use serde::{Deserialize, Serialize};
 
@@ -24,13 +30,13 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct Pending {
     query: Query,
-    /// Handed out by this process. Not saved: a restored book hands every
-    /// pending query out again, since an answer on its way to the process
-    /// that saved it (after the checkpoint, before the journal took it) was
-    /// lost with that process, and the labeler answers a query it has
-    /// answered already by sending that answer again.
+    /// When this process last handed it out. Not saved: a restored book
+    /// hands every pending query out again, since an answer on its way to
+    /// the process that saved it (after the checkpoint, before the journal
+    /// took it) was lost with that process, and the labeler answers a query
+    /// it has answered already by sending that answer again.
     #[serde(skip)]
-    sent: bool,
+    sent_at: Option<Instant>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -80,17 +86,22 @@ impl QueryBook {
         for _ in 0..n {
             let query = make(self.next_query_id);
             self.next_query_id += 1;
-            self.pending.push(Pending { query, sent: false });
+            self.pending.push(Pending { query, sent_at: None });
         }
     }
 
     /// The pending queries not handed out yet (each once).
     pub fn take_unsent(&mut self) -> Vec<Query> {
+        self.take_unsent_at(Instant::now())
+    }
+
+    /// [`Self::take_unsent`], handed out at `now`.
+    fn take_unsent_at(&mut self, now: Instant) -> Vec<Query> {
         self.pending
             .iter_mut()
-            .filter(|p| !p.sent)
+            .filter(|p| p.sent_at.is_none())
             .map(|p| {
-                p.sent = true;
+                p.sent_at = Some(now);
                 p.query.clone()
             })
             .collect()
@@ -98,13 +109,30 @@ impl QueryBook {
 
     /// Hand every pending query out again (a labeler restarted and lost them).
     pub fn resend_all(&mut self) {
-        self.pending.iter_mut().for_each(|p| p.sent = false);
+        self.pending.iter_mut().for_each(|p| p.sent_at = None);
+    }
+
+    /// Hand out again each pending query handed out `after` or longer
+    /// before `now` and still unanswered; how many.
+    pub fn resend_overdue(&mut self, now: Instant, after: Duration) -> usize {
+        let mut n = 0;
+        for p in self.pending.iter_mut().filter(|p| p.sent_at.is_some_and(|t| now.saturating_duration_since(t) >= after)) {
+            p.sent_at = None;
+            n += 1;
+        }
+        n
     }
 
     /// Take the answer to query `id`: the query leaves the book and a label
-    /// is used. Unknown or already answered ids are an error.
+    /// is used. A query asked before and no longer pending (answered, or
+    /// expired) is a [`Duplicate`] error; an id never asked, another error.
     pub fn answer(&mut self, id: u64) -> Result<Query> {
-        let pos = self.pending.iter().position(|p| p.query.id == id).with_context(|| format!("no pending query {id} (already answered, or never asked)"))?;
+        let Some(pos) = self.pending.iter().position(|p| p.query.id == id) else {
+            if id < self.next_query_id {
+                return Err(Duplicate(id).into());
+            }
+            bail!("no query {id} was asked (the newest is {})", self.next_query_id as i128 - 1);
+        };
         self.labels_used += 1;
         Ok(self.pending.remove(pos).query)
     }
@@ -125,7 +153,7 @@ impl QueryBook {
     /// (to be handed out once more), and the next id after it.
     pub fn take_back(&mut self, query: Query) {
         self.next_query_id = self.next_query_id.max(query.id + 1);
-        self.pending.push(Pending { query, sent: false });
+        self.pending.push(Pending { query, sent_at: None });
     }
 
     pub fn is_pending(&self, id: u64) -> bool {
@@ -137,6 +165,19 @@ impl QueryBook {
         self.pending.retain(|p| p.query.id != id);
     }
 }
+
+/// An answer to a query that was answered (or expired) already: a labeler
+/// sending its answer again after the query came again. Not counted twice.
+#[derive(Debug)]
+pub struct Duplicate(pub u64);
+
+impl std::fmt::Display for Duplicate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "query {} was answered (or expired) already", self.0)
+    }
+}
+
+impl std::error::Error for Duplicate {}
 
 #[cfg(test)]
 mod tests {
@@ -156,8 +197,8 @@ mod tests {
         assert_eq!((b.room(3), b.pending(), b.next_id()), (2, 3, 3));
         b.answer(1).unwrap();
         assert_eq!((b.labels_used(), b.room(3)), (1, 2), "1 answered, 2 out, of 5");
-        assert!(b.answer(1).is_err(), "an answered query took a second answer");
-        assert!(b.answer(99).is_err(), "a query never asked took an answer");
+        assert!(b.answer(1).is_err_and(|e| e.is::<Duplicate>()), "an answered query took a second answer");
+        assert!(b.answer(99).is_err_and(|e| !e.is::<Duplicate>()), "a query never asked took an answer, or read as a duplicate");
         b.ask(2, |id| query(id, 20));
         assert_eq!(b.room(3), 0, "the budget is spent: 1 answered, 4 out");
         assert_eq!(b.next_id(), 5);
@@ -173,6 +214,21 @@ mod tests {
         assert_eq!(b.take_unsent().iter().map(|q| q.id).collect::<Vec<_>>(), [2]);
         b.resend_all();
         assert_eq!(b.take_unsent().len(), 3);
+    }
+
+    #[test]
+    fn unanswered_queries_go_out_again_when_overdue() {
+        let mut b = QueryBook::new(10, 0);
+        b.ask(2, |id| query(id, 0));
+        let (t0, s) = (Instant::now(), Duration::from_secs);
+        assert_eq!(b.take_unsent_at(t0).len(), 2);
+        let every = s(10);
+        assert_eq!(b.resend_overdue(t0 + s(9), every), 0, "re-sent too soon");
+        b.answer(0).unwrap();
+        assert_eq!(b.resend_overdue(t0 + s(11), every), 1, "only the unanswered one goes again");
+        assert_eq!(b.take_unsent_at(t0 + s(11)).iter().map(|q| q.id).collect::<Vec<_>>(), [1]);
+        assert_eq!(b.resend_overdue(t0 + s(20), every), 0, "the re-send restarts its clock");
+        assert_eq!(b.resend_overdue(t0 + s(21), every), 1);
     }
 
     #[test]

@@ -38,14 +38,15 @@ fn sizes(config: &Path) -> Result<(BatchLayout, cdp_shared::ipc::Qos, usize)> {
     Ok((layout, settings.runtime.qos(layout.words(), 1 << 16), settings.runtime.queue_batches))
 }
 
-/// The publisher process (this binary, `--publish CONFIG RUN N [--bridge]`):
-/// warm-up batches (part 0), N back to back (part 1), then N one at a time,
-/// 1 ms apart, with the send time in the header's seq field (part 2). With
-/// --bridge it first starts this host's spoke bridge.
+/// The publisher process (this binary, `--publish CONFIG RUN N [--bridge]`),
+/// as actor 0: warm-up batches (part 0), N back to back (part 1), then N one
+/// at a time, 1 ms apart, with the send time in the header's seq field (part
+/// 2); the part rides in the policy version field. With --bridge it first
+/// starts this host's spoke bridge, which claims actor 0 from the hub.
 fn publish(config: &Path, run: &str, n: usize, bridge: bool) -> Result<()> {
     let _spoke = if bridge {
         let child = Command::new(cdp_tests::bin("cdp")?)
-            .args(["bridge", "--side", "spoke", "--host", "bench-spoke", "--config"])
+            .args(["bridge", "--side", "spoke", "--host", "bench-spoke", "--actors", "0", "--config"])
             .arg(config)
             .args(["--run-id", run])
             .stdout(Stdio::null())
@@ -73,9 +74,9 @@ fn publish(config: &Path, run: &str, n: usize, bridge: bool) -> Result<()> {
     publisher.update_connections().map_err(iox)?;
     let source: Vec<f32> = (0..words).map(|i| i as f32).collect();
     let shape = BatchShape { obs_dim: layout.obs as u32, act_dim: layout.act as u32, state_dim: layout.state as u32, skills: 10 };
-    let send = |part: u32, seq: u64| -> Result<usize> {
+    let send = |part: u64, seq: u64| -> Result<usize> {
         let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
-        *s.user_header_mut() = BatchHeader::new(part, seq, 0, layout.count as u32, shape, Phase::Exploration);
+        *s.user_header_mut() = BatchHeader::new(0, seq, part, layout.count as u32, shape, Phase::Exploration);
         s.send().map_err(iox)
     };
     // A new connection can form a moment after the first sends: warm up first.
@@ -140,7 +141,7 @@ fn batches(config: &Path, n: usize, across: Option<&Across>) -> Result<Carried> 
             continue;
         };
         idle = Instant::now();
-        match s.user_header().actor {
+        match s.user_header().policy_version {
             1 => {
                 first.get_or_insert_with(Instant::now);
                 last = Instant::now();

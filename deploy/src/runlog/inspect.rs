@@ -151,13 +151,15 @@ pub fn print(r: &Report, with_config: bool) {
         println!();
         let n = |k: &str| l.get(k).map_or("-".to_string(), |v| v.to_string().trim_matches('"').to_string());
         println!(
-            "final learner status: phase {}, env steps {} + {}, updates {}, labels {}/{}, policy v{}, batches lost {} refused {} duplicated {} fenced {}, done {}",
+            "final learner status: phase {}, env steps {} + {}, updates {}, labels {}/{} (queries resent {}, answers duplicated {}), policy v{}, batches lost {} refused {} duplicated {} fenced {}, done {}",
             n("phase"),
             n("explore_steps"),
             n("skill_steps"),
             n("updates"),
             n("labels_used"),
             n("budget"),
+            n("queries_resent"),
+            n("answers_duplicated"),
             n("policy_version"),
             n("batches_lost"),
             n("batches_refused"),

@@ -111,12 +111,18 @@ impl Learner {
         self.st.queries.resend_all();
     }
 
+    /// Hand out again the pending queries handed out `after` ago or longer; how many.
+    pub fn resend_overdue(&mut self, after: std::time::Duration) -> usize {
+        self.st.queries.resend_overdue(std::time::Instant::now(), after)
+    }
+
     /// Queries waiting for an answer.
     pub fn pending_queries(&self) -> usize {
         self.st.queries.pending()
     }
 
-    /// Record a teacher's answer. Unknown or already answered ids are an error.
+    /// Record a teacher's answer. Unknown or already answered ids are an
+    /// error (`query_book::Duplicate` for the second).
     pub fn answer(&mut self, id: u64, answer: Answer) -> Result<()> {
         let q = self.st.queries.answer(id)?; // skipped answers count against the budget too
         if let Some(y0) = answer.target() {

@@ -249,7 +249,7 @@ fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
     assert_eq!((l.st.queries.labels_used(), l.prefs.len()), (2, before + 1));
     assert_eq!(l.prefs.y0.last(), Some(&0.5));
     let err = l.answer(qs[0].id, Answer::Left).unwrap_err().to_string();
-    assert!(err.contains("already answered"), "{err}");
+    assert!(err.contains("answered (or expired) already"), "{err}");
     // Segments stay inside one episode and carry their true rewards.
     let q = &qs[2];
     assert_eq!((q.left.obs.len(), q.left.true_rewards.len()), (20, 10));

@@ -28,7 +28,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
-use cdp_shared::wire::{BatchHeader, BatchShape, LearnerStatus, Phase};
+use cdp_shared::wire::{ActorIntake, BatchHeader, BatchShape, LearnerStatus, Phase};
 
 use crate::replay::Transition;
 
@@ -54,8 +54,8 @@ pub(super) struct Intake {
     seqs: HashMap<(u32, u32), Sequence>,
     /// The newest incarnation seen per actor id.
     owner: HashMap<u32, u32>,
-    /// Batches taken per (actor, incarnation).
-    pub(super) taken: HashMap<(u32, u32), u64>,
+    /// What was taken, lost and duplicated per (actor, incarnation), and its lag.
+    pub(super) per_actor: BTreeMap<(u32, u32), PerActor>,
     refused_by: BTreeMap<&'static str, u64>,
     /// (actor, reason) already logged.
     logged: HashSet<(u32, &'static str)>,
@@ -81,7 +81,7 @@ impl Intake {
             version_floor,
             seqs: HashMap::new(),
             owner: HashMap::new(),
-            taken: HashMap::new(),
+            per_actor: BTreeMap::new(),
             refused_by: BTreeMap::new(),
             logged: HashSet::new(),
             lag_sum: 0.0,
@@ -119,12 +119,13 @@ impl Intake {
         }
         if !self.note_seq(key, h.seq) {
             self.status.batches_duplicated += 1;
+            self.per_actor.entry(key).or_default().duplicated += 1;
             self.log_once(h, "duplicated", || {
                 format!("ignored batch {} of actor {} incarnation {}: its number came before (a duplicate, or two processes sending as one actor)", h.seq, h.actor, h.incarnation)
             });
             return Taken::Stale;
         }
-        *self.taken.entry(key).or_insert(0) += 1;
+        self.per_actor.entry(key).or_default().taken += 1;
         if Phase::from_code(h.phase).ok() != Some(phase) {
             self.status.batches_stale += 1;
             return Taken::Stale;
@@ -134,6 +135,8 @@ impl Intake {
             self.lag_sum += lag as f64;
             self.lag_n += 1;
             self.run_lag = (self.run_lag.0 + lag as f64, self.run_lag.1 + 1);
+            let per = self.per_actor.entry(key).or_default();
+            per.lag = (per.lag.0 + lag as f64, per.lag.1 + 1);
             self.status.policy_lag_max = self.status.policy_lag_max.max(lag);
         }
         Taken::Batch(trs)
@@ -151,12 +154,35 @@ impl Intake {
     /// lost (one that was counted lost and comes late, no longer); false for
     /// a number seen before.
     fn note_seq(&mut self, key: (u32, u32), seq: u64) -> bool {
-        match self.sequence(key, seq).mark(seq) {
-            Arrival::Next { skipped } => self.status.batches_lost += skipped,
-            Arrival::Late => self.status.batches_lost -= 1,
+        let arrival = self.sequence(key, seq).mark(seq);
+        let per = self.per_actor.entry(key).or_default();
+        match arrival {
+            Arrival::Next { skipped } => {
+                self.status.batches_lost += skipped;
+                per.lost += skipped;
+            }
+            Arrival::Late => {
+                self.status.batches_lost -= 1;
+                per.lost -= 1;
+            }
             Arrival::Again => return false,
         }
         true
+    }
+
+    /// What was taken of each (actor, incarnation), for the status.
+    pub(super) fn actor_intake(&self) -> Vec<ActorIntake> {
+        self.per_actor
+            .iter()
+            .map(|(&(actor, incarnation), p)| ActorIntake {
+                actor,
+                incarnation,
+                taken: p.taken,
+                lost: p.lost,
+                duplicated: p.duplicated,
+                policy_lag_mean: if p.lag.1 > 0 { p.lag.0 / p.lag.1 as f64 } else { 0.0 },
+            })
+            .collect()
     }
 
     /// Log `what` once per actor and cause; repeats are only counted.
@@ -186,6 +212,16 @@ impl Intake {
         }
         Ok(trs)
     }
+}
+
+/// The counters of one (actor, incarnation).
+#[derive(Default)]
+pub(super) struct PerActor {
+    pub(super) taken: u64,
+    lost: u64,
+    duplicated: u64,
+    /// Policy lag over the run: sum and count.
+    lag: (f64, u64),
 }
 
 /// The sequence numbers of one (actor, incarnation) seen so far: the next
@@ -288,7 +324,7 @@ mod tests {
         let (h, p) = batch(4, 5, 1);
         assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
         assert_eq!(i.status.batches_lost, 0);
-        assert_eq!(i.taken[&(1, 0)], 2);
+        assert_eq!(i.per_actor[&(1, 0)].taken, 2);
         // A gap is still a loss.
         let (h, p) = batch(9, 5, 1);
         assert!(matches!(i.take(&h, &p, Phase::Exploration, 0), Taken::Batch(_)));
@@ -314,8 +350,10 @@ mod tests {
         assert!(!take(&mut i, 4), "4 again");
         assert!(!take(&mut i, 0), "0 again");
         assert_eq!(i.status.batches_duplicated, 3);
+        let per = &i.actor_intake()[0];
+        assert_eq!((per.actor, per.taken, per.lost, per.duplicated), (1, 3, 2, 3), "the actor's own counts follow the run's");
         assert!(take(&mut i, 1) && take(&mut i, 3) && take(&mut i, 5));
-        assert_eq!((i.status.batches_lost, i.taken[&(1, 0)]), (0, 6));
+        assert_eq!((i.status.batches_lost, i.per_actor[&(1, 0)].taken), (0, 6));
         // The next expected number never moves back: 6 is still new.
         assert!(take(&mut i, 6));
         assert_eq!(i.status.batches_lost, 0);

@@ -6,7 +6,9 @@
 //! loop:  transitions  -> check each batch (intake.rs: refuse and count), store it
 //!        labels       -> answers to the learner (Hello: a labeler restarted, send pending again)
 //!        train        -> the updates the received transitions paid for, rounds when due
-//!        queries      -> new ones to the labeler (training never waits for answers)
+//!        queries      -> new ones to the labeler (training never waits for answers), and
+//!                        again those unanswered for QUERY_RESEND (lost on a link between
+//!                        hosts, with the query or its answer; a second answer is counted, not taken)
 //!        policy       -> weights when the phase changes and every runtime.policy_every updates
 //!        status       -> every runtime.status_every seconds (with the last SAC losses)
 //!        events       -> each reward round and discovery (with a region snapshot), warnings
@@ -32,6 +34,10 @@ use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::{iox, RunIpc, UpdateConnections};
 use cdp_shared::runtime::stop_requested;
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase, Status};
+
+/// How long a query handed out waits for its answer before it is sent again.
+/// The labeler ignores a query it has seen, or sends again the answer it gave.
+const QUERY_RESEND: Duration = Duration::from_secs(10);
 
 mod collect;
 mod intake;
@@ -162,6 +168,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 }
                 Ok(LabelerMsg::Answer { query, answer }) => match learner.answer(query, answer) {
                     Ok(()) => journal.write(&Entry::Answered { query, answer })?,
+                    Err(e) if e.is::<crate::query_book::Duplicate>() => intake.status.answers_duplicated += 1,
                     Err(e) => tracing::warn!("ignored an answer: {e:#}"),
                 },
                 Err(e) => tracing::error!("refused a labeler message: {e}"),
@@ -186,6 +193,9 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
                 ports.report.event(&record)?;
             }
         }
+        // Unanswered for QUERY_RESEND: sent again (the labeler answers each
+        // query once, and sends its answer again if the query comes again).
+        intake.status.queries_resent += learner.resend_overdue(QUERY_RESEND) as u64;
         for q in learner.take_queries() {
             if q.id >= journaled {
                 journal.write(&Entry::Asked(q.clone()))?;
@@ -236,6 +246,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
             // the last period's), and where the learner's time went (learner/src/profile.rs).
             let mut runtime = serde_json::to_value(&intake.status)?;
             runtime["policy_lag_mean"] = serde_json::json!(intake.run_lag_mean());
+            runtime["actor_intake"] = serde_json::to_value(intake.actor_intake())?;
             runtime["profile"] = learner.profile().to_json();
             std::fs::write(&path, serde_json::to_vec_pretty(&runtime)?).with_context(|| format!("writing {}", path.display()))?;
             ports.report.status(&Status::Learner(intake.status.clone()))?;

@@ -26,8 +26,8 @@ impl Intake {
         let now = Instant::now();
         let dt = now.duration_since(since.at).as_secs_f64().max(1e-9);
         let step = p.explore_steps + p.skill_steps;
-        let mut seen: Vec<(u32, u32, u64)> = self.taken.iter().map(|(&(a, i), &n)| (a, i, n)).collect();
-        seen.sort_unstable();
+        let seen: Vec<(u32, u32, u64)> = self.per_actor.iter().filter(|(_, p)| p.taken > 0).map(|(&(a, i), p)| (a, i, p.taken)).collect();
+        let actor_intake = self.actor_intake();
         let lag_mean = if self.lag_n > 0 { self.lag_sum / self.lag_n as f64 } else { 0.0 };
         (self.lag_sum, self.lag_n) = (0.0, 0);
         let s = &mut self.status;
@@ -42,6 +42,7 @@ impl Intake {
         s.policy_version = version;
         s.policy_lag_mean = lag_mean;
         s.actors_seen = seen;
+        s.actor_intake = actor_intake;
         s.eval_episodes = collector.collected();
         s.explore_oracle_return = p.explore_oracle_return;
         let sac = p.last_sac;

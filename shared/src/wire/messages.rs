@@ -101,6 +101,12 @@ pub struct LearnerStatus {
     pub labels_used: usize,
     pub budget: usize,
     pub pending_queries: usize,
+    /// Queries sent again, unanswered after a while (the query or its answer
+    /// may have been lost on a link between hosts).
+    pub queries_resent: u64,
+    /// Answers to a query answered (or expired) already: a labeler sending
+    /// its answer again when the query came again; not counted twice.
+    pub answers_duplicated: u64,
     pub policy_version: u64,
     /// Learner's policy version minus the version that chose each transition:
     /// the mean over those received since the last status (in runtime.json:
@@ -130,6 +136,9 @@ pub struct LearnerStatus {
     pub queue_depth_max: u64,
     /// (actor, incarnation, batches taken) of every actor whose batches arrived.
     pub actors_seen: Vec<(u32, u32, u64)>,
+    /// The same per (actor, incarnation), with its losses, duplicates and
+    /// policy lag over the run (runtime.json sums them per host).
+    pub actor_intake: Vec<ActorIntake>,
     /// Evaluation episodes collected of those needed.
     pub eval_episodes: usize,
     pub eval_needed: usize,
@@ -168,6 +177,21 @@ pub struct ActorStatus {
     pub cpu_cores: f64,
 }
 
+/// What the learner took of one (actor, incarnation).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ActorIntake {
+    pub actor: u32,
+    pub incarnation: u32,
+    /// Batches taken.
+    pub taken: u64,
+    /// Batches lost (gaps in its sequence numbers, less those that came late).
+    pub lost: u64,
+    /// Batches whose number came before, ignored.
+    pub duplicated: u64,
+    /// Learner's policy version minus the batch's, the mean over the run.
+    pub policy_lag_mean: f64,
+}
+
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct LabelerStatus {
     pub kind: String,
@@ -175,6 +199,9 @@ pub struct LabelerStatus {
     pub url: String,
     pub pid: u32,
     pub answered: u64,
+    /// Answers sent again: their query came again, so the first may have
+    /// been lost on its way (the learner takes each answer once).
+    pub answers_resent: u64,
     pub waiting: usize,
 }
 
