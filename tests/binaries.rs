@@ -22,6 +22,7 @@ fn each_process_of_a_run_explains_how_to_start_it_alone() {
         ("cdp", "inspect", &["killed", "--json", "--config"][..]),
         ("cdp", "replay", &["recorded labels", "--speed", "refused"][..]),
         ("cdp", "plot", &["skills.png", "reward_accuracy.png"][..]),
+        ("cdp", "certs", &["--hub", "network.tls_dir", "ca.key"][..]),
     ] {
         let (ok, out, err) = run_bin(bin, &[sub, "--help"]).unwrap();
         assert!(ok, "{bin} {sub} --help failed: {err}");

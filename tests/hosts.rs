@@ -111,14 +111,23 @@ fn tail(path: &Path, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
+/// How the hosts of a test prove themselves.
+enum Auth<'a> {
+    /// The password in this file, over TCP.
+    Password(&'a Path),
+    /// Mutual TLS with this host's folder from `cdp certs`, no password.
+    Tls(&'a Path),
+}
+
 /// The smoke config with a [network] table naming `remote` (the body of
 /// the table after `hub`), written as `dir/NAME`.
-fn networked_config(dir: &Path, name: &str, remote: &str, password_file: &Path) -> Result<PathBuf> {
+fn networked_config(dir: &Path, name: &str, remote: &str, auth: Auth) -> Result<PathBuf> {
     let base = std::fs::read_to_string(config_file("nav2d_smoke.toml"))?;
-    let text = format!(
-        "{base}\n[network]\nhub = \"tcp/10.201.0.1:7447\"\n{remote}\npassword_file = \"{}\"\nhost_timeout = 15.0\n",
-        password_file.display()
-    );
+    let (scheme, auth) = match auth {
+        Auth::Password(file) => ("tcp", format!("password_file = \"{}\"", file.display())),
+        Auth::Tls(folder) => ("tls", format!("tls_dir = \"{}\"", folder.display())),
+    };
+    let text = format!("{base}\n[network]\nhub = \"{scheme}/10.201.0.1:7447\"\n{remote}\n{auth}\nhost_timeout = 15.0\n");
     let path = dir.join(name);
     std::fs::write(&path, text)?;
     Ok(path)
@@ -168,7 +177,7 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let hosts = Hosts::new("a", &["act", "lab", "twin"]).unwrap();
     let password = dir.join("password");
     std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [0, 1]\nremote_labeler = true", &password).unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [0, 1]\nremote_labeler = true", Auth::Password(&password)).unwrap();
     let run_id = format!("hosts-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let common = |out: &str| s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()]);
@@ -246,8 +255,8 @@ fn a_partition_heals_and_strangers_are_refused() {
     let remote = "remote_actors = [1]";
     // A sender blocked by the cut gives up after 8 s; the link is redialled once it is back.
     let remote = format!("{remote}\nblock_timeout = 8.0");
-    let config = networked_config(&dir, "config.toml", &remote, &password).unwrap();
-    let bad_config = networked_config(&dir, "bad.toml", &remote, &wrong).unwrap();
+    let config = networked_config(&dir, "config.toml", &remote, Auth::Password(&password)).unwrap();
+    let bad_config = networked_config(&dir, "bad.toml", &remote, Auth::Password(&wrong)).unwrap();
     let run_id = format!("part-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let args = |cmd: &[&str], config: &Path, run: &str, out: &str| {
@@ -333,29 +342,43 @@ fn a_partition_heals_and_strangers_are_refused() {
 
 /// A host that dies mid-run: its actor's owner token is gone for
 /// network.host_timeout + 15 s, the hub takes the id over and runs that
-/// actor itself (its next incarnation), and the run completes.
+/// actor itself (its next incarnation), and the run completes. The hosts
+/// prove themselves by mutual TLS alone (certificates by `cdp certs`, no
+/// password); a host whose certificate another authority signed is refused.
 #[test]
 fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
     let dir = scratch("takeover");
     let hosts = Hosts::new("t", &["act"]).unwrap();
-    let password = dir.join("password");
-    std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [1]", &password).unwrap();
+    let certs = dir.join("certs");
+    let foreign = dir.join("foreign");
+    for (folder, names) in [(&certs, &["--hub", "10.201.0.1", "--hosts", "act"][..]), (&foreign, &["--hosts", "act"][..])] {
+        let (ok, _, err) = run_bin("cdp", &[&["certs", "--dir", &folder.display().to_string()][..], names].concat()).unwrap();
+        assert!(ok, "cdp certs: {err}");
+    }
     // host_timeout 8 s: the actor is taken over after 23 s of silence.
-    let text = std::fs::read_to_string(&config).unwrap().replace("host_timeout = 15.0", "host_timeout = 8.0");
-    std::fs::write(&config, text).unwrap();
+    let config = |name: &str, tls: &Path| {
+        let path = networked_config(&dir, name, "remote_actors = [1]", Auth::Tls(tls)).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap().replace("host_timeout = 15.0", "host_timeout = 8.0");
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let (hub_config, act_config, stranger_config) = (config("hub.toml", &certs.join("hub")), config("act.toml", &certs.join("act")), config("stranger.toml", &foreign.join("act")));
     let run_id = format!("take-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    let args = |cmd: &[&str], config: &Path, out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
     // Long enough to outlast the silence: the hub's own actor goes on meanwhile,
     // at up to 600 steps/s while exploring, so 30000 steps could end 19 s after
     // the host died, before the takeover at 23 s (a fast CI saw it).
     let longer = s(&["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000"]);
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
-    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &hub_config, "hub"), longer.clone()].concat()).unwrap();
     let act_log = dir.join("actors.txt");
-    let _actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join"], "act"), longer].concat()).unwrap();
+    let _actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join"], &act_config, "act"), longer.clone()].concat()).unwrap();
+    let stranger_log = dir.join("stranger.txt");
+    let mut stranger = hosts.spawn(1, &stranger_log, &cdp, &[args(&["join"], &stranger_config, "stranger"), longer].concat()).unwrap();
+    assert!(!wait(&mut stranger, Duration::from_secs(60), "the host of another authority", &stranger_log).unwrap(), "a host of another authority joined:\n{}", tail(&stranger_log, 20));
+    assert!(std::fs::read_to_string(&stranger_log).unwrap().contains("no hub of this run"), "{}", tail(&stranger_log, 20));
 
     wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
     // The actors' host dies: every process in it, at once.

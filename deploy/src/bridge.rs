@@ -34,8 +34,9 @@
 //! - Isolation: keys carry the run id and the protocol version; a host of
 //!   another run or version is named in the log and nothing of it crosses.
 //!   A spoke checks that the hub runs the same resolved configuration.
-//! - Authentication: Zenoh user/password (`[network] user`, `password_file`);
-//!   a hub reachable from other machines refuses to start without one.
+//! - Authentication: Zenoh user/password (`[network] user`, `password_file`),
+//!   and/or mutual TLS (`network.tls_dir`, certificates by `cdp certs`); a
+//!   hub reachable from other machines refuses to start with neither.
 //! - Partitions: the spoke redials the hub until it answers; what was sent
 //!   while the link was down is lost and counted by the learner. The hub
 //!   beats (`beat`, every 250 ms); a spoke that hears no beat for 3 s while
@@ -173,7 +174,8 @@ fn parse_owner(key: &str) -> Option<(u32, u32, &str)> {
 }
 
 /// The Zenoh session of one host: peer mode, no scouting (only the
-/// configured endpoints), user/password authentication when a password is set.
+/// configured endpoints), mutual TLS with `network.tls_dir`, user/password
+/// authentication when a password is set.
 fn open_session(net: &NetworkConfig, side: Side, password: Option<&str>, dictionary: &Path) -> Result<zenoh::Session> {
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, key: &str, value: String| c.insert_json5(key, &value).map_err(|e| anyhow!("zenoh setting {key} = {value}: {e}"));
@@ -200,6 +202,21 @@ fn open_session(net: &NetworkConfig, side: Side, password: Option<&str>, diction
     // sender blocked on a link that broke under it would otherwise wait for
     // ever. (In microseconds; zenoh's "forever", -1, overflows its clock.)
     set(&mut c, "transport/link/tx/queue/congestion_control/block/wait_before_close", format!("{}", (net.block_timeout * 1e6) as u64))?;
+    if net.tls() {
+        // Mutual TLS: each side proves itself with a certificate of the run's
+        // authority; a spoke also checks that the hub's names the address it dialled.
+        let [ca, cert, key] = crate::certs::host_files(Path::new(&net.tls_dir))?;
+        let path = |p: &Path| serde_json::to_string(&p.display().to_string()).expect("strings serialise");
+        set(&mut c, "transport/link/tls/root_ca_certificate", path(&ca))?;
+        set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+        set(&mut c, "transport/link/tls/verify_name_on_connect", "true".into())?;
+        let (cert_key, key_key) = match side {
+            Side::Hub => ("transport/link/tls/listen_certificate", "transport/link/tls/listen_private_key"),
+            Side::Spoke => ("transport/link/tls/connect_certificate", "transport/link/tls/connect_private_key"),
+        };
+        set(&mut c, cert_key, path(&cert))?;
+        set(&mut c, key_key, path(&key))?;
+    }
     if let Some(password) = password {
         write_private(dictionary, &format!("{}:{password}\n", net.user))?;
         set(&mut c, "transport/auth/usrpwd/user", serde_json::to_string(&net.user)?)?;
@@ -1151,9 +1168,10 @@ pub const OWNED_ELSEWHERE: i32 = 4;
 
 /// A resolved configuration's settings: its lines without comments and
 /// blank lines (the header names the file it was resolved from, which may
-/// lie in another folder on every host).
+/// lie in another folder on every host), and without `network.tls_dir`
+/// (each host's own certificates).
 fn settings_lines(text: &str) -> Vec<&str> {
-    text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).collect()
+    text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#') && !l.starts_with("tls_dir =")).collect()
 }
 
 /// The first setting where two configurations differ, `None` if they agree.
@@ -1239,5 +1257,6 @@ mod tests {
         assert_eq!(first_difference("a = 1", "a = 1\nx = 0").as_deref(), Some("hub \"<end>\", here \"x = 0\" (setting line 2)"));
         // Resolved from files in other folders on each host: the same settings.
         assert_eq!(first_difference("# resolved from /a/c.toml\na = 1\n", "# resolved from /home/b/c.toml\n\na = 1\n"), None);
+        assert_eq!(first_difference("[network]\ntls_dir = \"/a/hub\"\n", "[network]\ntls_dir = \"/a/act\"\n"), None, "each host has its own certificates");
     }
 }

@@ -13,6 +13,7 @@
 //!   the streams between hosts over Zenoh (`bridge.rs`).
 
 mod bridge;
+mod certs;
 mod curves;
 mod farewell;
 mod hosts;
@@ -262,7 +263,8 @@ enum Command {
     /// network.hub); elsewhere (--side spoke) it connects to network.hub.
     /// Transitions, labels, status and events go to the hub; policy, control
     /// and queries come from it. Lossless under backpressure = "block";
-    /// authenticated by network.user and the password; stops shortly after
+    /// authenticated by network.user and the password, and/or mutual TLS
+    /// (network.tls_dir); stops shortly after
     /// the learner's stop, or on SIGTERM / Ctrl-C (started alone, it then
     /// removes the run's iceoryx2 files if it was the run's last process here).
     Bridge {
@@ -290,6 +292,27 @@ enum Command {
         /// A spoke: write the incarnation the hub granted each actor id here (JSON).
         #[arg(long)]
         grants: Option<PathBuf>,
+    },
+    /// Make the certificates of a run over mutual TLS (network.tls_dir).
+    ///
+    /// Makes a certificate authority in DIR (ca.pem, and ca.key, which signs:
+    /// keep it private), or reuses the one there, and one folder per host:
+    /// DIR/hub for the learner's host, whose certificate names --hub (the
+    /// address in network.hub), and DIR/NAME for each of --hosts. Each
+    /// folder holds ca.pem, host.pem and host.key: copy it to its machine and
+    /// set network.tls_dir to it there, with network.hub = "tls/HOST:PORT".
+    /// Run again with new names to add hosts; a host is never made twice.
+    Certs {
+        /// Where the authority and the host folders go.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The hub's address as the other hosts dial it (an IP address or a
+        /// DNS name: the host part of network.hub).
+        #[arg(long)]
+        hub: Option<String>,
+        /// The other hosts' folder names (comma-separated): letters, digits, '-' and '.'.
+        #[arg(long, value_delimiter = ',')]
+        hosts: Vec<String>,
     },
     /// Random-action rollouts of every environment, one actor process each, in parallel.
     ///
@@ -338,6 +361,12 @@ fn run() -> Result<()> {
                 anyhow::bail!("--actors and --grants are a spoke's: the hub grants actor ids, it does not claim them");
             }
             bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol, actors, grants })
+        }
+        Command::Certs { dir, hub, hosts } => {
+            for made in certs::make(&certs::CertsArgs { dir, hub, hosts })? {
+                println!("{}", made.display());
+            }
+            Ok(())
         }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
         Command::Plot { log, out } => {

@@ -16,11 +16,18 @@ use crate::config::{ensure, ConfigError};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NetworkConfig {
-    /// The hub's Zenoh endpoint, `tcp/HOST:PORT`, that the other hosts
-    /// connect to; "" keeps the run on one host.
+    /// The hub's Zenoh endpoint, `tcp/HOST:PORT` (or `tls/HOST:PORT` with
+    /// `tls_dir`), that the other hosts connect to; "" keeps the run on one host.
     pub hub: String,
     /// Where the hub listens, if not on `hub` itself (e.g. "tcp/0.0.0.0:7447").
     pub listen: String,
+    /// This host's TLS folder, made by `cdp certs` (ca.pem: the run's
+    /// authority; host.pem, host.key: this host's certificate and key), the
+    /// same path on every host, each with its own files. Set, the run goes
+    /// over mutual TLS: the endpoints read `tls/HOST:PORT`, every host
+    /// proves itself with a certificate of the run's authority, and the
+    /// hub's certificate must name the address in `hub`. "": plain TCP.
+    pub tls_dir: String,
     /// Actor ids that run on other hosts: `cdp run` does not start them, `cdp join` does.
     pub remote_actors: Vec<usize>,
     /// The labeler runs on another host (`cdp join --labeler`).
@@ -48,7 +55,7 @@ pub struct NetworkConfig {
 
 impl Default for NetworkConfig {
     fn default() -> Self {
-        Self { hub: String::new(), listen: String::new(), remote_actors: vec![], remote_labeler: false, user: "cdp".into(), password_file: String::new(), host_timeout: 30.0, block_timeout: 30.0 }
+        Self { hub: String::new(), listen: String::new(), tls_dir: String::new(), remote_actors: vec![], remote_labeler: false, user: "cdp".into(), password_file: String::new(), host_timeout: 30.0, block_timeout: 30.0 }
     }
 }
 
@@ -68,7 +75,12 @@ impl NetworkConfig {
 
     pub fn validate(&self, actors: usize) -> Result<(), ConfigError> {
         if !self.enabled() {
-            let unhubbed = [("network.listen", !self.listen.is_empty(), format!("{:?}", self.listen)), ("network.remote_actors", !self.remote_actors.is_empty(), format!("{:?}", self.remote_actors)), ("network.remote_labeler", self.remote_labeler, "true".into())];
+            let unhubbed = [
+                ("network.listen", !self.listen.is_empty(), format!("{:?}", self.listen)),
+                ("network.tls_dir", !self.tls_dir.is_empty(), format!("{:?}", self.tls_dir)),
+                ("network.remote_actors", !self.remote_actors.is_empty(), format!("{:?}", self.remote_actors)),
+                ("network.remote_labeler", self.remote_labeler, "true".into()),
+            ];
             for (field, set, value) in unhubbed {
                 ensure(!set, field, value, "needs network.hub (the learner's host, tcp/HOST:PORT)")?;
             }
@@ -77,6 +89,9 @@ impl NetworkConfig {
         for (name, e) in [("network.hub", &self.hub), ("network.listen", &self.listen)] {
             if !e.is_empty() {
                 endpoint_host(e).map_err(|err| ConfigError::new(name, format!("{e:?}"), format!("{err:#}")))?;
+                let tls = e.starts_with("tls/");
+                ensure(tls || self.tls_dir.is_empty(), name, format!("{e:?}"), "must read tls/HOST:PORT: network.tls_dir is set, so the run goes over TLS")?;
+                ensure(!tls || !self.tls_dir.is_empty(), name, format!("{e:?}"), "is a TLS endpoint, but network.tls_dir (this host's certificates, made by `cdp certs`) is not set")?;
             }
         }
         let mut seen = std::collections::BTreeSet::new();
@@ -97,6 +112,11 @@ impl NetworkConfig {
         [self.hub.as_str(), self.listen.as_str()].iter().filter(|e| !e.is_empty()).all(|e| endpoint_host(e).is_ok_and(is_loopback))
     }
 
+    /// Does the run go over mutual TLS (`tls_dir`)?
+    pub fn tls(&self) -> bool {
+        !self.tls_dir.is_empty()
+    }
+
     /// The shared password: from `password_file`, else from CDP_NETWORK_PASSWORD;
     /// `None` when neither gives one. A run reachable from other machines
     /// refuses to start without one.
@@ -111,10 +131,11 @@ impl NetworkConfig {
         // Trimmed on every host alike: a stray space or a Windows line end
         // in one host's file would otherwise fail every login there.
         let password = password.map(|p| p.trim().to_string()).filter(|p| !p.is_empty());
-        if password.is_none() && !self.loopback_only() {
+        if password.is_none() && !self.loopback_only() && !self.tls() {
             bail!(
-                "network.hub {:?} is reachable from other machines, and no password was given: \
-                 set network.password_file (a file whose first line is the password, the same on every host) or {PASSWORD_ENV}",
+                "network.hub {:?} is reachable from other machines, and neither a password nor TLS was given: \
+                 set network.password_file (a file whose first line is the password, the same on every host) or {PASSWORD_ENV}, \
+                 or network.tls_dir (certificates made by `cdp certs`)",
                 self.listen_endpoint()
             );
         }
@@ -122,9 +143,9 @@ impl NetworkConfig {
     }
 }
 
-/// The host part of a Zenoh TCP endpoint `tcp/HOST:PORT` (IPv6 in brackets).
+/// The host part of a Zenoh endpoint `tcp/HOST:PORT` or `tls/HOST:PORT` (IPv6 in brackets).
 pub fn endpoint_host(endpoint: &str) -> Result<&str> {
-    let rest = endpoint.strip_prefix("tcp/").with_context(|| "a Zenoh endpoint must read tcp/HOST:PORT")?;
+    let rest = endpoint.strip_prefix("tcp/").or_else(|| endpoint.strip_prefix("tls/")).with_context(|| "a Zenoh endpoint must read tcp/HOST:PORT (or tls/HOST:PORT)")?;
     let (host, port) = rest.rsplit_once(':').with_context(|| "a Zenoh endpoint must read tcp/HOST:PORT (no port given)")?;
     port.parse::<u16>().with_context(|| format!("port {port:?} is not a number in 0..65535"))?;
     let host = host.strip_prefix('[').and_then(|h| h.strip_suffix(']')).unwrap_or(host);
@@ -175,7 +196,7 @@ mod tests {
             assert_eq!(with_file.password().unwrap().as_deref(), Some("s3cret"), "{text:?}");
         }
         std::fs::write(&file, "   \n").unwrap();
-        assert!(format!("{:#}", with_file.password().unwrap_err()).contains("no password was given"));
+        assert!(format!("{:#}", with_file.password().unwrap_err()).contains("neither a password nor TLS was given"));
         // Without a file the environment decides; this test's process does not set it.
         if std::env::var(PASSWORD_ENV).is_err() {
             let e = format!("{:#}", net("tcp/10.0.0.2:7447").password().unwrap_err());
@@ -197,5 +218,22 @@ mod tests {
         let e = NetworkConfig { remote_actors: vec![1, 1], ..net("tcp/127.0.0.1:7447") }.validate(2).unwrap_err().to_string();
         assert!(e.contains("twice"), "{e}");
         assert!(NetworkConfig { hub: "tcp/x".into(), ..Default::default() }.validate(2).is_err());
+    }
+
+    #[test]
+    fn tls_endpoints_and_the_tls_folder_go_together() {
+        assert_eq!(endpoint_host("tls/10.0.0.2:7447").unwrap(), "10.0.0.2");
+        let tls = NetworkConfig { tls_dir: "/etc/cdp/tls".into(), ..net("tls/10.0.0.2:7447") };
+        assert!(tls.validate(2).is_ok());
+        // Reachable, and no password: TLS authenticates every host.
+        if std::env::var(PASSWORD_ENV).is_err() {
+            assert_eq!(tls.password().unwrap(), None);
+        }
+        let e = NetworkConfig { tls_dir: "/etc/cdp/tls".into(), ..net("tcp/10.0.0.2:7447") }.validate(2).unwrap_err().to_string();
+        assert!(e.starts_with("network.hub") && e.contains("tls/HOST:PORT"), "{e}");
+        let e = net("tls/10.0.0.2:7447").validate(2).unwrap_err().to_string();
+        assert!(e.contains("network.tls_dir") && e.contains("cdp certs"), "{e}");
+        let e = NetworkConfig { tls_dir: "x".into(), ..Default::default() }.validate(2).unwrap_err().to_string();
+        assert!(e.starts_with("network.tls_dir"), "{e}");
     }
 }
