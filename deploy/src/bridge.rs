@@ -486,7 +486,17 @@ fn carry(
         } else {
             CongestionControl::Block
         };
-        let publisher = |key: String| session.declare_publisher(key.clone()).congestion_control(congestion).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"));
+        // The small streams go ahead of the bulk ones on a shared link: a
+        // status, a label or a stop never waits behind a queue full of
+        // transitions held up by backpressure (seconds, measured).
+        let priority = match stream {
+            Stream::Transitions => Priority::DataLow,
+            Stream::Policy => Priority::Data,
+            _ => Priority::DataHigh,
+        };
+        let publisher = |key: String| {
+            session.declare_publisher(key.clone()).congestion_control(congestion).priority(priority).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))
+        };
         let remote = publisher(key.clone())?;
         let (owned, lanes) = match (stream, owned) {
             (Stream::Transitions, Some(owned)) => {
