@@ -398,6 +398,9 @@ fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
     assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 0 && n > 0), "no batch of remote actor 1 before its host died: {rt}");
     assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 1 && n > 0), "no batch of the taken-over actor 1 (incarnation 1): {rt}");
     let procs = Launched::json(&dir.join("hub"), "processes.json").unwrap();
+    // The hub's bridge outlives its dead spoke (a TLS write to it once raised SIGPIPE).
+    let bridge = procs.as_array().unwrap().iter().find(|p| p["name"] == "bridge").unwrap_or_else(|| panic!("no bridge in {procs}"));
+    assert_eq!(bridge["restarts"], 0, "the hub's bridge died with its spoke: {bridge}");
     let taken: Vec<&serde_json::Value> = procs.as_array().unwrap().iter().filter(|p| p["taken_over"] == true).collect();
     assert_eq!(taken.len(), 1, "{procs}");
     assert_eq!(taken[0]["name"], "actor-1", "{procs}");

@@ -554,6 +554,15 @@ pub fn host_name() -> String {
 /// Bridge the run's streams until stopped (SIGTERM / Ctrl-C).
 pub fn serve(args: BridgeArgs) -> Result<()> {
     cdp_shared::runtime::install_stop_signals();
+    // A peer that dies mid-write must cost this process a link, not its life:
+    // cdp's binaries restore SIGPIPE's default (for `| head`), and a TLS link
+    // to a killed spoke was seen to raise it and end the hub's bridge (with
+    // its book of owners). Ignored, the write fails with EPIPE and Zenoh
+    // closes that link.
+    // SAFETY: setting one signal's disposition; no handler runs.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+    }
     let text = std::fs::read_to_string(&args.config).with_context(|| format!("reading the run configuration {}", args.config.display()))?;
     let settings = ProcessSettings::from_toml(&text, &args.config.display().to_string())?;
     let net = &settings.network;
