@@ -227,16 +227,12 @@ fn open_session(net: &NetworkConfig, side: Side, password: Option<&str>, diction
     zenoh::open(c).wait().map_err(|e| anyhow!("opening the Zenoh session ({} at {endpoint}): {e}", side.name()))
 }
 
-/// Write `text` to a new file only its owner can read.
+/// Write `text` to a new file only its owner can read (its folder made).
 fn write_private(path: &Path, text: &str) -> Result<()> {
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let _ = std::fs::remove_file(path);
-    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(path).with_context(|| format!("creating {}", path.display()))?;
-    f.write_all(text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+    crate::certs::write_new(path, text, 0o600)
 }
 
 /// Local end of a stream that leaves this host.

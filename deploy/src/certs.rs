@@ -61,9 +61,9 @@ pub fn make(args: &CertsArgs) -> Result<Vec<PathBuf>> {
         params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
         params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
         let cert = params.signed_by(&key, &issuer).with_context(|| format!("signing the certificate of {folder}"))?;
-        write(&dir.join(CA_FILE), &ca_pem, 0o644)?;
-        write(&dir.join(CERT_FILE), &cert.pem(), 0o644)?;
-        write(&dir.join(KEY_FILE), &key.serialize_pem(), 0o600)?;
+        write_new(&dir.join(CA_FILE), &ca_pem, 0o644)?;
+        write_new(&dir.join(CERT_FILE), &cert.pem(), 0o644)?;
+        write_new(&dir.join(KEY_FILE), &key.serialize_pem(), 0o600)?;
         made.push(dir);
     }
     Ok(made)
@@ -85,8 +85,8 @@ fn authority(dir: &Path) -> Result<(String, KeyPair)> {
             params.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
             params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
             let cert = params.self_signed(&pair).context("making the authority's certificate")?;
-            write(&pem, &cert.pem(), 0o644)?;
-            write(&key, &pair.serialize_pem(), 0o600)?;
+            write_new(&pem, &cert.pem(), 0o644)?;
+            write_new(&key, &pair.serialize_pem(), 0o600)?;
             Ok((cert.pem(), pair))
         }
         _ => bail!("{} holds one of {CA_FILE} and ca.key but not the other: an authority needs both", dir.display()),
@@ -99,10 +99,13 @@ fn name(common: &str) -> DistinguishedName {
     dn
 }
 
-fn write(path: &Path, text: &str, mode: u32) -> Result<()> {
+/// Write `text` to `path` as a new file with `mode` (one there is replaced,
+/// so that its old permissions never carry over to a key).
+pub fn write_new(path: &Path, text: &str, mode: u32) -> Result<()> {
     use std::io::Write;
     use std::os::unix::fs::OpenOptionsExt;
-    let mut f = std::fs::OpenOptions::new().write(true).create(true).truncate(true).mode(mode).open(path).with_context(|| format!("creating {}", path.display()))?;
+    let _ = std::fs::remove_file(path);
+    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(mode).open(path).with_context(|| format!("creating {}", path.display()))?;
     f.write_all(text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
