@@ -4,6 +4,9 @@
 //! x_n   = clamp((x - mean) / std, -5, 5)          dataset normalisation (stats of the round's data)
 //!         or clamp(((x - mean) / std) P, -5, 5)    with `project = n`: P [d, n] the round's top n
 //!                                                  principal axes, whitened (units of variance 1)
+//!         with `scale = "shared"`, (x - mean) / std is replaced by
+//!         clamp((x - mean) / std, -5, 5) std / rms(std): each unit clamped in its own
+//!         units, then one scale for all, so the units keep their relative spread
 //! z_e   = enc(x_n)                                 d (or n) -> 32 -> 32 -> code_dim
 //! k     = argmin_k || z_e - e_k ||^2               nearest of K codes
 //! z_q   = z_e + sg[e_k - z_e]                      straight-through estimator
@@ -70,6 +73,26 @@ pub struct VqVaeConfig {
     pub project: i64,
     /// What the rewards take of q: log_q, log_q_per_unit or log_posterior.
     pub reward: QReward,
+    /// per_unit or shared: how the input's units are scaled before the codes
+    /// model them (`UnitScale`).
+    pub scale: UnitScale,
+}
+
+/// How the discriminator scales its input's units.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UnitScale {
+    /// Each unit divided by its own standard deviation over the round's data
+    /// (the reference code): every unit weighs the same in log q.
+    #[default]
+    PerUnit,
+    /// Each unit clamped at +- clamp of its own standard deviations, then all
+    /// of them divided by one scale, the root mean square of those deviations:
+    /// the units keep their relative spread, so that in a wide input whose
+    /// units matter unequally (f_psi as `contributions`, where a unit's spread
+    /// is how much it moves the preference reward) the units that vary most
+    /// weigh most in log q, and the average unit still has variance 1.
+    Shared,
 }
 
 /// What the skill rewards (eq. 3, eq. 12 c) take of the discriminator.
@@ -99,6 +122,7 @@ impl Default for VqVaeConfig {
             keep_units: false,
             project: 0,
             reward: QReward::LogQ,
+            scale: UnitScale::PerUnit,
         }
     }
 }
@@ -112,6 +136,12 @@ impl VqVaeConfig {
         ensure_positive("discriminator.clamp", self.clamp)?;
         ensure(self.project >= 0, "discriminator.project", self.project, "must be 0 (no projection) or a number of principal axes")?;
         ensure(!(self.keep_units && self.project > 0), "discriminator.keep_units", self.keep_units, "cannot be combined with discriminator.project (a new round's axes are not a change of units)")?;
+        ensure(
+            !(self.keep_units && self.scale == UnitScale::Shared),
+            "discriminator.keep_units",
+            self.keep_units,
+            "cannot be combined with discriminator.scale = \"shared\" (its clamp in each unit's own deviations is not a change of units)",
+        )?;
         ensure(self.batch_size >= 1, "discriminator.batch_size", self.batch_size, "must be at least 1")
     }
 }
@@ -174,17 +204,29 @@ impl VqVae {
         self.axes.as_ref().map_or(self.mean.size()[0], |a| a.size()[1])
     }
 
+    /// The one scale of `scale = "shared"` relative to each unit's own:
+    /// std / rms(std), `[d]`.
+    fn shared_factor(&self) -> Tensor {
+        &self.std / self.std.square().mean(Kind::Float).sqrt()
+    }
+
+    /// The input in the units the codes (or the principal axes) see.
     fn standardise(&self, x: &Tensor) -> Tensor {
-        (x - &self.mean) / &self.std
+        let x = (x - &self.mean) / &self.std;
+        match self.config.scale {
+            UnitScale::PerUnit => x,
+            UnitScale::Shared => x.clamp(-self.config.clamp, self.config.clamp) * self.shared_factor(),
+        }
     }
 
     fn normalise(&self, x: &Tensor) -> Tensor {
         let x = self.standardise(x);
-        let x = match &self.axes {
-            Some(axes) => x.matmul(axes),
-            None => x,
-        };
-        x.clamp(-self.config.clamp, self.config.clamp)
+        match (&self.axes, self.config.scale) {
+            (Some(axes), _) => x.matmul(axes).clamp(-self.config.clamp, self.config.clamp),
+            (None, UnitScale::PerUnit) => x.clamp(-self.config.clamp, self.config.clamp),
+            // Each unit was clamped in its own deviations already.
+            (None, UnitScale::Shared) => x,
+        }
     }
 
     /// The round's top `project` principal axes of the standardised data
@@ -192,9 +234,12 @@ impl VqVae {
     /// point the way the last round's axis did (so that weights carried over
     /// from that round see the same directions, where the axes stay put).
     fn fit_axes(&mut self, data: &Tensor) {
+        if self.axes.is_none() {
+            return;
+        }
+        let x = tch::no_grad(|| self.standardise(data));
         let Some(axes) = &mut self.axes else { return };
         tch::no_grad(|| {
-            let x = (data - &self.mean) / &self.std;
             let n = x.size()[0].max(2) as f64;
             let cov = x.tr().matmul(&x) / (n - 1.0);
             let (values, vectors) = cov.to_kind(Kind::Double).linalg_eigh("L"); // ascending
@@ -336,6 +381,10 @@ impl VqVae {
                 // Components c = x P back to the standardised input: c P^+.
                 Some(axes) => decoded.matmul(&axes.pinverse(1e-10)),
                 None => decoded,
+            };
+            let standardised = match self.config.scale {
+                UnitScale::PerUnit => standardised,
+                UnitScale::Shared => standardised / self.shared_factor(),
             };
             standardised * &self.std + &self.mean
         })
@@ -491,6 +540,48 @@ mod tests {
         // A wider projection than the input, and one with keep_units, are refused.
         assert!(VqVae::new(10, 8, VqVaeConfig { project: 11, ..Default::default() }, Device::Cpu, &mut rng).is_err());
         assert!(VqVaeConfig { project: 2, keep_units: true, ..Default::default() }.validate().is_err());
+    }
+
+    /// One unit holds four clusters and nine units only noise of a
+    /// twentieth of its spread. The shared scale keeps that proportion (the
+    /// units' mean square is 1, the clustered unit's share of it 8 in 9 parts),
+    /// so the codes split the clusters, and the decoded centres map back to
+    /// the input's units.
+    #[test]
+    fn a_shared_scale_keeps_the_units_relative_spread() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let levels = [-3.0f32, -1.0, 1.0, 3.0];
+        let pts: Vec<f32> = (0..2000)
+            .flat_map(|i| {
+                let mut row = vec![levels[i % 4] + rng.random_range(-0.1..0.1)];
+                row.extend((0..9).map(|_| rng.random_range(-0.2..0.2f32)));
+                row
+            })
+            .collect();
+        let data = Tensor::from_slice(&pts).reshape([2000, 10]);
+        let config = VqVaeConfig { scale: UnitScale::Shared, ..Default::default() };
+        let mut vq = VqVae::new(10, 8, config, Device::Cpu, &mut rng).unwrap();
+        let report = vq.fit(&data, &mut rng).unwrap();
+        assert!(report.codes_used >= 4, "{report:?}");
+        let var: Vec<f64> = Vec::try_from(vq.normalise(&data).var_dim(0, true, false).to_kind(Kind::Double)).unwrap();
+        let mean_var = var.iter().sum::<f64>() / 10.0;
+        assert!((mean_var - 1.0).abs() < 0.02, "mean unit variance {mean_var}");
+        assert!(var[0] / (mean_var * 10.0) > 0.95, "the clustered unit's share of the variance: {var:?}");
+        let label: Vec<i64> = Vec::try_from(vq.classify(&data)).unwrap();
+        let mut cluster_of_skill = [None; 8];
+        for (i, &l) in label.iter().enumerate() {
+            let seen = cluster_of_skill[l as usize].get_or_insert(i % 4);
+            assert_eq!(*seen, i % 4, "skill {l} straddles clusters");
+        }
+        for c in 0..4 {
+            assert!(cluster_of_skill.contains(&Some(c)), "cluster {c} has no skill");
+        }
+        let decoded: Vec<Vec<f32>> = Vec::try_from(vq.centres()).unwrap();
+        for (k, d) in decoded.iter().enumerate().filter(|(k, _)| cluster_of_skill[*k].is_some()) {
+            let level = levels[cluster_of_skill[k].unwrap()];
+            assert!((d[0] - level).abs() < 0.3, "decoded centre of skill {k} at {} for the cluster at {level}", d[0]);
+        }
+        assert!(VqVaeConfig { scale: UnitScale::Shared, keep_units: true, ..Default::default() }.validate().is_err());
     }
 
     /// The reward forms: per unit is log q over the units; the posterior is
