@@ -22,11 +22,17 @@
 //!   a thread and an iceoryx2 publisher of their own at the hub, so each
 //!   has a queue at the learner as deep as a local actor's, and one whose
 //!   queue is full holds up no other.
-//! - Lossless: every Zenoh publisher blocks under congestion and never gives
-//!   up on a slow peer, so with `runtime.backpressure = "block"` a slow
-//!   learner stalls the remote actors exactly as it stalls local ones. With
-//!   `drop_oldest` the transitions publisher drops instead; the learner counts
-//!   every lost batch from the sequence numbers, as it does locally.
+//! - Lossless: every Zenoh publisher but the policy's blocks under congestion
+//!   and never gives up on a slow peer, so with `runtime.backpressure =
+//!   "block"` a slow learner stalls the remote actors exactly as it stalls
+//!   local ones. With `drop_oldest` the transitions publisher drops instead;
+//!   the learner counts every lost batch from the sequence numbers, as it
+//!   does locally.
+//! - The policy fans out to every spoke from one publisher, so a blocking
+//!   put would let one stuck spoke hold the others' policy back. It drops
+//!   under congestion instead: only the newest policy matters, and the hub
+//!   sends it again when a remote actor's status still shows an older one
+//!   [`POLICY_STALE`] after the newest went out (counted, `policy_repeats`).
 //! - Late joiners: iceoryx2 history does not cross hosts, so the hub repeats
 //!   the newest policy and control whenever a host (re)joins, and the
 //!   learner's stop (control alone) every 200 ms while it lingers after the
@@ -288,6 +294,7 @@ impl Out {
         }
         let mut n = 0;
         while n < TURN {
+            let mut policy_version = None;
             let (bytes, lane) = match &self.local {
                 Outgoing::Batches(s) => match s.receive().map_err(iox)? {
                     Some(m) => {
@@ -306,7 +313,13 @@ impl Out {
                     }
                     None => (None, None),
                 },
-                Outgoing::Policy(s) => (s.receive().map_err(iox)?.map(|m| m.user_header().record(m.payload())), None),
+                Outgoing::Policy(s) => (
+                    s.receive().map_err(iox)?.map(|m| {
+                        policy_version = Some(m.user_header().version);
+                        m.user_header().record(m.payload())
+                    }),
+                    None,
+                ),
                 Outgoing::Messages(s) => (s.receive().map_err(iox)?.map(|m| m.payload().to_vec()), None),
             };
             let Some(bytes) = bytes else { return Ok(n) };
@@ -317,6 +330,9 @@ impl Out {
                 shared.stop.store(true, Ordering::SeqCst);
             }
             lane.unwrap_or(&self.remote).put(bytes).wait().map_err(|e| anyhow!("sending {} over Zenoh: {e}", self.stream.name()))?;
+            if let Some(v) = policy_version {
+                *shared.newest_policy.lock().expect("not poisoned") = Some((v, Instant::now()));
+            }
             n += 1;
         }
         Ok(n)
@@ -403,11 +419,21 @@ const LINGER: Duration = Duration::from_secs(2);
 /// fails; a repeated stop is harmless.
 const STOP_REPEAT: Duration = Duration::from_millis(200);
 
+/// A remote actor whose status shows an older policy than one the hub put
+/// this long ago (two status periods and then some) missed it: the hub sends
+/// the newest again, at most once per this long.
+pub(crate) const POLICY_STALE: Duration = Duration::from_secs(3);
+
 /// What the stream threads and the main loop share.
 #[derive(Default)]
 struct Shared {
     /// Hosts joined so far: a change makes policy and control repeat their newest.
     joins: AtomicU64,
+    /// Policy repeats asked for by the hub's main loop (a remote actor on an
+    /// older policy than the newest, long after it went out).
+    policy_repeats: AtomicU64,
+    /// The hub: the newest policy's version and when it was put.
+    newest_policy: Mutex<Option<(u64, Instant)>>,
     /// Stop repeats due so far (the hub, lingering): a change makes control alone repeat.
     stop_repeats: AtomicU64,
     /// The learner's stop passed (on control).
@@ -432,11 +458,25 @@ impl Shared {
     /// (both only grow, so their sum changes whenever either does).
     fn repeats_for(&self, stream: Stream) -> u64 {
         let joins = self.joins.load(Ordering::SeqCst);
-        if stream == Stream::Control {
-            joins + self.stop_repeats.load(Ordering::SeqCst)
-        } else {
-            joins
+        match stream {
+            Stream::Control => joins + self.stop_repeats.load(Ordering::SeqCst),
+            Stream::Policy => joins + self.policy_repeats.load(Ordering::SeqCst),
+            _ => joins,
         }
+    }
+
+    /// Whether a remote actor that reports running policy `version` at `now`
+    /// lacks a newest policy that went out [`POLICY_STALE`] ago or more, and
+    /// no repeat went out in that time either: then one is asked for.
+    fn ask_policy_repeat(&self, version: u64, now: Instant, last_ask: &mut Option<Instant>) -> bool {
+        let newest = *self.newest_policy.lock().expect("not poisoned");
+        let stale = newest.is_some_and(|(v, at)| version < v && now.saturating_duration_since(at) >= POLICY_STALE);
+        let quiet = last_ask.is_none_or(|t| now.saturating_duration_since(t) >= POLICY_STALE);
+        if stale && quiet {
+            *last_ask = Some(now);
+            self.policy_repeats.fetch_add(1, Ordering::SeqCst);
+        }
+        stale && quiet
     }
 
     fn fail(&self, e: anyhow::Error) {
@@ -477,10 +517,11 @@ fn carry(
             Stream::Policy => Outgoing::Policy(ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
             s => Outgoing::Messages(ipc.messages(&node, s, &qos)?.subscriber_builder().create().map_err(iox)?),
         };
-        let congestion = if stream == Stream::Transitions && qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest {
-            CongestionControl::Drop
-        } else {
-            CongestionControl::Block
+        let congestion = match stream {
+            Stream::Transitions if qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest => CongestionControl::Drop,
+            // One stuck spoke must not hold every spoke's policy back; a dropped one is sent again.
+            Stream::Policy => CongestionControl::Drop,
+            _ => CongestionControl::Block,
         };
         // The small streams go ahead of the bulk ones on a shared link: a
         // status, a label or a stop never waits behind a queue full of
@@ -538,6 +579,10 @@ pub struct BridgeArgs {
     pub actors: Vec<u32>,
     /// A spoke: where to write the incarnation granted to each (JSON, for `cdp join`).
     pub grants: Option<PathBuf>,
+    /// The hub, started again after its bridge failed: the earlier bridge's
+    /// book of owners is lost, so each remote actor id is taken over unless
+    /// its owner's token is heard within host_timeout + 15 s.
+    pub restarted: bool,
 }
 
 /// This machine's host name and the launcher's pid (for the logs of the
@@ -575,7 +620,12 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     let beats = Arc::new(Beats::new());
     // The hub's book of actor owners outlives its sessions.
     let grace = Duration::from_secs_f64(net.host_timeout + crate::owners::TAKEOVER_SLACK_S);
-    let book = Arc::new(Mutex::new(crate::owners::OwnerBook::new(&args.host, grace)));
+    let book = if args.restarted {
+        crate::owners::OwnerBook::after_restart(&args.host, grace, &net.remote_actors.iter().map(|&a| a as u32).collect::<Vec<_>>(), Instant::now())
+    } else {
+        crate::owners::OwnerBook::new(&args.host, grace)
+    };
+    let book = Arc::new(Mutex::new(book));
     let mut redials = 0;
     loop {
         match bridge_session(&args, &settings, &text, password.as_deref(), &beats, &book, redials) {
@@ -841,6 +891,9 @@ fn bridge_session(
     let status_out = ipc.publisher::<cdp_shared::wire::Status>(&_node, &qos_small)?;
     let status_in = if args.side == Side::Hub { Some(ipc.subscribe::<cdp_shared::wire::Status>(&_node, &qos_small)?) } else { None };
     let mut last_status = Instant::now() - Duration::from_secs(10);
+    // The hub: the ids whose actors may run elsewhere, and its last policy repeat for them.
+    let remote_ids = &net.remote_actors;
+    let mut last_policy_ask = None;
     let hosts = session
         .liveliness()
         .declare_subscriber(Keys::any_token())
@@ -993,6 +1046,9 @@ fn bridge_session(
             while let Some(m) = inbox.next()? {
                 if let Ok(cdp_shared::wire::Status::Actor(a)) = m {
                     book.seen(a.actor, a.incarnation);
+                    if remote_ids.contains(&(a.actor as usize)) && shared.ask_policy_repeat(a.policy_version, Instant::now(), &mut last_policy_ask) {
+                        tracing::info!(actor = a.actor, version = a.policy_version, "a remote actor still runs an older policy than the newest: sending the newest again");
+                    }
                 }
             }
         }
@@ -1018,6 +1074,7 @@ fn bridge_session(
                 redials,
                 batches_unowned: shared.unowned.load(Ordering::Relaxed),
                 malformed: shared.malformed.load(Ordering::Relaxed),
+                policy_repeats: shared.policy_repeats.load(Ordering::Relaxed),
             };
             status_out.send(&cdp_shared::wire::Status::Bridge(status))?;
             last_status = Instant::now();
@@ -1264,6 +1321,26 @@ mod tests {
         shared.joins.fetch_add(1, Ordering::SeqCst);
         assert_ne!(shared.repeats_for(Stream::Policy), before.0, "a join repeats the policy");
         assert_ne!(shared.repeats_for(Stream::Control), after_stop, "a join repeats control");
+    }
+
+    /// The newest policy goes again only for an actor still behind it
+    /// POLICY_STALE after it went out, at most once per POLICY_STALE, and
+    /// each repeat makes the policy stream (alone) put its newest again.
+    #[test]
+    fn a_policy_repeat_is_asked_for_an_actor_left_behind() {
+        let shared = Shared::default();
+        let t0 = Instant::now();
+        let mut last = None;
+        assert!(!shared.ask_policy_repeat(0, t0, &mut last), "no policy went out yet");
+        *shared.newest_policy.lock().unwrap() = Some((7, t0));
+        let before = (shared.repeats_for(Stream::Policy), shared.repeats_for(Stream::Control));
+        assert!(!shared.ask_policy_repeat(6, t0 + POLICY_STALE / 2, &mut last), "the newest may still be on its way");
+        assert!(!shared.ask_policy_repeat(7, t0 + POLICY_STALE * 2, &mut last), "it has the newest");
+        assert!(shared.ask_policy_repeat(6, t0 + POLICY_STALE, &mut last));
+        assert!(!shared.ask_policy_repeat(5, t0 + POLICY_STALE * 3 / 2, &mut last), "a repeat went out just now");
+        assert!(shared.ask_policy_repeat(5, t0 + POLICY_STALE * 2, &mut last));
+        assert_eq!(shared.repeats_for(Stream::Policy), before.0 + 2);
+        assert_eq!(shared.repeats_for(Stream::Control), before.1, "control does not repeat for it");
     }
 
     #[test]

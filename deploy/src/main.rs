@@ -292,6 +292,13 @@ enum Command {
         /// A spoke: write the incarnation the hub granted each actor id here (JSON).
         #[arg(long)]
         grants: Option<PathBuf>,
+        /// The hub, started again after its bridge failed (`cdp run` passes
+        /// it): the earlier book of actor owners is lost, so every remote
+        /// actor id whose owner is not heard within network.host_timeout +
+        /// 15 s is taken over by the hub. A spoke's bridge claims its ids
+        /// again on every start and takes nothing of it.
+        #[arg(long)]
+        restarted: bool,
     },
     /// Make the certificates of a run over mutual TLS (network.tls_dir).
     ///
@@ -356,11 +363,11 @@ fn run() -> Result<()> {
             let human = (labeler_kind == LabelerKind::Human).then_some(labeler_bind);
             join::run(join::JoinArgs { config, run_id, out, sets, actors, labeler, human })
         }
-        Command::Bridge { config, run_id, side, host, protocol, actors, grants } => {
+        Command::Bridge { config, run_id, side, host, protocol, actors, grants, restarted } => {
             if side == bridge::Side::Hub && (!actors.is_empty() || grants.is_some()) {
                 anyhow::bail!("--actors and --grants are a spoke's: the hub grants actor ids, it does not claim them");
             }
-            bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol, actors, grants })
+            bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol, actors, grants, restarted })
         }
         Command::Certs { dir, hub, hosts } => {
             for made in certs::make(&certs::CertsArgs { dir, hub, hosts })? {

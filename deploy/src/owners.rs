@@ -7,6 +7,8 @@
 //!                                                                  | refused (another host holds it)
 //! the owner, while its Zenoh session lives     liveliness token  cdp/<run>/v<p>/owner/<id>/<i>/<host>+<session>
 //! its token gone for `grace`                   the hub takes the id over (next incarnation)
+//! the hub's bridge restarted (its book lost)    each remote id waits `grace` for its owner's
+//!                                                token (adopted), else the hub takes it over
 //! ```
 //!
 //! The book is the hub bridge's: it alone grants, so two hosts never hold
@@ -84,11 +86,25 @@ pub struct OwnerBook {
     /// The newest incarnation seen of each id in any status (restarts by a
     /// host's own `cdp join` included).
     seen: BTreeMap<u32, u32>,
+    /// A book that started after its bridge's restart: the remote ids whose
+    /// owner it has not heard yet, since when. Their owner may have died
+    /// while the bridge was down, leaving no token to adopt.
+    unheard: BTreeMap<u32, Instant>,
 }
 
 impl OwnerBook {
     pub fn new(hub: &str, grace: Duration) -> Self {
-        Self { hub: hub.to_string(), grace, entries: BTreeMap::new(), seen: BTreeMap::new() }
+        Self { hub: hub.to_string(), grace, entries: BTreeMap::new(), seen: BTreeMap::new(), unheard: BTreeMap::new() }
+    }
+
+    /// The book of a bridge restarted at `now` (the earlier one's book is
+    /// lost): each of the run's remote `actors` is counted as away from
+    /// `now` until its owner's token is heard, so an id whose owner died
+    /// while the bridge was down is taken over after `grace` like any other.
+    pub fn after_restart(hub: &str, grace: Duration, actors: &[u32], now: Instant) -> Self {
+        let mut book = Self::new(hub, grace);
+        book.unheard = actors.iter().map(|&a| (a, now)).collect();
+        book
     }
 
     /// The first incarnation of a new grant of `actor`: above every one granted or seen.
@@ -102,6 +118,17 @@ impl OwnerBook {
 
     /// `host` asks for `actor` at `now`.
     pub fn claim(&mut self, actor: u32, host: &str, now: Instant) -> Claim {
+        if let Some(&since) = self.unheard.get(&actor) {
+            let away = now.saturating_duration_since(since);
+            if away < self.grace {
+                return Claim::Wait(format!(
+                    "the hub's bridge restarted {:.0} s ago and has not heard who runs actor {actor}; it goes to another host after {:.0} s",
+                    away.as_secs_f64(),
+                    self.grace.as_secs_f64()
+                ));
+            }
+            self.unheard.remove(&actor);
+        }
         if let Some(e) = self.entries.get(&actor) {
             if e.host == host {
                 // Its own grant, asked again after a redial: still its.
@@ -149,6 +176,7 @@ impl OwnerBook {
             }
             // A token of a grant this book never made (this hub's bridge restarted): adopt it.
             None if alive => {
+                self.unheard.remove(&actor);
                 let sessions = [session.to_string()].into_iter().collect();
                 self.entries.insert(actor, Entry { incarnation, host: host.to_string(), sessions, lost_at: None, pending: false });
             }
@@ -166,12 +194,10 @@ impl OwnerBook {
     /// Take over every id whose owner has been away `grace` or longer: the
     /// ids and the incarnations they run as here.
     pub fn take_over_due(&mut self, now: Instant) -> Vec<(u32, u32)> {
-        let due: Vec<u32> = self
-            .entries
-            .iter()
-            .filter(|(_, e)| e.host != self.hub && !e.alive() && e.lost_at.is_some_and(|t| now.saturating_duration_since(t) >= self.grace))
-            .map(|(&a, _)| a)
-            .collect();
+        let overdue = |t: &Instant| now.saturating_duration_since(*t) >= self.grace;
+        let mut due: Vec<u32> = self.entries.iter().filter(|(_, e)| e.host != self.hub && !e.alive() && e.lost_at.as_ref().is_some_and(overdue)).map(|(&a, _)| a).collect();
+        due.extend(self.unheard.iter().filter(|(_, t)| overdue(t)).map(|(&a, _)| a));
+        self.unheard.retain(|_, t| !overdue(t));
         due.into_iter()
             .map(|actor| {
                 let incarnation = self.next_incarnation(actor);
@@ -239,6 +265,28 @@ mod tests {
         assert!(matches!(book.claim(0, "a", t0 + Duration::from_secs(80)), Claim::Refused(why) if why.contains("taken over")));
         assert_eq!(book.take_over_due(t0 + Duration::from_secs(500)), vec![]);
         assert!(book.owners().iter().all(|o| o.host == "hub" && o.alive));
+    }
+
+    /// A restarted hub bridge's book: an id whose owner's token appears is
+    /// adopted; one that stays unheard waits out the grace (a claim meanwhile
+    /// is asked to wait), then the hub takes it over above every incarnation
+    /// seen in a status.
+    #[test]
+    fn after_a_restart_an_unheard_id_is_taken_over() {
+        let t0 = Instant::now();
+        let mut book = OwnerBook::after_restart("hub", GRACE, &[1, 2], t0);
+        book.token(1, 3, "a+40", true, t0 + Duration::from_secs(1));
+        book.seen(2, 4);
+        assert!(matches!(book.claim(2, "b", t0 + Duration::from_secs(5)), Claim::Wait(_)));
+        assert_eq!(book.take_over_due(t0 + Duration::from_secs(10)), vec![]);
+        assert_eq!(book.take_over_due(t0 + GRACE), vec![(2, 5)]);
+        assert_eq!(book.take_over_due(t0 + GRACE * 2), vec![], "taken over once");
+        assert_eq!(book.claim(1, "a", t0 + GRACE), Claim::Granted(3), "the adopted owner keeps its id");
+        assert!(matches!(book.claim(2, "b", t0 + GRACE), Claim::Refused(_)));
+        // An id a host claims after the grace, before the hub took it over, is granted.
+        let mut book = OwnerBook::after_restart("hub", GRACE, &[7], t0);
+        assert_eq!(book.claim(7, "c", t0 + GRACE), Claim::Granted(0));
+        assert_eq!(book.take_over_due(t0 + GRACE * 3), vec![(7, 1)], "its grant, never started, lapses as any other");
     }
 
     /// A hub bridge that restarted learns the owners from their tokens.

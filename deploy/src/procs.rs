@@ -201,6 +201,10 @@ impl Proc {
             // The log continues in its next segment (run.N.mcap); readers take them as one.
             args.extend(["--segment".into(), self.restarts.to_string()]);
         }
+        if self.role == Role::Bridge && self.restarts > 0 {
+            // Its book of actor owners went with the process that failed (owners.rs).
+            args.push("--restarted".into());
+        }
         if self.role == Role::Learner && self.restarts > 0 {
             // Continue from its checkpoint and query journal (learner/src/serve.rs).
             args.extend(["--restart".into(), "--incarnation".into(), self.restarts.to_string()]);

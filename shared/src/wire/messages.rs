@@ -73,6 +73,10 @@ pub struct BridgeStatus {
     pub batches_unowned: u64,
     /// Messages from other hosts that did not decode, skipped (each stream goes on).
     pub malformed: u64,
+    /// The hub: times it sent the newest policy again because a remote
+    /// actor still ran an older one well after it went out (a policy may be
+    /// dropped on a congested link rather than hold up every host's).
+    pub policy_repeats: u64,
 }
 
 /// Who runs one actor id, as the hub granted it.
