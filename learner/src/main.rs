@@ -145,7 +145,7 @@ fn run() -> Result<()> {
     }
     match Cli::parse().command {
         Command::Train { config, out, sets, progress_every, resume } => {
-            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let cfg = RunConfig::load_with(&config, &sets)?;
             let total = cfg.total_steps();
             let options = inproc::RunOptions { out_dir: out, progress_every, resume, stop_after_checkpoint_at: None };
             let summary = inproc::run(cfg, &options, |p, phase| {
@@ -167,7 +167,7 @@ fn run() -> Result<()> {
         }
         Command::Serve { config, run_id, out, sets, restart, incarnation } => {
             cdp_shared::runtime::install_stop_signals();
-            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let cfg = RunConfig::load_with(&config, &sets)?;
             let options = cdp_learner::serve::ServeOptions { run_id: run_id.clone(), out_dir: out, restart, incarnation };
             let summary = cdp_learner::serve::serve(cfg, &options)
                 .with_context(|| format!("learner of run {run_id}"))?;
@@ -175,7 +175,7 @@ fn run() -> Result<()> {
             println!("wall clock {:.1} s", summary.wall_seconds);
         }
         Command::Resolve { config, sets, write } => {
-            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let cfg = RunConfig::load_with(&config, &sets)?;
             let text = format!("# The whole configuration, resolved from {} by cdp-learner resolve.\n{}", config.display(), cfg.to_toml());
             match write {
                 Some(path) => std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?,
@@ -204,7 +204,7 @@ fn run() -> Result<()> {
             print!("{}", eval::table(&rescored.eval));
         }
         Command::Region { config, sets, beta_under } => {
-            let cfg = RunConfig::load(&config)?.with_overrides(&sets)?;
+            let cfg = RunConfig::load_with(&config, &sets)?;
             let cdp_shared::env::EnvConfig::Nav2d(nav) = &cfg.env else { anyhow::bail!("{} is not a Nav2D configuration: only Nav2D has a true region over a room", config.display()) };
             let (beta, rule) = (cfg.preference.beta, cfg.preference.region);
             let region = nav.task().region(beta, rule);

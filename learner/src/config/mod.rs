@@ -373,17 +373,43 @@ impl RunConfig {
         Self::from_toml(&text, &path.display().to_string())
     }
 
+    /// A config file with `key=value` overrides (`with_overrides`). The file
+    /// alone may be refused for what an override changes (remote actor ids
+    /// beyond its `runtime.actors`, with `--set runtime.actors=3`): then the
+    /// overrides go into its text first, and what they make is validated.
+    pub fn load_with(path: &Path, sets: &[String]) -> Result<Self> {
+        let refused = match Self::load(path) {
+            Ok(config) => return config.with_overrides(sets),
+            Err(e) if sets.is_empty() => return Err(e),
+            Err(e) => e,
+        };
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading the run configuration {}", path.display()))?;
+        let mut root: toml::Table = toml::from_str(&text).with_context(|| format!("parsing the run configuration {}", path.display()))?;
+        for set in sets {
+            let (key, value) = parse_set(set)?;
+            let mut parts: Vec<&str> = key.split('.').collect();
+            let last = parts.pop().expect("split yields one part");
+            let mut table = &mut root;
+            for part in parts {
+                let entry = table.entry(part.to_string()).or_insert_with(|| toml::Value::Table(Default::default()));
+                let toml::Value::Table(t) = entry else { return Err(refused.context(format!("override '{set}': '{part}' is not a table"))) };
+                table = t;
+            }
+            table.insert(last.to_string(), value);
+        }
+        let source = format!("{} with {}", path.display(), sets.join(" "));
+        // Validated again through with_overrides, which names a key that does not exist.
+        Self::from_toml(&toml::to_string(&root)?, &source)?.with_overrides(sets)
+    }
+
     /// This configuration with `key=value` overrides (`seed=3`,
     /// `schedule.explore_steps=20000`, `discovery.input="prior"`), validated.
     /// Values are TOML; a bare word is taken as a string.
     pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
         let mut root = toml::Table::try_from(self).context("serialising the configuration")?;
         for set in sets {
-            let (key, value) = set.split_once('=').with_context(|| format!("override '{set}' is not key=value"))?;
-            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-                .map(|mut t| t.remove("v").expect("parsed"))
-                .unwrap_or_else(|_| toml::Value::String(value.to_string()));
-            let mut parts: Vec<&str> = key.trim().split('.').collect();
+            let (key, value) = parse_set(set)?;
+            let mut parts: Vec<&str> = key.split('.').collect();
             let last = parts.pop().expect("split yields one part");
             let mut table = &mut root;
             for (depth, part) in parts.iter().enumerate() {
@@ -437,9 +463,32 @@ pub fn diff(a: &RunConfig, b: &RunConfig) -> String {
     out.join("\n")
 }
 
+/// One `key=value` override: the key's dotted path and its TOML value (a
+/// bare word is taken as a string).
+fn parse_set(set: &str) -> Result<(&str, toml::Value)> {
+    let (key, value) = set.split_once('=').with_context(|| format!("override '{set}' is not key=value"))?;
+    let value = toml::from_str::<toml::Table>(&format!("v = {value}")).map(|mut t| t.remove("v").expect("parsed")).unwrap_or_else(|_| toml::Value::String(value.to_string()));
+    Ok((key.trim(), value))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A file refused alone is taken with the overrides that mend it: its
+    /// remote actor ids need the three actors an override asks for.
+    #[test]
+    fn overrides_apply_before_the_file_is_judged() {
+        let path = std::env::temp_dir().join(format!("cdp-load-with-{}.toml", std::process::id()));
+        std::fs::write(&path, "[runtime]\nactors = 2\n[network]\nhub = \"tcp/127.0.0.1:7447\"\nremote_actors = [1, 2]\n").unwrap();
+        assert!(format!("{:#}", RunConfig::load(&path).unwrap_err()).contains("names actor 2"));
+        let c = RunConfig::load_with(&path, &["runtime.actors=3".into()]).unwrap();
+        assert_eq!((c.runtime.actors, c.network.remote_actors.clone()), (3, vec![1, 2]));
+        // Overrides that do not mend it are refused, and an unknown key is named.
+        assert!(format!("{:#}", RunConfig::load_with(&path, &["seed=4".into()]).unwrap_err()).contains("names actor 2"));
+        assert!(format!("{:#}", RunConfig::load_with(&path, &["runtime.actors=3".into(), "runtime.actorz=1".into()]).unwrap_err()).contains("no field"));
+        std::fs::remove_file(&path).unwrap();
+    }
 
     #[test]
     fn overrides_set_fields_and_refuse_unknown_ones() {
