@@ -9,10 +9,13 @@
 //! labeler  10.201.0.3   cdp join --labeler
 //! twin     10.201.0.4   cdp join --actors 0 (a second join of actor 0: refused)
 //! ```
+//!
+//! Other tests make their own hosts (a partition, a dead host, one host of
+//! two cut off while the other goes on).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 
@@ -336,6 +339,76 @@ fn a_partition_heals_and_strangers_are_refused() {
     assert!(!bridge.contains("Wait(") && !bridge.contains("Granted(1)"), "the healed host was not given its actor back as it was:\n{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{other_run}\"")), "{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{run_id}\" protocol v0")), "{bridge}");
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Seconds since the Unix epoch: the run log's clock (`log_time`).
+fn unix_now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_secs_f64()
+}
+
+/// Two hosts with an actor each, one of them cut off for 12 s: the other's
+/// actor goes on stepping and gets every newer policy meanwhile (one
+/// publisher feeds both, and a put that blocked on the dead link would hold
+/// it back for up to network.block_timeout, here 60 s); the cut host comes
+/// back, gets its actor back as it was, and the run completes with both.
+#[test]
+fn cutting_one_host_off_leaves_the_other_untouched() {
+    let dir = scratch("onecut");
+    let hosts = Hosts::new("c", &["a", "b"]).unwrap();
+    let password = dir.join("password");
+    std::fs::write(&password, "correct horse\n").unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [1, 2]\nblock_timeout = 60.0", Auth::Password(&password)).unwrap();
+    let run_id = format!("onecut-{}", std::process::id());
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    let longer = s(&["--set", "runtime.actors=3", "--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=60.0"]);
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let (a_log, b_log) = (dir.join("a.txt"), dir.join("b.txt"));
+    let mut a = hosts.spawn(1, &a_log, &cdp, &[args(&["join", "--actors", "1"], "a"), longer.clone()].concat()).unwrap();
+    let mut b = hosts.spawn(2, &b_log, &cdp, &[args(&["join", "--actors", "2"], "b"), longer].concat()).unwrap();
+
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 3/3") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
+    let cut = unix_now();
+    ip(&["-n", &hosts.names[1], "link", "set", "s0", "down"]).unwrap();
+    std::thread::sleep(Duration::from_secs(12));
+    ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
+    let healed = unix_now();
+
+    assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete:\n{}", tail(&hub_log, 30));
+    for (child, log, what) in [(&mut a, &a_log, "the host cut off"), (&mut b, &b_log, "the other host")] {
+        assert!(wait(child, Duration::from_secs(60), what, log).unwrap(), "{what} failed:\n{}", tail(log, 30));
+    }
+    let report = cdp_tests::run_python_json("python/read_run_log.py", &serde_json::json!({"path": dir.join("hub/run.mcap"), "seeking": true})).unwrap();
+    // Each actor's statuses while the link was down (past the first 3 s, by
+    // which a put queued before the cut has gone): (env steps, policy version).
+    let during = |actor: &str| -> Vec<(u64, u64)> {
+        report["actor_statuses"][actor]
+            .as_array()
+            .unwrap_or_else(|| panic!("no statuses of actor {actor} in the log"))
+            .iter()
+            .filter(|r| r[0].as_f64().is_some_and(|t| t > cut + 3.0 && t < healed))
+            .map(|r| (r[1].as_u64().unwrap(), r[2].as_u64().unwrap()))
+            .collect()
+    };
+    let (other, local) = (during("2"), during("0"));
+    assert!(other.len() >= 5, "too few statuses of the other host's actor during the cut: {other:?}");
+    let (first, last) = (other[0], other[other.len() - 1]);
+    assert!(last.0 > first.0, "the other host's actor stood still while the first was cut off: {other:?}");
+    let (lf, ll) = (local[0].1, local[local.len() - 1].1);
+    assert!(ll >= lf + 3, "the learner published too few policies during the cut to tell: hub actor {local:?}");
+    assert!(last.1 >= first.1 + 3, "the other host's actor got no newer policy while the first was cut off (the hub's ran {lf} -> {ll}): {other:?}");
+    assert!(during("1").is_empty(), "statuses of the host cut off arrived during the cut: the link was not down");
+    // The cut host came back as it was, and both hosts' actors reached the learner after it.
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    let seen: Vec<(u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|x| (x[0].as_u64().unwrap(), x[1].as_u64().unwrap())).collect();
+    assert!(seen.iter().all(|&(_, inc)| inc == 0), "an actor ran as a second incarnation: {rt}");
+    let after = |actor: &str| report["actor_statuses"][actor].as_array().unwrap().iter().filter(|r| r[0].as_f64().is_some_and(|t| t > healed)).count();
+    assert!(after("1") > 0 && after("2") > 0, "an actor was not heard after the link came back");
+    eprintln!("one cut: the other host's actor {first:?} -> {last:?} (steps, policy) during the cut; per host: {}", rt["hosts"]);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -125,6 +125,11 @@ impl Keys {
         format!("{}/{actor}", self.stream(Stream::Transitions))
     }
 
+    /// The hub's credit for one remote actor id's lane (`Credit`).
+    fn credit(&self, actor: u32) -> String {
+        format!("cdp/{}/v{}/credit/{actor}", self.run, self.version)
+    }
+
     /// The hub answers queries here with its resolved configuration.
     fn config(&self) -> String {
         format!("cdp/{}/v{}/config", self.run, self.version)
@@ -269,6 +274,9 @@ struct Out {
     remote: zenoh::pubsub::Publisher<'static>,
     /// A spoke's transitions: each owned id's lane (`Keys::lane`).
     lanes: BTreeMap<u32, zenoh::pubsub::Publisher<'static>>,
+    /// A spoke's transitions under block backpressure: what the hub has
+    /// taken of each lane, which bounds what may be on the way.
+    credit: Option<Credit>,
     /// The newest message, for hosts that join later (policy, control).
     newest: Option<Vec<u8>>,
     /// The repeat count (`Shared::repeats_for`) when the newest was last repeated.
@@ -279,12 +287,103 @@ struct In {
     stream: Stream,
     remote: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     local: Incoming,
+    /// The hub's lane under block backpressure: where it says what it has
+    /// published of the lane, and the newest (incarnation, seq) not yet said.
+    credit: Option<(zenoh::pubsub::Publisher<'static>, Option<(u32, u64)>)>,
+}
+
+/// Flow control of the transition lanes across hosts, under block
+/// backpressure. A lane holds at most [`Credit::window`] batches between a
+/// spoke's actor and the learner's queue: the hub says after each turn the
+/// newest (incarnation, seq) of the lane it published into the learner's
+/// queue (which it cannot do while that queue is full), and the spoke sends a
+/// batch only while fewer than the window are beyond it. Without it the
+/// link's buffers (Zenoh's queues, the hub's subscriber, TCP) filled
+/// behind a busy learner: a remote actor then ran on a policy a hundred
+/// versions older than a local one, and the hub, whose reading of the link
+/// stalled on the full lane, heard the host's statuses seconds late.
+struct Credit {
+    /// One subscriber per owned id, so that a lane's credit goes to its
+    /// owner alone (a put to every spoke would wait on a stuck one).
+    acks: Vec<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>>,
+    window: u64,
+    /// Per actor id: the newest batch the hub took, and the newest sent.
+    taken: BTreeMap<u32, (u32, u64)>,
+    sent: BTreeMap<u32, (u32, u64)>,
+    /// A batch waiting for credit (its lane's window is full): nothing more
+    /// is read from this host's actors until it goes.
+    held: Option<(u32, (u32, u64), Vec<u8>)>,
+}
+
+impl Credit {
+    /// Batches of `actor` sent beyond what the hub took, were `next` sent now.
+    fn beyond(&self, actor: u32, next: (u32, u64)) -> u64 {
+        match self.taken.get(&actor) {
+            // Of the same incarnation: the seqs between (a lost batch is never
+            // taken, but a later one is, which counts it as gone).
+            Some(&(inc, seq)) if inc == next.0 => next.1.saturating_sub(seq),
+            // A newer incarnation's first seq is 0 (a restarted actor).
+            _ => next.1 + 1,
+        }
+    }
+
+    /// Whether `next` of `actor` may go now. The first batch a lane sends on
+    /// this session starts its count: what went before it has arrived or is lost.
+    fn allows(&mut self, actor: u32, next: (u32, u64)) -> bool {
+        self.taken.entry(actor).or_insert((next.0, next.1.saturating_sub(1)));
+        self.beyond(actor, next) <= self.window
+    }
+
+    /// Read the hub's credits.
+    fn hear(&mut self) -> Result<()> {
+        for acks in &self.acks {
+            while let Some(s) = acks.try_recv().map_err(|e| anyhow!("receiving lane credit: {e}"))? {
+                let key = s.key_expr().as_str();
+                let bytes = s.payload().to_bytes();
+                let (Some(actor), Ok(taken)) = (key.rsplit('/').next().and_then(|a| a.parse::<u32>().ok()), decode_credit(&bytes)) else { continue };
+                let e = self.taken.entry(actor).or_insert(taken);
+                if taken > *e {
+                    *e = taken;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A fresh link (a redial, or the hub back): what was on the way is
+    /// delivered or gone, so nothing counts as beyond the hub any more.
+    fn forgive(&mut self) {
+        self.taken.extend(self.sent.iter().map(|(&a, &t)| (a, t)));
+    }
+}
+
+fn encode_credit((incarnation, seq): (u32, u64)) -> Vec<u8> {
+    [&incarnation.to_le_bytes()[..], &seq.to_le_bytes()[..]].concat()
+}
+
+fn decode_credit(bytes: &[u8]) -> Result<(u32, u64)> {
+    anyhow::ensure!(bytes.len() == 12, "a lane credit of {} bytes, not 12", bytes.len());
+    Ok((u32::from_le_bytes(bytes[..4].try_into()?), u64::from_le_bytes(bytes[4..].try_into()?)))
 }
 
 impl Out {
     /// Forward what waits locally, at most [`TURN`] messages; repeat the
     /// newest first if a host joined since (control: or the stop is due again).
     fn pump(&mut self, shared: &Shared) -> Result<usize> {
+        if let Some(credit) = &mut self.credit {
+            credit.hear()?;
+            if shared.forgive.swap(false, Ordering::SeqCst) {
+                credit.forgive();
+            }
+            if let Some(&(actor, next, _)) = credit.held.as_ref() {
+                if !credit.allows(actor, next) {
+                    return Ok(0);
+                }
+                let (actor, next, bytes) = credit.held.take().expect("held");
+                self.lanes[&actor].put(bytes).wait().map_err(|e| anyhow!("sending transitions over Zenoh: {e}"))?;
+                credit.sent.insert(actor, next);
+            }
+        }
         let repeats = shared.repeats_for(self.stream);
         if repeats != self.repeats_seen {
             self.repeats_seen = repeats;
@@ -301,7 +400,18 @@ impl Out {
                         let h = *m.user_header();
                         let held = self.owned.as_ref().is_some_and(|o| o.get(&h.actor).is_some_and(|&i| h.incarnation >= i));
                         match self.lanes.get(&h.actor).filter(|_| held) {
-                            Some(lane) => (Some(h.record(m.payload())), Some(lane)),
+                            Some(lane) => {
+                                let bytes = h.record(m.payload());
+                                if let Some(credit) = &mut self.credit {
+                                    let next = (h.incarnation, h.seq);
+                                    if !credit.allows(h.actor, next) {
+                                        credit.held = Some((h.actor, next, bytes));
+                                        return Ok(n);
+                                    }
+                                    credit.sent.insert(h.actor, next);
+                                }
+                                (Some(bytes), Some(lane))
+                            }
                             None => {
                                 if shared.unowned.fetch_add(1, Ordering::Relaxed) == 0 {
                                     tracing::error!(actor = h.actor, incarnation = h.incarnation, "a transition batch of an actor id this host does not hold: not carried (this and every further one counted in the bridge status)");
@@ -359,8 +469,12 @@ impl In {
                 shared.stop.store(true, Ordering::SeqCst);
             }
             let sent = match &self.local {
-                Incoming::Batches(p) => send_record(p, &bytes),
-                Incoming::Policy(p) => send_record(p, &bytes),
+                Incoming::Batches(p) => send_record(p, &bytes).inspect(|h: &cdp_shared::wire::BatchHeader| {
+                    if let Some((_, newest)) = &mut self.credit {
+                        *newest = Some((h.incarnation, h.seq));
+                    }
+                }).map(|_| ()),
+                Incoming::Policy(p) => send_record(p, &bytes).map(|_| ()),
                 Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).map_err(Into::into).map_err(Carry::Local),
             };
             match sent {
@@ -375,8 +489,21 @@ impl In {
             }
             n += 1;
         }
+        if let Some((publisher, newest)) = &mut self.credit {
+            if let Some(taken) = newest.take() {
+                publisher.put(encode_credit(taken)).wait().map_err(|e| anyhow!("sending lane credit over Zenoh: {e}"))?;
+            }
+        }
         Ok(n)
     }
+}
+
+/// Batches a remote actor's lane may hold beyond the learner's queue: as
+/// many again as that queue (`runtime.queue_batches`), so a remote actor
+/// runs at most twice a local one's queue ahead of the learner, and a link
+/// of up to a few milliseconds' round trip carries the lane at full rate.
+fn lane_window(qos: &Qos) -> u64 {
+    qos.queue_batches.max(1) as u64
 }
 
 /// The exit status of a spoke's bridge whose hub stayed away longer than
@@ -384,16 +511,16 @@ impl In {
 pub const HUB_GONE: i32 = 3;
 
 /// Publish a header record and its `[f32]` payload (`wire::LogRecord`) locally.
-fn send_record<H: LogRecord + Default + std::fmt::Debug + cdp_shared::ipc::ZeroCopySend>(
+fn send_record<H: LogRecord + Default + Copy + std::fmt::Debug + cdp_shared::ipc::ZeroCopySend>(
     publisher: &cdp_shared::ipc::Publisher<cdp_shared::ipc::Service, [f32], H>,
     bytes: &[u8],
-) -> std::result::Result<(), Carry> {
+) -> std::result::Result<H, Carry> {
     let (h, words) = H::split_record(bytes).map_err(|e| Carry::Malformed(e.into()))?;
-    let local = || -> Result<()> {
+    let local = || -> Result<H> {
         let mut m = publisher.loan_slice_uninit(words.len()).map_err(iox)?.write_from_slice(&words);
         *m.user_header_mut() = h;
         m.send().map_err(iox)?;
-        Ok(())
+        Ok(h)
     };
     local().map_err(Carry::Local)
 }
@@ -438,6 +565,9 @@ struct Shared {
     stop_repeats: AtomicU64,
     /// The learner's stop passed (on control).
     stop: AtomicBool,
+    /// A spoke: the hub came back on this session, so the lanes' credit
+    /// starts afresh (`Credit::forgive`).
+    forgive: AtomicBool,
     /// The main loop is ending: threads leave.
     done: AtomicBool,
     /// A spoke: the hub's link is down. What leaves this host waits in the
@@ -542,7 +672,20 @@ fn carry(
             }
             _ => (None, BTreeMap::new()),
         };
-        let mut out = Out { stream, local, owned, remote, lanes, newest: None, repeats_seen: 0 };
+        let credit = match (&owned, qos.backpressure) {
+            (Some(owned), cdp_shared::ipc::Backpressure::Block) => Some(Credit {
+                acks: owned
+                    .keys()
+                    .map(|&a| session.declare_subscriber(keys.credit(a)).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {}: {e}", keys.credit(a))))
+                    .collect::<Result<_>>()?,
+                window: lane_window(&qos),
+                taken: BTreeMap::new(),
+                sent: BTreeMap::new(),
+                held: None,
+            }),
+            _ => None,
+        };
+        let mut out = Out { stream, local, owned, remote, lanes, credit, newest: None, repeats_seen: 0 };
         Box::new(move || if shared.hub_away.load(Ordering::SeqCst) { Ok(0) } else { out.pump(shared) })
     } else {
         let local = match stream {
@@ -551,7 +694,16 @@ fn carry(
             s => Incoming::Messages(ipc.message_publisher(&ipc.messages(&node, s, &qos)?)?),
         };
         let remote = session.declare_subscriber(key.clone()).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {key}: {e}"))?;
-        let mut into = In { stream, remote, local };
+        // The hub's lane under block backpressure says what it took (`Credit`).
+        let credit = match (lane, qos.backpressure) {
+            (Some(actor), cdp_shared::ipc::Backpressure::Block) => {
+                let key = keys.credit(actor);
+                let publisher = session.declare_publisher(key.clone()).congestion_control(CongestionControl::Block).priority(Priority::DataHigh).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
+                Some((publisher, None))
+            }
+            _ => None,
+        };
+        let mut into = In { stream, remote, local, credit };
         Box::new(move || into.pump(shared))
     };
     let _ = ready.send(Ok(()));
@@ -1016,6 +1168,10 @@ fn bridge_session(
                         Err(e) => return Err(e),
                     }
                 }
+                if s.kind() == SampleKind::Put && hub_away.is_some() {
+                    // What was on the way while the link was down arrived or is lost.
+                    shared.forgive.store(true, Ordering::SeqCst);
+                }
                 hub_away = (s.kind() == SampleKind::Delete).then(Instant::now);
                 hub_here = s.kind() == SampleKind::Put;
                 shared.hub_away.store(hub_away.is_some(), Ordering::SeqCst);
@@ -1341,6 +1497,35 @@ mod tests {
         assert!(shared.ask_policy_repeat(5, t0 + POLICY_STALE * 2, &mut last));
         assert_eq!(shared.repeats_for(Stream::Policy), before.0 + 2);
         assert_eq!(shared.repeats_for(Stream::Control), before.1, "control does not repeat for it");
+    }
+
+    /// A lane sends while fewer than the window are beyond what the hub
+    /// took: from its first batch on this session, across a lost batch, for a
+    /// restarted actor (a new incarnation from seq 0), and afresh once the
+    /// link is back.
+    #[test]
+    fn a_lane_sends_at_most_its_window_beyond_what_the_hub_took() {
+        let mut c = Credit { acks: Vec::new(), window: 3, taken: BTreeMap::new(), sent: BTreeMap::new(), held: None };
+        let mut send = |c: &mut Credit, next: (u32, u64)| {
+            let ok = c.allows(5, next);
+            if ok {
+                c.sent.insert(5, next);
+            }
+            ok
+        };
+        // The first batch on this session is at seq 40: 40, 41, 42 go, 43 waits.
+        assert!((40..43).all(|q| send(&mut c, (0, q))));
+        assert!(!send(&mut c, (0, 43)));
+        // The hub took 41 (40 was lost on the way, or taken): 43 and 44 go.
+        c.taken.insert(5, (0, 41));
+        assert!(send(&mut c, (0, 43)) && send(&mut c, (0, 44)) && !send(&mut c, (0, 45)));
+        // A restarted actor starts again at seq 0 of incarnation 1.
+        assert!((0..3).all(|q| send(&mut c, (1, q))) && !send(&mut c, (1, 3)));
+        // The link came back: what was on the way is delivered or gone.
+        c.forgive();
+        assert!(send(&mut c, (1, 3)));
+        assert_eq!(decode_credit(&encode_credit((7, 1 << 40))).unwrap(), (7, 1 << 40));
+        assert!(decode_credit(&[0; 11]).is_err());
     }
 
     #[test]

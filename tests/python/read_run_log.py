@@ -9,7 +9,9 @@ stdin: {"path": "run.mcap", "seeking": true} or {"paths": [...], "seeking": fals
 stdout: channels (schema name and encodings), counts per topic, the metadata,
 the transitions decoded with the layout their schema publishes (per actor:
 batches, sequence numbers contiguous, transitions), the policy weights
-checked against their FNV-1a checksum, a few JSON messages.
+checked against their FNV-1a checksum, a few JSON messages, and each actor's
+statuses in order ("actor_statuses": per actor id, [log time in s, env steps,
+policy version] of each).
 """
 import json
 import struct
@@ -80,6 +82,9 @@ def take(schema, channel, message, report, layouts):
     elif channel.message_encoding == "json":
         body = json.loads(data)
         report["json"].setdefault(topic, []).append(body)
+        if topic == "/status/actor":
+            row = [message.log_time / 1e9, body["env_steps"], body["policy_version"]]
+            report["actor_statuses"].setdefault(str(body["actor"]), []).append(row)
         if topic == "/queries":
             report.setdefault("query_ids", set()).add(body["id"])
         if topic == "/labels" and "Answer" in body:
@@ -89,7 +94,7 @@ def take(schema, channel, message, report, layouts):
 def main():
     cfg = json.load(sys.stdin)
     paths = cfg.get("paths") or [cfg["path"]]
-    report = {"counts": {}, "channels": {}, "actors": {}, "weights": [], "json": {}, "ended_early": None, "segments": len(paths), "segment_ends": []}
+    report = {"counts": {}, "channels": {}, "actors": {}, "actor_statuses": {}, "weights": [], "json": {}, "ended_early": None, "segments": len(paths), "segment_ends": []}
     layouts = {}
     for i, path in enumerate(paths):
         f = open(path, "rb")
