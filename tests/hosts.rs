@@ -269,7 +269,9 @@ fn a_partition_heals_and_strangers_are_refused() {
     // actor goes on meanwhile). host_timeout 60 s: the spoke's new session reaches the
     // hub once the link is back, which can take seconds more on a loaded machine, and
     // the second cut lasts from the evaluation until the hub waits for the spoke.
-    let longer = ["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=60.0"];
+    // The skill-learning phase lasts some seconds (at 3 700 steps/s, 3000 steps
+    // were seen to pass between two progress lines, and the second cut waits for one).
+    let longer = ["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=15000", "--set", "network.host_timeout=60.0"];
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &config, &run_id, "hub"), s(&longer)].concat()).unwrap();
@@ -325,6 +327,9 @@ fn a_partition_heals_and_strangers_are_refused() {
     let lost = rt["batches_lost"].as_u64().unwrap();
     let stale = rt["batches_stale"].as_u64().unwrap();
     eprintln!("partition: {lost} batches lost, {stale} stale; per host: {}", rt["hosts"]);
+    // Two cuts, each costing what was in flight and queued (the spoke's actor
+    // blocks meanwhile): not the partition's length of batches.
+    assert!(lost <= 64, "{lost} batches lost over two cuts: the actor ran on while its host was cut off");
     let spoke = rt["hosts"].as_array().and_then(|h| h.iter().find(|h| h["actors"] == serde_json::json!([1]))).unwrap_or_else(|| panic!("no host line of actor 1: {rt}"));
     assert!(spoke["redials"].as_u64() >= Some(1), "the spoke's redials are not counted: {spoke}");
     assert_eq!(spoke["batches_lost"].as_u64().unwrap() + rt["hosts"][0]["batches_lost"].as_u64().unwrap(), lost, "{rt}");
@@ -408,6 +413,14 @@ fn cutting_one_host_off_leaves_the_other_untouched() {
     assert!(seen.iter().all(|&(_, inc)| inc == 0), "an actor ran as a second incarnation: {rt}");
     let after = |actor: &str| report["actor_statuses"][actor].as_array().unwrap().iter().filter(|r| r[0].as_f64().is_some_and(|t| t > healed)).count();
     assert!(after("1") > 0 && after("2") > 0, "an actor was not heard after the link came back");
+    let host = |id: u64| rt["hosts"].as_array().and_then(|h| h.iter().find(|h| h["actors"] == serde_json::json!([id]))).cloned().unwrap_or_else(|| panic!("no host line of actor {id}: {rt}"));
+    // The host cut off blocked its actor (its bridge holds the transitions
+    // across its redial, and a lane carries at most queue_batches beyond the
+    // hub) instead of losing what it made: a few queues' worth at most.
+    assert!(host(1)["batches_lost"].as_u64().unwrap() <= 32, "the host cut off lost more than four queues of batches: {}", host(1));
+    // The other host's actor ran on a policy as fresh as a few batches in
+    // flight allow (without the lane's credit: 130 versions behind).
+    assert!(host(2)["policy_lag_mean"].as_f64().unwrap() < 20.0, "the other host's actor ran far behind the learner: {}", host(2));
     eprintln!("one cut: the other host's actor {first:?} -> {last:?} (steps, policy) during the cut; per host: {}", rt["hosts"]);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);

@@ -288,8 +288,19 @@ struct In {
     remote: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     local: Incoming,
     /// The hub's lane under block backpressure: where it says what it has
-    /// published of the lane, and the newest (incarnation, seq) not yet said.
-    credit: Option<(zenoh::pubsub::Publisher<'static>, Option<(u32, u64)>)>,
+    /// published of the lane (`HubCredit`).
+    credit: Option<HubCredit>,
+}
+
+/// The hub's side of a lane's credit: it says what it published once a
+/// quarter of the window has gone since it last did (a spoke with a full
+/// window has a window on the way, so it always hears in time).
+struct HubCredit {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    /// The newest (incarnation, seq) published and not yet said, and how many since.
+    newest: Option<(u32, u64)>,
+    since: usize,
+    every: usize,
 }
 
 /// Flow control of the transition lanes across hosts, under block
@@ -305,55 +316,60 @@ struct In {
 struct Credit {
     /// One subscriber per owned id, so that a lane's credit goes to its
     /// owner alone (a put to every spoke would wait on a stuck one).
-    acks: Vec<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>>,
-    window: u64,
-    /// Per actor id: the newest batch the hub took, and the newest sent.
-    taken: BTreeMap<u32, (u32, u64)>,
-    sent: BTreeMap<u32, (u32, u64)>,
+    acks: BTreeMap<u32, zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>>,
+    window: usize,
+    /// Per actor id: the (incarnation, seq) of each batch sent that the hub
+    /// has not said it took, oldest first.
+    on_way: BTreeMap<u32, std::collections::VecDeque<(u32, u64)>>,
     /// A batch waiting for credit (its lane's window is full): nothing more
     /// is read from this host's actors until it goes.
     held: Option<(u32, (u32, u64), Vec<u8>)>,
 }
 
 impl Credit {
-    /// Batches of `actor` sent beyond what the hub took, were `next` sent now.
-    fn beyond(&self, actor: u32, next: (u32, u64)) -> u64 {
-        match self.taken.get(&actor) {
-            // Of the same incarnation: the seqs between (a lost batch is never
-            // taken, but a later one is, which counts it as gone).
-            Some(&(inc, seq)) if inc == next.0 => next.1.saturating_sub(seq),
-            // A newer incarnation's first seq is 0 (a restarted actor).
-            _ => next.1 + 1,
+    /// Whether another batch of `actor` may go now.
+    fn allows(&self, actor: u32) -> bool {
+        self.on_way.get(&actor).map_or(0, |q| q.len()) < self.window
+    }
+
+    fn sent(&mut self, actor: u32, batch: (u32, u64)) {
+        self.on_way.entry(actor).or_default().push_back(batch);
+    }
+
+    /// The hub took `actor`'s batch `taken`: it and every one sent before it
+    /// are no longer on the way (an earlier one it never took was lost, and
+    /// the learner counts it from the gap in the seqs).
+    fn took(&mut self, actor: u32, taken: (u32, u64)) {
+        if let Some(q) = self.on_way.get_mut(&actor) {
+            while q.front().is_some_and(|&b| b <= taken) {
+                q.pop_front();
+            }
         }
     }
 
-    /// Whether `next` of `actor` may go now. The first batch a lane sends on
-    /// this session starts its count: what went before it has arrived or is lost.
-    fn allows(&mut self, actor: u32, next: (u32, u64)) -> bool {
-        self.taken.entry(actor).or_insert((next.0, next.1.saturating_sub(1)));
-        self.beyond(actor, next) <= self.window
-    }
-
-    /// Read the hub's credits.
-    fn hear(&mut self) -> Result<()> {
-        for acks in &self.acks {
-            while let Some(s) = acks.try_recv().map_err(|e| anyhow!("receiving lane credit: {e}"))? {
-                let key = s.key_expr().as_str();
-                let bytes = s.payload().to_bytes();
-                let (Some(actor), Ok(taken)) = (key.rsplit('/').next().and_then(|a| a.parse::<u32>().ok()), decode_credit(&bytes)) else { continue };
-                let e = self.taken.entry(actor).or_insert(taken);
-                if taken > *e {
-                    *e = taken;
+    /// Read the hub's credits; with `wait_for`, wait up to [`WAKE`] for that
+    /// lane's next one first (its window is full).
+    fn hear(&mut self, wait_for: Option<u32>) -> Result<()> {
+        let mut heard = Vec::new();
+        for (&actor, acks) in &self.acks {
+            let mut wait = wait_for == Some(actor);
+            loop {
+                let next = if std::mem::take(&mut wait) { acks.recv_timeout(WAKE) } else { acks.try_recv() };
+                let Some(s) = next.map_err(|e| anyhow!("receiving lane credit: {e}"))? else { break };
+                if let Ok(taken) = decode_credit(&s.payload().to_bytes()) {
+                    heard.push((actor, taken));
                 }
             }
+        }
+        for (actor, taken) in heard {
+            self.took(actor, taken);
         }
         Ok(())
     }
 
-    /// A fresh link (a redial, or the hub back): what was on the way is
-    /// delivered or gone, so nothing counts as beyond the hub any more.
+    /// A fresh link (the hub back): what was on the way has arrived or is lost.
     fn forgive(&mut self) {
-        self.taken.extend(self.sent.iter().map(|(&a, &t)| (a, t)));
+        self.on_way.clear();
     }
 }
 
@@ -371,17 +387,20 @@ impl Out {
     /// newest first if a host joined since (control: or the stop is due again).
     fn pump(&mut self, shared: &Shared) -> Result<usize> {
         if let Some(credit) = &mut self.credit {
-            credit.hear()?;
+            credit.hear(None)?;
             if shared.forgive.swap(false, Ordering::SeqCst) {
                 credit.forgive();
             }
-            if let Some(&(actor, next, _)) = credit.held.as_ref() {
-                if !credit.allows(actor, next) {
+            if let Some(&(actor, _, _)) = credit.held.as_ref() {
+                if !credit.allows(actor) {
+                    credit.hear(Some(actor))?;
+                }
+                if !credit.allows(actor) {
                     return Ok(0);
                 }
-                let (actor, next, bytes) = credit.held.take().expect("held");
+                let (actor, batch, bytes) = credit.held.take().expect("held");
                 self.lanes[&actor].put(bytes).wait().map_err(|e| anyhow!("sending transitions over Zenoh: {e}"))?;
-                credit.sent.insert(actor, next);
+                credit.sent(actor, batch);
             }
         }
         let repeats = shared.repeats_for(self.stream);
@@ -403,12 +422,12 @@ impl Out {
                             Some(lane) => {
                                 let bytes = h.record(m.payload());
                                 if let Some(credit) = &mut self.credit {
-                                    let next = (h.incarnation, h.seq);
-                                    if !credit.allows(h.actor, next) {
-                                        credit.held = Some((h.actor, next, bytes));
+                                    let batch = (h.incarnation, h.seq);
+                                    if !credit.allows(h.actor) {
+                                        credit.held = Some((h.actor, batch, bytes));
                                         return Ok(n);
                                     }
-                                    credit.sent.insert(h.actor, next);
+                                    credit.sent(h.actor, batch);
                                 }
                                 (Some(bytes), Some(lane))
                             }
@@ -462,7 +481,10 @@ impl In {
         connected.map_err(iox).with_context(|| format!("connecting {} to new local subscribers", self.stream.name()))?;
         let mut n = 0;
         while n < TURN {
-            let Some(sample) = self.remote.try_recv().map_err(|e| anyhow!("receiving {} from Zenoh: {e}", self.stream.name()))? else { break };
+            // The first waits a moment (this thread's only wait, so that a
+            // message is passed on as it arrives); the rest are taken as they are.
+            let next = if n == 0 { self.remote.recv_timeout(WAKE) } else { self.remote.try_recv() };
+            let Some(sample) = next.map_err(|e| anyhow!("receiving {} from Zenoh: {e}", self.stream.name()))? else { break };
             let bytes = sample.payload().to_bytes();
             let what = || format!("a {} message from another host", self.stream.name());
             if says_stop(self.stream, &bytes) {
@@ -470,8 +492,9 @@ impl In {
             }
             let sent = match &self.local {
                 Incoming::Batches(p) => send_record(p, &bytes).inspect(|h: &cdp_shared::wire::BatchHeader| {
-                    if let Some((_, newest)) = &mut self.credit {
-                        *newest = Some((h.incarnation, h.seq));
+                    if let Some(c) = &mut self.credit {
+                        c.newest = Some((h.incarnation, h.seq));
+                        c.since += 1;
                     }
                 }).map(|_| ()),
                 Incoming::Policy(p) => send_record(p, &bytes).map(|_| ()),
@@ -489,21 +512,22 @@ impl In {
             }
             n += 1;
         }
-        if let Some((publisher, newest)) = &mut self.credit {
-            if let Some(taken) = newest.take() {
-                publisher.put(encode_credit(taken)).wait().map_err(|e| anyhow!("sending lane credit over Zenoh: {e}"))?;
+        if let Some(c) = self.credit.as_mut().filter(|c| c.since >= c.every) {
+            if let Some(taken) = c.newest.take() {
+                c.publisher.put(encode_credit(taken)).wait().map_err(|e| anyhow!("sending lane credit over Zenoh: {e}"))?;
+                c.since = 0;
             }
         }
         Ok(n)
     }
 }
 
-/// Batches a remote actor's lane may hold beyond the learner's queue: as
-/// many again as that queue (`runtime.queue_batches`), so a remote actor
-/// runs at most twice a local one's queue ahead of the learner, and a link
-/// of up to a few milliseconds' round trip carries the lane at full rate.
-fn lane_window(qos: &Qos) -> u64 {
-    qos.queue_batches.max(1) as u64
+/// Batches a remote actor's lane may hold beyond the learner's queue: twice
+/// that queue (`runtime.queue_batches`), so a remote actor runs at most three
+/// local queues ahead of the learner, and a link of a few milliseconds'
+/// round trip still carries thousands of batches a second per lane.
+fn lane_window(qos: &Qos) -> usize {
+    2 * qos.queue_batches.max(1)
 }
 
 /// The exit status of a spoke's bridge whose hub stayed away longer than
@@ -532,6 +556,10 @@ enum Carry {
     /// This host's service failed.
     Local(anyhow::Error),
 }
+
+/// The longest a stream thread sleeps with nothing to do: its wait for a
+/// message from Zenoh, or its poll of a local end at most this far apart.
+const WAKE: Duration = Duration::from_millis(2);
 
 /// Messages one stream moves per loop turn at most, so that a stream in
 /// flood (transitions) never starves the others (queries, control).
@@ -565,6 +593,9 @@ struct Shared {
     stop_repeats: AtomicU64,
     /// The learner's stop passed (on control).
     stop: AtomicBool,
+    /// A spoke: a session carries this host's transitions now (its hold,
+    /// `hold_transitions`, may let them go); shared across its sessions.
+    carrying: Arc<AtomicBool>,
     /// A spoke: the hub came back on this session, so the lanes' credit
     /// starts afresh (`Credit::forgive`).
     forgive: AtomicBool,
@@ -676,17 +707,27 @@ fn carry(
             (Some(owned), cdp_shared::ipc::Backpressure::Block) => Some(Credit {
                 acks: owned
                     .keys()
-                    .map(|&a| session.declare_subscriber(keys.credit(a)).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {}: {e}", keys.credit(a))))
+                    .map(|&a| Ok((a, session.declare_subscriber(keys.credit(a)).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {}: {e}", keys.credit(a)))?)))
                     .collect::<Result<_>>()?,
                 window: lane_window(&qos),
-                taken: BTreeMap::new(),
-                sent: BTreeMap::new(),
+                on_way: BTreeMap::new(),
                 held: None,
             }),
             _ => None,
         };
+        let holds = stream == Stream::Transitions && side == Side::Spoke;
         let mut out = Out { stream, local, owned, remote, lanes, credit, newest: None, repeats_seen: 0 };
-        Box::new(move || if shared.hub_away.load(Ordering::SeqCst) { Ok(0) } else { out.pump(shared) })
+        Box::new(move || {
+            let away = shared.hub_away.load(Ordering::SeqCst);
+            if holds {
+                shared.carrying.store(!away && !shared.done.load(Ordering::SeqCst), Ordering::SeqCst);
+            }
+            if away {
+                Ok(0)
+            } else {
+                out.pump(shared)
+            }
+        })
     } else {
         let local = match stream {
             Stream::Transitions => Incoming::Batches(ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?),
@@ -699,7 +740,7 @@ fn carry(
             (Some(actor), cdp_shared::ipc::Backpressure::Block) => {
                 let key = keys.credit(actor);
                 let publisher = session.declare_publisher(key.clone()).congestion_control(CongestionControl::Block).priority(Priority::DataHigh).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-                Some((publisher, None))
+                Some(HubCredit { publisher, newest: None, since: 0, every: (lane_window(&qos) / 4).max(1) })
             }
             _ => None,
         };
@@ -707,11 +748,14 @@ fn carry(
         Box::new(move || into.pump(shared))
     };
     let _ = ready.send(Ok(()));
-    let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
+    let mut idle = cdp_shared::runtime::IdleBackoff::new(WAKE);
     while !shared.done.load(Ordering::SeqCst) {
         let n = pump()?;
         shared.moved[index].fetch_add(n as u64, Ordering::Relaxed);
-        idle.turn(n > 0);
+        // What arrives from Zenoh wakes its thread (`In::pump`); local ends are polled.
+        if leaves {
+            idle.turn(n > 0);
+        }
     }
     Ok(())
 }
@@ -778,9 +822,13 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
         crate::owners::OwnerBook::new(&args.host, grace)
     };
     let book = Arc::new(Mutex::new(book));
+    let carrying = Arc::new(AtomicBool::new(false));
+    if args.side == Side::Spoke && !args.actors.is_empty() && settings.runtime.backpressure == cdp_shared::ipc::Backpressure::Block {
+        hold_transitions(&args.run_id, run_qos(&settings)?, carrying.clone())?;
+    }
     let mut redials = 0;
     loop {
-        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, &book, redials) {
+        match bridge_session(&args, &settings, &text, password.as_deref(), &beats, &book, &carrying, redials) {
             Ok(SessionEnd::Stopped) => return Ok(()),
             Ok(SessionEnd::Redial) => redials += 1,
             Err(e) if e.is::<OwnedElsewhere>() => {
@@ -790,6 +838,54 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
             Err(e) => return Err(e),
         }
     }
+}
+
+/// The sizes of the run's local services.
+fn run_qos(settings: &ProcessSettings) -> Result<Qos> {
+    let spec = settings.env.spec().context("the run's env shapes")?;
+    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
+    Ok(settings.runtime.qos(words, 1 << 16))
+}
+
+/// A spoke's hold on its actors' transitions across its sessions: a
+/// subscriber of its own, emptied (the copies dropped) while a session
+/// carries them (`Shared::carrying`) and left to fill while none does (a
+/// redial), so that the actors block, as they do under a busy learner,
+/// instead of running into a service nobody reads and losing what they make.
+fn hold_transitions(run_id: &str, qos: Qos, carrying: Arc<AtomicBool>) -> Result<()> {
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
+    let run_id = run_id.to_string();
+    std::thread::Builder::new()
+        .name("bridge-hold".into())
+        .spawn(move || {
+            let open = || -> Result<_> {
+                let ipc = RunIpc::new(&run_id)?;
+                let node = ipc.node("bridge-spoke-hold")?;
+                let subscriber = ipc.transitions(&node, &qos)?.subscriber_builder().create().map_err(iox)?;
+                Ok((node, subscriber))
+            };
+            let (_node, subscriber) = match open() {
+                Ok(ends) => ends,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.context("opening the hold on this host's transitions")));
+                    return;
+                }
+            };
+            let _ = ready_tx.send(Ok(()));
+            let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
+            loop {
+                let mut n = 0;
+                while carrying.load(Ordering::SeqCst) {
+                    match subscriber.receive() {
+                        Ok(Some(_)) => n += 1,
+                        _ => break,
+                    }
+                }
+                idle.turn(n > 0);
+            }
+        })
+        .context("starting the bridge's hold on this host's transitions")?;
+    ready_rx.recv().context("the bridge's hold on this host's transitions ended while starting")?
 }
 
 /// How often the hub says it is there (on `beat`, outside the streams).
@@ -860,6 +956,7 @@ fn bridge_session(
     password: Option<&str>,
     beats: &Arc<Beats>,
     book: &Arc<Mutex<crate::owners::OwnerBook>>,
+    carrying: &Arc<AtomicBool>,
     redials: u32,
 ) -> Result<SessionEnd> {
     let net = &settings.network;
@@ -938,11 +1035,9 @@ fn bridge_session(
     // One thread per stream, so that a publisher blocked by backpressure
     // (transitions) never holds up another stream (control, queries). Each
     // opens its own local end first, with the run's sizes and protocol attribute.
-    let shared = Arc::new(Shared::default());
+    let shared = Arc::new(Shared { carrying: carrying.clone(), ..Default::default() });
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
-    let spec = settings.env.spec().context("the run's env shapes")?;
-    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
-    let qos = settings.runtime.qos(words, 1 << 16);
+    let qos = run_qos(settings)?;
     let mut threads = Vec::new();
     // The hub takes each remote actor id's transitions on a lane of its own.
     let lanes: Vec<(Stream, Option<u32>)> = Stream::ALL
@@ -1250,6 +1345,8 @@ fn bridge_session(
         std::thread::sleep(Duration::from_millis(20));
     };
     shared.done.store(true, Ordering::SeqCst);
+    // The hold keeps the actors' transitions until the next session carries them.
+    shared.carrying.store(false, Ordering::SeqCst);
     if matches!(result, Ok(SessionEnd::Redial)) {
         // Closing the session fails the puts of any thread blocked on the dead link.
         drop((hosts, _config_queryable, _claim_queryable, owner_tokens, _owner_tokens, _token, status_out, status_in, _node, beat, _knock));
@@ -1263,6 +1360,8 @@ fn bridge_session(
     while Instant::now() < deadline && !threads.iter().all(|t| t.is_finished()) {
         std::thread::sleep(Duration::from_millis(20));
     }
+    // Once its threads are gone (none can say "carrying" again).
+    shared.carrying.store(false, Ordering::SeqCst);
     tracing::info!(traffic = %shared.traffic(), hosts = joined.len(), "bridge stopped");
     if threads.iter().all(|t| t.is_finished()) {
         result
@@ -1499,31 +1598,31 @@ mod tests {
         assert_eq!(shared.repeats_for(Stream::Control), before.1, "control does not repeat for it");
     }
 
-    /// A lane sends while fewer than the window are beyond what the hub
-    /// took: from its first batch on this session, across a lost batch, for a
-    /// restarted actor (a new incarnation from seq 0), and afresh once the
-    /// link is back.
+    /// A lane sends while fewer than the window are on the way: the hub's
+    /// credit for a batch frees it and every one before it (a lost one too),
+    /// of any seqs and incarnations; the hub back frees them all.
     #[test]
     fn a_lane_sends_at_most_its_window_beyond_what_the_hub_took() {
-        let mut c = Credit { acks: Vec::new(), window: 3, taken: BTreeMap::new(), sent: BTreeMap::new(), held: None };
-        let mut send = |c: &mut Credit, next: (u32, u64)| {
-            let ok = c.allows(5, next);
+        let mut c = Credit { acks: BTreeMap::new(), window: 3, on_way: BTreeMap::new(), held: None };
+        let send = |c: &mut Credit, batch: (u32, u64)| {
+            let ok = c.allows(5);
             if ok {
-                c.sent.insert(5, next);
+                c.sent(5, batch);
             }
             ok
         };
-        // The first batch on this session is at seq 40: 40, 41, 42 go, 43 waits.
-        assert!((40..43).all(|q| send(&mut c, (0, q))));
-        assert!(!send(&mut c, (0, 43)));
-        // The hub took 41 (40 was lost on the way, or taken): 43 and 44 go.
-        c.taken.insert(5, (0, 41));
-        assert!(send(&mut c, (0, 43)) && send(&mut c, (0, 44)) && !send(&mut c, (0, 45)));
-        // A restarted actor starts again at seq 0 of incarnation 1.
-        assert!((0..3).all(|q| send(&mut c, (1, q))) && !send(&mut c, (1, 3)));
-        // The link came back: what was on the way is delivered or gone.
+        assert!(send(&mut c, (0, 40)) && send(&mut c, (0, 41)) && send(&mut c, (0, 1 << 50)) && !send(&mut c, (0, (1 << 50) + 1)));
+        assert!(c.allows(6), "another lane has its own window");
+        // The hub took 41 (40 was lost on the way, or taken): two more go.
+        c.took(5, (0, 41));
+        assert!(send(&mut c, (0, (1 << 50) + 1)) && send(&mut c, (0, (1 << 50) + 2)) && !send(&mut c, (0, 7)));
+        // A restarted actor's batches (incarnation 1, from seq 0): the hub's
+        // first of them frees every older incarnation's.
+        c.took(5, (1, 0));
+        assert!(c.on_way[&5].is_empty());
+        assert!(send(&mut c, (1, 1)) && send(&mut c, (1, 2)) && send(&mut c, (1, 3)) && !send(&mut c, (1, 4)));
         c.forgive();
-        assert!(send(&mut c, (1, 3)));
+        assert!(send(&mut c, (1, 4)));
         assert_eq!(decode_credit(&encode_credit((7, 1 << 40))).unwrap(), (7, 1 << 40));
         assert!(decode_credit(&[0; 11]).is_err());
     }
