@@ -19,7 +19,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 
-use cdp_tests::{bin, config_file, private_memory, run_bin, scratch, Launched};
+use cdp_tests::{bin, config_file, private_memory, run_bin, scratch, signal, Launched};
 
 /// The hosts of one test: created at once, removed on drop (also on failure),
 /// with every process still inside them killed first.
@@ -422,6 +422,55 @@ fn cutting_one_host_off_leaves_the_other_untouched() {
     // flight allow (without the lane's credit: 130 versions behind).
     assert!(host(2)["policy_lag_mean"].as_f64().unwrap() < 20.0, "the other host's actor ran far behind the learner: {}", host(2));
     eprintln!("one cut: the other host's actor {first:?} -> {last:?} (steps, policy) during the cut; per host: {}", rt["hosts"]);
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The pid of the process in `ns` whose command line holds `what` (and is not a shell).
+fn pid_in(ns: &str, what: &str) -> Option<i32> {
+    let out = Command::new("ip").args(["netns", "pids", ns]).output().ok()?;
+    String::from_utf8_lossy(&out.stdout).split_whitespace().filter_map(|p| p.parse::<i32>().ok()).find(|pid| {
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+        args.first().is_some_and(|a| a.ends_with(what.as_bytes()))
+    })
+}
+
+/// The learner stopped (SIGSTOP) for 60 s, twice network.block_timeout: the
+/// remote actor's lane fills to its credit and the actor waits, no put
+/// blocks on the link (so nothing times out and closes it), and once the
+/// learner goes on, the run completes with nothing lost and no redial.
+#[test]
+fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
+    let dir = scratch("hoststall");
+    let hosts = Hosts::new("s", &["act"]).unwrap();
+    let password = dir.join("password");
+    std::fs::write(&password, "correct horse\n").unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [1]\nblock_timeout = 30.0", Auth::Password(&password)).unwrap();
+    let run_id = format!("hoststall-{}", std::process::id());
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    let longer = s(&["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"]);
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let act_log = dir.join("actors.txt");
+    let mut actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join"], "act"), longer].concat()).unwrap();
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
+    let learner = pid_in(&hosts.names[0], "cdp-learner").expect("the learner's pid");
+    signal(learner as u32, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(60));
+    signal(learner as u32, libc::SIGCONT);
+    assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete after the stop:\n{}", tail(&hub_log, 30));
+    assert!(wait(&mut actors, Duration::from_secs(60), "the actors' host", &act_log).unwrap(), "{}", tail(&act_log, 30));
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    assert_eq!(rt["batches_lost"], 0, "batches were lost while the learner was stopped: {rt}");
+    let spoke = rt["hosts"].as_array().and_then(|h| h.iter().find(|h| h["actors"] == serde_json::json!([1]))).unwrap_or_else(|| panic!("no host line of actor 1: {rt}"));
+    assert_eq!(spoke["redials"], 0, "the link was closed while the learner was stopped: {spoke}");
+    assert!(spoke["batches_taken"].as_u64() > Some(0), "{spoke}");
+    let bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap();
+    assert_eq!(bridge.matches("a host joined the run").count(), 1, "the spoke left and joined again during the stop:\n{}", tail(&dir.join("hub/logs/bridge.log"), 20));
+    eprintln!("learner stopped 60 s across hosts: per host {}", rt["hosts"]);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }
