@@ -418,9 +418,12 @@ fn cutting_one_host_off_leaves_the_other_untouched() {
     // across its redial, and a lane carries at most queue_batches beyond the
     // hub) instead of losing what it made: a few queues' worth at most.
     assert!(host(1)["batches_lost"].as_u64().unwrap() <= 32, "the host cut off lost more than four queues of batches: {}", host(1));
-    // The other host's actor ran on a policy as fresh as a few batches in
-    // flight allow (without the lane's credit: 130 versions behind).
-    assert!(host(2)["policy_lag_mean"].as_f64().unwrap() < 20.0, "the other host's actor ran far behind the learner: {}", host(2));
+    // The other host's actor ran near the learner's policy, like a local one
+    // (without the lane's credit: 130 versions behind, against 1). Measured
+    // 2.5-2.7 against 1.0 on a 2-core machine where the three "hosts" and
+    // their five extra process hops share the cores; the bound leaves room.
+    let (lag_local, lag_remote) = (host(0)["policy_lag_mean"].as_f64().unwrap(), host(2)["policy_lag_mean"].as_f64().unwrap());
+    assert!(lag_remote <= 4.0 * lag_local.max(1.0), "the other host's actor ran {lag_remote:.1} policy versions behind the learner, the hub's own {lag_local:.1}: {rt}");
     eprintln!("one cut: the other host's actor {first:?} -> {last:?} (steps, policy) during the cut; per host: {}", rt["hosts"]);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
@@ -502,9 +505,9 @@ fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let args = |cmd: &[&str], config: &Path, out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
     // Long enough to outlast the silence: the hub's own actor goes on meanwhile,
-    // at up to 600 steps/s while exploring, so 30000 steps could end 19 s after
-    // the host died, before the takeover at 23 s (a fast CI saw it).
-    let longer = s(&["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000"]);
+    // at up to 2 600 steps/s while exploring (seen), so 60000 steps could end
+    // before the takeover at 23 s.
+    let longer = s(&["--set", "schedule.explore_steps=120000", "--set", "schedule.skill_steps=3000"]);
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &hub_config, "hub"), longer.clone()].concat()).unwrap();

@@ -522,12 +522,14 @@ impl In {
     }
 }
 
-/// Batches a remote actor's lane may hold beyond the learner's queue: twice
-/// that queue (`runtime.queue_batches`), so a remote actor runs at most three
-/// local queues ahead of the learner, and a link of a few milliseconds'
-/// round trip still carries thousands of batches a second per lane.
+/// Batches a remote actor's lane may hold beyond the learner's queue: half
+/// that queue (`runtime.queue_batches`, at least 2). An actor held up by a
+/// busy learner runs as far ahead of it as its queue lets it, so a remote
+/// one runs at most 1.5 times as far as a local one (its queue and the
+/// window), and a link of a few milliseconds' round trip still carries a
+/// thousand batches a second per lane.
 fn lane_window(qos: &Qos) -> usize {
-    2 * qos.queue_batches.max(1)
+    (qos.queue_batches / 2).max(2)
 }
 
 /// The exit status of a spoke's bridge whose hub stayed away longer than
