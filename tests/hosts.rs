@@ -478,6 +478,79 @@ fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The labels of a progress line: (used, pending).
+fn labels(line: &str) -> Option<(u64, u64)> {
+    let rest = line.split("| labels ").nth(1)?;
+    let used = rest.split('/').next()?.parse().ok()?;
+    let pending = rest.split('(').nth(1)?.split(' ').next()?.parse().ok()?;
+    Some((used, pending))
+}
+
+/// The remote labeler's link cut for 20 s while queries wait for it, then
+/// the hub's learner killed (SIGKILL) and restarted from its checkpoint:
+/// every query is answered once (the learner's labels are the labeler's
+/// answers, none double counted), the remote actor goes on as the same
+/// incarnation and reaches the restarted learner, and the run completes.
+#[test]
+fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
+    let dir = scratch("hostlabel");
+    let hosts = Hosts::new("l", &["act", "lab"]).unwrap();
+    let password = dir.join("password");
+    std::fs::write(&password, "correct horse\n").unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [1]\nremote_labeler = true", Auth::Password(&password)).unwrap();
+    let run_id = format!("hostlabel-{}", std::process::id());
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    // Four rounds of 16 queries, 10 000 steps apart; a checkpoint every 5 000 steps.
+    let longer = s(&[
+        "--set", "schedule.explore_steps=80000", "--set", "schedule.skill_steps=3000", "--set", "schedule.reward_every=10000",
+        "--set", "schedule.checkpoint_every=5000", "--set", "network.host_timeout=60.0",
+    ]);
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let (act_log, lab_log) = (dir.join("actors.txt"), dir.join("labeler.txt"));
+    // (A plain `cdp join` would run the remote labeler too: the actors' host runs its actor alone.)
+    let mut actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join", "--actors", "1"], "act"), longer.clone()].concat()).unwrap();
+    let mut labeler = hosts.spawn(2, &lab_log, &cdp, &[args(&["join", "--labeler"], "lab"), longer].concat()).unwrap();
+
+    // Once the first round is answered, the labeler's host is cut off for 20 s (past Zenoh's lease).
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && labels(l).is_some_and(|(used, _)| used >= 16)).unwrap();
+    let before = std::fs::read_to_string(&hub_log).unwrap().lines().count();
+    ip(&["-n", &hosts.names[2], "link", "set", "s1", "down"]).unwrap();
+    std::thread::sleep(Duration::from_secs(20));
+    ip(&["-n", &hosts.names[2], "link", "set", "s1", "up"]).unwrap();
+    // Queries waited for the labeler cut off (the cut fell between rounds, or it would prove nothing).
+    let during: Vec<(u64, u64)> = std::fs::read_to_string(&hub_log).unwrap().lines().skip(before).filter_map(labels).collect();
+    assert!(during.iter().any(|&(used, pending)| used < 64 && pending > 0), "no query waited during the cut: {during:?}");
+    // Then the learner dies at once and is restarted from its checkpoint.
+    let learner = pid_in(&hosts.names[0], "cdp-learner").expect("the learner's pid");
+    signal(learner as u32, libc::SIGKILL);
+
+    assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete:\n{}", tail(&hub_log, 30));
+    for (child, log, what) in [(&mut actors, &act_log, "the actors' host"), (&mut labeler, &lab_log, "the labeler's host")] {
+        assert!(wait(child, Duration::from_secs(60), what, log).unwrap(), "{what} failed:\n{}", tail(log, 30));
+    }
+    let procs = Launched::json(&dir.join("hub"), "processes.json").unwrap();
+    let restarts = procs.as_array().unwrap().iter().find(|p| p["name"] == "learner").map(|p| p["restarts"].clone());
+    assert_eq!(restarts, Some(serde_json::json!(1)), "{procs}");
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    assert_eq!(rt["labels_used"], 64, "not every query was answered: {rt}");
+    assert_eq!(rt["pending_queries"], 0, "{rt}");
+    // The labeler's own count: every answer it gave, each taken once.
+    let segments: Vec<PathBuf> = (0..4).map(|i| dir.join(if i == 0 { "hub/run.mcap".to_string() } else { format!("hub/run.{i}.mcap") })).filter(|p| p.exists()).collect();
+    let report = cdp_tests::run_python_json("python/read_run_log.py", &serde_json::json!({"paths": segments, "seeking": false})).unwrap();
+    let last = &report["json"]["/status/labeler"]["last"];
+    assert_eq!(last["answered"], 64, "the labeler answered otherwise than the learner counted: {last}");
+    // The remote actor ran as one incarnation throughout and reached the restarted learner.
+    let seen: Vec<(u64, u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
+    assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 0 && n > 0), "the restarted learner took nothing of the remote actor: {rt}");
+    assert!(seen.iter().all(|&(_, inc, _)| inc == 0), "an actor ran as a second incarnation: {rt}");
+    eprintln!("labeler cut 20 s, learner killed: labels {} (labeler answered {}, resent {}), per host {}", rt["labels_used"], last["answered"], last["answers_resent"], rt["hosts"]);
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A host that dies mid-run: its actor's owner token is gone for
 /// network.host_timeout + 15 s, the hub takes the id over and runs that
 /// actor itself (its next incarnation), and the run completes. The hosts
