@@ -353,30 +353,35 @@ fn unix_now() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_secs_f64()
 }
 
-/// Two hosts with an actor each, one of them cut off for 12 s: the other's
-/// actor goes on stepping and gets every newer policy meanwhile (one
-/// publisher feeds both, and a put that blocked on the dead link would hold
-/// it back for up to network.block_timeout, here 60 s); the cut host comes
-/// back, gets its actor back as it was, and the run completes with both.
+/// Four hosts with an actor each, one of them cut off for 12 s: the others'
+/// actors go on stepping and get every newer policy meanwhile (one publisher
+/// feeds them all, and a put that blocked on the dead link would hold it
+/// back for up to network.block_timeout, here 60 s); the cut host comes back,
+/// gets its actor back as it was, and the run completes with all four.
 #[test]
-fn cutting_one_host_off_leaves_the_other_untouched() {
+fn four_actor_hosts_and_cutting_one_off_leaves_the_others_untouched() {
     let dir = scratch("onecut");
-    let hosts = Hosts::new("c", &["a", "b"]).unwrap();
+    let hosts = Hosts::new("c", &["a", "b", "c", "d"]).unwrap();
     let password = dir.join("password");
     std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [1, 2]\nblock_timeout = 60.0", Auth::Password(&password)).unwrap();
+    let config = networked_config(&dir, "config.toml", "remote_actors = [1, 2, 3, 4]\nblock_timeout = 60.0", Auth::Password(&password)).unwrap();
     let run_id = format!("onecut-{}", std::process::id());
     let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
-    let longer = s(&["--set", "runtime.actors=3", "--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=60.0"]);
+    let longer = s(&["--set", "runtime.actors=5", "--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=60.0"]);
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
-    let (a_log, b_log) = (dir.join("a.txt"), dir.join("b.txt"));
-    let mut a = hosts.spawn(1, &a_log, &cdp, &[args(&["join", "--actors", "1"], "a"), longer.clone()].concat()).unwrap();
-    let mut b = hosts.spawn(2, &b_log, &cdp, &[args(&["join", "--actors", "2"], "b"), longer].concat()).unwrap();
+    // Host i (1..=4) runs actor i.
+    let mut spokes: Vec<(Child, PathBuf)> = (1..=4)
+        .map(|i| {
+            let log = dir.join(format!("spoke{i}.txt"));
+            let child = hosts.spawn(i, &log, &cdp, &[args(&["join", "--actors", &i.to_string()], &format!("spoke{i}")), longer.clone()].concat()).unwrap();
+            (child, log)
+        })
+        .collect();
 
-    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 3/3") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
+    wait_for_line(&hub_log, Duration::from_secs(180), |l| l.contains("actors 5/5") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
     let cut = unix_now();
     ip(&["-n", &hosts.names[1], "link", "set", "s0", "down"]).unwrap();
     std::thread::sleep(Duration::from_secs(12));
@@ -384,8 +389,8 @@ fn cutting_one_host_off_leaves_the_other_untouched() {
     let healed = unix_now();
 
     assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete:\n{}", tail(&hub_log, 30));
-    for (child, log, what) in [(&mut a, &a_log, "the host cut off"), (&mut b, &b_log, "the other host")] {
-        assert!(wait(child, Duration::from_secs(60), what, log).unwrap(), "{what} failed:\n{}", tail(log, 30));
+    for (i, (child, log)) in spokes.iter_mut().enumerate() {
+        assert!(wait(child, Duration::from_secs(60), &format!("host {}", i + 1), log).unwrap(), "host {} failed:\n{}", i + 1, tail(log, 30));
     }
     let report = cdp_tests::run_python_json("python/read_run_log.py", &serde_json::json!({"path": dir.join("hub/run.mcap"), "seeking": true})).unwrap();
     // Each actor's statuses while the link was down (past the first 3 s, by
@@ -399,32 +404,39 @@ fn cutting_one_host_off_leaves_the_other_untouched() {
             .map(|r| (r[1].as_u64().unwrap(), r[2].as_u64().unwrap()))
             .collect()
     };
-    let (other, local) = (during("2"), during("0"));
-    assert!(other.len() >= 5, "too few statuses of the other host's actor during the cut: {other:?}");
-    let (first, last) = (other[0], other[other.len() - 1]);
-    assert!(last.0 > first.0, "the other host's actor stood still while the first was cut off: {other:?}");
+    let local = during("0");
     let (lf, ll) = (local[0].1, local[local.len() - 1].1);
     assert!(ll >= lf + 3, "the learner published too few policies during the cut to tell: hub actor {local:?}");
-    assert!(last.1 >= first.1 + 3, "the other host's actor got no newer policy while the first was cut off (the hub's ran {lf} -> {ll}): {other:?}");
+    for actor in ["2", "3", "4"] {
+        let other = during(actor);
+        assert!(other.len() >= 5, "too few statuses of actor {actor} (another host) during the cut: {other:?}");
+        let (first, last) = (other[0], other[other.len() - 1]);
+        assert!(last.0 > first.0, "actor {actor} stood still while host 1 was cut off: {other:?}");
+        assert!(last.1 >= first.1 + 3, "actor {actor} got no newer policy while host 1 was cut off (the hub's ran {lf} -> {ll}): {other:?}");
+    }
     assert!(during("1").is_empty(), "statuses of the host cut off arrived during the cut: the link was not down");
-    // The cut host came back as it was, and both hosts' actors reached the learner after it.
+    // The cut host came back as it was, and every host's actor reached the learner after it.
     let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
     let seen: Vec<(u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|x| (x[0].as_u64().unwrap(), x[1].as_u64().unwrap())).collect();
     assert!(seen.iter().all(|&(_, inc)| inc == 0), "an actor ran as a second incarnation: {rt}");
     let after = |actor: &str| report["actor_statuses"][actor].as_array().unwrap().iter().filter(|r| r[0].as_f64().is_some_and(|t| t > healed)).count();
-    assert!(after("1") > 0 && after("2") > 0, "an actor was not heard after the link came back");
+    assert!(["1", "2", "3", "4"].iter().all(|a| after(a) > 0), "an actor was not heard after the link came back");
     let host = |id: u64| rt["hosts"].as_array().and_then(|h| h.iter().find(|h| h["actors"] == serde_json::json!([id]))).cloned().unwrap_or_else(|| panic!("no host line of actor {id}: {rt}"));
     // The host cut off blocked its actor (its bridge holds the transitions
-    // across its redial, and a lane carries at most queue_batches beyond the
+    // across its redial, and a lane carries at most half a queue beyond the
     // hub) instead of losing what it made: a few queues' worth at most.
     assert!(host(1)["batches_lost"].as_u64().unwrap() <= 32, "the host cut off lost more than four queues of batches: {}", host(1));
-    // The other host's actor ran near the learner's policy, like a local one
+    // The other hosts' actors ran near the learner's policy, like a local one
     // (without the lane's credit: 130 versions behind, against 1). Measured
-    // 2.5-2.7 against 1.0 on a 2-core machine where the three "hosts" and
-    // their five extra process hops share the cores; the bound leaves room.
-    let (lag_local, lag_remote) = (host(0)["policy_lag_mean"].as_f64().unwrap(), host(2)["policy_lag_mean"].as_f64().unwrap());
-    assert!(lag_remote <= 4.0 * lag_local.max(1.0), "the other host's actor ran {lag_remote:.1} policy versions behind the learner, the hub's own {lag_local:.1}: {rt}");
-    eprintln!("one cut: the other host's actor {first:?} -> {last:?} (steps, policy) during the cut; per host: {}", rt["hosts"]);
+    // 2.5-2.7 against 1.0 with two hosts on a 2-core machine where the hosts
+    // and their extra process hops share the cores; the bound leaves room.
+    let lag_local = host(0)["policy_lag_mean"].as_f64().unwrap();
+    for id in 2..=4 {
+        let (h, lag) = (host(id), host(id)["policy_lag_mean"].as_f64().unwrap());
+        assert!(lag <= 4.0 * lag_local.max(1.0), "host {id}'s actor ran {lag:.1} policy versions behind the learner, the hub's own {lag_local:.1}: {h}");
+        assert_eq!(h["batches_lost"], 0, "host {id} lost batches while another was cut off: {h}");
+    }
+    eprintln!("one cut of four: per host {}", rt["hosts"]);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }
