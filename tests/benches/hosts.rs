@@ -11,7 +11,10 @@
 //!    -> subscriber;
 //! 2. env steps/s that 2 actor processes deliver (Nav2D, HalfCheetah; a
 //!    published 2 x 300 policy): `cdp-actor run` here against `cdp join` on
-//!    the other "host".
+//!    the other "host";
+//! 3. scaling: 1, 2, 4 and 8 Nav2D actors, each on a "host" of its own (a
+//!    `cdp join --actors i` in memory of its own), against as many here, with
+//!    the hub bridge's CPU per batch.
 //!
 //! `cargo bench --profile release --workspace --bench hosts [-- --quick]`.
 //! Needs root (mount namespaces) and the workspace binaries. Figures only.
@@ -200,9 +203,20 @@ fn main() -> Result<()> {
         let _ = std::fs::remove_file(config);
     }
     for env in ["nav2d", "half_cheetah"] {
-        let (here, _) = actors_steps_per_s(env, 2, 1, secs, None, None)?;
-        let (remote, _) = actors_steps_per_s(env, 2, 1, secs, None, Some(&across))?;
+        let here = actors_steps_per_s(env, 2, 1, secs, None, None)?.steps_per_s;
+        let remote = actors_steps_per_s(env, 2, 1, secs, None, Some((&across, 1)))?.steps_per_s;
         println!("{env}, 2 actors: on this host {here:.0} env steps/s, on another host through the bridge {remote:.0} ({:.2}x)", remote / here);
+    }
+    // 3. Scaling: n actors on n other hosts (one `cdp join` each) against n here.
+    for n in [1, 2, 4, 8] {
+        let here = actors_steps_per_s("nav2d", n, 1, secs, None, None)?.steps_per_s;
+        let spread = actors_steps_per_s("nav2d", n, 1, secs, None, Some((&across, n)))?;
+        println!(
+            "nav2d, {n} actor host(s) of one actor each: {:.0} env steps/s at the learner, {n} actors here {here:.0} ({:.2}x); the hub's bridge {:.0} us of CPU per batch",
+            spread.steps_per_s,
+            spread.steps_per_s / here,
+            spread.hub_cpu_us_per_batch.unwrap_or(f64::NAN)
+        );
     }
     Ok(())
 }

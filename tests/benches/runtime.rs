@@ -207,7 +207,7 @@ fn main() -> Result<()> {
         let base = single_process_steps_per_s(env, 1, secs)?;
         let mut line = format!("{env}: single-process loop (1 env, policy forward) {base:.0} steps/s");
         for actors in [1, 2, 4] {
-            let (rate, _) = actors_steps_per_s(env, actors, 1, secs, None, None)?;
+            let rate = actors_steps_per_s(env, actors, 1, secs, None, None)?.steps_per_s;
             line += &format!(" | {actors} actor(s) {rate:.0} steps/s ({:.2}x)", rate / base);
         }
         println!("{line}");
@@ -219,8 +219,9 @@ fn main() -> Result<()> {
         let spec = EnvConfig::by_name(env)?.spec()?;
         let bytes_per_step = 4.0 * (4 + 2 * spec.obs_dim + spec.act_dim + spec.state_dim + 1) as f64;
         for actors in [1, 2, 4] {
-            let (plain, _) = actors_steps_per_s(env, actors, 1, secs, None, None)?;
-            let (with, rec) = actors_steps_per_s(env, actors, 1, secs, Some(&log), None)?;
+            let plain = actors_steps_per_s(env, actors, 1, secs, None, None)?.steps_per_s;
+            let d = actors_steps_per_s(env, actors, 1, secs, Some(&log), None)?;
+            let (with, rec) = (d.steps_per_s, d.recorded);
             println!(
                 "recorder, {env}, {actors} actor(s): transitions {with:.0} steps/s = {:.1} MB/s with it, {plain:.0} without ({:.2}x); it wrote {:.0} messages/s, {:.1} MB/s ({:.2}x the transition stream), batches missed {}",
                 with * bytes_per_step / 1e6,
@@ -236,7 +237,7 @@ fn main() -> Result<()> {
 
     let alone = sac_updates_per_s(secs);
     // Two HalfCheetah actors stepping as fast as they can while the updates run.
-    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0, None, None).map(|r| r.0));
+    let handle = std::thread::spawn(move || actors_steps_per_s("half_cheetah", 2, 1, secs + 3.0, None, None).map(|r| r.steps_per_s));
     std::thread::sleep(Duration::from_secs(2));
     let with_actors = sac_updates_per_s(secs);
     let actor_rate = handle.join().expect("actor thread")?;

@@ -69,8 +69,32 @@ pub struct Recorded {
 /// processes over `secs`, with a recorder writing every stream to `record`
 /// if given; `across`: the actors run on "another host" (`cdp join` in
 /// memory of its own, over a bridge on loopback).
-pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, record: Option<&Path>, across: Option<&Across>) -> Result<(f64, Recorded)> {
+/// What actor processes delivered to a reader here.
+pub struct Delivery {
+    pub steps_per_s: f64,
+    pub recorded: Recorded,
+    /// Across hosts: the hub bridge's CPU time (user + system) per batch it carried, in us.
+    pub hub_cpu_us_per_batch: Option<f64>,
+}
+
+/// CPU seconds (user + system) process `pid` has used so far.
+fn cpu_seconds(pid: u32) -> Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).with_context(|| format!("reading /proc/{pid}/stat"))?;
+    // Fields after the command's closing parenthesis: state is the 3rd field, utime the 14th, stime the 15th.
+    let rest = stat.rsplit_once(')').context("a /proc stat line")?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f[11].parse::<f64>()? + f[12].parse::<f64>()?;
+    // SAFETY: sysconf reads a constant of the system.
+    Ok(ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64)
+}
+
+/// Env steps/s that `actors` actor processes deliver here: on this host, or
+/// with `across = (hub, hosts)` on `hosts` other hosts (1: one `cdp join`
+/// runs them all; `actors`: one host, one `cdp join --actors i`, per actor).
+pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, record: Option<&Path>, across: Option<(&Across, usize)>) -> Result<Delivery> {
     let dir = std::env::temp_dir();
+    let (across, hosts) = (across.map(|a| a.0), across.map_or(0, |a| a.1));
+    anyhow::ensure!(across.is_none() || hosts == 1 || hosts == actors, "the actors go on one other host or one host each, not on {hosts}");
     let config = actor_config(&dir, env, actors, envs, 10, across)?;
     let run = format!("bench-{env}-{actors}-{}", std::process::id());
     // The hub's bridge first, so that it takes the policy and control sent next.
@@ -127,9 +151,18 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
                 .collect::<Result<_>>()?
         }
         Some(_) => {
-            let out = dir.join(format!("bench-join-{run}"));
-            let args = ["join".to_string(), "--config".into(), config.display().to_string(), "--run-id".into(), run.clone(), "--out".into(), out.display().to_string()];
-            vec![cdp_tests::private_memory(&[], &cdp_tests::bin("cdp")?, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().context("starting cdp join")?]
+            let join = |ids: Option<usize>, out: PathBuf| -> Result<Child> {
+                let mut args = vec!["join".to_string(), "--config".into(), config.display().to_string(), "--run-id".into(), run.clone(), "--out".into(), out.display().to_string()];
+                if let Some(i) = ids {
+                    args.extend(["--actors".into(), i.to_string()]);
+                }
+                cdp_tests::private_memory(&[], &cdp_tests::bin("cdp")?, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().context("starting cdp join")
+            };
+            if hosts == 1 {
+                vec![join(None, dir.join(format!("bench-join-{run}")))?]
+            } else {
+                (0..actors).map(|i| join(Some(i), dir.join(format!("bench-join-{run}")).join(i.to_string()))).collect::<Result<_>>()?
+            }
         }
     };
     // Warm up until every actor acts with the policy, then count.
@@ -152,6 +185,8 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
         std::thread::sleep(Duration::from_micros(200));
     }
     while status.next()?.is_some() {}
+    let hub_pid = _hub.as_ref().map(|h| h.0.id());
+    let hub_cpu0 = hub_pid.map(cpu_seconds).transpose()?;
     let t0 = Instant::now();
     let mut steps = 0;
     let mut periods = Vec::new();
@@ -165,6 +200,11 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
         std::thread::sleep(Duration::from_micros(200));
     }
     let rate = steps as f64 / t0.elapsed().as_secs_f64();
+    let batches = steps as f64 / (envs * 10) as f64;
+    let hub_cpu_us_per_batch = match (hub_pid, hub_cpu0) {
+        (Some(pid), Some(c0)) => Some((cpu_seconds(pid)? - c0) * 1e6 / batches.max(1.0)),
+        _ => None,
+    };
     // From the recorder's running totals between its first and last status in the window.
     let recorded = match (periods.first(), periods.last()) {
         (Some((t0, a)), Some((t1, b))) if t1 > t0 => {
@@ -197,7 +237,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let _ = std::fs::remove_file(config);
     // What `cdp join` wrote for the "other host" (its logs, its config copy).
     let _ = std::fs::remove_dir_all(dir.join(format!("bench-join-{run}")));
-    Ok((rate, recorded))
+    Ok(Delivery { steps_per_s: rate, recorded, hub_cpu_us_per_batch })
 }
 
 /// A hub on loopback for benchmarks across "hosts": the port, the password
