@@ -343,6 +343,8 @@ fn a_partition_heals_and_strangers_are_refused() {
     // The host got its actor back at once, as it was: no second incarnation, no wait for the grace.
     assert!(!bridge.contains("Wait(") && !bridge.contains("Granted(1)"), "the healed host was not given its actor back as it was:\n{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{other_run}\"")), "{bridge}");
+    // The wrong password is named at warn (Zenoh itself says it at debug only).
+    assert!(bridge.contains("WARN") && bridge.contains("its user or password does not match"), "the wrong password was not reported:\n{bridge}");
     assert!(bridge.contains(&format!("refused a spoke of run \"{run_id}\" protocol v0")), "{bridge}");
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
@@ -602,6 +604,8 @@ fn a_dead_host_s_actor_is_taken_over_and_the_run_completes() {
     let mut stranger = hosts.spawn(1, &stranger_log, &cdp, &[args(&["join"], &stranger_config, "stranger"), longer].concat()).unwrap();
     assert!(!wait(&mut stranger, Duration::from_secs(60), "the host of another authority", &stranger_log).unwrap(), "a host of another authority joined:\n{}", tail(&stranger_log, 20));
     assert!(std::fs::read_to_string(&stranger_log).unwrap().contains("no hub of this run"), "{}", tail(&stranger_log, 20));
+    let hub_bridge = std::fs::read_to_string(dir.join("hub/logs/bridge.log")).unwrap_or_default();
+    assert!(hub_bridge.contains("refused at the TLS handshake") && !hub_bridge.contains("open file limit"), "the foreign certificate was not reported as such:\n{hub_bridge}");
 
     wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
     // The actors' host dies: every process in it, at once.

@@ -38,14 +38,56 @@ static CAPTURED: Mutex<Captured> = Mutex::new(Captured { lines: VecDeque::new(),
 /// is disabled: cannot de-duplicate data traversing region gateways") comes
 /// at every session start of ours: gossip is off by design (every host
 /// dials the hub and no other), and a run has no region gateways.
-pub const DEFAULT_FILTER: &str = "info,zenoh::net::routing::dispatcher::tables=error,zenoh::net::routing::hat::peer=error";
+///
+/// Zenoh's TLS listener warns of every refused handshake with a hint about
+/// the open file limit, which misleads; [`Logins`] says it instead.
+pub const DEFAULT_FILTER: &str = "info,zenoh::net::routing::dispatcher::tables=error,zenoh::net::routing::hat::peer=error,zenoh_link_tls::unicast=error";
 
 /// Install the global subscriber. Call once, first thing in `main`.
 pub fn init() {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(DEFAULT_FILTER));
     let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(true).with_filter(filter);
     // A second call (tests that start several mains) keeps the first subscriber.
-    let _ = tracing_subscriber::registry().with(fmt).with(Capture).try_init();
+    let _ = tracing_subscriber::registry().with(fmt).with(Capture).with(Logins).try_init();
+}
+
+/// A host that fails to prove itself to this one's Zenoh session is named
+/// at warn: Zenoh logs a wrong user or password at debug only (from its
+/// handshake), and a refused TLS handshake with a hint about the open file
+/// limit. Neither says from which address (zenoh 1.10 does not pass it).
+struct Logins;
+
+impl Logins {
+    /// What to say of a Zenoh event, if it is a refused login.
+    fn refusal(target: &str, level: Level, message: &str) -> Option<String> {
+        if target.starts_with("zenoh_transport::unicast::establishment") && (message.contains("Invalid user") || message.contains("Invalid password")) {
+            return Some(format!(
+                "a host was refused: its user or password does not match network.user and network.password_file here (Zenoh names no address) ({})",
+                message.trim()
+            ));
+        }
+        if target.starts_with("zenoh_link_tls") && level == Level::WARN {
+            let what = message.split(". Hint: increase the system open file limit").next().unwrap_or(message).trim();
+            return Some(format!(
+                "a host was refused at the TLS handshake (Zenoh names no address): {what}; most often its certificate is not one of this run's authority (cdp certs --dir of another run) or has expired"
+            ));
+        }
+        None
+    }
+}
+
+impl<S: Subscriber> Layer<S> for Logins {
+    fn on_event(&self, event: &tracing::Event<'_>, _ctx: Context<'_, S>) {
+        let meta = event.metadata();
+        if !meta.target().starts_with("zenoh") {
+            return;
+        }
+        let mut text = Text::default();
+        event.record(&mut text);
+        if let Some(said) = Self::refusal(meta.target(), *meta.level(), &text.0) {
+            tracing::warn!(target: "cdp::login", "{said}");
+        }
+    }
 }
 
 /// The warnings and errors logged since the last call; `dropped_before` of
@@ -130,6 +172,16 @@ pub fn run_main(body: impl FnOnce() -> anyhow::Result<()>) -> std::process::Exit
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn refused_logins_are_named_and_the_open_file_hint_dropped() {
+        let said = Logins::refusal("zenoh_transport::unicast::establishment::accept", Level::DEBUG, "Usrpwd extension - Recv OpenSyn. Invalid password.").unwrap();
+        assert!(said.contains("user or password does not match") && said.contains("Invalid password"), "{said}");
+        let said = Logins::refusal("zenoh_link_tls::unicast", Level::WARN, "received fatal alert: UnknownCA. Hint: increase the system open file limit.").unwrap();
+        assert!(said.contains("TLS handshake") && said.contains("UnknownCA") && !said.contains("open file limit"), "{said}");
+        assert_eq!(Logins::refusal("zenoh_transport::unicast::establishment::accept", Level::DEBUG, "Received a close message"), None);
+        assert_eq!(Logins::refusal("zenoh_link_tls::unicast", Level::DEBUG, "Can not accept TLS connection"), None);
+    }
 
     #[test]
     fn warnings_are_captured_with_their_fields_and_info_is_not() {
