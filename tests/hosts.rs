@@ -350,6 +350,34 @@ fn a_partition_heals_and_strangers_are_refused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// One test's run across hosts, proven by a password: its scratch folder,
+/// configuration and run id.
+struct TestRun {
+    dir: PathBuf,
+    config: PathBuf,
+    run_id: String,
+}
+
+impl TestRun {
+    /// The smoke config with `remote` in its [network] table and a password file.
+    fn with_password(tag: &str, remote: &str) -> Self {
+        let dir = scratch(tag);
+        let password = dir.join("password");
+        std::fs::write(&password, "correct horse\n").unwrap();
+        let config = networked_config(&dir, "config.toml", remote, Auth::Password(&password)).unwrap();
+        Self { run_id: format!("{tag}-{}", std::process::id()), dir, config }
+    }
+
+    /// `cmd` for this run, writing into `out` of the scratch folder.
+    fn args(&self, cmd: &[&str], out: &str) -> Vec<String> {
+        [strings(cmd), strings(&["--config", &self.config.display().to_string(), "--run-id", &self.run_id, "--out", &self.dir.join(out).display().to_string()])].concat()
+    }
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
 /// Seconds since the Unix epoch: the run log's clock (`log_time`).
 fn unix_now() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_secs_f64()
@@ -362,14 +390,9 @@ fn unix_now() -> f64 {
 /// gets its actor back as it was, and the run completes with all four.
 #[test]
 fn four_actor_hosts_and_cutting_one_off_leaves_the_others_untouched() {
-    let dir = scratch("onecut");
+    let run = TestRun::with_password("onecut", "remote_actors = [1, 2, 3, 4]\nblock_timeout = 60.0");
     let hosts = Hosts::new("c", &["a", "b", "c", "d"]).unwrap();
-    let password = dir.join("password");
-    std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [1, 2, 3, 4]\nblock_timeout = 60.0", Auth::Password(&password)).unwrap();
-    let run_id = format!("onecut-{}", std::process::id());
-    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    let (dir, s, args) = (&run.dir, strings, |cmd: &[&str], out: &str| run.args(cmd, out));
     let longer = s(&["--set", "runtime.actors=5", "--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=60.0"]);
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
@@ -440,7 +463,7 @@ fn four_actor_hosts_and_cutting_one_off_leaves_the_others_untouched() {
     }
     eprintln!("one cut of four: per host {}", rt["hosts"]);
     drop(hosts);
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// The pid of the process in `ns` whose command line holds `what` (and is not a shell).
@@ -459,14 +482,9 @@ fn pid_in(ns: &str, what: &str) -> Option<i32> {
 /// learner goes on, the run completes with nothing lost and no redial.
 #[test]
 fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
-    let dir = scratch("hoststall");
+    let run = TestRun::with_password("hoststall", "remote_actors = [1]\nblock_timeout = 30.0");
     let hosts = Hosts::new("s", &["act"]).unwrap();
-    let password = dir.join("password");
-    std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [1]\nblock_timeout = 30.0", Auth::Password(&password)).unwrap();
-    let run_id = format!("hoststall-{}", std::process::id());
-    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    let (dir, s, args) = (&run.dir, strings, |cmd: &[&str], out: &str| run.args(cmd, out));
     let longer = s(&["--set", "schedule.explore_steps=30000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"]);
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
@@ -489,7 +507,7 @@ fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
     assert_eq!(bridge.matches("a host joined the run").count(), 1, "the spoke left and joined again during the stop:\n{}", tail(&dir.join("hub/logs/bridge.log"), 20));
     eprintln!("learner stopped 60 s across hosts: per host {}", rt["hosts"]);
     drop(hosts);
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// The labels of a progress line: (used, pending).
@@ -507,14 +525,9 @@ fn labels(line: &str) -> Option<(u64, u64)> {
 /// incarnation and reaches the restarted learner, and the run completes.
 #[test]
 fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
-    let dir = scratch("hostlabel");
+    let run = TestRun::with_password("hostlabel", "remote_actors = [1]\nremote_labeler = true");
     let hosts = Hosts::new("l", &["act", "lab"]).unwrap();
-    let password = dir.join("password");
-    std::fs::write(&password, "correct horse\n").unwrap();
-    let config = networked_config(&dir, "config.toml", "remote_actors = [1]\nremote_labeler = true", Auth::Password(&password)).unwrap();
-    let run_id = format!("hostlabel-{}", std::process::id());
-    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-    let args = |cmd: &[&str], out: &str| [s(cmd), s(&["--config", &config.display().to_string(), "--run-id", &run_id, "--out", &dir.join(out).display().to_string()])].concat();
+    let (dir, s, args) = (&run.dir, strings, |cmd: &[&str], out: &str| run.args(cmd, out));
     // Four rounds of 16 queries, 10 000 steps apart; a checkpoint every 5 000 steps.
     let longer = s(&[
         "--set", "schedule.explore_steps=80000", "--set", "schedule.skill_steps=3000", "--set", "schedule.reward_every=10000",
@@ -562,7 +575,7 @@ fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
     assert!(seen.iter().all(|&(_, inc, _)| inc == 0), "an actor ran as a second incarnation: {rt}");
     eprintln!("labeler cut 20 s, learner killed: labels {} (labeler answered {}, resent {}), per host {}", rt["labels_used"], last["answered"], last["answers_resent"], rt["hosts"]);
     drop(hosts);
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// A host that dies mid-run: its actor's owner token is gone for
