@@ -569,6 +569,9 @@ fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
     let report = cdp_tests::run_python_json("python/read_run_log.py", &serde_json::json!({"paths": segments, "seeking": false})).unwrap();
     let last = &report["json"]["/status/labeler"]["last"];
     assert_eq!(last["answered"], 64, "the labeler answered otherwise than the learner counted: {last}");
+    // The labeler said hello again once its host was back (the hub repeats control to a host that joins).
+    let learner_log = std::fs::read_to_string(dir.join("hub/logs/learner.log")).unwrap();
+    assert!(learner_log.matches("a labeler said hello").count() >= 2, "the labeler did not say hello again after its link came back:\n{learner_log}");
     // The remote actor ran as one incarnation throughout and reached the restarted learner.
     let seen: Vec<(u64, u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
     assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 0 && n > 0), "the restarted learner took nothing of the remote actor: {rt}");

@@ -127,7 +127,7 @@ fn a_stalled_then_killed_labeler_leaves_queries_pending_and_its_successor_answer
     // The queries sent during the stall died with the stopped labeler's queue:
     // only the successor's Hello (and the learner sending them again) can have answered them.
     let log = std::fs::read_to_string(out.join("logs/learner.log")).unwrap();
-    assert!(log.contains("a labeler started; sending the pending queries again"), "{log}");
+    assert!(log.contains("a labeler said hello (it started, or its host joined again); sending the pending queries again"), "{log}");
 }
 
 /// A learner stopped with SIGSTOP shows as stalled on the progress line (not

@@ -3,7 +3,11 @@
 //!
 //! ```text
 //! start:  Hello  (the learner sends its pending queries again)
-//! loop:   queries -> offer each unseen one to the answerer; one answered
+//! loop:   control -> the stop ends it; any other (the hub repeats control
+//!                    to a host that joins again after its link was down,
+//!                    and it comes at each phase): Hello again, so that a
+//!                    labeler whose host reconnected re-announces itself
+//!         queries -> offer each unseen one to the answerer; one answered
 //!                    already (a restarted learner lost the answer): send it again
 //!         events  -> expired queries leave the answerer; reward rounds
 //!         answers -> to the learner at once
@@ -93,7 +97,8 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     let events_in = ipc.subscribe::<Event>(&node, &qos)?;
     let kind = answerer.kind();
     let mut status = LabelerStatus { kind: kind.clone(), url: answerer.url().unwrap_or_default(), pid: std::process::id(), ..Default::default() };
-    labels.send(&LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) })?;
+    let hello = LabelerMsg::Hello { labeler: format!("{kind} (pid {})", status.pid) };
+    labels.send(&hello)?;
     tracing::info!(%kind, "labeler ready");
     let mut seen: HashSet<u64> = HashSet::new();
     let mut given: HashMap<u64, Answer> = HashMap::new();
@@ -113,6 +118,7 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
                 report.warnings()?;
                 return Ok(status);
             }
+            labels.send(&hello).context("saying hello again")?;
         }
         let mut idle = true;
         while let Some(q) = queries.next()? {

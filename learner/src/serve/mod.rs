@@ -163,7 +163,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         while let Some(m) = ports.labels.next()? {
             match m {
                 Ok(LabelerMsg::Hello { labeler }) => {
-                    tracing::info!(%labeler, pending = learner.pending_queries(), "a labeler started; sending the pending queries again");
+                    tracing::info!(%labeler, pending = learner.pending_queries(), "a labeler said hello (it started, or its host joined again); sending the pending queries again");
                     learner.resend_pending();
                 }
                 Ok(LabelerMsg::Answer { query, answer }) => match learner.answer(query, answer) {
