@@ -510,6 +510,52 @@ fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
+/// A bad link for the whole run: the actors' host reaches the hub only
+/// through a proxy of the test's own in the hub's namespace
+/// (`python/bad_link.py`: 40 ms +- 10 ms each way, 2 MB/s, a 3 s stall every
+/// 15 s, and one reset of the connection 20 s in). The host redials after
+/// the reset, keeps its actor as the same incarnation, is never given up on,
+/// and the run completes with every batch either taken or counted lost.
+#[test]
+fn a_bad_link_for_the_whole_run_heals_by_itself() {
+    let run = TestRun::with_password("badlink", "remote_actors = [1]\nblock_timeout = 30.0");
+    // The others dial the proxy (port 7448); the hub listens behind it.
+    let text = std::fs::read_to_string(&run.config).unwrap().replace("hub = \"tcp/10.201.0.1:7447\"", "hub = \"tcp/10.201.0.1:7448\"\nlisten = \"tcp/10.201.0.1:7447\"");
+    std::fs::write(&run.config, text).unwrap();
+    let hosts = Hosts::new("b", &["act"]).unwrap();
+    let dir = &run.dir;
+    let proxy_log = dir.join("proxy.txt");
+    let python = cdp_tests::python().unwrap();
+    let proxy_args = strings(&[&cdp_tests::tests_file("python/bad_link.py").display().to_string(), "10.201.0.1:7448", "10.201.0.1:7447", "40", "10", "2000000", "15", "3", "20"]);
+    let mut proxy = hosts.spawn(0, &proxy_log, &python, &proxy_args).unwrap();
+    wait_for_line(&proxy_log, Duration::from_secs(20), |l| l.contains("listening")).unwrap();
+    let longer = strings(&["--set", "schedule.explore_steps=100000", "--set", "schedule.skill_steps=3000", "--set", "network.host_timeout=30.0"]);
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[run.args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let act_log = dir.join("actors.txt");
+    let mut actors = hosts.spawn(1, &act_log, &cdp, &[run.args(&["join"], "act"), longer].concat()).unwrap();
+
+    assert!(wait(&mut hub, Duration::from_secs(400), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete over the bad link:\n{}", tail(&hub_log, 30));
+    assert!(wait(&mut actors, Duration::from_secs(90), "the actors' host", &act_log).unwrap(), "the actors' host gave up or failed:\n{}", tail(&act_log, 30));
+    let _ = proxy.kill();
+    let _ = proxy.wait();
+    let proxy_text = std::fs::read_to_string(&proxy_log).unwrap();
+    assert!(proxy_text.contains("reset") && proxy_text.contains("stall") && proxy_text.matches("connection").count() >= 2, "the link was not as bad as meant:\n{proxy_text}");
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    let seen: Vec<(u64, u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
+    assert!(seen.iter().all(|&(_, inc, _)| inc == 0), "an actor ran as a second incarnation: {rt}");
+    let spoke = rt["hosts"].as_array().and_then(|h| h.iter().find(|h| h["actors"] == serde_json::json!([1]))).cloned().unwrap_or_else(|| panic!("no host line of actor 1: {rt}"));
+    assert!(spoke["redials"].as_u64() >= Some(1), "the reset was not redialled: {spoke}");
+    // Every batch the actor made was taken or counted lost (a few sent as the run ended may be neither).
+    let (sent, taken, lost) = (spoke["batches_sent"].as_u64().unwrap(), spoke["batches_taken"].as_u64().unwrap(), spoke["batches_lost"].as_u64().unwrap());
+    assert!(taken > 0 && taken + lost <= sent + 16 && taken + lost + 64 >= sent, "actor 1 sent {sent}, the learner took {taken} and counted {lost} lost: {spoke}");
+    assert!(!std::fs::read_to_string(dir.join("act/logs/bridge.log")).unwrap_or_default().contains("giving up"), "the actors' host gave up on the hub");
+    eprintln!("bad link: {spoke}");
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// The labels of a progress line: (used, pending).
 fn labels(line: &str) -> Option<(u64, u64)> {
     let rest = line.split("| labels ").nth(1)?;
