@@ -242,7 +242,7 @@ fn a_run_spans_three_hosts_and_nothing_crosses_without_the_bridge() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A 12 s partition of the actors' link mid-run heals without a restart and
+/// A 40 s partition of the actors' link mid-run heals without a restart and
 /// the run completes; a second one across the run's end heals too, and the
 /// spoke, which missed the stop, hears it then and finishes with success; a
 /// host with the wrong password, and one of another run, are refused, each
@@ -271,7 +271,7 @@ fn a_partition_heals_and_strangers_are_refused() {
     // the second cut lasts from the evaluation until the hub waits for the spoke.
     // The skill-learning phase lasts some seconds (at 3 700 steps/s, 3000 steps
     // were seen to pass between two progress lines, and the second cut waits for one).
-    let longer = ["--set", "schedule.explore_steps=60000", "--set", "schedule.skill_steps=15000", "--set", "network.host_timeout=60.0"];
+    let longer = ["--set", "schedule.explore_steps=200000", "--set", "schedule.skill_steps=15000", "--set", "network.host_timeout=60.0"];
     let cdp = bin("cdp").unwrap();
     let hub_log = dir.join("hub.txt");
     let mut hub = hosts.spawn(0, &hub_log, &cdp, &[args(&["run", "--progress-every", "1"], &config, &run_id, "hub"), s(&longer)].concat()).unwrap();
@@ -289,10 +289,11 @@ fn a_partition_heals_and_strangers_are_refused() {
     let old_args = s(&["bridge", "--side", "spoke", "--protocol", "0", "--host", "old-peer", "--config", &config.display().to_string(), "--run-id", &run_id]);
     let mut old = hosts.spawn(2, &old_log, &cdp, &old_args).unwrap();
 
-    // Once the remote actor reports, cut its link for 12 s (past Zenoh's 10 s lease: the hub sees it leave).
+    // Once the remote actor reports, cut its link for 40 s (past Zenoh's 10 s lease: the hub sees it
+    // leave; within host_timeout, 60 s: the spoke redials and keeps its actor).
     wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
     ip(&["-n", &hosts.names[1], "link", "set", "s0", "down"]).unwrap();
-    std::thread::sleep(Duration::from_secs(12));
+    std::thread::sleep(Duration::from_secs(40));
     ip(&["-n", &hosts.names[1], "link", "set", "s0", "up"]).unwrap();
 
     // Cut again from the skill-learning phase on, across the run's end (the hub's own
