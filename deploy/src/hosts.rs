@@ -14,7 +14,7 @@
 
 use std::collections::BTreeMap;
 
-use cdp_shared::wire::{ActorStatus, BridgeStatus, LearnerStatus};
+use cdp_shared::wire::{ActorIntake, ActorStatus, BridgeStatus};
 use serde::Serialize;
 
 /// The learner's host in the table when the run has no bridge.
@@ -71,8 +71,9 @@ impl HostBook {
         granted.or_else(|| self.hub.clone()).unwrap_or_else(|| THIS_HOST.to_string())
     }
 
-    /// Every host's line, from the learner's last status; the learner's host first.
-    pub fn summary(&self, learner: &LearnerStatus) -> Vec<HostSummary> {
+    /// Every host's line, from the learner's last intake counts (its status's
+    /// `actor_intake`); the learner's host first.
+    pub fn summary(&self, intake: &[ActorIntake]) -> Vec<HostSummary> {
         let home = self.hub.clone().unwrap_or_else(|| THIS_HOST.to_string());
         let mut by: BTreeMap<String, (HostSummary, f64)> = BTreeMap::new();
         for host in std::iter::once(&home).chain(self.spokes.keys()) {
@@ -83,7 +84,7 @@ impl HostBook {
             s.batches_sent += sent;
             s.actors.push(actor);
         }
-        for a in &learner.actor_intake {
+        for a in intake {
             let (s, lag_sum) = self.line(&mut by, &self.host_of(a.actor, a.incarnation));
             s.batches_taken += a.taken;
             s.batches_lost += a.lost;
@@ -151,8 +152,7 @@ mod tests {
         for (actor, incarnation, sent) in [(0, 0, 50), (1, 0, 10), (1, 1, 20), (1, 2, 5)] {
             book.actor(&ActorStatus { actor, incarnation, batches_sent: sent, ..Default::default() });
         }
-        let learner = LearnerStatus { actor_intake: vec![intake(0, 0, 50, 0, 1.0), intake(1, 0, 8, 2, 3.0), intake(1, 1, 20, 0, 4.0), intake(1, 2, 5, 0, 1.0)], ..Default::default() };
-        let lines = book.summary(&learner);
+        let lines = book.summary(&[intake(0, 0, 50, 0, 1.0), intake(1, 0, 8, 2, 3.0), intake(1, 1, 20, 0, 4.0), intake(1, 2, 5, 0, 1.0)]);
         assert_eq!(lines.len(), 2);
         let (home, a) = (&lines[0], &lines[1]);
         assert_eq!((home.host.as_str(), home.actors.clone(), home.batches_sent, home.batches_taken), ("hub-1", vec![0, 1], 55, 55));
@@ -164,7 +164,7 @@ mod tests {
     fn a_run_without_a_bridge_is_one_host() {
         let mut book = HostBook::default();
         book.actor(&ActorStatus { actor: 0, batches_sent: 4, ..Default::default() });
-        let lines = book.summary(&LearnerStatus { actor_intake: vec![intake(0, 0, 4, 0, 0.5)], ..Default::default() });
+        let lines = book.summary(&[intake(0, 0, 4, 0, 0.5)]);
         assert_eq!(lines.len(), 1);
         assert_eq!((lines[0].host.as_str(), lines[0].batches_taken), (THIS_HOST, 4));
     }

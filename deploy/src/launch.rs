@@ -435,14 +435,32 @@ pub fn run(args: RunArgs) -> Result<()> {
 fn add_hosts(path: &Path, board: &Board) -> Result<()> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading the learner's {}", path.display()))?;
     let mut runtime: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("reading the learner's {}", path.display()))?;
-    let learner: LearnerStatus = serde_json::from_value(runtime.clone()).with_context(|| format!("the learner's status in {}", path.display()))?;
-    runtime["hosts"] = serde_json::to_value(board.hosts.summary(&learner))?;
+    // Its intake counts alone: other figures may be NaN, which JSON wrote as null
+    // (an exploration return before any episode), and do not read back as f64.
+    let intake: Vec<cdp_shared::wire::ActorIntake> =
+        serde_json::from_value(runtime["actor_intake"].clone()).with_context(|| format!("the learner's actor_intake in {}", path.display()))?;
+    runtime["hosts"] = serde_json::to_value(board.hosts.summary(&intake))?;
     std::fs::write(path, serde_json::to_vec_pretty(&runtime)?).with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A runtime.json whose learner never finished an exploration episode
+    /// (its return NaN, written null) still gets its hosts.
+    #[test]
+    fn hosts_are_added_to_a_runtime_json_with_missing_figures() {
+        let path = std::env::temp_dir().join(format!("cdp-runtime-{}.json", std::process::id()));
+        let status = LearnerStatus { explore_oracle_return: f64::NAN, actor_intake: vec![cdp_shared::wire::ActorIntake { actor: 0, taken: 3, ..Default::default() }], ..Default::default() };
+        let text = serde_json::to_string(&status).unwrap();
+        assert!(text.contains("\"explore_oracle_return\":null"), "{text}");
+        std::fs::write(&path, text).unwrap();
+        add_hosts(&path, &Board::default()).unwrap();
+        let back: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(back["hosts"][0]["batches_taken"], 3, "{back}");
+        std::fs::remove_file(&path).unwrap();
+    }
 
     /// A silent process is told busy or stalled by the CPU it used; a heard one is neither.
     #[test]
