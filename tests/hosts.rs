@@ -467,13 +467,14 @@ fn four_actor_hosts_and_cutting_one_off_leaves_the_others_untouched() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-/// The pid of the process in `ns` whose command line holds `what` (and is not a shell).
-fn pid_in(ns: &str, what: &str) -> Option<i32> {
+/// The pid of the process in `ns` whose program's name ends with `program`
+/// and whose arguments include each of `with`.
+fn pid_in(ns: &str, program: &str, with: &[&str]) -> Option<i32> {
     let out = Command::new("ip").args(["netns", "pids", ns]).output().ok()?;
     String::from_utf8_lossy(&out.stdout).split_whitespace().filter_map(|p| p.parse::<i32>().ok()).find(|pid| {
         let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
         let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
-        args.first().is_some_and(|a| a.ends_with(what.as_bytes()))
+        args.first().is_some_and(|a| a.ends_with(program.as_bytes())) && with.iter().all(|w| args.iter().any(|a| *a == w.as_bytes()))
     })
 }
 
@@ -493,7 +494,7 @@ fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
     let act_log = dir.join("actors.txt");
     let mut actors = hosts.spawn(1, &act_log, &cdp, &[args(&["join"], "act"), longer].concat()).unwrap();
     wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
-    let learner = pid_in(&hosts.names[0], "cdp-learner").expect("the learner's pid");
+    let learner = pid_in(&hosts.names[0], "cdp-learner", &[]).expect("the learner's pid");
     signal(learner as u32, libc::SIGSTOP);
     std::thread::sleep(Duration::from_secs(60));
     signal(learner as u32, libc::SIGCONT);
@@ -598,7 +599,7 @@ fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
     let during: Vec<(u64, u64)> = std::fs::read_to_string(&hub_log).unwrap().lines().skip(before).filter_map(labels).collect();
     assert!(during.iter().any(|&(used, pending)| used < 64 && pending > 0), "no query waited during the cut: {during:?}");
     // Then the learner dies at once and is restarted from its checkpoint.
-    let learner = pid_in(&hosts.names[0], "cdp-learner").expect("the learner's pid");
+    let learner = pid_in(&hosts.names[0], "cdp-learner", &[]).expect("the learner's pid");
     signal(learner as u32, libc::SIGKILL);
 
     assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete:\n{}", tail(&hub_log, 30));
@@ -624,6 +625,49 @@ fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
     assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc == 0 && n > 0), "the restarted learner took nothing of the remote actor: {rt}");
     assert!(seen.iter().all(|&(_, inc, _)| inc == 0), "an actor ran as a second incarnation: {rt}");
     eprintln!("labeler cut 20 s, learner killed: labels {} (labeler answered {}, resent {}), per host {}", rt["labels_used"], last["answered"], last["answers_resent"], rt["hosts"]);
+    drop(hosts);
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// The hub's bridge and the actors' host die at once: the launcher restarts
+/// the bridge, whose book of owners died with it; it hears no token of
+/// actor 1's owner within network.host_timeout + 15 s, takes the id over,
+/// and the run completes with the actor run on the hub.
+#[test]
+fn a_restarted_hub_bridge_takes_over_the_actor_of_a_host_that_died_meanwhile() {
+    let run = TestRun::with_password("bridgekill", "remote_actors = [1]\nhost_timeout = 8.0");
+    let text = std::fs::read_to_string(&run.config).unwrap().replace("host_timeout = 15.0\n", "");
+    std::fs::write(&run.config, text).unwrap();
+    let hosts = Hosts::new("k", &["act"]).unwrap();
+    let dir = &run.dir;
+    let longer = strings(&["--set", "schedule.explore_steps=120000", "--set", "schedule.skill_steps=3000"]);
+    let cdp = bin("cdp").unwrap();
+    let hub_log = dir.join("hub.txt");
+    let mut hub = hosts.spawn(0, &hub_log, &cdp, &[run.args(&["run", "--progress-every", "1"], "hub"), longer.clone()].concat()).unwrap();
+    let act_log = dir.join("actors.txt");
+    let _actors = hosts.spawn(1, &act_log, &cdp, &[run.args(&["join"], "act"), longer].concat()).unwrap();
+    wait_for_line(&hub_log, Duration::from_secs(120), |l| l.contains("actors 2/2") && env_steps(l).is_some_and(|n| n >= 1000)).unwrap();
+    let bridge = pid_in(&hosts.names[0], "cdp", &["bridge", "hub"]).expect("the hub bridge's pid");
+    let out = Command::new("ip").args(["netns", "pids", &hosts.names[1]]).output().unwrap();
+    let mut doomed: Vec<i32> = String::from_utf8_lossy(&out.stdout).split_whitespace().filter_map(|p| p.parse().ok()).collect();
+    doomed.push(bridge);
+    for pid in doomed {
+        // SAFETY: kill(2) of a process inside a namespace this test made.
+        unsafe {
+            libc::kill(pid, libc::SIGKILL);
+        }
+    }
+    assert!(wait(&mut hub, Duration::from_secs(300), "the hub's cdp run", &hub_log).unwrap(), "the run did not complete:\n{}", tail(&hub_log, 30));
+    let procs = Launched::json(&dir.join("hub"), "processes.json").unwrap();
+    let named = |n: &str| procs.as_array().unwrap().iter().find(|p| p["name"] == n).cloned().unwrap_or_else(|| panic!("no {n} in {procs}"));
+    assert_eq!(named("bridge")["restarts"], 1, "{procs}");
+    assert_eq!(named("actor-1")["taken_over"], true, "the restarted bridge did not take the dead host's actor over: {procs}");
+    let rt = Launched::json(&dir.join("hub"), "runtime.json").unwrap();
+    let seen: Vec<(u64, u64, u64)> = rt["actors_seen"].as_array().unwrap().iter().map(|a| (a[0].as_u64().unwrap(), a[1].as_u64().unwrap(), a[2].as_u64().unwrap())).collect();
+    assert!(seen.iter().any(|&(a, inc, n)| a == 1 && inc >= 1 && n > 0), "no batch of the taken-over actor 1: {rt}");
+    // A new incarnation, above the dead host's (which the new book learnt from the
+    // learner's intake): its seqs are its own, none taken for a duplicate.
+    assert_eq!(rt["batches_duplicated"], 0, "the taken-over actor reused the dead host's incarnation: {rt}");
     drop(hosts);
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -1297,11 +1297,21 @@ fn bridge_session(
         if let Some(inbox) = &status_in {
             let mut book = book.lock().expect("not poisoned");
             while let Some(m) = inbox.next()? {
-                if let Ok(cdp_shared::wire::Status::Actor(a)) = m {
-                    book.seen(a.actor, a.incarnation);
-                    if remote_ids.contains(&(a.actor as usize)) && shared.ask_policy_repeat(a.policy_version, Instant::now(), &mut last_policy_ask) {
-                        tracing::info!(actor = a.actor, version = a.policy_version, "a remote actor still runs an older policy than the newest: sending the newest again");
+                match m {
+                    Ok(cdp_shared::wire::Status::Actor(a)) => {
+                        book.seen(a.actor, a.incarnation);
+                        if remote_ids.contains(&(a.actor as usize)) && shared.ask_policy_repeat(a.policy_version, Instant::now(), &mut last_policy_ask) {
+                            tracing::info!(actor = a.actor, version = a.policy_version, "a remote actor still runs an older policy than the newest: sending the newest again");
+                        }
                     }
+                    // Every incarnation whose batches the learner took: a restarted
+                    // bridge, whose book is new, learns them here before any takeover.
+                    Ok(cdp_shared::wire::Status::Learner(l)) => {
+                        for i in &l.actor_intake {
+                            book.seen(i.actor, i.incarnation);
+                        }
+                    }
+                    _ => {}
                 }
             }
         }

@@ -84,7 +84,8 @@ pub struct OwnerBook {
     grace: Duration,
     entries: BTreeMap<u32, Entry>,
     /// The newest incarnation seen of each id in any status (restarts by a
-    /// host's own `cdp join` included).
+    /// host's own `cdp join` included), an actor's own or the learner's
+    /// intake (which a restarted bridge hears before any takeover is due).
     seen: BTreeMap<u32, u32>,
     /// A book that started after its bridge's restart: the remote ids whose
     /// owner it has not heard yet, since when. Their owner may have died
