@@ -484,7 +484,7 @@ mod tests {
     #[test]
     fn cpu_time_is_read_from_proc_and_grows_while_computing() {
         let me = std::process::id();
-        let before = crate::procs::cpu_seconds_of(me).expect("this process's CPU time");
+        let before = cdp_shared::runtime::cpu_seconds_of(me).expect("this process's CPU time");
         // Compute until /proc shows 0.1 s more (a loaded machine may give this thread little of a core).
         let start = Instant::now();
         let mut x = 0u64;
@@ -493,9 +493,9 @@ mod tests {
             for _ in 0..100_000 {
                 x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
             }
-            after = crate::procs::cpu_seconds_of(me).unwrap();
+            after = cdp_shared::runtime::cpu_seconds_of(me).unwrap();
         }
         assert!(after - before >= 0.1, "30 s of a busy loop showed {} CPU seconds", after - before);
-        assert_eq!(crate::procs::cpu_seconds_of(u32::MAX), None, "no such process");
+        assert_eq!(cdp_shared::runtime::cpu_seconds_of(u32::MAX), None, "no such process");
     }
 }

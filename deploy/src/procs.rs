@@ -299,7 +299,7 @@ impl Proc {
     /// CPU seconds (user + system) the running incarnation has used;
     /// `None` when it is not running or /proc cannot tell.
     pub(crate) fn cpu_seconds(&self) -> Option<f64> {
-        cpu_seconds_of(self.child.as_ref()?.id())
+        cdp_shared::runtime::cpu_seconds_of(self.child.as_ref()?.id())
     }
 
     /// The last lines of its log, for an error message.
@@ -308,18 +308,6 @@ impl Proc {
         let all: Vec<&str> = text.lines().collect();
         all[all.len().saturating_sub(lines)..].join("\n")
     }
-}
-
-/// CPU seconds (user + system) process `pid` has used, from /proc/PID/stat.
-pub(crate) fn cpu_seconds_of(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The fields after the command name, which is in parentheses and may hold spaces.
-    let fields: Vec<&str> = stat.get(stat.rfind(')')? + 2..)?.split(' ').collect();
-    // utime and stime: fields 14 and 15 of proc_pid_stat(5), 12 and 13 after the name.
-    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
-    // SAFETY: sysconf reads a constant of the system.
-    let per_second = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    (per_second > 0).then(|| ticks / per_second as f64)
 }
 
 /// The labeler process; `human`: served on the web page at this address.

@@ -77,17 +77,6 @@ pub struct Delivery {
     pub hub_cpu_us_per_batch: Option<f64>,
 }
 
-/// CPU seconds (user + system) process `pid` has used so far.
-fn cpu_seconds(pid: u32) -> Result<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).with_context(|| format!("reading /proc/{pid}/stat"))?;
-    // Fields after the command's closing parenthesis: state is the 3rd field, utime the 14th, stime the 15th.
-    let rest = stat.rsplit_once(')').context("a /proc stat line")?.1;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = f[11].parse::<f64>()? + f[12].parse::<f64>()?;
-    // SAFETY: sysconf reads a constant of the system.
-    Ok(ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64)
-}
-
 /// Env steps/s that `actors` actor processes deliver here: on this host, or
 /// with `across = (hub, hosts)` on `hosts` other hosts (1: one `cdp join`
 /// runs them all; `actors`: one host, one `cdp join --actors i`, per actor).
@@ -186,7 +175,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     }
     while status.next()?.is_some() {}
     let hub_pid = _hub.as_ref().map(|h| h.0.id());
-    let hub_cpu0 = hub_pid.map(cpu_seconds).transpose()?;
+    let hub_cpu0 = hub_pid.and_then(cdp_shared::runtime::cpu_seconds_of);
     let t0 = Instant::now();
     let mut steps = 0;
     let mut periods = Vec::new();
@@ -202,7 +191,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let rate = steps as f64 / t0.elapsed().as_secs_f64();
     let batches = steps as f64 / (envs * 10) as f64;
     let hub_cpu_us_per_batch = match (hub_pid, hub_cpu0) {
-        (Some(pid), Some(c0)) => Some((cpu_seconds(pid)? - c0) * 1e6 / batches.max(1.0)),
+        (Some(pid), Some(c0)) => cdp_shared::runtime::cpu_seconds_of(pid).map(|c1| (c1 - c0) * 1e6 / batches.max(1.0)),
         _ => None,
     };
     // From the recorder's running totals between its first and last status in the window.
