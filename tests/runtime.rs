@@ -266,7 +266,10 @@ fn a_stream_made_by_another_protocol_version_is_refused_at_open() {
 /// and counted by its reason, each cause logged once; the run finishes.
 #[test]
 fn malformed_batches_are_refused_by_a_running_learner_which_finishes() {
-    let run = launch("refuse", SMOKE, &LONGER).unwrap();
+    // Exploring long enough for six kinds of rogue batch, up to 3 s each: on an
+    // idle machine 8000 steps were over (the learner evaluating, taking no
+    // batches) before the sixth arrived.
+    let run = launch("refuse", SMOKE, &["--set", "schedule.explore_steps=40000", "--set", "schedule.skill_steps=3000"]).unwrap();
     let mut watch = StatusWatch::new(&run.run_id).unwrap();
     watch.until(Duration::from_secs(60), |l| l.explore_steps > 500).unwrap();
     let ipc = RunIpc::new(&run.run_id).unwrap();
