@@ -21,6 +21,11 @@
 #                  (configs/half_cheetah.toml), seeds 0 1 2
 #   cheetah_long   cdp on run_back with each discriminator input (prior,
 #                  preferred_latent, state), 200k + 200k steps, seeds 0 1 2
+#   cheetah_fpsi   f_psi with the discriminator settings that serve it best in the
+#                  60k + 60k screens (each member's output contributions, one
+#                  shared scale, the top principal axis: docs/method.md) on
+#                  run_back and run, and the velocity prior on run, 200k + 200k,
+#                  seeds 0 1 2
 #   beta_nav       the beta study on Nav2D: cdp at beta 0.25 0.5 0.75 0.9, the
 #                  default goal and reward, 50k + 50k steps, seeds 0 1 2
 #   beta_cheetah   the beta study on HalfCheetah run_back (velocity prior,
@@ -72,7 +77,7 @@ for s in $seeds; do
     case $s in 0|1|2) ;; *) echo "acceptance.sh: SEEDS holds '$s'; the seeds are 0, 1 and 2" >&2; exit 2 ;; esac
 done
 case $which in
-    nav2d|exploration|half_cheetah|generalise|cheetah_tasks|cheetah_long|beta_nav|beta_cheetah|plr_nav|teachers|selection|all) ;;
+    nav2d|exploration|half_cheetah|generalise|cheetah_tasks|cheetah_long|cheetah_fpsi|beta_nav|beta_cheetah|plr_nav|teachers|selection|all) ;;
     *) echo "acceptance.sh: no suite '$which'; the suites are listed at the top of $0" >&2; exit 2 ;;
 esac
 bash deploy/setup.sh
@@ -173,6 +178,16 @@ list() {
             for input in prior preferred_latent state; do
                 echo "cheetah_long_${input}_s$seed $h $every --set seed=$seed --set env.task=run_back --set discovery.input=$input --set schedule.explore_steps=200000 --set schedule.skill_steps=200000"
             done
+        done
+    fi
+    if [ "$which" = cheetah_fpsi ] || [ "$which" = all ]; then
+        local long="$h $every --set schedule.explore_steps=200000 --set schedule.skill_steps=200000"
+        local fpsi="--set discovery.input=preferred_latent --set discovery.latent=contributions --set discriminator.scale=shared --set discriminator.project=1"
+        for seed in $seeds; do
+            for task in run_back run; do
+                echo "cheetah_fpsi_${task}_s$seed $long --set seed=$seed --set env.task=$task $fpsi"
+            done
+            echo "cheetah_prior_run_s$seed $long --set seed=$seed --set env.task=run --set discovery.input=prior"
         done
     fi
     if [ "$which" = beta_nav ] || [ "$which" = all ]; then

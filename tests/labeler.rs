@@ -39,7 +39,13 @@ pub fn rest_of(lines: &std::sync::mpsc::Receiver<String>) -> String {
 #[test]
 fn a_run_answered_on_the_page_survives_expiry_and_a_learner_restart_with_exactly_those_labels() {
     // Queries expire 1000 exploration steps after they are asked; a checkpoint every 500.
-    let extra = ["--labeler", "human", "--labeler-bind", "127.0.0.1:0", "--set", "preference.expire_after=1000", "--set", "schedule.checkpoint_every=500"];
+    // Expiry counts env steps, and the smoke schedule steps 3000 a second on an idle
+    // core, faster than this "person" answers: 8 SAC updates a step hold the run to
+    // about 150 steps a second, so 1000 steps are seconds, not a third of one.
+    let extra = [
+        "--labeler", "human", "--labeler-bind", "127.0.0.1:0",
+        "--set", "preference.expire_after=1000", "--set", "schedule.checkpoint_every=500", "--set", "schedule.updates_per_step=8",
+    ];
     let mut run = launch("human", "nav2d_smoke.toml", &extra).unwrap();
     let (addr, lines) = page_address(&mut run);
     let (code, page) = http(&addr, "GET", "/", "").unwrap();

@@ -21,7 +21,7 @@ pub fn python() -> Result<PathBuf> {
 
 /// A file of the tests folder, by its path relative to it.
 pub fn tests_file(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
+    cdp_shared::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
 /// Run a Python script of the tests folder with `input` as JSON on stdin and
@@ -91,7 +91,7 @@ pub struct Launched {
 
 /// The repository's `configs/NAME`.
 pub fn config_file(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs").join(name)
+    cdp_shared::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join("../configs").join(name)
 }
 
 /// A fresh output folder under the temp dir for test `tag`. A test

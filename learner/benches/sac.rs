@@ -39,7 +39,7 @@ fn python_seconds_per_update(in_dim: i64, act: i64, updates: usize, threads: i32
         .or_else(|| option_env!("CDP_TORCH_PYTHON").map(String::from))
         .filter(|p| std::path::Path::new(p).exists())
         .ok_or("no PyTorch for Python (run deploy/setup.sh --torch-python)")?;
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/sac_reference.py");
+    let script = cdp_shared::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join("benches/sac_reference.py");
     let mut child = Command::new(&python)
         .arg(script)
         .stdin(Stdio::piped())

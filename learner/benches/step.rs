@@ -166,7 +166,7 @@ fn drive(config: RunConfig, alone: &mut Alone, quick: bool) -> Result<Run> {
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
-    let path = args.windows(2).find(|w| w[0] == "--config").map(|w| w[1].clone()).unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/nav2d.toml").into());
+    let path = args.windows(2).find(|w| w[0] == "--config").map(|w| w[1].clone()).unwrap_or_else(|| cdp_shared::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join("../configs/nav2d.toml").display().to_string());
     cdp_learner::cpu::tune_for_tensors();
     let full = RunConfig::load(std::path::Path::new(&path))?;
     // The configured networks, envs and round cadence on a shorter schedule:

@@ -20,6 +20,16 @@ pub fn dir() -> Result<PathBuf, String> {
         .ok_or_else(|| format!("no assets folder: set {ASSETS_ENV} or build after running deploy/setup.sh"))
 }
 
+/// The source folder of the package whose tests or benches run now:
+/// `$CARGO_MANIFEST_DIR` as cargo sets it when it runs them, else `compiled`
+/// (the caller's `env!("CARGO_MANIFEST_DIR")`, fixed at build time). The
+/// run-time value wins because every clone on a machine shares one target
+/// folder (`deploy/setup.sh`), and cargo reuses a build of unchanged sources
+/// made in another clone, with that clone's path compiled in.
+pub fn package_dir(compiled: &str) -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(compiled))
+}
+
 /// The path of asset `name`, checked to exist.
 pub fn file(name: &str) -> Result<PathBuf, String> {
     let path = dir()?.join(name);

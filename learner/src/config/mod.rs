@@ -504,7 +504,7 @@ mod tests {
     /// Every process reads the shared tables with the learner's defaults and rules.
     #[test]
     fn every_process_reads_the_shared_tables_as_the_learner_does() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let dir = cdp_shared::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join("../configs");
         let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
         files.sort();
         let mut texts: Vec<(String, String)> = files.iter().map(|f| (f.display().to_string(), std::fs::read_to_string(f).unwrap())).collect();
