@@ -617,6 +617,13 @@ fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
     let report = cdp_tests::run_python_json("python/read_run_log.py", &serde_json::json!({"paths": segments, "seeking": false})).unwrap();
     let last = &report["json"]["/status/labeler"]["last"];
     assert_eq!(last["answered"], 64, "the labeler answered otherwise than the learner counted: {last}");
+    // runtime.json counts them for the labeler's host, which runs no actor: sent and taken.
+    let with_labels: Vec<&serde_json::Value> = rt["hosts"].as_array().unwrap().iter().filter(|h| h["labels_sent"].as_u64() > Some(0)).collect();
+    assert!(
+        with_labels.len() == 1 && with_labels[0]["actors"] == serde_json::json!([]) && with_labels[0]["labels_sent"] == 64 && with_labels[0]["labels_taken"] == 64,
+        "the labels per host are not the labeler's host's 64 sent and taken: {}",
+        rt["hosts"]
+    );
     // The labeler said hello again once its host was back (the hub repeats control to a host that joins).
     let learner_log = std::fs::read_to_string(dir.join("hub/logs/learner.log")).unwrap();
     assert!(learner_log.matches("a labeler said hello").count() >= 2, "the labeler did not say hello again after its link came back:\n{learner_log}");

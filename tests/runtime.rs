@@ -278,7 +278,7 @@ fn malformed_batches_are_refused_by_a_running_learner_which_finishes() {
     let spec = settings.env.spec().unwrap();
     let shape = BatchShape::of(&spec, settings.skills);
     let n = settings.runtime.batch_transitions();
-    let layout = BatchLayout { count: n, obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let layout = BatchLayout::of(n, &spec);
     let words = layout.words();
     let qos = settings.runtime.qos(words, 0);
     let publisher = ipc.batch_publisher(&ipc.transitions(&node, &qos).unwrap(), &qos).unwrap();

@@ -96,7 +96,7 @@ impl Actor {
         let envs = Envs::new(&settings.env, n, seed)?;
         let spec = envs.env.spec();
         let shape = BatchShape::of(spec, settings.skills);
-        let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+        let layout = BatchLayout::for_run(&settings.runtime, &spec);
         let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
         Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats_view: Rc::new(RefCell::new(stats.clone())), stats, blocked: 0.0, settings })
     }

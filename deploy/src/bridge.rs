@@ -383,6 +383,23 @@ fn decode_credit(bytes: &[u8]) -> Result<(u32, u64)> {
 }
 
 impl Out {
+    /// Connect the local subscriber to the publishers that started since
+    /// (an actor), whether or not this turn reads it. iceoryx2 counts a
+    /// subscriber that has not connected a publisher's queue as absent, and
+    /// a blocking send into that full queue gives up and drops the sample:
+    /// with the reads held up (a lane's credit, the hub away) while the
+    /// spoke's hold kept draining its own copies, a newly started actor ran
+    /// on, and lost a hundred batches past the first queue's eight.
+    fn connect_local(&self) -> Result<()> {
+        match &self.local {
+            Outgoing::Batches(s) => s.update_connections(),
+            Outgoing::Policy(s) => s.update_connections(),
+            Outgoing::Messages(s) => s.update_connections(),
+        }
+        .map_err(iox)
+        .with_context(|| format!("connecting {} to new local publishers", self.stream.name()))
+    }
+
     /// Forward what waits locally, at most [`TURN`] messages; repeat the
     /// newest first if a host joined since (control: or the stop is due again).
     fn pump(&mut self, shared: &Shared) -> Result<usize> {
@@ -720,6 +737,7 @@ fn carry(
         let holds = stream == Stream::Transitions && side == Side::Spoke;
         let mut out = Out { stream, local, owned, remote, lanes, credit, newest: None, repeats_seen: 0 };
         Box::new(move || {
+            out.connect_local()?;
             let away = shared.hub_away.load(Ordering::SeqCst);
             if holds {
                 shared.carrying.store(!away && !shared.done.load(Ordering::SeqCst), Ordering::SeqCst);
@@ -781,6 +799,8 @@ pub struct BridgeArgs {
     /// book of owners is lost, so each remote actor id is taken over unless
     /// its owner's token is heard within host_timeout + 15 s.
     pub restarted: bool,
+    /// A spoke: its host runs the run's labeler.
+    pub labeler: bool,
 }
 
 /// This machine's host name and the launcher's pid (for the logs of the
@@ -845,7 +865,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
 /// The sizes of the run's local services.
 fn run_qos(settings: &ProcessSettings) -> Result<Qos> {
     let spec = settings.env.spec().context("the run's env shapes")?;
-    let words = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
+    let words = BatchLayout::for_run(&settings.runtime, &spec).words();
     Ok(settings.runtime.qos(words, 1 << 16))
 }
 
@@ -876,6 +896,11 @@ fn hold_transitions(run_id: &str, qos: Qos, carrying: Arc<AtomicBool>) -> Result
             let _ = ready_tx.send(Ok(()));
             let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(2));
             loop {
+                // Connected to every actor's queue also while it is not read,
+                // so that a full queue holds its actor up (`Out::connect_local`).
+                if let Err(e) = subscriber.update_connections() {
+                    tracing::warn!("connecting the hold on this host's transitions to a new actor: {:?}", e);
+                }
                 let mut n = 0;
                 while carrying.load(Ordering::SeqCst) {
                     match subscriber.receive() {
@@ -1338,6 +1363,7 @@ fn bridge_session(
                 batches_unowned: shared.unowned.load(Ordering::Relaxed),
                 malformed: shared.malformed.load(Ordering::Relaxed),
                 policy_repeats: shared.policy_repeats.load(Ordering::Relaxed),
+                labeler: args.labeler,
             };
             status_out.send(&cdp_shared::wire::Status::Bridge(status))?;
             last_status = Instant::now();

@@ -1,20 +1,25 @@
 //! The run's accounting per host, for `hosts` in runtime.json: what each
 //! host's actors sent, what the learner took, lost and saw twice of them,
-//! their mean policy lag, and how often the host's bridge redialled.
+//! their mean policy lag, how often the host's bridge redialled, and the
+//! labels the labeler's host sent and the learner took.
 //!
 //! ```text
 //! the hub bridge's status    every grant: (actor, incarnation) -> host; an actor restarted
 //!                            by its host's `cdp join` runs above its grant, still that host's
-//! a spoke bridge's status    its redials and the batches it did not carry (not its ids)
+//! a spoke bridge's status    its redials, the batches it did not carry (not its ids),
+//!                            whether its host runs the labeler
 //! an actor's status          batches sent, per (actor, incarnation)
-//! the learner's last status  taken, lost, duplicated and lag per (actor, incarnation)
+//! the labeler's status       answers sent, and sent again (their query came again)
+//! the learner's last status  taken, lost, duplicated and lag per (actor, incarnation);
+//!                            labels used (each answer taken once, by query id)
 //! ```
 //!
-//! An (actor, incarnation) no grant covers ran on the learner's host.
+//! An (actor, incarnation) no grant covers ran on the learner's host; so did
+//! the labeler, unless a spoke says its host runs it.
 
 use std::collections::BTreeMap;
 
-use cdp_shared::wire::{ActorIntake, ActorStatus, BridgeStatus};
+use cdp_shared::wire::{ActorIntake, ActorStatus, BridgeStatus, LabelerStatus};
 use serde::Serialize;
 
 /// The learner's host in the table when the run has no bridge.
@@ -30,6 +35,8 @@ pub struct HostBook {
     spokes: BTreeMap<String, BridgeStatus>,
     /// Batches sent per (actor, incarnation): each one's newest status.
     sent: BTreeMap<(u32, u32), u64>,
+    /// The labeler's newest status.
+    labeler: Option<LabelerStatus>,
 }
 
 /// One host's line of runtime.json's `hosts`.
@@ -48,6 +55,12 @@ pub struct HostSummary {
     pub redials: u32,
     /// Batches its bridge did not carry: their id was not its to send.
     pub batches_unowned: u64,
+    /// The labeler's host: answers its labeler sent (skips included), once each.
+    pub labels_sent: u64,
+    /// ... sent again because their query came again (the first may have been lost).
+    pub labels_resent: u64,
+    /// ... answers the learner took (its labels used): the acknowledged ones.
+    pub labels_taken: u64,
 }
 
 impl HostBook {
@@ -62,6 +75,10 @@ impl HostBook {
         }
     }
 
+    pub fn labeler(&mut self, l: &LabelerStatus) {
+        self.labeler = Some(l.clone());
+    }
+
     pub fn actor(&mut self, a: &ActorStatus) {
         self.sent.insert((a.actor, a.incarnation), a.batches_sent);
     }
@@ -72,8 +89,8 @@ impl HostBook {
     }
 
     /// Every host's line, from the learner's last intake counts (its status's
-    /// `actor_intake`); the learner's host first.
-    pub fn summary(&self, intake: &[ActorIntake]) -> Vec<HostSummary> {
+    /// `actor_intake`) and labels used; the learner's host first.
+    pub fn summary(&self, intake: &[ActorIntake], labels_used: u64) -> Vec<HostSummary> {
         let home = self.hub.clone().unwrap_or_else(|| THIS_HOST.to_string());
         let mut by: BTreeMap<String, (HostSummary, f64)> = BTreeMap::new();
         for host in std::iter::once(&home).chain(self.spokes.keys()) {
@@ -91,6 +108,11 @@ impl HostBook {
             s.batches_duplicated += a.duplicated;
             s.actors.push(a.actor);
             *lag_sum += a.policy_lag_mean * a.taken as f64;
+        }
+        if let Some(l) = &self.labeler {
+            let host = self.spokes.values().find(|b| b.labeler).map_or(home.clone(), |b| b.host.clone());
+            let (s, _) = self.line(&mut by, &host);
+            (s.labels_sent, s.labels_resent, s.labels_taken) = (l.answered, l.answers_resent, labels_used);
         }
         let mut out: Vec<HostSummary> = by
             .into_values()
@@ -121,6 +143,9 @@ impl HostBook {
                 policy_lag_mean: 0.0,
                 redials: spoke.map_or(0, |s| s.redials),
                 batches_unowned: spoke.map_or(0, |s| s.batches_unowned),
+                labels_sent: 0,
+                labels_resent: 0,
+                labels_taken: 0,
             };
             (summary, 0.0)
         })
@@ -152,7 +177,7 @@ mod tests {
         for (actor, incarnation, sent) in [(0, 0, 50), (1, 0, 10), (1, 1, 20), (1, 2, 5)] {
             book.actor(&ActorStatus { actor, incarnation, batches_sent: sent, ..Default::default() });
         }
-        let lines = book.summary(&[intake(0, 0, 50, 0, 1.0), intake(1, 0, 8, 2, 3.0), intake(1, 1, 20, 0, 4.0), intake(1, 2, 5, 0, 1.0)]);
+        let lines = book.summary(&[intake(0, 0, 50, 0, 1.0), intake(1, 0, 8, 2, 3.0), intake(1, 1, 20, 0, 4.0), intake(1, 2, 5, 0, 1.0)], 0);
         assert_eq!(lines.len(), 2);
         let (home, a) = (&lines[0], &lines[1]);
         assert_eq!((home.host.as_str(), home.actors.clone(), home.batches_sent, home.batches_taken), ("hub-1", vec![0, 1], 55, 55));
@@ -164,8 +189,23 @@ mod tests {
     fn a_run_without_a_bridge_is_one_host() {
         let mut book = HostBook::default();
         book.actor(&ActorStatus { actor: 0, batches_sent: 4, ..Default::default() });
-        let lines = book.summary(&[intake(0, 0, 4, 0, 0.5)]);
+        book.labeler(&LabelerStatus { answered: 6, ..Default::default() });
+        let lines = book.summary(&[intake(0, 0, 4, 0, 0.5)], 6);
         assert_eq!(lines.len(), 1);
-        assert_eq!((lines[0].host.as_str(), lines[0].batches_taken), (THIS_HOST, 4));
+        assert_eq!((lines[0].host.as_str(), lines[0].batches_taken, lines[0].labels_sent, lines[0].labels_taken), (THIS_HOST, 4, 6, 6));
+    }
+
+    /// The labels count for the host whose spoke says it runs the labeler,
+    /// not for the learner's.
+    #[test]
+    fn labels_count_for_the_labelers_host() {
+        let mut book = HostBook::default();
+        book.bridge(&BridgeStatus { side: "hub".into(), host: "hub-1".into(), ..Default::default() });
+        book.bridge(&BridgeStatus { side: "spoke".into(), host: "b-3".into(), ..Default::default() });
+        book.bridge(&BridgeStatus { side: "spoke".into(), host: "c-4".into(), labeler: true, ..Default::default() });
+        book.labeler(&LabelerStatus { answered: 64, answers_resent: 3, ..Default::default() });
+        let lines = book.summary(&[], 64);
+        let labels = |h: &str| lines.iter().find(|l| l.host == h).map(|l| (l.labels_sent, l.labels_resent, l.labels_taken)).unwrap();
+        assert_eq!((labels("hub-1"), labels("b-3"), labels("c-4")), ((0, 0, 0), (0, 0, 0), (64, 3, 64)));
     }
 }

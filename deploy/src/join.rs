@@ -90,6 +90,9 @@ pub fn run(args: JoinArgs) -> Result<()> {
         let ids: Vec<String> = actors.iter().map(usize::to_string).collect();
         bridge_args.extend(["--actors".into(), ids.join(","), "--grants".into(), grants_file.display().to_string()]);
     }
+    if labeler {
+        bridge_args.push("--labeler".into());
+    }
     let mut procs = vec![Proc::new(Role::Bridge, bridge_args, true)];
     procs[0].start(&out)?;
     wait_for_bridge(&mut procs[0], &args.run_id, &out, settings.network.host_timeout)?;

@@ -184,6 +184,7 @@ impl Board {
             }
             Ok(Status::Labeler(l)) => {
                 self.heard.insert("labeler".into(), Instant::now());
+                self.hosts.labeler(&l);
                 if !l.url.is_empty() && self.labeler.as_ref().is_none_or(|old| old.url != l.url) {
                     eprintln!("answer the preference queries at {}", l.url);
                 }
@@ -431,7 +432,8 @@ pub fn run(args: RunArgs) -> Result<()> {
 }
 
 /// runtime.json (the learner's) gets `hosts`: per host, its actors' batches
-/// sent, taken, lost and duplicated, their policy lag, its bridge's redials.
+/// sent, taken, lost and duplicated, their policy lag, its bridge's redials,
+/// and on the labeler's host the labels sent and taken.
 fn add_hosts(path: &Path, board: &Board) -> Result<()> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading the learner's {}", path.display()))?;
     let mut runtime: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("reading the learner's {}", path.display()))?;
@@ -439,7 +441,8 @@ fn add_hosts(path: &Path, board: &Board) -> Result<()> {
     // (an exploration return before any episode), and do not read back as f64.
     let intake: Vec<cdp_shared::wire::ActorIntake> =
         serde_json::from_value(runtime["actor_intake"].clone()).with_context(|| format!("the learner's actor_intake in {}", path.display()))?;
-    runtime["hosts"] = serde_json::to_value(board.hosts.summary(&intake))?;
+    let labels_used = runtime["labels_used"].as_u64().unwrap_or(0);
+    runtime["hosts"] = serde_json::to_value(board.hosts.summary(&intake, labels_used))?;
     std::fs::write(path, serde_json::to_vec_pretty(&runtime)?).with_context(|| format!("writing {}", path.display()))
 }
 

@@ -299,6 +299,10 @@ enum Command {
         /// again on every start and takes nothing of it.
         #[arg(long)]
         restarted: bool,
+        /// A spoke: this host runs the run's labeler (its status says so,
+        /// for the labels of each host in runtime.json).
+        #[arg(long)]
+        labeler: bool,
     },
     /// Make the certificates of a run over mutual TLS (network.tls_dir).
     ///
@@ -363,11 +367,11 @@ fn run() -> Result<()> {
             let human = (labeler_kind == LabelerKind::Human).then_some(labeler_bind);
             join::run(join::JoinArgs { config, run_id, out, sets, actors, labeler, human })
         }
-        Command::Bridge { config, run_id, side, host, protocol, actors, grants, restarted } => {
+        Command::Bridge { config, run_id, side, host, protocol, actors, grants, restarted, labeler } => {
             if side == bridge::Side::Hub && (!actors.is_empty() || grants.is_some()) {
                 anyhow::bail!("--actors and --grants are a spoke's: the hub grants actor ids, it does not claim them");
             }
-            bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol, actors, grants, restarted })
+            bridge::serve(bridge::BridgeArgs { config, run_id, side, host, protocol, actors, grants, restarted, labeler })
         }
         Command::Certs { dir, hub, hosts } => {
             for made in certs::make(&certs::CertsArgs { dir, hub, hosts })? {

@@ -109,14 +109,12 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
     loop {
         if stop_requested() {
             tracing::info!("stop signal: leaving");
-            report.warnings()?;
-            return Ok(status);
+            return last_word(&report, status, &answerer);
         }
         while let Some(c) = control.next()? {
             if c.context("a control message")?.stop {
                 tracing::info!(answered = status.answered, "the learner says stop");
-                report.warnings()?;
-                return Ok(status);
+                return last_word(&report, status, &answerer);
             }
             labels.send(&hello).context("saying hello again")?;
         }
@@ -165,4 +163,12 @@ pub fn serve(ipc: &RunIpc, settings: &ProcessSettings, mut answerer: impl Answer
         }
         backoff.turn(!idle);
     }
+}
+
+/// The final status, so that the launcher's count of the answers sent is the
+/// whole run's (runtime.json's `hosts`), then the status to return.
+fn last_word(report: &Reporter, mut status: LabelerStatus, answerer: &impl Answerer) -> Result<LabelerStatus> {
+    status.waiting = answerer.waiting();
+    report.status(&Status::Labeler(status.clone()))?;
+    Ok(status)
 }

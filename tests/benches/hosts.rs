@@ -36,7 +36,7 @@ use common::{actor_config, actors_steps_per_s, monotonic_ns, percentile, Across,
 fn sizes(config: &Path) -> Result<(BatchLayout, cdp_shared::ipc::Qos, usize)> {
     let settings = ProcessSettings::from_file(config)?;
     let spec = settings.env.spec()?;
-    let layout = BatchLayout { count: settings.runtime.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let layout = BatchLayout::for_run(&settings.runtime, &spec);
     // The bridge's sizes: policies up to 2^16 words.
     Ok((layout, settings.runtime.qos(layout.words(), 1 << 16), settings.runtime.queue_batches))
 }

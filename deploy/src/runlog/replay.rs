@@ -213,8 +213,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let ipc = RunIpc::new(&run_id)?;
     let node = ipc.node("replayer")?;
     let spec = recorded.env.spec().context("the recorded env's shapes")?;
-    let batch = recorded.runtime.batch_transitions();
-    let words = BatchLayout { count: batch, obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }.words();
+    let words = BatchLayout::for_run(&recorded.runtime, &spec).words();
     let qos = settings.runtime.qos(words, 0);
     let publisher = ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?;
     let control = ipc.subscribe::<Control>(&node, &qos)?;

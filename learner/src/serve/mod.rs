@@ -104,7 +104,7 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         Journal::create(&journal_path)?
     };
     let shape = BatchShape::of(&spec, config.skills);
-    let layout = wire::BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let layout = wire::BatchLayout::for_run(&rt, &spec);
     let policy_words = learner.policy_weights(Phase::Exploration).1.len().max(learner.policy_weights(Phase::SkillLearning).1.len());
     let qos = rt.qos(layout.words(), policy_words);
 

@@ -134,6 +134,17 @@ impl<'a> TransitionRef<'a> {
 }
 
 impl BatchLayout {
+    /// The layout of `count` transitions of an env of shapes `spec`.
+    pub fn of(count: usize, spec: &crate::env::EnvSpec) -> Self {
+        Self { count, obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim }
+    }
+
+    /// The layout of one run's batches: every actor's, the learner's, the
+    /// bridge's and the replayer's (`runtime.batch_transitions()` transitions).
+    pub fn for_run(runtime: &crate::runtime::RuntimeConfig, spec: &crate::env::EnvSpec) -> Self {
+        Self::of(runtime.batch_transitions(), spec)
+    }
+
     fn offsets(&self) -> [usize; 8] {
         let n = self.count;
         let t = 2 * n;

@@ -77,6 +77,8 @@ pub struct BridgeStatus {
     /// actor still ran an older one well after it went out (a policy may be
     /// dropped on a congested link rather than hold up every host's).
     pub policy_repeats: u64,
+    /// A spoke: its host runs the run's labeler.
+    pub labeler: bool,
 }
 
 /// Who runs one actor id, as the hub granted it.

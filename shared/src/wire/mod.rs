@@ -49,7 +49,7 @@ pub use messages::*;
 pub use policy::*;
 
 /// Version of every message layout in this module; bump on any change.
-pub const PROTOCOL_VERSION: u32 = 10;
+pub const PROTOCOL_VERSION: u32 = 11;
 
 /// Where a run is; the learner decides, the actors follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]

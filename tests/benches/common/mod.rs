@@ -93,7 +93,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let node = ipc.node("bench-learner")?;
     let spec = EnvConfig::by_name(env)?.spec()?;
     let rt = cdp_shared::runtime::ProcessSettings::from_file(&config)?.runtime;
-    let layout = BatchLayout { count: rt.batch_transitions(), obs: spec.obs_dim, act: spec.act_dim, state: spec.state_dim };
+    let layout = BatchLayout::for_run(&rt, &spec);
     let (shape, weights) = random_policy(spec.obs_dim + 10, spec.act_dim, &mut ChaCha8Rng::seed_from_u64(3));
     let qos = rt.qos(layout.words(), weights.len());
     let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox)?;
