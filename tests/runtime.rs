@@ -307,9 +307,7 @@ fn malformed_batches_are_refused_by_a_running_learner_which_finishes() {
     for (i, (reason, header, payload)) in rogues.iter().enumerate() {
         let start = std::time::Instant::now();
         loop {
-            let mut sample = publisher.loan_slice_uninit(payload.len()).unwrap().write_from_slice(payload);
-            *sample.user_header_mut() = *header;
-            sample.send().unwrap();
+            publisher.send(*header, payload).unwrap();
             sent += 1;
             if watch.until(Duration::from_secs(3), |l| l.batches_refused > i as u64).is_ok() {
                 break;

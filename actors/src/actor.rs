@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
-use cdp_shared::ipc::{BatchPublisher, Inbox, PolicySubscriber, RunIpc};
+use cdp_shared::ipc::{BatchOut, Inbox, PolicyIn, RunIpc};
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
 use cdp_shared::wire::{self, ActorStatus, BatchHeader, BatchLayout, BatchShape, Control, EpisodeTag, Phase, Status, TransitionRef};
@@ -38,8 +38,8 @@ pub struct Identity {
 
 /// The ports of one actor.
 struct Ports {
-    batches: BatchPublisher,
-    policy: PolicySubscriber,
+    batches: BatchOut,
+    policy: PolicyIn,
     control: Inbox<Control>,
     /// Shared with the hook that reports while a send is blocked.
     report: Rc<Reporter>,
@@ -156,9 +156,9 @@ impl Actor {
 
     /// Keep the newest weights received; act with them once they are newer
     /// than the current ones and for `phase`.
-    fn take_policy(&mut self, sub: &PolicySubscriber, phase: Phase) -> Result<()> {
-        while let Some(sample) = sub.receive().map_err(cdp_shared::ipc::iox).context("receiving policy weights")? {
-            self.latest = Some((*sample.user_header(), sample.payload().to_vec()));
+    fn take_policy(&mut self, sub: &PolicyIn, phase: Phase) -> Result<()> {
+        while let Some(sample) = sub.receive()? {
+            self.latest = Some((*sample.header(), sample.payload().to_vec()));
         }
         let Some((h, weights)) = &self.latest else { return Ok(()) };
         if Phase::from_code(h.phase)? != phase || self.policy.as_ref().is_some_and(|(_, v)| *v >= h.version) {
@@ -182,8 +182,7 @@ impl Actor {
     fn one_batch(&mut self, ports: &Ports, phase: Phase) -> Result<()> {
         let (n, steps) = (self.envs.z.len(), self.settings.runtime.batch_steps);
         let spec = self.envs.env.spec().clone();
-        let loan = ports.batches.loan_slice_uninit(self.layout.words()).map_err(cdp_shared::ipc::iox).context("loaning a transition batch")?;
-        let mut sample = loan.write_from_fn(|_| 0.0);
+        let mut sample = ports.batches.loan(self.layout.words())?;
         let version = self.policy.as_ref().map_or(0, |(_, v)| *v);
         for step in 0..steps {
             let actions = self.actions(phase);
@@ -205,12 +204,11 @@ impl Actor {
         }
         let mut header = BatchHeader::new(self.id.actor, self.seq, version, self.layout.count as u32, self.shape, phase);
         header.incarnation = self.id.incarnation;
-        *sample.user_header_mut() = header;
         self.stats_view.borrow_mut().clone_from(&self.stats);
         let t0 = Instant::now();
         // Only until the connection stands is a copy kept, off the hot path after.
         let kept = (!self.connected).then(|| (header, sample.payload().to_vec()));
-        let reached = sample.send().map_err(cdp_shared::ipc::iox).context("sending a transition batch")?;
+        let reached = sample.send(header)?;
         self.blocked += t0.elapsed().as_secs_f64();
         if reached == 0 {
             // No learner connected yet (its connection to a new publisher can
@@ -228,9 +226,7 @@ impl Actor {
     /// Send the batch that reached no subscriber again; true once it is out.
     fn resend(&mut self, ports: &Ports) -> Result<bool> {
         let Some((header, payload)) = &self.unsent else { return Ok(true) };
-        let mut sample = ports.batches.loan_slice_uninit(payload.len()).map_err(cdp_shared::ipc::iox).context("loaning a transition batch")?.write_from_slice(payload);
-        *sample.user_header_mut() = *header;
-        if sample.send().map_err(cdp_shared::ipc::iox).context("sending a transition batch again")? == 0 {
+        if ports.batches.send(*header, payload).context("sending a transition batch again")? == 0 {
             return Ok(false);
         }
         self.unsent = None;
@@ -245,7 +241,7 @@ impl Actor {
         let qos = self.settings.runtime.qos(self.layout.words(), 0);
         let ports = Ports {
             batches: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
-            policy: ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(cdp_shared::ipc::iox).context("subscribing to the policy")?,
+            policy: ipc.policy_subscriber(&node, &qos)?,
             control: ipc.subscribe(&node, &qos)?,
             report: Rc::new(Reporter::new(ipc, &node, &qos, &format!("actor-{}", self.id.actor))?),
         };

@@ -248,15 +248,15 @@ fn write_private(path: &Path, text: &str) -> Result<()> {
 
 /// Local end of a stream that leaves this host.
 enum Outgoing {
-    Batches(cdp_shared::ipc::BatchSubscriber),
-    Policy(cdp_shared::ipc::PolicySubscriber),
+    Batches(cdp_shared::ipc::BatchIn),
+    Policy(cdp_shared::ipc::PolicyIn),
     Messages(MsgSubscriber),
 }
 
 /// Local end of a stream that arrives on this host.
 enum Incoming {
-    Batches(cdp_shared::ipc::BatchPublisher),
-    Policy(cdp_shared::ipc::PolicyPublisher),
+    Batches(cdp_shared::ipc::BatchOut),
+    Policy(cdp_shared::ipc::PolicyOut),
     Messages(MsgPublisher),
 }
 
@@ -394,9 +394,8 @@ impl Out {
         match &self.local {
             Outgoing::Batches(s) => s.update_connections(),
             Outgoing::Policy(s) => s.update_connections(),
-            Outgoing::Messages(s) => s.update_connections(),
+            Outgoing::Messages(s) => s.update_connections().map_err(iox),
         }
-        .map_err(iox)
         .with_context(|| format!("connecting {} to new local publishers", self.stream.name()))
     }
 
@@ -431,9 +430,9 @@ impl Out {
         while n < TURN {
             let mut policy_version = None;
             let (bytes, lane) = match &self.local {
-                Outgoing::Batches(s) => match s.receive().map_err(iox)? {
+                Outgoing::Batches(s) => match s.receive()? {
                     Some(m) => {
-                        let h = *m.user_header();
+                        let h = *m.header();
                         let held = self.owned.as_ref().is_some_and(|o| o.get(&h.actor).is_some_and(|&i| h.incarnation >= i));
                         match self.lanes.get(&h.actor).filter(|_| held) {
                             Some(lane) => {
@@ -460,9 +459,9 @@ impl Out {
                     None => (None, None),
                 },
                 Outgoing::Policy(s) => (
-                    s.receive().map_err(iox)?.map(|m| {
-                        policy_version = Some(m.user_header().version);
-                        m.user_header().record(m.payload())
+                    s.receive()?.map(|m| {
+                        policy_version = Some(m.header().version);
+                        m.header().record(m.payload())
                     }),
                     None,
                 ),
@@ -493,9 +492,9 @@ impl In {
         let connected = match &self.local {
             Incoming::Batches(p) => p.update_connections(),
             Incoming::Policy(p) => p.update_connections(),
-            Incoming::Messages(p) => p.update_connections(),
+            Incoming::Messages(p) => p.update_connections().map_err(iox),
         };
-        connected.map_err(iox).with_context(|| format!("connecting {} to new local subscribers", self.stream.name()))?;
+        connected.with_context(|| format!("connecting {} to new local subscribers", self.stream.name()))?;
         let mut n = 0;
         while n < TURN {
             // The first waits a moment (this thread's only wait, so that a
@@ -554,18 +553,9 @@ fn lane_window(qos: &Qos) -> usize {
 pub const HUB_GONE: i32 = 3;
 
 /// Publish a header record and its `[f32]` payload (`wire::LogRecord`) locally.
-fn send_record<H: LogRecord + Default + Copy + std::fmt::Debug + cdp_shared::ipc::ZeroCopySend>(
-    publisher: &cdp_shared::ipc::Publisher<cdp_shared::ipc::Service, [f32], H>,
-    bytes: &[u8],
-) -> std::result::Result<H, Carry> {
+fn send_record<H: LogRecord + cdp_shared::ipc::BulkHeader>(publisher: &cdp_shared::ipc::BulkOut<H>, bytes: &[u8]) -> std::result::Result<H, Carry> {
     let (h, words) = H::split_record(bytes).map_err(|e| Carry::Malformed(e.into()))?;
-    let local = || -> Result<H> {
-        let mut m = publisher.loan_slice_uninit(words.len()).map_err(iox)?.write_from_slice(&words);
-        *m.user_header_mut() = h;
-        m.send().map_err(iox)?;
-        Ok(h)
-    };
-    local().map_err(Carry::Local)
+    publisher.send(h, &words).map(|_| h).map_err(Carry::Local)
 }
 
 /// Why a message that arrived was not published here.
@@ -693,8 +683,8 @@ fn carry(
     let leaves = stream.from_hub() == (side == Side::Hub);
     let mut pump: Box<dyn FnMut() -> Result<usize>> = if leaves {
         let local = match stream {
-            Stream::Transitions => Outgoing::Batches(ipc.transitions(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
-            Stream::Policy => Outgoing::Policy(ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox)?),
+            Stream::Transitions => Outgoing::Batches(ipc.batch_subscriber(&node, &qos, None)?),
+            Stream::Policy => Outgoing::Policy(ipc.policy_subscriber(&node, &qos)?),
             s => Outgoing::Messages(ipc.messages(&node, s, &qos)?.subscriber_builder().create().map_err(iox)?),
         };
         let congestion = match stream {
@@ -883,7 +873,7 @@ fn hold_transitions(run_id: &str, qos: Qos, carrying: Arc<AtomicBool>) -> Result
             let open = || -> Result<_> {
                 let ipc = RunIpc::new(&run_id)?;
                 let node = ipc.node("bridge-spoke-hold")?;
-                let subscriber = ipc.transitions(&node, &qos)?.subscriber_builder().create().map_err(iox)?;
+                let subscriber = ipc.batch_subscriber(&node, &qos, None)?;
                 Ok((node, subscriber))
             };
             let (_node, subscriber) = match open() {
@@ -899,7 +889,7 @@ fn hold_transitions(run_id: &str, qos: Qos, carrying: Arc<AtomicBool>) -> Result
                 // Connected to every actor's queue also while it is not read,
                 // so that a full queue holds its actor up (`Out::connect_local`).
                 if let Err(e) = subscriber.update_connections() {
-                    tracing::warn!("connecting the hold on this host's transitions to a new actor: {:?}", e);
+                    tracing::warn!("the hold on this host's transitions: {e:#}");
                 }
                 let mut n = 0;
                 while carrying.load(Ordering::SeqCst) {

@@ -38,10 +38,6 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use crate::wire::{self, BatchHeader, Control, Event, LabelerMsg, PolicyHeader, Query, Status, WireError, PROTOCOL_VERSION};
 
 pub type Service = ipc::Service;
-pub type BatchPublisher = Publisher<Service, [f32], BatchHeader>;
-pub type BatchSubscriber = Subscriber<Service, [f32], BatchHeader>;
-pub type PolicyPublisher = Publisher<Service, [f32], PolicyHeader>;
-pub type PolicySubscriber = Subscriber<Service, [f32], PolicyHeader>;
 pub type MsgPublisher = Publisher<Service, [u8], ()>;
 pub type MsgSubscriber = Subscriber<Service, [u8], ()>;
 
@@ -188,6 +184,112 @@ pub struct RunIpc {
     run: String,
     config: Config,
 }
+
+/// The header types of the bulk streams: a binary header beside an `[f32]`
+/// payload in shared memory (transitions: [`BatchHeader`]; policy weights:
+/// [`PolicyHeader`]).
+pub trait BulkHeader: Debug + Copy + Default + ZeroCopySend + 'static {
+    /// What one message of the stream is called in errors.
+    const WHAT: &'static str;
+}
+
+impl BulkHeader for BatchHeader {
+    const WHAT: &'static str = "transition batch";
+}
+
+impl BulkHeader for PolicyHeader {
+    const WHAT: &'static str = "policy weights";
+}
+
+/// The writing end of a bulk stream: it owns the loans and the headers, so no
+/// caller touches iceoryx2 ([`RunIpc::batch_publisher`], [`RunIpc::policy_publisher`]).
+pub struct BulkOut<H: BulkHeader> {
+    publisher: Publisher<Service, [f32], H>,
+}
+
+/// A zeroed payload of `words` loaned in shared memory, written in place and then sent.
+pub struct Loan<H: BulkHeader> {
+    sample: iceoryx2::sample_mut::SampleMut<Service, [f32], H>,
+}
+
+impl<H: BulkHeader> BulkOut<H> {
+    /// A payload of `words` floats, zeroed, to write before [`Loan::send`].
+    pub fn loan(&self, words: usize) -> Result<Loan<H>> {
+        let loan = self.publisher.loan_slice_uninit(words).map_err(iox).with_context(|| format!("loaning a {} of {words} words", H::WHAT))?;
+        Ok(Loan { sample: loan.write_from_fn(|_| 0.0) })
+    }
+
+    /// Send `header` with a payload at hand (a resend, a record from another
+    /// host or from a log); how many readers it reached.
+    pub fn send(&self, header: H, payload: &[f32]) -> Result<usize> {
+        let loan = self.publisher.loan_slice_uninit(payload.len()).map_err(iox).with_context(|| format!("loaning a {} of {} words", H::WHAT, payload.len()))?;
+        let mut sample = loan.write_from_slice(payload);
+        *sample.user_header_mut() = header;
+        sample.send().map_err(iox).with_context(|| format!("sending a {}", H::WHAT))
+    }
+
+    /// Connect to the readers that started since (they get the stream's history).
+    pub fn update_connections(&self) -> Result<()> {
+        self.publisher.update_connections().map_err(iox).with_context(|| format!("connecting the {} publisher to new readers", H::WHAT))
+    }
+}
+
+impl<H: BulkHeader> Loan<H> {
+    pub fn payload(&self) -> &[f32] {
+        self.sample.payload()
+    }
+
+    pub fn payload_mut(&mut self) -> &mut [f32] {
+        self.sample.payload_mut()
+    }
+
+    /// Send it with `header`; how many readers it reached (0: none is
+    /// connected yet, and the payload is gone).
+    pub fn send(mut self, header: H) -> Result<usize> {
+        *self.sample.user_header_mut() = header;
+        self.sample.send().map_err(iox).with_context(|| format!("sending a {}", H::WHAT))
+    }
+}
+
+/// The reading end of a bulk stream ([`RunIpc::batch_subscriber`], [`RunIpc::policy_subscriber`]).
+pub struct BulkIn<H: BulkHeader> {
+    subscriber: Subscriber<Service, [f32], H>,
+}
+
+/// One message of a bulk stream, still in shared memory.
+pub struct Received<H: BulkHeader> {
+    sample: iceoryx2::sample::Sample<Service, [f32], H>,
+}
+
+impl<H: BulkHeader> BulkIn<H> {
+    /// The next message of any writer, if one waits.
+    pub fn receive(&self) -> Result<Option<Received<H>>> {
+        Ok(self.subscriber.receive().map_err(iox).with_context(|| format!("receiving a {}", H::WHAT))?.map(|sample| Received { sample }))
+    }
+
+    /// Connect the writers that started since, read or not. iceoryx2 treats a
+    /// writer's queue its reader has not connected as having no reader: a
+    /// blocking send into it, once full, drops the message. A reader that
+    /// may go a while without [`BulkIn::receive`] calls this meanwhile.
+    pub fn update_connections(&self) -> Result<()> {
+        self.subscriber.update_connections().map_err(iox).with_context(|| format!("connecting the {} reader to new writers", H::WHAT))
+    }
+}
+
+impl<H: BulkHeader> Received<H> {
+    pub fn header(&self) -> &H {
+        self.sample.user_header()
+    }
+
+    pub fn payload(&self) -> &[f32] {
+        self.sample.payload()
+    }
+}
+
+pub type BatchOut = BulkOut<BatchHeader>;
+pub type BatchIn = BulkIn<BatchHeader>;
+pub type PolicyOut = BulkOut<PolicyHeader>;
+pub type PolicyIn = BulkIn<PolicyHeader>;
 
 /// A run id: letters, digits, '-' and '_', at most 40 characters.
 pub fn check_run_id(run: &str) -> Result<()> {
@@ -363,7 +465,7 @@ impl RunIpc {
     }
 
     /// The transitions publisher of an actor: blocks or overwrites as `qos` says.
-    pub fn batch_publisher(&self, service: &PubSub<Service, [f32], BatchHeader>, qos: &Qos) -> Result<BatchPublisher> {
+    pub fn batch_publisher(&self, service: &PubSub<Service, [f32], BatchHeader>, qos: &Qos) -> Result<BatchOut> {
         let strategy = match qos.backpressure {
             Backpressure::Block => BackpressureStrategy::RetryUntilDelivered,
             Backpressure::DropOldest => BackpressureStrategy::DiscardData,
@@ -388,8 +490,26 @@ impl RunIpc {
                 iceoryx2::port::BackpressureAction::Retry
             })
             .create()
+            .map(|publisher| BulkOut { publisher })
             .map_err(iox)
             .context("creating the transitions publisher")
+    }
+
+    /// A reader of the transitions (the learner, the recorder, a spoke's
+    /// bridge), `buffer` batches deep per actor (default: the service's).
+    pub fn batch_subscriber(&self, node: &Node<Service>, qos: &Qos, buffer: Option<usize>) -> Result<BatchIn> {
+        let service = self.transitions(node, qos)?;
+        let builder = service.subscriber_builder();
+        let builder = match buffer {
+            Some(n) => builder.buffer_size(n),
+            None => builder,
+        };
+        builder.create().map(|subscriber| BulkIn { subscriber }).map_err(iox).context("subscribing to transitions")
+    }
+
+    /// A reader of the policy weights (an actor, the recorder, a spoke's bridge).
+    pub fn policy_subscriber(&self, node: &Node<Service>, qos: &Qos) -> Result<PolicyIn> {
+        self.policy(node, qos)?.subscriber_builder().create().map(|subscriber| BulkIn { subscriber }).map_err(iox).context("subscribing to the policy")
     }
 
     /// Policy weights, learner to actors; a late joiner gets the newest at once.
@@ -397,13 +517,14 @@ impl RunIpc {
         self.open::<f32, PolicyHeader>(node, Stream::Policy, 2, qos.actor_ports() + Qos::READERS, 2, 1, true)
     }
 
-    pub fn policy_publisher(&self, service: &PubSub<Service, [f32], PolicyHeader>, qos: &Qos) -> Result<PolicyPublisher> {
+    pub fn policy_publisher(&self, service: &PubSub<Service, [f32], PolicyHeader>, qos: &Qos) -> Result<PolicyOut> {
         service
             .publisher_builder()
             .initial_max_slice_len(qos.policy_words)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(2)
             .create()
+            .map(|publisher| BulkOut { publisher })
             .map_err(iox)
             .context("creating the policy publisher")
     }

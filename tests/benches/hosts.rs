@@ -24,7 +24,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{iox, RunIpc, UpdateConnections};
+use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::ProcessSettings;
 use cdp_shared::wire::{BatchHeader, BatchLayout, BatchShape, Phase};
 use iceoryx2::prelude::PortFactory;
@@ -74,14 +74,10 @@ fn publish(config: &Path, run: &str, n: usize, bridge: bool) -> Result<()> {
     while service.dynamic_config().number_of_subscribers() == 0 {
         std::thread::sleep(Duration::from_millis(1));
     }
-    publisher.update_connections().map_err(iox)?;
+    publisher.update_connections()?;
     let source: Vec<f32> = (0..words).map(|i| i as f32).collect();
     let shape = BatchShape { obs_dim: layout.obs as u32, act_dim: layout.act as u32, state_dim: layout.state as u32, skills: 10 };
-    let send = |part: u64, seq: u64| -> Result<usize> {
-        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
-        *s.user_header_mut() = BatchHeader::new(0, seq, part, layout.count as u32, shape, Phase::Exploration);
-        s.send().map_err(iox)
-    };
+    let send = |part: u64, seq: u64| -> Result<usize> { publisher.send(BatchHeader::new(0, seq, part, layout.count as u32, shape, Phase::Exploration), &source) };
     // A new connection can form a moment after the first sends: warm up first.
     for b in 0..200 {
         send(0, b)?;
@@ -118,7 +114,7 @@ fn batches(config: &Path, n: usize, across: Option<&Across>) -> Result<Carried> 
     let (layout, qos, queue) = sizes(config)?;
     let ipc = RunIpc::new(&run)?;
     let node = ipc.node("bench-subscriber")?;
-    let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(queue).create().map_err(iox)?;
+    let sub = ipc.batch_subscriber(&node, &qos, Some(queue))?;
     let me = std::env::current_exe()?;
     let mut args = vec!["--publish".to_string(), config.display().to_string(), run.clone(), n.to_string()];
     let mut cmd = match across {
@@ -139,18 +135,18 @@ fn batches(config: &Path, n: usize, across: Option<&Across>) -> Result<Carried> 
     let mut idle = Instant::now();
     while lat.len() < n && (count + lat.len() == 0 || idle.elapsed() < Duration::from_secs(5)) {
         anyhow::ensure!(start.elapsed() < Duration::from_secs(120), "no batch arrived within 120 s");
-        let Some(s) = sub.receive().map_err(iox)? else {
+        let Some(s) = sub.receive()? else {
             std::thread::sleep(Duration::from_micros(20));
             continue;
         };
         idle = Instant::now();
-        match s.user_header().policy_version {
+        match s.header().policy_version {
             1 => {
                 first.get_or_insert_with(Instant::now);
                 last = Instant::now();
                 count += 1;
             }
-            2 => lat.push(monotonic_ns().saturating_sub(s.user_header().seq) as f64 * 1e-3),
+            2 => lat.push(monotonic_ns().saturating_sub(s.header().seq) as f64 * 1e-3),
             _ => {}
         }
     }

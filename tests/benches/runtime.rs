@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use cdp_learner::sac::{Sac, SacBatch, SacConfig};
 use cdp_shared::env::{EnvConfig, StepBatch};
-use cdp_shared::ipc::{iox, RunIpc, UpdateConnections};
+use cdp_shared::ipc::RunIpc;
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::RuntimeConfig;
 use cdp_shared::wire::{BatchHeader, BatchLayout, BatchShape, Phase};
@@ -64,24 +64,24 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
         let ipc = ipc.clone();
         std::thread::spawn(move || -> Result<(usize, f64, Vec<f64>)> {
             let node = ipc.node("bench-sub")?;
-            let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(8).create().map_err(iox)?;
+            let sub = ipc.batch_subscriber(&node, &qos, Some(8))?;
             let (mut count, mut first, mut last) = (0usize, None::<Instant>, Instant::now());
             let mut lat = Vec::new();
             let mut idle = Instant::now();
             while lat.len() < batches && idle.elapsed() < Duration::from_secs(3) {
-                let Some(s) = sub.receive().map_err(iox)? else {
+                let Some(s) = sub.receive()? else {
                     std::hint::spin_loop();
                     continue;
                 };
                 idle = Instant::now();
                 std::hint::black_box(s.payload()[words - 1]);
-                match s.user_header().actor {
+                match s.header().actor {
                     1 => {
                         first.get_or_insert_with(Instant::now);
                         last = Instant::now();
                         count += 1;
                     }
-                    2 => lat.push((monotonic_ns().saturating_sub(s.user_header().seq)) as f64 * 1e-3),
+                    2 => lat.push((monotonic_ns().saturating_sub(s.header().seq)) as f64 * 1e-3),
                     _ => {}
                 }
             }
@@ -95,22 +95,16 @@ fn ipc_vs_memcpy(run: &str, transitions: usize, batches: usize) -> Result<()> {
     while service.dynamic_config().number_of_subscribers() == 0 {
         std::thread::sleep(Duration::from_millis(1));
     }
-    publisher.update_connections().map_err(iox)?;
+    publisher.update_connections()?;
     let shape = BatchShape { obs_dim: 17, act_dim: 6, state_dim: 18, skills: 10 };
-    let send = |part: u32, seq: u64| -> Result<()> {
-        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
-        *s.user_header_mut() = BatchHeader::new(part, seq, 0, transitions as u32, shape, Phase::Exploration);
-        s.send().map_err(iox)?;
-        Ok(())
-    };
+    let send = |part: u32, seq: u64| -> Result<usize> { publisher.send(BatchHeader::new(part, seq, 0, transitions as u32, shape, Phase::Exploration), &source) };
     // Warm up until the subscriber takes batches (a new publisher's connection
     // can form a moment after its first sends; those reach nobody).
     let mut b = 0;
     loop {
-        let mut s = publisher.loan_slice_uninit(words).map_err(iox)?.write_from_slice(&source);
-        *s.user_header_mut() = BatchHeader::new(0, b, 0, transitions as u32, shape, Phase::Exploration);
+        let reached = send(0, b)?;
         b += 1;
-        if s.send().map_err(iox)? > 0 && b > 100 {
+        if reached > 0 && b > 100 {
             break;
         }
     }

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{iox, Inbox, Message, RunIpc, Stream};
+use cdp_shared::ipc::{Inbox, Message, RunIpc, Stream};
 use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
 use cdp_shared::wire::{self, Control, Event, LabelerMsg, LogRecord, PolicyHeader, Query, RecorderStatus, Status};
 use serde::Serialize;
@@ -95,8 +95,8 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
     let ipc = RunIpc::new(&args.run_id)?;
     let node = ipc.node("recorder")?;
-    let transitions = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox).context("subscribing to transitions")?;
-    let policy = ipc.policy(&node, &qos)?.subscriber_builder().create().map_err(iox).context("subscribing to the policy")?;
+    let transitions = ipc.batch_subscriber(&node, &qos, Some(rt.queue_batches))?;
+    let policy = ipc.policy_subscriber(&node, &qos)?;
     let control = ipc.subscribe::<Control>(&node, &qos)?;
     let queries = ipc.subscribe::<Query>(&node, &qos)?;
     let labels = ipc.subscribe::<LabelerMsg>(&node, &qos)?;
@@ -129,13 +129,13 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(4));
     loop {
         let before = (log.messages(), log.data_bytes());
-        while let Some(s) = transitions.receive().map_err(iox).context("receiving transitions")? {
-            let h = *s.user_header();
+        while let Some(s) = transitions.receive()? {
+            let h = *s.header();
             counters.batch(h.actor, h.incarnation, h.seq, args.segment > 0);
             log.write(Topic::Transitions, now_ns(), &h.record(s.payload()))?;
         }
-        while let Some(s) = policy.receive().map_err(iox).context("receiving the policy")? {
-            let h = *s.user_header();
+        while let Some(s) = policy.receive()? {
+            let h = *s.header();
             let keep = keeper.keep(&h);
             let t = now_ns();
             log.write(Topic::Policy, t, &json(&PolicyInfo::of(&h, s.payload().len(), keep)))?;

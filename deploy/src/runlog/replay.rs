@@ -26,7 +26,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use cdp_shared::ipc::{iox, Inbox, Outbox, RunIpc};
+use cdp_shared::ipc::{Inbox, Outbox, RunIpc};
 use cdp_shared::runtime::{stop_requested, ProcessSettings};
 use cdp_shared::wire::{BatchHeader, BatchLayout, Control, LabelerMsg, LogRecord, Phase, Query, Status};
 use cdp_shared::teacher::Answer;
@@ -289,9 +289,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             // A log of an older protocol with this batch layout is sent in today's.
             (h.protocol, h.seq, h.policy_version) = (cdp_shared::wire::PROTOCOL_VERSION, *seq, 0);
             *seq += 1;
-            let mut sample = publisher.loan_slice_uninit(payload.len()).map_err(iox).context("loaning a batch")?.write_from_slice(&payload);
-            *sample.user_header_mut() = h;
-            sample.send().map_err(iox).context("publishing a replayed batch")?;
+            publisher.send(h, &payload).context("publishing a replayed batch")?;
             tally.replayed += 1;
             *fed.entry(batch_phase.code()).or_insert(0) += u64::from(h.count);
             Ok(true)

@@ -31,7 +31,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::ipc::{iox, RunIpc, UpdateConnections};
+use cdp_shared::ipc::RunIpc;
 use cdp_shared::runtime::stop_requested;
 use cdp_shared::wire::{self, BatchShape, Control, LabelerMsg, Phase, Status};
 
@@ -140,15 +140,15 @@ pub fn serve(mut config: RunConfig, options: &ServeOptions) -> Result<RunSummary
         // A process that joined since (a restarted actor, a late labeler) gets
         // the newest control and policy from the services' history now.
         ports.control.update_connections()?;
-        ports.policy.update_connections().map_err(iox).context("connecting the policy to new subscribers")?;
+        ports.policy.update_connections()?;
 
         // Transitions: drain every queue. iceoryx2 hands out samples of the
         // first publisher with data first, so taking only some would starve the
         // other actors; the queues are bounded (runtime.queue_batches each).
         let mut received = 0u64;
-        while let Some(sample) = ports.batches.receive().map_err(iox).context("receiving transitions")? {
+        while let Some(sample) = ports.batches.receive()? {
             received += 1;
-            let h = *sample.user_header();
+            let h = *sample.header();
             let Taken::Batch(trs) = intake.take(&h, sample.payload(), phase, version) else { continue };
             if phase == Phase::Evaluation {
                 trs.iter().for_each(|tr| collector.add(tr));

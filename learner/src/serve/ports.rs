@@ -3,7 +3,7 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use cdp_shared::ipc::{iox, BatchSubscriber, Inbox, Node, Outbox, PolicyPublisher, Qos, RunIpc, Service};
+use cdp_shared::ipc::{BatchIn, Inbox, Node, Outbox, PolicyOut, Qos, RunIpc, Service};
 use cdp_shared::runtime::Reporter;
 use cdp_shared::wire::{Control, LabelerMsg, Phase, Query, Status};
 
@@ -11,11 +11,11 @@ use crate::cdp::Learner;
 use crate::profile::Part;
 
 pub(super) struct Ports {
-    pub(super) batches: BatchSubscriber,
+    pub(super) batches: BatchIn,
     pub(super) labels: Inbox<LabelerMsg>,
     /// Every process's status: the actors' CPU use, for the thread choice.
     pub(super) statuses: Inbox<Status>,
-    pub(super) policy: PolicyPublisher,
+    pub(super) policy: PolicyOut,
     pub(super) control: Outbox<Control>,
     pub(super) queries: Outbox<Query>,
     pub(super) report: Reporter,
@@ -25,7 +25,7 @@ impl Ports {
     /// Open every end on `node`, transitions with `queue_batches` per actor.
     pub(super) fn open(ipc: &RunIpc, node: &Node<Service>, qos: &Qos, queue_batches: usize) -> Result<Self> {
         Ok(Self {
-            batches: ipc.transitions(node, qos)?.subscriber_builder().buffer_size(queue_batches).create().map_err(iox).context("subscribing to transitions")?,
+            batches: ipc.batch_subscriber(node, qos, Some(queue_batches))?,
             labels: ipc.subscribe(node, qos)?,
             statuses: ipc.subscribe(node, qos)?,
             policy: ipc.policy_publisher(&ipc.policy(node, qos)?, qos)?,
@@ -41,9 +41,7 @@ impl Ports {
         let (shape, weights) = learner.policy_weights(phase);
         *version += 1;
         let header = shape.header(phase, *version, &weights)?;
-        let mut sample = self.policy.loan_slice_uninit(weights.len()).map_err(iox).context("loaning policy weights")?.write_from_slice(&weights);
-        *sample.user_header_mut() = header;
-        sample.send().map_err(iox).context("publishing policy weights")?;
+        self.policy.send(header, &weights).context("publishing policy weights")?;
         learner.add_time(Part::Publish, start.elapsed().as_secs_f64());
         Ok(())
     }

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use cdp_shared::env::EnvConfig;
-use cdp_shared::ipc::{self, iox, RunIpc, UpdateConnections};
+use cdp_shared::ipc::{self, RunIpc};
 use cdp_shared::wire::{BatchLayout, Control, Phase, PolicyShape};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -96,12 +96,10 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let layout = BatchLayout::for_run(&rt, &spec);
     let (shape, weights) = random_policy(spec.obs_dim + 10, spec.act_dim, &mut ChaCha8Rng::seed_from_u64(3));
     let qos = rt.qos(layout.words(), weights.len());
-    let sub = ipc.transitions(&node, &qos)?.subscriber_builder().buffer_size(rt.queue_batches).create().map_err(iox)?;
+    let sub = ipc.batch_subscriber(&node, &qos, Some(rt.queue_batches))?;
     let control = ipc.publisher::<Control>(&node, &qos)?;
     let policy = ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?;
-    let mut sample = policy.loan_slice_uninit(weights.len()).map_err(iox)?.write_from_slice(&weights);
-    *sample.user_header_mut() = shape.header(Phase::Exploration, 1, &weights)?;
-    sample.send().map_err(iox)?;
+    policy.send(shape.header(Phase::Exploration, 1, &weights)?, &weights)?;
     let go = Control { phase: Phase::Exploration, stop: false, eval_seed: 0 };
     control.send(&go)?;
     let status = ipc.subscribe::<cdp_shared::wire::Status>(&node, &qos)?;
@@ -157,13 +155,13 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     // Warm up until every actor acts with the policy, then count.
     let mut seen = std::collections::HashSet::new();
     let count = |seen: &mut std::collections::HashSet<u32>| -> Result<u64> {
-        control.update_connections().map_err(iox)?;
-        policy.update_connections().map_err(iox)?;
+        control.update_connections()?;
+        policy.update_connections()?;
         let mut n = 0;
-        while let Some(s) = sub.receive().map_err(iox)? {
-            if s.user_header().policy_version == 1 {
-                seen.insert(s.user_header().actor);
-                n += u64::from(s.user_header().count);
+        while let Some(s) = sub.receive()? {
+            if s.header().policy_version == 1 {
+                seen.insert(s.header().actor);
+                n += u64::from(s.header().count);
             }
         }
         Ok(n)
@@ -206,7 +204,7 @@ pub fn actors_steps_per_s(env: &str, actors: usize, envs: usize, secs: f64, reco
     let stop_at = Instant::now();
     for c in children.iter_mut() {
         while c.try_wait()?.is_none() {
-            control.update_connections().map_err(iox)?;
+            control.update_connections()?;
             if stop_at.elapsed() > Duration::from_secs(10) {
                 c.kill()?;
             }
