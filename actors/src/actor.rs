@@ -20,11 +20,11 @@ use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use cdp_shared::env::{EnvConfig, StepBatch, VecEnv};
+use cdp_shared::env::{Episodes, Starts};
 use cdp_shared::ipc::{BatchOut, Inbox, PolicyIn, RunIpc};
 use cdp_shared::policy::Policy;
 use cdp_shared::runtime::{stop_requested, ProcessSettings, Reporter};
-use cdp_shared::wire::{self, ActorStatus, BatchHeader, BatchLayout, BatchShape, Control, EpisodeTag, Phase, Status, TransitionRef};
+use cdp_shared::wire::{self, ActorStatus, BatchHeader, BatchLayout, BatchShape, Control, Phase, Status, TransitionRef};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Tensor};
@@ -45,17 +45,42 @@ struct Ports {
     report: Rc<Reporter>,
 }
 
-/// The envs and the per-env episode bookkeeping.
-struct Envs {
-    env: Box<dyn VecEnv>,
-    obs: Vec<f32>,
-    out: StepBatch,
-    z: Vec<usize>,
-    episode: Vec<u64>,
-    t: Vec<u32>,
-    counter: u64,
-    /// Episodes started in evaluation (their skills go round-robin).
-    eval_counter: u64,
+/// How many episodes this actor started, in all and in the evaluation.
+#[derive(Default)]
+struct Counters {
+    episodes: u64,
+    /// Evaluation episodes (their skills go round-robin).
+    evaluation: u64,
+}
+
+/// What a new episode of this actor gets: a random skill (exploration and
+/// skill learning) or the skills in turn (evaluation), and an id no other
+/// actor or incarnation of the run gives.
+struct ActorStarts<'a> {
+    id: Identity,
+    skills: usize,
+    phase: Phase,
+    rng: &'a mut ChaCha8Rng,
+    counters: &'a mut Counters,
+}
+
+impl Starts for ActorStarts<'_> {
+    fn skill(&mut self, _env: usize) -> usize {
+        let k = self.skills as u64;
+        match self.phase {
+            Phase::Evaluation => {
+                self.counters.evaluation += 1;
+                ((self.counters.evaluation - 1 + u64::from(self.id.actor)) % k) as usize
+            }
+            _ => self.rng.random_range(0..self.skills),
+        }
+    }
+
+    fn episode_id(&mut self) -> u64 {
+        let id = u64::from(self.id.actor) << 48 | u64::from(self.id.incarnation) << 40 | self.counters.episodes;
+        self.counters.episodes += 1;
+        id
+    }
 }
 
 pub struct Actor {
@@ -64,7 +89,8 @@ pub struct Actor {
     shape: BatchShape,
     layout: BatchLayout,
     rng: ChaCha8Rng,
-    envs: Envs,
+    envs: Episodes,
+    counters: Counters,
     phase: Option<Phase>,
     policy: Option<(Policy, u64)>,
     /// The newest weights received (of any phase), until a phase uses them.
@@ -80,41 +106,17 @@ pub struct Actor {
     blocked: f64,
 }
 
-impl Envs {
-    fn new(env: &EnvConfig, n: usize, seed: u64) -> Result<Self> {
-        let env = env.build(n, seed).with_context(|| format!("building {n} {} envs", env.name()))?;
-        let spec = env.spec().clone();
-        Ok(Self { out: StepBatch::new(&spec, n), obs: vec![0.0; n * spec.obs_dim], z: vec![0; n], episode: vec![0; n], t: vec![0; n], counter: 0, eval_counter: 0, env })
-    }
-}
-
 impl Actor {
     pub fn new(id: Identity, settings: ProcessSettings) -> Result<Self> {
         let n = settings.runtime.envs_per_actor;
         // Distinct reset noise per actor and incarnation.
         let seed = settings.seed ^ (u64::from(id.actor) << 32 | u64::from(id.incarnation)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let envs = Envs::new(&settings.env, n, seed)?;
+        let envs = Episodes::new(settings.env.build(n, seed).with_context(|| format!("building {n} {} envs", settings.env.name()))?);
         let spec = envs.env.spec();
         let shape = BatchShape::of(spec, settings.skills);
         let layout = BatchLayout::for_run(&settings.runtime, &spec);
         let stats = ActorStatus { actor: id.actor, incarnation: id.incarnation, pid: std::process::id(), ..Default::default() };
-        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats_view: Rc::new(RefCell::new(stats.clone())), stats, blocked: 0.0, settings })
-    }
-
-    /// Start a fresh episode in env `i`, with a skill for `phase`.
-    fn start_episode(&mut self, i: usize, phase: Phase) {
-        let k = self.settings.skills;
-        let e = &mut self.envs;
-        e.z[i] = match phase {
-            Phase::Evaluation => {
-                e.eval_counter += 1;
-                ((e.eval_counter - 1 + u64::from(self.id.actor)) % k as u64) as usize
-            }
-            _ => self.rng.random_range(0..k),
-        };
-        e.episode[i] = u64::from(self.id.actor) << 48 | u64::from(self.id.incarnation) << 40 | e.counter;
-        e.counter += 1;
-        e.t[i] = 0;
+        Ok(Self { id, shape, layout, rng: ChaCha8Rng::seed_from_u64(seed), envs, counters: Counters::default(), phase: None, policy: None, latest: None, unsent: None, connected: false, seq: 0, stats_view: Rc::new(RefCell::new(stats.clone())), stats, blocked: 0.0, settings })
     }
 
     /// A new phase: every env starts over (reseeded for evaluation, whose starts the env may perturb).
@@ -124,10 +126,8 @@ impl Actor {
         if evaluation {
             self.envs.env.reseed(control.eval_seed ^ u64::from(self.id.actor).wrapping_mul(0x2545_F491_4F6C_DD1D));
         }
-        self.envs.env.reset_all(&mut self.envs.obs).context("resetting the envs")?;
-        for i in 0..self.envs.z.len() {
-            self.start_episode(i, control.phase);
-        }
+        let mut starts = ActorStarts { id: self.id, skills: self.settings.skills, phase: control.phase, rng: &mut self.rng, counters: &mut self.counters };
+        self.envs.reset_all(&mut starts).context("resetting the envs")?;
         self.phase = Some(control.phase);
         self.policy = None; // the weights of another phase never act here
         tracing::info!(actor = self.id.actor, phase = %control.phase, "phase");
@@ -137,14 +137,14 @@ impl Actor {
     /// Actions for every env: random, sampled or deterministic.
     fn actions(&mut self, phase: Phase) -> Vec<f32> {
         let spec = self.envs.env.spec();
-        let (n, d, a, k) = (self.envs.z.len(), spec.obs_dim, spec.act_dim, self.settings.skills);
+        let (n, d, a, k) = (self.envs.len(), spec.obs_dim, spec.act_dim, self.settings.skills);
         let Some((policy, _)) = &self.policy else {
             return (0..n * a).map(|_| self.rng.random_range(-1.0f32..=1.0)).collect();
         };
         let mut x = vec![0.0f32; n * (d + k)];
         for i in 0..n {
             x[i * (d + k)..i * (d + k) + d].copy_from_slice(&self.envs.obs[i * d..(i + 1) * d]);
-            x[i * (d + k) + d + self.envs.z[i]] = 1.0;
+            x[i * (d + k) + d + self.envs.slots.z[i]] = 1.0;
         }
         let x = Tensor::from_slice(&x).reshape([n as i64, (d + k) as i64]);
         let noise = (phase != Phase::Evaluation).then(|| {
@@ -180,27 +180,20 @@ impl Actor {
 
     /// Fill one batch of `batch_steps` steps of every env and send it.
     fn one_batch(&mut self, ports: &Ports, phase: Phase) -> Result<()> {
-        let (n, steps) = (self.envs.z.len(), self.settings.runtime.batch_steps);
+        let (n, steps) = (self.envs.len(), self.settings.runtime.batch_steps);
         let spec = self.envs.env.spec().clone();
         let mut sample = ports.batches.loan(self.layout.words())?;
         let version = self.policy.as_ref().map_or(0, |(_, v)| *v);
         for step in 0..steps {
             let actions = self.actions(phase);
-            self.envs.env.step(&actions, &mut self.envs.out).context("stepping the envs")?;
+            self.envs.step(&actions).context("stepping the envs")?;
             let e = &self.envs;
             for i in 0..n {
-                let tag = EpisodeTag { episode: e.episode[i], t: e.t[i], z: e.z[i] as u32 };
-                let tr = TransitionRef::of_step(&spec, i, tag, &e.obs, &actions, &e.out);
+                let tr = TransitionRef::of_step(&spec, i, e.tag(i), &e.obs, &actions, &e.out);
                 self.layout.write_row(sample.payload_mut(), step * n + i, &tr)?;
             }
-            for i in 0..n {
-                self.envs.t[i] += 1;
-                if self.envs.out.truncated[i] {
-                    self.stats.episodes += 1;
-                    self.start_episode(i, phase);
-                }
-            }
-            self.envs.obs.copy_from_slice(&self.envs.out.obs);
+            let mut starts = ActorStarts { id: self.id, skills: self.settings.skills, phase, rng: &mut self.rng, counters: &mut self.counters };
+            self.stats.episodes += self.envs.advance(&mut starts) as u64;
         }
         let mut header = BatchHeader::new(self.id.actor, self.seq, version, self.layout.count as u32, self.shape, phase);
         header.incarnation = self.id.incarnation;
@@ -265,7 +258,7 @@ impl Actor {
                 }
             });
         }
-        tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.z.len(), env = %spec.name, "actor ready; waiting for the learner");
+        tracing::info!(actor = self.id.actor, incarnation = self.id.incarnation, envs = self.envs.len(), env = %spec.name, "actor ready; waiting for the learner");
         let mut last_status = (Instant::now(), 0u64, cdp_shared::runtime::process_cpu_seconds());
         loop {
             if stop_requested() {

@@ -16,9 +16,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use cdp_shared::env::{StepBatch, VecEnv};
+use cdp_shared::env::{Episodes, Slots, Starts};
 use cdp_shared::teacher::Teacher;
-use cdp_shared::wire::EpisodeTag;
 use serde::{Deserialize, Serialize};
 
 use crate::cdp::{Learner, Phase, Progress};
@@ -40,90 +39,81 @@ pub struct RunOptions {
     pub stop_after_checkpoint_at: Option<u64>,
 }
 
-/// The env batch and the per-env episode bookkeeping of the loop.
+/// The env batch of the loop (its episodes: `cdp_shared::env::Episodes`)
+/// and what a checkpoint keeps of the loop besides.
 pub struct Rollout {
-    env: Box<dyn VecEnv>,
+    episodes: Episodes,
     seed: u64,
-    obs: Vec<f32>,
-    out: StepBatch,
-    state: RolloutState,
+    counters: LoopCounters,
 }
 
-/// What of the loop a checkpoint keeps.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct RolloutState {
-    z: Vec<usize>,
-    episode: Vec<u64>,
-    t: Vec<usize>,
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct LoopCounters {
     next_episode: u64,
     boundaries: u64,
     last_checkpoint_step: u64,
 }
 
+/// What a checkpoint keeps of the loop: each env's place in its episode and the counters.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RolloutState {
+    #[serde(flatten)]
+    slots: Slots,
+    #[serde(flatten)]
+    counters: LoopCounters,
+}
+
+/// A new episode's skill from the learner's generator (eq. 1's p(z)), its id the next number.
+struct LearnerStarts<'a> {
+    learner: &'a mut Learner,
+    next_episode: &'a mut u64,
+}
+
+impl Starts for LearnerStarts<'_> {
+    fn skill(&mut self, _env: usize) -> usize {
+        self.learner.sample_skill()
+    }
+
+    fn episode_id(&mut self) -> u64 {
+        *self.next_episode += 1;
+        *self.next_episode - 1
+    }
+}
+
 impl Rollout {
     pub fn new(config: &RunConfig) -> Result<Self> {
-        let n = config.schedule.num_envs;
-        let env = config.env.build(n, config.seed).context("building the training envs")?;
-        let spec = env.spec().clone();
-        Ok(Self {
-            out: StepBatch::new(&spec, n),
-            obs: vec![0.0; n * spec.obs_dim],
-            seed: config.seed,
-            state: RolloutState { z: vec![0; n], episode: vec![0; n], t: vec![0; n], next_episode: 0, boundaries: 0, last_checkpoint_step: 0 },
-            env,
-        })
+        let env = config.env.build(config.schedule.num_envs, config.seed).context("building the training envs")?;
+        Ok(Self { episodes: Episodes::new(env), seed: config.seed, counters: LoopCounters::default() })
     }
 
     /// Start a fresh episode in every env with a new skill each.
     pub fn restart(&mut self, learner: &mut Learner) -> Result<()> {
-        self.env.reset_all(&mut self.obs)?;
-        let st = &mut self.state;
-        for i in 0..st.z.len() {
-            st.z[i] = learner.sample_skill();
-            st.episode[i] = st.next_episode;
-            st.next_episode += 1;
-            st.t[i] = 0;
-        }
+        self.episodes.reset_all(&mut LearnerStarts { learner, next_episode: &mut self.counters.next_episode })?;
         Ok(())
     }
 
-    /// Every env has just started an episode.
-    fn at_boundary(&self) -> bool {
-        self.state.t.iter().all(|&t| t == 0)
+    fn state(&self) -> RolloutState {
+        RolloutState { slots: self.episodes.slots.clone(), counters: self.counters.clone() }
     }
 
     /// Reseed from (seed, boundary number) and reset every env; the skills and
     /// episode ids already drawn for the new episodes stay.
     fn reseed_and_reset(&mut self) -> Result<()> {
-        let seed = self.seed ^ self.state.boundaries.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        self.env.reseed(seed);
-        self.env.reset_all(&mut self.obs)?;
+        let seed = self.seed ^ self.counters.boundaries.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self.episodes.env.reseed(seed);
+        self.episodes.reset_envs()?;
         Ok(())
     }
 
     /// One env step of every env, fed to the learner.
     pub fn step(&mut self, learner: &mut Learner) -> Result<()> {
-        let spec = self.env.spec().clone();
-        let actions = learner.act(&self.obs, &self.state.z);
-        self.env.step(&actions, &mut self.out)?;
-        let st = &mut self.state;
-        let transitions: Vec<Transition> = (0..st.z.len())
-            .map(|i| {
-                let tag = EpisodeTag { episode: st.episode[i], t: st.t[i] as u32, z: st.z[i] as u32 };
-                Transition::of_step(&spec, i, tag, &self.obs, &actions, &self.out)
-            })
-            .collect();
+        let e = &mut self.episodes;
+        let spec = e.env.spec().clone();
+        let actions = learner.act(&e.obs, &e.slots.z);
+        e.step(&actions)?;
+        let transitions: Vec<Transition> = (0..e.len()).map(|i| Transition::of_step(&spec, i, e.tag(i), &e.obs, &actions, &e.out)).collect();
         learner.observe(&transitions)?;
-        for i in 0..st.z.len() {
-            st.t[i] += 1;
-            if self.out.truncated[i] {
-                st.z[i] = learner.sample_skill();
-                st.episode[i] = st.next_episode;
-                st.next_episode += 1;
-                st.t[i] = 0;
-            }
-        }
-        self.obs.copy_from_slice(&self.out.obs);
+        e.advance(&mut LearnerStarts { learner, next_episode: &mut self.counters.next_episode });
         Ok(())
     }
 }
@@ -137,7 +127,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         tch::set_num_threads(config.threads);
     }
     let mut rollout = Rollout::new(&config)?;
-    let spec = rollout.env.spec().clone();
+    let spec = rollout.episodes.env.spec().clone();
     let mut teacher = Teacher::new(config.teacher.clone());
     let mut learner = Learner::new(config.clone(), spec, device)?;
     let checkpoint_dir = options.out_dir.as_ref().map(|d| d.join("checkpoint"));
@@ -145,7 +135,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         let extra = learner.restore(dir)?;
         let (state, saved_teacher): (RolloutState, Teacher) =
             serde_json::from_value(extra).with_context(|| format!("reading the loop state in {}", dir.display()))?;
-        rollout.state = state;
+        (rollout.episodes.slots, rollout.counters) = (state.slots, state.counters);
         rollout.reseed_and_reset()?;
         teacher = saved_teacher;
         tracing::info!(checkpoint = %dir.display(), step = learner.progress().explore_steps + learner.progress().skill_steps, "resumed");
@@ -170,12 +160,12 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
         let p = learner.progress();
         let step = p.explore_steps + p.skill_steps;
-        if every > 0 && phase != Phase::Evaluation && rollout.at_boundary() && step >= rollout.state.last_checkpoint_step + every {
-            rollout.state.boundaries += 1;
-            rollout.state.last_checkpoint_step = step;
+        if every > 0 && phase != Phase::Evaluation && rollout.episodes.at_boundary() && step >= rollout.counters.last_checkpoint_step + every {
+            rollout.counters.boundaries += 1;
+            rollout.counters.last_checkpoint_step = step;
             rollout.reseed_and_reset()?;
             if let Some(dir) = &checkpoint_dir {
-                learner.save(dir, serde_json::to_value((&rollout.state, &teacher))?)?;
+                learner.save(dir, serde_json::to_value((&rollout.state(), &teacher))?)?;
                 tracing::info!(step, dir = %dir.display(), "checkpoint written");
             }
             if options.stop_after_checkpoint_at.is_some_and(|s| step >= s) {

@@ -29,7 +29,7 @@
 
 use anyhow::{ensure, Context, Result};
 use cdp_shared::env::nav2d::{TrueRegion, REGION_GRID};
-use cdp_shared::env::{EnvConfig, Nav2dTask, StepBatch};
+use cdp_shared::env::{EnvConfig, Episodes, Nav2dTask, Starts};
 use tch::{Device, Kind, Tensor};
 
 use crate::cdp::Learner;
@@ -113,6 +113,24 @@ pub fn evaluate(learner: &Learner, seed: u64) -> Result<EvalReport> {
     score(learner, &rollouts_in_process(learner, seed)?)
 }
 
+/// The evaluation's skills: env `i` runs skill `i / per_skill` (every skill
+/// `per_skill` episodes side by side), one episode each.
+struct EachSkill {
+    per_skill: usize,
+    episodes: u64,
+}
+
+impl Starts for EachSkill {
+    fn skill(&mut self, env: usize) -> usize {
+        env / self.per_skill
+    }
+
+    fn episode_id(&mut self) -> u64 {
+        self.episodes += 1;
+        self.episodes - 1
+    }
+}
+
 /// The evaluation episodes, stepped here with the learner's skill policy.
 pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts> {
     let config = learner.config();
@@ -120,22 +138,22 @@ pub fn rollouts_in_process(learner: &Learner, seed: u64) -> Result<EvalRollouts>
     let n = k * e;
     let mut env = config.env.build(n, seed).context("building the evaluation envs")?;
     let spec = env.spec().clone();
-    let z: Vec<usize> = (0..n).map(|i| i / e).collect();
-    let mut obs = vec![0.0; n * spec.obs_dim];
-    let mut out = StepBatch::new(&spec, n);
     env.set_evaluation(true);
-    env.reset_all(&mut obs)?;
-    let start_obs = obs.clone();
+    let mut episodes = Episodes::new(env);
+    let mut skills = EachSkill { per_skill: e, episodes: 0 };
+    episodes.reset_all(&mut skills)?;
+    let start_obs = episodes.obs.clone();
     let mut visited: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.obs_dim);
     let mut states: Vec<f32> = Vec::with_capacity(spec.episode_len * n * spec.state_dim);
     let mut rewards: Vec<f32> = Vec::with_capacity(spec.episode_len * n);
     for _ in 0..spec.episode_len {
-        let actions = learner.act_deterministic(&obs, &z);
-        env.step(&actions, &mut out).context("evaluation step")?;
+        let actions = learner.act_deterministic(&episodes.obs, &episodes.slots.z);
+        episodes.step(&actions).context("evaluation step")?;
+        let out = &episodes.out;
         visited.extend_from_slice(&out.next_obs);
         states.extend_from_slice(&out.state);
         rewards.extend_from_slice(&out.reward);
-        obs.copy_from_slice(&out.obs);
+        episodes.advance(&mut skills);
     }
     Ok(EvalRollouts { episodes_per_skill: e, episode_len: spec.episode_len, start_obs, next_obs: visited, states, rewards })
 }

@@ -16,12 +16,14 @@
 //! action is an error ([`EnvError::NonFiniteAction`]) that names the env and
 //! the dimension.
 
+pub mod episodes;
 pub mod half_cheetah;
 pub mod nav2d;
 pub mod random;
 
 use serde::{Deserialize, Serialize};
 
+pub use episodes::{Episodes, Slots, Starts};
 pub use half_cheetah::{HalfCheetah, HalfCheetahConfig, HalfCheetahTask, SideView};
 pub use nav2d::{Nav2d, Nav2dConfig, Nav2dRewardShape, Nav2dTask};
 pub use random::{random_rollout, RolloutStats};
