@@ -418,10 +418,18 @@ impl RunConfig {
                     _ => bail!("override '{set}': no table '{}'", parts[..=depth].join(".")),
                 };
             }
-            if !table.contains_key(last) && !(last == "typical_return" || last == "xml") {
-                bail!("override '{set}': no field '{key}'; valid here: {}", table.keys().cloned().collect::<Vec<_>>().join(", "));
-            }
+            // A key the serialised table lacks is an optional field left unset
+            // (`teacher.typical_return`) or no field at all: the schema tells.
+            let valid = (!table.contains_key(last)).then(|| table.keys().cloned().collect::<Vec<_>>().join(", "));
             table.insert(last.to_string(), value);
+            if let Some(valid) = valid {
+                if let Err(e) = Self::from_toml(&toml::to_string(&root)?, "the overridden configuration") {
+                    let e = format!("{e:#}");
+                    if e.contains(&format!("no field '{last}'")) || e.contains(&format!("unknown field `{last}`")) {
+                        bail!("override '{set}': no field '{key}'; valid here: {valid}");
+                    }
+                }
+            }
         }
         Self::from_toml(&toml::to_string(&root)?, "the overridden configuration")
     }
@@ -499,6 +507,10 @@ mod tests {
         assert!(e.contains("no field 'schedule.explor'") && e.contains("explore_steps"), "{e}");
         let e = format!("{:#}", c.with_overrides(&["preference.beta=2".into()]).unwrap_err());
         assert!(e.contains("preference.beta = 2: must lie in [0, 1)"), "{e}");
+        // An optional field left unset is absent from the serialised table, yet a field.
+        assert_eq!(c.with_overrides(&["teacher.typical_return=5".into()]).unwrap().teacher.typical_return, Some(5.0));
+        let e = format!("{:#}", c.with_overrides(&["teacher.typical=5".into()]).unwrap_err());
+        assert!(e.contains("no field 'teacher.typical'"), "{e}");
     }
 
     /// Every process reads the shared tables with the learner's defaults and rules.
