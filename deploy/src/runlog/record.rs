@@ -95,88 +95,24 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
     let ipc = RunIpc::new(&args.run_id)?;
     let node = ipc.node("recorder")?;
-    let transitions = ipc.batch_subscriber(&node, &qos, Some(rt.queue_batches))?;
-    let policy = ipc.policy_subscriber(&node, &qos)?;
-    let control = ipc.subscribe::<Control>(&node, &qos)?;
-    let queries = ipc.subscribe::<Query>(&node, &qos)?;
-    let labels = ipc.subscribe::<LabelerMsg>(&node, &qos)?;
-    let status = ipc.subscribe::<Status>(&node, &qos)?;
-    let events = ipc.subscribe::<Event>(&node, &qos)?;
+    let ends = Ends::open(&ipc, &node, &qos, rt.queue_batches)?;
     let report = Reporter::new(&ipc, &node, &qos, "recorder")?;
-
-    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    if args.segment == 0 {
-        // A new log: later segments beside it belong to an earlier run in this folder.
-        for old in super::segments(&args.out).iter().skip(1) {
-            std::fs::remove_file(old).with_context(|| format!("removing {}, a segment of an earlier log", old.display()))?;
-        }
-    }
-    let out = super::segment_path(&args.out, args.segment);
-    let mut log = LogWriter::create(&out, &RunInfo { run_id: args.run_id.clone(), config })?;
-    tracing::info!(run = %args.run_id, out = %out.display(), segment = args.segment, "recording");
+    let mut log = open_log(&args, config)?;
 
     let mut keeper = WeightsKeeper { every: rt.record_weights_every, last_phase: None, pending: None };
     let mut counters = Counters::default();
-    let flush_every = Duration::from_secs_f64(rt.record_flush_every);
-    let status_every = Duration::from_secs_f64(rt.status_every);
+    let (flush_every, status_every) = (Duration::from_secs_f64(rt.record_flush_every), Duration::from_secs_f64(rt.status_every));
     let (mut last_flush, mut last_status) = (Instant::now(), Instant::now() - status_every);
-    let (mut period_messages, mut period_bytes) = (0u64, 0u64);
+    let mut period = (0u64, 0u64); // messages and bytes since the last status
     let mut stop_at: Option<Instant> = None;
     // Idle, the recorder wakes every few ms, not every 0.5 ms (the queues hold
     // runtime.queue_batches batches per actor, far more than a few ms of a run).
     let mut idle = cdp_shared::runtime::IdleBackoff::new(Duration::from_millis(4));
     loop {
         let before = (log.messages(), log.data_bytes());
-        while let Some(s) = transitions.receive()? {
-            let h = *s.header();
-            counters.batch(h.actor, h.incarnation, h.seq, args.segment > 0);
-            log.write(Topic::Transitions, now_ns(), &h.record(s.payload()))?;
-        }
-        while let Some(s) = policy.receive()? {
-            let h = *s.header();
-            let keep = keeper.keep(&h);
-            let t = now_ns();
-            log.write(Topic::Policy, t, &json(&PolicyInfo::of(&h, s.payload().len(), keep)))?;
-            let record = h.record(s.payload());
-            if keep {
-                log.write(Topic::PolicyWeights, t, &record)?;
-                keeper.pending = None;
-            } else {
-                keeper.pending = Some(record);
-            }
-        }
-        while let Some(c) = control.next()? {
-            match c {
-                Ok(c) => {
-                    log.write(Topic::Control, now_ns(), &json(&c))?;
-                    if c.stop && stop_at.is_none() {
-                        stop_at = Some(Instant::now() + LINGER);
-                    }
-                }
-                Err(e) => undecodable(&mut counters, Stream::Control, &e),
-            }
-        }
-        record_all(&queries, Topic::Queries, &mut log, &mut counters)?;
-        record_all(&labels, Topic::Labels, &mut log, &mut counters)?;
-        while let Some(st) = status.next()? {
-            match st {
-                // Its own status is written where it is made (the last one never comes back).
-                Ok(Status::Recorder(r)) if r.pid == std::process::id() => {}
-                Ok(st) => write_status(&mut log, &st)?,
-                Err(e) => undecodable(&mut counters, Stream::Status, &e),
-            }
-        }
-        while let Some(e) = events.next()? {
-            match e {
-                Ok(e) => write_event(&mut log, &e)?,
-                Err(e) => undecodable(&mut counters, Stream::Events, &e),
-            }
-        }
+        ends.drain(&mut log, &mut counters, &mut keeper, args.segment > 0, &mut stop_at)?;
         let (msgs, bytes) = (log.messages() - before.0, log.data_bytes() - before.1);
-        period_messages += msgs;
-        period_bytes += bytes;
+        (period.0, period.1) = (period.0 + msgs, period.1 + bytes);
 
         let ending = stop_requested() || stop_at.is_some_and(|t| Instant::now() >= t);
         if last_flush.elapsed() >= flush_every || ending {
@@ -184,21 +120,10 @@ pub fn run(args: RecordArgs) -> Result<()> {
             last_flush = Instant::now();
         }
         if last_status.elapsed() >= status_every || ending {
-            let secs = last_status.elapsed().as_secs_f64().max(1e-9);
-            let st = RecorderStatus {
-                pid: std::process::id(),
-                messages: log.messages(),
-                data_bytes: log.data_bytes(),
-                file_bytes: std::fs::metadata(log.path()).map_or(0, |m| m.len()),
-                messages_per_s: period_messages as f64 / secs,
-                data_mb_per_s: period_bytes as f64 / secs / 1e6,
-                batches_missed: counters.batches_missed,
-                undecodable: counters.undecodable,
-            };
-            let status = Status::Recorder(st);
+            let status = Status::Recorder(recorder_status(&log, &counters, period, last_status.elapsed().as_secs_f64()));
             write_status(&mut log, &status)?;
             report.status(&status)?;
-            (period_messages, period_bytes) = (0, 0);
+            period = (0, 0);
             last_status = Instant::now();
         }
         if ending {
@@ -216,6 +141,117 @@ pub fn run(args: RecordArgs) -> Result<()> {
     }
     tracing::info!(messages, out = %args.out.display(), "run log finished");
     Ok(())
+}
+
+/// The log's segment `args.segment` of `args.out`, created with the run's
+/// id and configuration; a new log (segment 0) removes the later segments of
+/// an earlier run in that folder.
+fn open_log(args: &RecordArgs, config: String) -> Result<LogWriter> {
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    if args.segment == 0 {
+        for old in super::segments(&args.out).iter().skip(1) {
+            std::fs::remove_file(old).with_context(|| format!("removing {}, a segment of an earlier log", old.display()))?;
+        }
+    }
+    let out = super::segment_path(&args.out, args.segment);
+    let log = LogWriter::create(&out, &RunInfo { run_id: args.run_id.clone(), config })?;
+    tracing::info!(run = %args.run_id, out = %out.display(), segment = args.segment, "recording");
+    Ok(log)
+}
+
+/// The recorder's status: its totals, and the rates of `period` (messages,
+/// bytes) over `secs`.
+fn recorder_status(log: &LogWriter, counters: &Counters, period: (u64, u64), secs: f64) -> RecorderStatus {
+    let secs = secs.max(1e-9);
+    RecorderStatus {
+        pid: std::process::id(),
+        messages: log.messages(),
+        data_bytes: log.data_bytes(),
+        file_bytes: std::fs::metadata(log.path()).map_or(0, |m| m.len()),
+        messages_per_s: period.0 as f64 / secs,
+        data_mb_per_s: period.1 as f64 / secs / 1e6,
+        batches_missed: counters.batches_missed,
+        undecodable: counters.undecodable,
+    }
+}
+
+/// The recorder's reading end of every stream.
+struct Ends {
+    transitions: cdp_shared::ipc::BatchIn,
+    policy: cdp_shared::ipc::PolicyIn,
+    control: Inbox<Control>,
+    queries: Inbox<Query>,
+    labels: Inbox<LabelerMsg>,
+    status: Inbox<Status>,
+    events: Inbox<Event>,
+}
+
+impl Ends {
+    fn open(ipc: &RunIpc, node: &cdp_shared::ipc::Node<cdp_shared::ipc::Service>, qos: &cdp_shared::ipc::Qos, queue_batches: usize) -> Result<Self> {
+        Ok(Self {
+            transitions: ipc.batch_subscriber(node, qos, Some(queue_batches))?,
+            policy: ipc.policy_subscriber(node, qos)?,
+            control: ipc.subscribe(node, qos)?,
+            queries: ipc.subscribe(node, qos)?,
+            labels: ipc.subscribe(node, qos)?,
+            status: ipc.subscribe(node, qos)?,
+            events: ipc.subscribe(node, qos)?,
+        })
+    }
+
+    /// Write what waits on every stream; a stop on control sets `stop_at`
+    /// (LINGER on). `continued`: a later segment, whose first batch of each
+    /// actor continues the sequence numbers of the segment before.
+    fn drain(&self, log: &mut LogWriter, counters: &mut Counters, keeper: &mut WeightsKeeper, continued: bool, stop_at: &mut Option<Instant>) -> Result<()> {
+        while let Some(s) = self.transitions.receive()? {
+            let h = *s.header();
+            counters.batch(h.actor, h.incarnation, h.seq, continued);
+            log.write(Topic::Transitions, now_ns(), &h.record(s.payload()))?;
+        }
+        while let Some(s) = self.policy.receive()? {
+            let h = *s.header();
+            let keep = keeper.keep(&h);
+            let t = now_ns();
+            log.write(Topic::Policy, t, &json(&PolicyInfo::of(&h, s.payload().len(), keep)))?;
+            let record = h.record(s.payload());
+            if keep {
+                log.write(Topic::PolicyWeights, t, &record)?;
+                keeper.pending = None;
+            } else {
+                keeper.pending = Some(record);
+            }
+        }
+        while let Some(c) = self.control.next()? {
+            match c {
+                Ok(c) => {
+                    log.write(Topic::Control, now_ns(), &json(&c))?;
+                    if c.stop && stop_at.is_none() {
+                        *stop_at = Some(Instant::now() + LINGER);
+                    }
+                }
+                Err(e) => undecodable(counters, Stream::Control, &e),
+            }
+        }
+        record_all(&self.queries, Topic::Queries, log, counters)?;
+        record_all(&self.labels, Topic::Labels, log, counters)?;
+        while let Some(st) = self.status.next()? {
+            match st {
+                // Its own status is written where it is made (the last one never comes back).
+                Ok(Status::Recorder(r)) if r.pid == std::process::id() => {}
+                Ok(st) => write_status(log, &st)?,
+                Err(e) => undecodable(counters, Stream::Status, &e),
+            }
+        }
+        while let Some(e) = self.events.next()? {
+            match e {
+                Ok(e) => write_event(log, &e)?,
+                Err(e) => undecodable(counters, Stream::Events, &e),
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Write every waiting message of `inbox` to `topic` as JSON; count those that do not decode.
