@@ -319,100 +319,10 @@ pub fn run(args: RunArgs) -> Result<()> {
         v
     };
     let mut board = Board::default();
-    let mut procs = Vec::new();
-    if settings.runtime.record {
-        let log = out.join("run.mcap");
-        let mut recorder = Proc::new(Role::Recorder, [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), true);
-        start_recorder(&mut recorder, &out, &status, &mut board)?;
-        procs.push(recorder);
-    }
-    let first = procs.len();
-    let net = &settings.network;
-    if net.enabled() {
-        // Across hosts: the hub's bridge, before the processes whose streams it carries.
-        procs.push(Proc::new(Role::Bridge, [common(&["bridge", "--side", "hub"]), vec!["--host".into(), crate::bridge::host_name()]].concat(), true));
-    }
-    procs.push(Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
-    if !net.remote_labeler {
-        procs.push(labeler_proc(&common, args.human.as_deref()));
-    }
-    for a in (0..settings.runtime.actors).filter(|a| !net.remote_actors.contains(a)) {
-        procs.push(actor_proc(&common, a));
-    }
-    for p in procs[first..].iter_mut() {
-        p.start(&out)?;
-    }
+    let mut procs = start_processes(&settings, &common, &args, &status, &mut board)?;
     tracing::info!(run = %run_id, actors = settings.runtime.actors, out = %out.display(), "run started; logs in {}", out.join("logs").display());
-    let mut remote = Remote::new(net);
-
-    let mut last_line = Instant::now();
-    let result = loop {
-        if stop_requested() {
-            tracing::warn!("interrupted: stopping every process");
-            break Err(anyhow::anyhow!("interrupted"));
-        }
-        while let Some(s) = status.next()? {
-            board.take(s);
-        }
-        if last_line.elapsed().as_secs_f64() >= args.progress_every {
-            board.sample_cpu(&procs);
-            eprintln!("{}", board.line(started, settings.runtime.actors));
-            last_line = Instant::now();
-        }
-        let mut outcome = None;
-        for i in 0..procs.len() {
-            let Some(exit) = procs[i].poll()? else { continue };
-            let p = &mut procs[i];
-            if p.role() == Role::Learner && exit.success() {
-                outcome = Some(Ok(p.stdout().to_string()));
-                break;
-            }
-            if exit.success() {
-                // It was told to stop (the learner's last word is on its way to us too).
-                tracing::info!(name = %p.name, "finished");
-                board.gone.insert(p.name.clone());
-                continue;
-            }
-            if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {
-                outcome = Some(Err(e));
-                break;
-            }
-        }
-        if let Some(o) = outcome {
-            break o;
-        }
-        if let Err(e) = remote.take_over(&board, &common, &mut procs, &out) {
-            break Err(e);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    // The others stop on the learner's word; give them a moment, then make
-    // sure. Across hosts the hub's bridge repeats the stop until every spoke
-    // heard it, for up to network.host_timeout (`farewell.rs`).
-    let linger = if net.enabled() { net.host_timeout + 5.0 } else { 0.0 };
-    let grace = if result.is_ok() { Duration::from_secs_f64(linger.max(10.0)) } else { Duration::from_secs(3) };
-    let wait_start = Instant::now();
-    while result.is_ok() && wait_start.elapsed() < grace && procs.iter().any(Proc::running) {
-        for p in procs.iter_mut() {
-            p.poll()?;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    stop_all(&mut procs, Duration::from_secs(3))?;
-    for p in procs.iter_mut() {
-        p.last_status = match p.role() {
-            Role::Learner => board.learner.as_ref().and_then(|s| serde_json::to_value(s).ok()),
-            Role::Labeler => board.labeler.as_ref().and_then(|s| serde_json::to_value(s).ok()),
-            Role::Recorder => board.recorder.as_ref().and_then(|s| serde_json::to_value(s).ok()),
-            Role::Actor(a) => board.actors.get(&(a as u32)).and_then(|s| serde_json::to_value(s).ok()),
-            Role::Bridge => None,
-        };
-    }
-    if result.is_ok() {
-        add_hosts(&out.join("runtime.json"), &board)?;
-    }
-    let record = out.join("processes.json");
-    std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))?;
+    let result = watch(&mut procs, &mut board, &status, &settings, &common, &args, started);
+    wind_down(&mut procs, &board, result.is_ok(), &settings.network, &out)?;
     // The run's files go with the guard once the launcher's own nodes are gone.
     drop((status, node, ipc));
     drop(files);
@@ -429,6 +339,114 @@ pub fn run(args: RunArgs) -> Result<()> {
     print!("{table}");
     tracing::info!(out = %out.display(), seconds = started.elapsed().as_secs_f64(), "run finished");
     Ok(())
+}
+
+/// Start the run's processes on this host: the recorder (waited for, so
+/// that the log misses nothing), the hub's bridge across hosts, the learner,
+/// the labeler and the actors that no other host runs.
+fn start_processes(settings: &ProcessSettings, common: &dyn Fn(&[&str]) -> Vec<String>, args: &RunArgs, status: &Inbox<Status>, board: &mut Board) -> Result<Vec<Proc>> {
+    let out = &args.out;
+    let mut procs = Vec::new();
+    if settings.runtime.record {
+        let log = out.join("run.mcap");
+        let mut recorder = Proc::new(Role::Recorder, [common(&["record"]), vec!["--out".into(), log.display().to_string()]].concat(), true);
+        start_recorder(&mut recorder, out, status, board)?;
+        procs.push(recorder);
+    }
+    let first = procs.len();
+    let net = &settings.network;
+    if net.enabled() {
+        // Across hosts: the hub's bridge, before the processes whose streams it carries.
+        procs.push(Proc::new(Role::Bridge, [common(&["bridge", "--side", "hub"]), vec!["--host".into(), crate::bridge::host_name()]].concat(), true));
+    }
+    procs.push(Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
+    if !net.remote_labeler {
+        procs.push(labeler_proc(common, args.human.as_deref()));
+    }
+    for a in (0..settings.runtime.actors).filter(|a| !net.remote_actors.contains(a)) {
+        procs.push(actor_proc(common, a));
+    }
+    for p in procs[first..].iter_mut() {
+        p.start(out)?;
+    }
+    Ok(procs)
+}
+
+/// Watch the run until the learner finishes (its evaluation table), a
+/// process fails past its restarts, or a stop signal: statuses onto the
+/// board, a progress line now and then, restarts, takeovers of remote actors.
+fn watch(
+    procs: &mut Vec<Proc>,
+    board: &mut Board,
+    status: &Inbox<Status>,
+    settings: &ProcessSettings,
+    common: &dyn Fn(&[&str]) -> Vec<String>,
+    args: &RunArgs,
+    started: Instant,
+) -> Result<String> {
+    let out = &args.out;
+    let mut remote = Remote::new(&settings.network);
+    let mut last_line = Instant::now();
+    loop {
+        if stop_requested() {
+            tracing::warn!("interrupted: stopping every process");
+            bail!("interrupted");
+        }
+        while let Some(s) = status.next()? {
+            board.take(s);
+        }
+        if last_line.elapsed().as_secs_f64() >= args.progress_every {
+            board.sample_cpu(procs);
+            eprintln!("{}", board.line(started, settings.runtime.actors));
+            last_line = Instant::now();
+        }
+        for p in procs.iter_mut() {
+            let Some(exit) = p.poll()? else { continue };
+            if p.role() == Role::Learner && exit.success() {
+                return Ok(p.stdout().to_string());
+            }
+            if exit.success() {
+                // It was told to stop (the learner's last word is on its way to us too).
+                tracing::info!(name = %p.name, "finished");
+                board.gone.insert(p.name.clone());
+                continue;
+            }
+            p.restart_or_fail(exit, settings.runtime.max_restarts, out)?;
+        }
+        remote.take_over(board, common, procs, out)?;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The end of a run: the others stop on the learner's word (given a moment,
+/// then made sure; across hosts the hub's bridge repeats the stop until every
+/// spoke heard it, for up to network.host_timeout: `farewell.rs`), then
+/// processes.json with each one's last status, and runtime.json's hosts.
+fn wind_down(procs: &mut [Proc], board: &Board, finished: bool, net: &cdp_shared::network::NetworkConfig, out: &Path) -> Result<()> {
+    let linger = if net.enabled() { net.host_timeout + 5.0 } else { 0.0 };
+    let grace = if finished { Duration::from_secs_f64(linger.max(10.0)) } else { Duration::from_secs(3) };
+    let wait_start = Instant::now();
+    while finished && wait_start.elapsed() < grace && procs.iter().any(Proc::running) {
+        for p in procs.iter_mut() {
+            p.poll()?;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    stop_all(procs, Duration::from_secs(3))?;
+    for p in procs.iter_mut() {
+        p.last_status = match p.role() {
+            Role::Learner => board.learner.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            Role::Labeler => board.labeler.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            Role::Recorder => board.recorder.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+            Role::Actor(a) => board.actors.get(&(a as u32)).and_then(|s| serde_json::to_value(s).ok()),
+            Role::Bridge => None,
+        };
+    }
+    if finished {
+        add_hosts(&out.join("runtime.json"), board)?;
+    }
+    let record = out.join("processes.json");
+    std::fs::write(&record, serde_json::to_vec_pretty(&procs)?).with_context(|| format!("writing {}", record.display()))
 }
 
 /// runtime.json (the learner's) gets `hosts`: per host, its actors' batches
