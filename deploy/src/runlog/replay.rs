@@ -167,8 +167,73 @@ impl Labeler<'_> {
 pub fn run(args: ReplayArgs) -> Result<()> {
     cdp_shared::runtime::install_stop_signals();
     std::fs::create_dir_all(args.out.join("logs")).with_context(|| format!("creating {}", args.out.join("logs").display()))?;
+    let (recorded_text, labels) = recorded(&args)?;
 
-    // The recorded configuration and labels.
+    // The learner's configuration, checked against the recorded one.
+    let recorded_path = args.out.join("recorded_config.toml");
+    std::fs::write(&recorded_path, &recorded_text).with_context(|| format!("writing {}", recorded_path.display()))?;
+    let config = procs::resolve_config(args.config.as_deref().unwrap_or(&recorded_path), &args.sets, &args.out)?;
+    let config_text = std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?;
+    let table = |text: &str, what: &str| -> Result<toml::Table> { toml::from_str(text).with_context(|| format!("parsing {what}")) };
+    check_compatible(&table(&recorded_text, "the recorded configuration")?, &table(&config_text, "the learner's configuration")?)?;
+    let recorded = ProcessSettings::from_toml(&recorded_text, "the recorded configuration")?;
+    let settings = ProcessSettings::from_file(&config)?;
+
+    // The run's services, then the learner.
+    let run_id = procs::default_run_id();
+    // The run is this replay's own: its iceoryx2 files go with it, on every way out.
+    let _files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
+    let ipc = RunIpc::new(&run_id)?;
+    let node = ipc.node("replayer")?;
+    let spec = recorded.env.spec().context("the recorded env's shapes")?;
+    let words = BatchLayout::for_run(&recorded.runtime, &spec).words();
+    let qos = settings.runtime.qos(words, 0);
+    let labeler = Labeler { labels: &labels, queries: ipc.subscribe(&node, &qos)?, out: ipc.publisher(&node, &qos)? };
+    labeler.out.send(&LabelerMsg::Hello { labeler: format!("replay of {}", args.log.display()) })?;
+    let common = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
+        v
+    };
+    let mut learner = Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), args.out.display().to_string()]].concat(), false);
+    learner.start(&args.out)?;
+    tracing::info!(run = %run_id, log = %args.log.display(), out = %args.out.display(), "replaying into a new learner");
+
+    let mut replay = Replay {
+        args: &args,
+        settings: &settings,
+        common: &common,
+        words,
+        publisher: ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?,
+        control: ipc.subscribe::<Control>(&node, &qos)?,
+        status: ipc.subscribe::<Status>(&node, &qos)?,
+        labeler,
+        learner,
+        actors: Vec::new(),
+        tally: Tally::default(),
+        phase: None,
+        next_seq: BTreeMap::new(),
+        fed: BTreeMap::new(),
+    };
+    // Every way out, an error or Ctrl-C too, stops the learner and the actors,
+    // so that none outlives the replay (and the run's files go with it).
+    let result = replay.feed().and_then(|()| replay.evaluate());
+    let stopped = procs::stop_all(&mut replay.actors, Duration::from_secs(5)).and_then(|()| procs::stop_all(std::slice::from_mut(&mut replay.learner), Duration::from_secs(5)));
+    result?;
+    stopped?;
+    print!("{}", replay.learner.stdout());
+    let tally = &replay.tally;
+    let nearest = if tally.nearest > 0 { format!(", mean squared distance {:.4}", tally.nearest_distance / tally.nearest as f64) } else { String::new() };
+    eprintln!(
+        "replay: {} batches replayed, {} of left phases skipped; queries answered from the log: {} the same pair, {} the nearest recorded pair{nearest}, {} with no recorded label (skipped)",
+        tally.replayed, tally.skipped, tally.exact, tally.nearest, tally.unanswered
+    );
+    Ok(())
+}
+
+/// The log's recorded configuration (its text) and its labels (each answered
+/// query with its answer).
+fn recorded(args: &ReplayArgs) -> Result<(String, Labels)> {
     let mut recorded_config = None;
     let (mut queries, mut answers) = (BTreeMap::<u64, Query>::new(), BTreeMap::<u64, Answer>::new());
     let end = scan(&args.log, |m| {
@@ -195,62 +260,40 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     let recorded_text = recorded_config.with_context(|| format!("{} has no recorded configuration (metadata {RUN_METADATA})", args.log.display()))?;
     let labels = Labels { pairs: answers.iter().filter_map(|(id, a)| queries.remove(id).map(|q| (q, *a))).collect() };
     tracing::info!(labels = labels.pairs.len(), "recorded labels");
+    Ok((recorded_text, labels))
+}
 
-    // The learner's configuration, checked against the recorded one.
-    let recorded_path = args.out.join("recorded_config.toml");
-    std::fs::write(&recorded_path, &recorded_text).with_context(|| format!("writing {}", recorded_path.display()))?;
-    let config = procs::resolve_config(args.config.as_deref().unwrap_or(&recorded_path), &args.sets, &args.out)?;
-    let config_text = std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?;
-    let table = |text: &str, what: &str| -> Result<toml::Table> { toml::from_str(text).with_context(|| format!("parsing {what}")) };
-    check_compatible(&table(&recorded_text, "the recorded configuration")?, &table(&config_text, "the learner's configuration")?)?;
-    let recorded = ProcessSettings::from_toml(&recorded_text, "the recorded configuration")?;
-    let settings = ProcessSettings::from_file(&config)?;
+/// A replay under way: the new learner, the replayer's ends (an actor's
+/// transitions, a labeler answering from the log), and what it has fed.
+struct Replay<'a> {
+    args: &'a ReplayArgs,
+    settings: &'a ProcessSettings,
+    common: &'a dyn Fn(&[&str]) -> Vec<String>,
+    /// The run's batch size in words (a larger recorded batch is refused).
+    words: usize,
+    publisher: cdp_shared::ipc::BatchOut,
+    control: Inbox<Control>,
+    status: Inbox<Status>,
+    labeler: Labeler<'a>,
+    learner: Proc,
+    /// The actors that roll the new policy out in its evaluation.
+    actors: Vec<Proc>,
+    tally: Tally,
+    /// The learner's phase, as its control says.
+    phase: Option<Phase>,
+    next_seq: BTreeMap<(u32, u32), u64>,
+    /// Env steps published per phase code.
+    fed: BTreeMap<u32, u64>,
+}
 
-    // The run's services, then the learner.
-    let run_id = procs::default_run_id();
-    // The run is this replay's own: its iceoryx2 files go with it, on every way out.
-    let _files = cdp_shared::ipc::RunFilesGuard(run_id.clone());
-    let ipc = RunIpc::new(&run_id)?;
-    let node = ipc.node("replayer")?;
-    let spec = recorded.env.spec().context("the recorded env's shapes")?;
-    let words = BatchLayout::for_run(&recorded.runtime, &spec).words();
-    let qos = settings.runtime.qos(words, 0);
-    let publisher = ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?;
-    let control = ipc.subscribe::<Control>(&node, &qos)?;
-    let status = ipc.subscribe::<Status>(&node, &qos)?;
-    let labeler = Labeler { labels: &labels, queries: ipc.subscribe(&node, &qos)?, out: ipc.publisher(&node, &qos)? };
-    labeler.out.send(&LabelerMsg::Hello { labeler: format!("replay of {}", args.log.display()) })?;
-    let common = |extra: &[&str]| -> Vec<String> {
-        let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
-        v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), run_id.clone()]);
-        v
-    };
-    let mut learner = Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), args.out.display().to_string()]].concat(), false);
-    learner.start(&args.out)?;
-    tracing::info!(run = %run_id, log = %args.log.display(), out = %args.out.display(), "replaying into a new learner");
-
-    let mut tally = Tally::default();
-    // Until the learner evaluates: keep answering; then actors roll the new policy out.
-    let mut actors: Vec<Proc> = Vec::new();
-    // Every way out, an error or Ctrl-C too, stops the learner and the actors,
-    // so that none outlives the replay (and the run's files go with it).
-    let result = (|| -> Result<()> {
-        let mut phase: Option<Phase> = None;
-        let mut next_seq: BTreeMap<(u32, u32), u64> = BTreeMap::new();
-        // Env steps published per phase code.
-        let mut fed: BTreeMap<u32, u64> = BTreeMap::new();
+impl Replay<'_> {
+    /// Publish the log's transitions, each once the learner is in its phase
+    /// (those of a phase it has left are skipped), answering its queries meanwhile.
+    fn feed(&mut self) -> Result<()> {
         let started = Instant::now();
         let mut first_time = None;
-        let check_learner = |learner: &mut Proc| -> Result<()> {
-            if let Some(exit) = learner.poll()? {
-                bail!("the learner ended ({}) while the log was replayed; the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
-            }
-            if stop_requested() {
-                bail!("interrupted");
-            }
-            Ok(())
-        };
-        scan(&args.log, |m| {
+        let log = self.args.log.clone();
+        scan(&log, |m| {
             if m.topic != Topic::Transitions.name() {
                 return Ok(true);
             }
@@ -259,53 +302,70 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             if batch_phase == Phase::Evaluation {
                 return Ok(false);
             }
-            // As an actor: wait for the learner to be in the batch's phase.
-            loop {
-                check_learner(&mut learner)?;
-                if let Some(c) = control.latest().context("a control message from the learner")? {
-                    phase = Some(c.phase);
-                }
-                labeler.answer(&mut tally)?;
-                match phase {
-                    Some(p) if p == batch_phase => break,
-                    Some(p) if phase_order(p) > phase_order(batch_phase) => {
-                        tally.skipped += 1;
-                        return Ok(true);
-                    }
-                    _ => std::thread::sleep(Duration::from_millis(1)),
-                }
+            if !self.wait_for_phase(batch_phase)? {
+                self.tally.skipped += 1;
+                return Ok(true);
             }
-            if args.speed == Speed::Recorded {
+            if self.args.speed == Speed::Recorded {
                 let t0 = *first_time.get_or_insert(m.log_time);
                 let due = Duration::from_nanos(m.log_time.saturating_sub(t0));
                 if let Some(wait) = due.checked_sub(started.elapsed()) {
                     std::thread::sleep(wait);
                 }
             }
-            if payload.len() > words {
-                bail!("a recorded batch of {} words is larger than the run's batches ({words})", payload.len());
+            if payload.len() > self.words {
+                bail!("a recorded batch of {} words is larger than the run's batches ({})", payload.len(), self.words);
             }
-            let seq = next_seq.entry((h.actor, h.incarnation)).or_insert(0);
+            let seq = self.next_seq.entry((h.actor, h.incarnation)).or_insert(0);
             // A log of an older protocol with this batch layout is sent in today's.
             (h.protocol, h.seq, h.policy_version) = (cdp_shared::wire::PROTOCOL_VERSION, *seq, 0);
             *seq += 1;
-            publisher.send(h, &payload).context("publishing a replayed batch")?;
-            tally.replayed += 1;
-            *fed.entry(batch_phase.code()).or_insert(0) += u64::from(h.count);
+            self.publisher.send(h, &payload).context("publishing a replayed batch")?;
+            self.tally.replayed += 1;
+            *self.fed.entry(batch_phase.code()).or_insert(0) += u64::from(h.count);
             Ok(true)
         })?;
-        tracing::info!(replayed = tally.replayed, skipped = tally.skipped, "the log's transitions are out; waiting for the learner's evaluation phase");
+        tracing::info!(replayed = self.tally.replayed, skipped = self.tally.skipped, "the log's transitions are out; waiting for the learner's evaluation phase");
+        Ok(())
+    }
 
+    /// As an actor: wait for the learner to be in `batch_phase`; false if it
+    /// has left that phase already.
+    fn wait_for_phase(&mut self, batch_phase: Phase) -> Result<bool> {
+        loop {
+            if let Some(exit) = self.learner.poll()? {
+                bail!("the learner ended ({}) while the log was replayed; the end of {}:\n{}", describe(exit), self.learner.log_path(&self.args.out).display(), self.learner.log_tail(&self.args.out, 15));
+            }
+            if stop_requested() {
+                bail!("interrupted");
+            }
+            if let Some(c) = self.control.latest().context("a control message from the learner")? {
+                self.phase = Some(c.phase);
+            }
+            self.labeler.answer(&mut self.tally)?;
+            match self.phase {
+                Some(p) if p == batch_phase => return Ok(true),
+                Some(p) if phase_order(p) > phase_order(batch_phase) => return Ok(false),
+                _ => std::thread::sleep(Duration::from_millis(1)),
+            }
+        }
+    }
+
+    /// After the log's last batch: answer on until the learner evaluates,
+    /// then start actors to roll its policy out, until it ends. A learner
+    /// that keeps reporting without moving on has run out of log (its
+    /// schedule is longer than the recorded run's): refused with the reason.
+    fn evaluate(&mut self) -> Result<()> {
         // (steps, since when the learner has reported them without a break), and its last status.
         let mut progress = (0u64, Instant::now());
         let mut heard = Instant::now();
-        let busy_gap = Duration::from_secs_f64(BUSY_PERIODS * settings.runtime.status_every);
+        let busy_gap = Duration::from_secs_f64(BUSY_PERIODS * self.settings.runtime.status_every);
         let mut took_all = false;
         loop {
-            if let Some(c) = control.latest().context("a control message from the learner")? {
-                phase = Some(c.phase);
+            if let Some(c) = self.control.latest().context("a control message from the learner")? {
+                self.phase = Some(c.phase);
             }
-            while let Some(s) = status.next()? {
+            while let Some(s) = self.status.next()? {
                 if let Ok(Status::Learner(l)) = s {
                     let steps = l.explore_steps + l.skill_steps;
                     if steps != progress.0 || heard.elapsed() > busy_gap {
@@ -313,60 +373,49 @@ pub fn run(args: ReplayArgs) -> Result<()> {
                     }
                     heard = Instant::now();
                     let in_phase = if l.phase == Some(Phase::SkillLearning) { l.skill_steps } else { l.explore_steps };
-                    took_all = l.phase.is_some_and(|p| in_phase >= fed.get(&p.code()).copied().unwrap_or(0));
+                    took_all = l.phase.is_some_and(|p| in_phase >= self.fed.get(&p.code()).copied().unwrap_or(0));
                 }
             }
-            labeler.answer(&mut tally)?;
-            if let Some(exit) = learner.poll()? {
-                procs::stop_all(&mut actors, Duration::from_secs(5))?;
+            self.labeler.answer(&mut self.tally)?;
+            if let Some(exit) = self.learner.poll()? {
+                procs::stop_all(&mut self.actors, Duration::from_secs(5))?;
                 if !exit.success() {
-                    bail!("the learner failed ({}); the end of {}:\n{}", describe(exit), learner.log_path(&args.out).display(), learner.log_tail(&args.out, 15));
+                    bail!("the learner failed ({}); the end of {}:\n{}", describe(exit), self.learner.log_path(&self.args.out).display(), self.learner.log_tail(&self.args.out, 15));
                 }
-                break;
+                return Ok(());
             }
             if stop_requested() {
-                learner.signal(libc::SIGTERM);
-                procs::stop_all(&mut actors, Duration::from_secs(3))?;
+                self.learner.signal(libc::SIGTERM);
+                procs::stop_all(&mut self.actors, Duration::from_secs(3))?;
                 bail!("interrupted");
             }
-            if phase == Some(Phase::Evaluation) && actors.is_empty() {
-                for a in 0..settings.runtime.actors {
-                    let mut p = Proc::new(Role::Actor(a), [common(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), false);
-                    p.start(&args.out)?;
-                    actors.push(p);
+            if self.phase == Some(Phase::Evaluation) && self.actors.is_empty() {
+                for a in 0..self.settings.runtime.actors {
+                    let mut p = Proc::new(Role::Actor(a), [(self.common)(&["run"]), vec!["--actor".into(), a.to_string()]].concat(), false);
+                    p.start(&self.args.out)?;
+                    self.actors.push(p);
                 }
-                tracing::info!(actors = actors.len(), "evaluation: actors roll the new policy out");
+                tracing::info!(actors = self.actors.len(), "evaluation: actors roll the new policy out");
             }
             let patience = if took_all { STARVED } else { STARVED_UNSURE };
-            if phase != Some(Phase::Evaluation) && heard.elapsed() > STARVED_UNSURE {
-                learner.signal(libc::SIGTERM);
-                bail!("the learner has sent no status for {} s after every recorded batch; see {}", STARVED_UNSURE.as_secs(), learner.log_path(&args.out).display());
+            if self.phase != Some(Phase::Evaluation) && heard.elapsed() > STARVED_UNSURE {
+                self.learner.signal(libc::SIGTERM);
+                bail!("the learner has sent no status for {} s after every recorded batch; see {}", STARVED_UNSURE.as_secs(), self.learner.log_path(&self.args.out).display());
             }
             // Starved only while it keeps reporting: a silent learner is busy in a round.
-            if phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience && heard.elapsed() <= busy_gap {
-                learner.signal(libc::SIGTERM);
+            if self.phase != Some(Phase::Evaluation) && progress.1.elapsed() > patience && heard.elapsed() <= busy_gap {
+                self.learner.signal(libc::SIGTERM);
                 bail!(
                     "the log ran out before the learner's schedule did: it is still in {} after every recorded batch ({} replayed, {} skipped); \
                      a log of a shorter or interrupted run cannot train this schedule (lower schedule.explore_steps / skill_steps with --set)",
-                    phase.map_or("its start".to_string(), |p| p.to_string()),
-                    tally.replayed,
-                    tally.skipped
+                    self.phase.map_or("its start".to_string(), |p| p.to_string()),
+                    self.tally.replayed,
+                    self.tally.skipped
                 );
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-        Ok(())
-    })();
-    let stopped = procs::stop_all(&mut actors, Duration::from_secs(5)).and_then(|()| procs::stop_all(std::slice::from_mut(&mut learner), Duration::from_secs(5)));
-    result?;
-    stopped?;
-    print!("{}", learner.stdout());
-    let nearest = if tally.nearest > 0 { format!(", mean squared distance {:.4}", tally.nearest_distance / tally.nearest as f64) } else { String::new() };
-    eprintln!(
-        "replay: {} batches replayed, {} of left phases skipped; queries answered from the log: {} the same pair, {} the nearest recorded pair{nearest}, {} with no recorded label (skipped)",
-        tally.replayed, tally.skipped, tally.exact, tally.nearest, tally.unanswered
-    );
-    Ok(())
+    }
 }
 
 /// Phases run in the order of their codes (exploration, skill learning, evaluation).
