@@ -76,12 +76,25 @@ pub fn run(args: JoinArgs) -> Result<()> {
     // This host's iceoryx2 files of the run go on every way out, a failed start too
     // (declared before the processes' nodes exist; it removes nothing while one lives).
     let _files = cdp_shared::ipc::RunFilesGuard(args.run_id.clone());
-    let (actors, labeler) = parts(&args, &settings)?;
     let common = |extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
         v.extend(["--config".into(), config.display().to_string(), "--run-id".into(), args.run_id.clone()]);
         v
     };
+    let mut procs = start_parts(&args, &settings, &common)?;
+    let result = watch(&mut procs, &settings, &out);
+    stop_all(&mut procs, Duration::from_secs(3))?;
+    result?;
+    tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
+    Ok(())
+}
+
+/// Start this host's part: the bridge first (which claims the actor ids from
+/// the hub, waited for), then the labeler and each actor at the incarnation
+/// the hub granted it.
+fn start_parts(args: &JoinArgs, settings: &ProcessSettings, common: &dyn Fn(&[&str]) -> Vec<String>) -> Result<Vec<Proc>> {
+    let out = &args.out;
+    let (actors, labeler) = parts(args, settings)?;
     let host = crate::bridge::host_name();
     let grants_file = out.join("grants.json");
     let _ = std::fs::remove_file(&grants_file);
@@ -94,8 +107,8 @@ pub fn run(args: JoinArgs) -> Result<()> {
         bridge_args.push("--labeler".into());
     }
     let mut procs = vec![Proc::new(Role::Bridge, bridge_args, true)];
-    procs[0].start(&out)?;
-    wait_for_bridge(&mut procs[0], &args.run_id, &out, settings.network.host_timeout)?;
+    procs[0].start(out)?;
+    wait_for_bridge(&mut procs[0], &args.run_id, out, settings.network.host_timeout)?;
     let grants: std::collections::BTreeMap<u32, u32> = if actors.is_empty() {
         Default::default()
     } else {
@@ -103,82 +116,92 @@ pub fn run(args: JoinArgs) -> Result<()> {
         serde_json::from_str(&text).with_context(|| format!("reading {}", grants_file.display()))?
     };
     if labeler {
-        procs.push(labeler_proc(&common, args.human.as_deref()));
+        procs.push(labeler_proc(common, args.human.as_deref()));
     }
     for &a in &actors {
-        let mut p = actor_proc(&common, a);
+        let mut p = actor_proc(common, a);
         p.first_incarnation = *grants.get(&(a as u32)).with_context(|| format!("the hub granted no incarnation for actor {a} ({})", grants_file.display()))?;
         procs.push(p);
     }
     for p in procs[1..].iter_mut() {
-        p.start(&out)?;
+        p.start(out)?;
     }
     tracing::info!(run = %args.run_id, host = %host, hub = %settings.network.hub, ?actors, labeler, "joined; logs in {}", out.join("logs").display());
+    Ok(procs)
+}
 
-    let (mut bridge_started, mut quick_failures) = (Instant::now(), 0);
-    let result = loop {
+/// Watch this host's processes until the learner's stop has reached all of
+/// them (Ok), one fails past its restarts, the bridge gives up, or a stop
+/// signal. `procs[0]` is the bridge.
+fn watch(procs: &mut [Proc], settings: &ProcessSettings, out: &std::path::Path) -> Result<()> {
+    let mut bridge = BridgeRestarts { started: Instant::now(), quick_failures: 0 };
+    loop {
         if stop_requested() {
-            break Err(anyhow::anyhow!("interrupted"));
+            bail!("interrupted");
         }
-        let mut failure = None;
         for p in procs.iter_mut() {
             let Some(exit) = p.poll()? else { continue };
             if exit.success() {
                 tracing::info!(name = %p.name(), "finished");
-            } else if p.role() == Role::Bridge && exit.code() == Some(crate::bridge::OWNED_ELSEWHERE) {
-                failure = Some(anyhow::anyhow!(
-                    "the hub refused this host one of its actor ids (another host runs it, or the hub took it over while this host was away); \
-                     this host's processes are stopped so that no actor runs twice. The end of {}:\n{}",
-                    p.log_path(&out).display(),
-                    p.log_tail(&out, 10)
-                ));
-                break;
-            } else if p.role() == Role::Bridge && exit.code() == Some(crate::bridge::HUB_GONE) {
-                failure = Some(anyhow::anyhow!(
-                    "the hub {} stayed unreachable longer than network.host_timeout ({} s); this host's processes are stopped. The end of {}:\n{}",
-                    settings.network.hub,
-                    settings.network.host_timeout,
-                    p.log_path(&out).display(),
-                    p.log_tail(&out, 10)
-                ));
-                break;
             } else if p.role() == Role::Bridge {
-                // A link's trouble, not this host's: the bridge starts again
-                // while the run lives, without using up runtime.max_restarts,
-                // unless it keeps failing as soon as it starts.
-                quick_failures = if bridge_started.elapsed() < BRIDGE_QUICK_FAILURE { quick_failures + 1 } else { 1 };
-                if quick_failures > BRIDGE_QUICK_FAILURES {
-                    failure = Some(anyhow::anyhow!(
-                        "the bridge failed {quick_failures} times within {} s of its start ({}); the end of {}:\n{}",
-                        BRIDGE_QUICK_FAILURE.as_secs(),
-                        procs::describe(exit),
-                        p.log_path(&out).display(),
-                        p.log_tail(&out, 10)
-                    ));
-                    break;
-                }
-                tracing::warn!(how = %procs::describe(exit), "the bridge ended; starting it again (see {})", p.log_path(&out).display());
-                std::thread::sleep(Duration::from_secs(1));
-                p.start(&out)?;
-                bridge_started = Instant::now();
-            } else if let Err(e) = p.restart_or_fail(exit, settings.runtime.max_restarts, &out) {
-                failure = Some(e);
-                break;
+                bridge.ended(p, exit, settings, out)?;
+            } else {
+                p.restart_or_fail(exit, settings.runtime.max_restarts, out)?;
             }
-        }
-        if let Some(e) = failure {
-            break Err(e);
         }
         // The learner's stop reached every process of this host.
         if procs[1..].iter().all(|p| !p.running()) {
-            break Ok(());
+            return Ok(());
         }
         std::thread::sleep(Duration::from_millis(50));
-    };
-    stop_all(&mut procs, Duration::from_secs(3))?;
-    result?;
-    tracing::info!(seconds = started.elapsed().as_secs_f64(), "this host's part of the run finished");
-    Ok(())
+    }
+}
+
+/// When this host's bridge last started, and how often in a row it failed soon after.
+struct BridgeRestarts {
+    started: Instant,
+    quick_failures: usize,
+}
+
+impl BridgeRestarts {
+    /// The bridge ended with a failure: the hub refused an actor id or stayed
+    /// away (this host stops), else a link's trouble (it starts again, without
+    /// using up runtime.max_restarts, unless it keeps failing as it starts).
+    fn ended(&mut self, p: &mut Proc, exit: std::process::ExitStatus, settings: &ProcessSettings, out: &std::path::Path) -> Result<()> {
+        if exit.code() == Some(crate::bridge::OWNED_ELSEWHERE) {
+            bail!(
+                "the hub refused this host one of its actor ids (another host runs it, or the hub took it over while this host was away); \
+                 this host's processes are stopped so that no actor runs twice. The end of {}:\n{}",
+                p.log_path(out).display(),
+                p.log_tail(out, 10)
+            );
+        }
+        if exit.code() == Some(crate::bridge::HUB_GONE) {
+            bail!(
+                "the hub {} stayed unreachable longer than network.host_timeout ({} s); this host's processes are stopped. The end of {}:\n{}",
+                settings.network.hub,
+                settings.network.host_timeout,
+                p.log_path(out).display(),
+                p.log_tail(out, 10)
+            );
+        }
+        self.quick_failures = if self.started.elapsed() < BRIDGE_QUICK_FAILURE { self.quick_failures + 1 } else { 1 };
+        if self.quick_failures > BRIDGE_QUICK_FAILURES {
+            bail!(
+                "the bridge failed {} times within {} s of its start ({}); the end of {}:\n{}",
+                self.quick_failures,
+                BRIDGE_QUICK_FAILURE.as_secs(),
+                procs::describe(exit),
+                p.log_path(out).display(),
+                p.log_tail(out, 10)
+            );
+        }
+        tracing::warn!(how = %procs::describe(exit), "the bridge ended; starting it again (see {})", p.log_path(out).display());
+        std::thread::sleep(Duration::from_secs(1));
+        p.start(out)?;
+        self.started = Instant::now();
+        Ok(())
+    }
 }
 
 /// A bridge that ends this soon after its start failed at once...
