@@ -218,53 +218,8 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
 
     let (mut nav2d, mut half_cheetah) = (None, None);
     match &config.env {
-        EnvConfig::Nav2d(c) => {
-            let region = c.task().region(config.preference.beta, config.preference.region);
-            let xy = |v: &[f32], i: usize| [f64::from(v[i * d]), f64::from(v[i * d + 1])];
-            let episodes = nav2d::Nav2dEpisodes {
-                skills: k,
-                episodes_per_skill: e,
-                starts: (0..n).map(|i| xy(&rollouts.start_obs, i)).collect(),
-                finals: (0..n).map(|i| xy(last, i)).collect(),
-            };
-            let random = nav2d::random_policy_finals(c, eval_seed(config))?;
-            let (mut metrics, skills) = nav2d::score(&episodes, &region, &random);
-            for (s, figures) in per_skill.iter_mut().zip(&skills) {
-                let rows = s.skill * e..(s.skill + 1) * e;
-                s.take_nav2d(figures);
-                s.starts = Some(episodes.starts[rows.clone()].to_vec());
-                s.finals = Some(episodes.finals[rows].to_vec());
-            }
-            (metrics.region_precision, metrics.region_recall, metrics.region_f1) = region_scores(learner, &region, config.preference.beta);
-            metrics.reward_rank_correlation = reward_rank_correlation(learner, &c.task());
-            nav2d = Some(metrics);
-        }
-        EnvConfig::HalfCheetah(c) => {
-            let sd = spec.state_dim;
-            let vx = |t: usize, i: usize| f64::from(states[(t * n + i) * sd + cdp_shared::env::half_cheetah::STATE_VX]);
-            for s in per_skill.iter_mut() {
-                let v: f64 = (0..l).flat_map(|t| (s.skill * e..(s.skill + 1) * e).map(move |i| (t, i))).map(|(t, i)| vx(t, i)).sum();
-                s.mean_x_velocity = Some(v / (l * e) as f64);
-            }
-            let mut var_sum = 0.0;
-            for t in 0..l {
-                let means: Vec<f64> = (0..k).map(|s| (s * e..(s + 1) * e).map(|i| vx(t, i)).sum::<f64>() / e as f64).collect();
-                let mu = means.iter().sum::<f64>() / k as f64;
-                var_sum += means.iter().map(|m| (m - mu) * (m - mu)).sum::<f64>() / k as f64;
-            }
-            let speeds: Vec<f64> = per_skill.iter().filter_map(|s| s.mean_x_velocity).collect();
-            let back = speeds.iter().filter(|&&v| v < -STANDING).count();
-            let fwd = speeds.iter().filter(|&&v| v > STANDING).count();
-            half_cheetah = Some(CheetahMetrics {
-                velocity_var: var_sum / l as f64,
-                backwards_fraction: back as f64 / k as f64,
-                skills_backwards: back,
-                skills_forwards: Some(fwd),
-                skills_preferred_direction: Some(if c.task.direction() > 0.0 { fwd } else { back }),
-                distinct_speeds: Some(distinct_speeds(&speeds, DISTINCT_SPEED)),
-                mean_distance_covered: Some(speeds.iter().map(|v| v.abs() * l as f64 * spec.dt).sum::<f64>() / k as f64),
-            });
-        }
+        EnvConfig::Nav2d(c) => nav2d = Some(nav2d_figures(learner, c, rollouts, last, &mut per_skill)?),
+        EnvConfig::HalfCheetah(c) => half_cheetah = Some(cheetah_figures(c, &spec, states, n, e, &mut per_skill)),
     }
     Ok(EvalReport {
         method: serde_json::to_value(config.method)?.as_str().unwrap_or("?").to_string(),
@@ -281,6 +236,66 @@ pub fn score(learner: &Learner, rollouts: &EvalRollouts) -> Result<EvalReport> {
         half_cheetah,
         skill_reward,
     })
+}
+
+/// Nav2D's figures (`nav2d.rs`: in_region, the null baselines, coverage,
+/// distinct skills, distances) from each episode's start and final
+/// observation `last`, each skill's starts and finals into `per_skill`, and
+/// how well the learned reward knows the true region.
+fn nav2d_figures(learner: &Learner, c: &cdp_shared::env::Nav2dConfig, rollouts: &EvalRollouts, last: &[f32], per_skill: &mut [SkillEval]) -> Result<Nav2dMetrics> {
+    let config = learner.config();
+    let (k, e, d) = (config.skills, rollouts.episodes_per_skill, learner.spec().obs_dim);
+    let n = k * e;
+    let region = c.task().region(config.preference.beta, config.preference.region);
+    let xy = |v: &[f32], i: usize| [f64::from(v[i * d]), f64::from(v[i * d + 1])];
+    let episodes = nav2d::Nav2dEpisodes {
+        skills: k,
+        episodes_per_skill: e,
+        starts: (0..n).map(|i| xy(&rollouts.start_obs, i)).collect(),
+        finals: (0..n).map(|i| xy(last, i)).collect(),
+    };
+    let random = nav2d::random_policy_finals(c, eval_seed(config))?;
+    let (mut metrics, skills) = nav2d::score(&episodes, &region, &random);
+    for (s, figures) in per_skill.iter_mut().zip(&skills) {
+        let rows = s.skill * e..(s.skill + 1) * e;
+        s.take_nav2d(figures);
+        s.starts = Some(episodes.starts[rows.clone()].to_vec());
+        s.finals = Some(episodes.finals[rows].to_vec());
+    }
+    (metrics.region_precision, metrics.region_recall, metrics.region_f1) = region_scores(learner, &region, config.preference.beta);
+    metrics.reward_rank_correlation = reward_rank_correlation(learner, &c.task());
+    Ok(metrics)
+}
+
+/// HalfCheetah's figures from the x velocity of every step (`states`, `n`
+/// episodes side by side, `e` per skill): each skill's mean speed into
+/// `per_skill`, the variance of the skills' speeds (the paper's velocity
+/// variance), the skills moving each way, distinct speeds, distance covered.
+fn cheetah_figures(c: &cdp_shared::env::HalfCheetahConfig, spec: &cdp_shared::env::EnvSpec, states: &[f32], n: usize, e: usize, per_skill: &mut [SkillEval]) -> CheetahMetrics {
+    let (k, l, sd) = (per_skill.len(), spec.episode_len, spec.state_dim);
+    let vx = |t: usize, i: usize| f64::from(states[(t * n + i) * sd + cdp_shared::env::half_cheetah::STATE_VX]);
+    for s in per_skill.iter_mut() {
+        let v: f64 = (0..l).flat_map(|t| (s.skill * e..(s.skill + 1) * e).map(move |i| (t, i))).map(|(t, i)| vx(t, i)).sum();
+        s.mean_x_velocity = Some(v / (l * e) as f64);
+    }
+    let mut var_sum = 0.0;
+    for t in 0..l {
+        let means: Vec<f64> = (0..k).map(|s| (s * e..(s + 1) * e).map(|i| vx(t, i)).sum::<f64>() / e as f64).collect();
+        let mu = means.iter().sum::<f64>() / k as f64;
+        var_sum += means.iter().map(|m| (m - mu) * (m - mu)).sum::<f64>() / k as f64;
+    }
+    let speeds: Vec<f64> = per_skill.iter().filter_map(|s| s.mean_x_velocity).collect();
+    let back = speeds.iter().filter(|&&v| v < -STANDING).count();
+    let fwd = speeds.iter().filter(|&&v| v > STANDING).count();
+    CheetahMetrics {
+        velocity_var: var_sum / l as f64,
+        backwards_fraction: back as f64 / k as f64,
+        skills_backwards: back,
+        skills_forwards: Some(fwd),
+        skills_preferred_direction: Some(if c.task.direction() > 0.0 { fwd } else { back }),
+        distinct_speeds: Some(distinct_speeds(&speeds, DISTINCT_SPEED)),
+        mean_distance_covered: Some(speeds.iter().map(|v| v.abs() * l as f64 * spec.dt).sum::<f64>() / k as f64),
+    }
 }
 
 /// The skill-reward figures over the visited states `[L * n, obs_dim]` (step
