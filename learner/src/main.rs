@@ -144,27 +144,7 @@ fn run() -> Result<()> {
         tracing::warn!("the CPU settings for libtorch (flush subnormals, malloc tuning) could not all be applied; training will be slower");
     }
     match Cli::parse().command {
-        Command::Train { config, out, sets, progress_every, resume } => {
-            let cfg = RunConfig::load_with(&config, &sets)?;
-            let total = cfg.total_steps();
-            let options = inproc::RunOptions { out_dir: out, progress_every, resume, stop_after_checkpoint_at: None };
-            let summary = inproc::run(cfg, &options, |p, phase| {
-                let done = p.explore_steps + p.skill_steps;
-                tracing::info!(
-                    "{phase:?}: env steps {done}/{total} ({:.0}%), updates {}, labels {}, {} {:.2}, alpha {:.3}, q {:.2}",
-                    100.0 * done as f64 / total.max(1) as f64,
-                    p.updates,
-                    p.labels_used,
-                    if phase == Phase::Exploration { "explore oracle return" } else { "last 10 episodes' return" },
-                    if phase == Phase::Exploration { p.explore_oracle_return } else { p.skill_return },
-                    p.last_sac.alpha,
-                    p.last_sac.q_mean
-                );
-            })?
-            .expect("runs without a stop step always finish");
-            print!("{}", eval::table(&summary.eval));
-            println!("wall clock {:.1} s", summary.wall_seconds);
-        }
+        Command::Train { config, out, sets, progress_every, resume } => train(&config, out, &sets, progress_every, resume)?,
         Command::Serve { config, run_id, out, sets, restart, incarnation } => {
             cdp_shared::runtime::install_stop_signals();
             let cfg = RunConfig::load_with(&config, &sets)?;
@@ -182,18 +162,7 @@ fn run() -> Result<()> {
                 None => print!("{text}"),
             }
         }
-        Command::Report { files } => {
-            let mut runs = Vec::new();
-            for f in &files {
-                let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
-                let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an eval.json of cdp-learner train", f.display()))?;
-                // A run folder's eval.json is named by its folder, a copied report (NAME.json) by its file.
-                let named_by = if f.file_name().is_some_and(|n| n == "eval.json") { f.parent().and_then(|p| p.file_name()) } else { f.file_stem() };
-                let name = named_by.map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned());
-                runs.push((name, summary));
-            }
-            print!("{}", eval::comparison(&runs));
-        }
+        Command::Report { files } => report(&files)?,
         Command::Rescore { report, sets, out } => {
             let source = report.display().to_string();
             let text = std::fs::read_to_string(&report).with_context(|| format!("reading {source}"))?;
@@ -203,47 +172,92 @@ fn run() -> Result<()> {
             std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
             print!("{}", eval::table(&rescored.eval));
         }
-        Command::Region { config, sets, beta_under } => {
-            let cfg = RunConfig::load_with(&config, &sets)?;
-            let cdp_shared::env::EnvConfig::Nav2d(nav) = &cfg.env else { anyhow::bail!("{} is not a Nav2D configuration: only Nav2D has a true region over a room", config.display()) };
-            let (beta, rule) = (cfg.preference.beta, cfg.preference.region);
-            let region = nav.task().region(beta, rule);
-            let name = |r: RegionRule| serde_json::to_value(r).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
-            let other = match rule {
-                RegionRule::Quantile => RegionRule::MinMax,
-                RegionRule::MinMax => RegionRule::Quantile,
-            };
-            match beta_under {
-                Some(name) => {
-                    let r: RegionRule = serde_json::from_value(serde_json::Value::String(name.clone())).map_err(|_| anyhow::anyhow!("--beta-under {name}: the rules are quantile and min_max"))?;
-                    println!("{:.4}", region.beta_under(r));
-                }
-                None => {
-                    let (near, far) = eval::nav2d::reach(&region).unwrap_or((f64::NAN, f64::NAN));
-                    let seed = eval::eval_seed(&cfg);
-                    let share = |ps: &[[f64; 2]]| ps.iter().filter(|p| region.contains(p[0], p[1])).count() as f64 / ps.len() as f64;
-                    let random = eval::nav2d::random_policy_finals(nav, seed)?;
-                    let still = eval::nav2d::evaluation_starts(nav, seed)?;
-                    println!(
-                        "true region at beta {beta} ({}): {:.3} of the room; the start (0, 0) is {}; its cells lie {near:.2} to {far:.2} from the start; \
-                         in_region of a policy that never moves {:.3}, of uniform-random actions {:.3} ({} episodes from the evaluation's starts); the same region under {}: beta {:.4}",
-                        name(rule),
-                        region.area_fraction(cdp_shared::env::nav2d::REGION_GRID),
-                        if region.contains(0.0, 0.0) { "INSIDE it (standing still scores in_region 1)" } else { "outside it" },
-                        share(&still),
-                        share(&random),
-                        random.len(),
-                        name(other),
-                        region.beta_under(other)
-                    );
-                }
-            }
-        }
+        Command::Region { config, sets, beta_under } => region(&config, &sets, beta_under)?,
         Command::Device { device } => {
             let report = device::report(device)?;
             tracing::info!(?report, "libtorch device");
             println!("{}", serde_json::to_string_pretty(&report)?);
             anyhow::ensure!(report.matmul_check, "the matmul on {} disagreed with the CPU", report.chosen);
+        }
+    }
+    Ok(())
+}
+
+/// `cdp-learner train`: the whole run in this process, its table printed.
+fn train(config: &std::path::Path, out: Option<PathBuf>, sets: &[String], progress_every: f64, resume: Option<PathBuf>) -> Result<()> {
+    let cfg = RunConfig::load_with(config, sets)?;
+    let total = cfg.total_steps();
+    let options = inproc::RunOptions { out_dir: out, progress_every, resume, stop_after_checkpoint_at: None };
+    let summary = inproc::run(cfg, &options, |p, phase| {
+        let done = p.explore_steps + p.skill_steps;
+        tracing::info!(
+            "{phase:?}: env steps {done}/{total} ({:.0}%), updates {}, labels {}, {} {:.2}, alpha {:.3}, q {:.2}",
+            100.0 * done as f64 / total.max(1) as f64,
+            p.updates,
+            p.labels_used,
+            if phase == Phase::Exploration { "explore oracle return" } else { "last 10 episodes' return" },
+            if phase == Phase::Exploration { p.explore_oracle_return } else { p.skill_return },
+            p.last_sac.alpha,
+            p.last_sac.q_mean
+        );
+    })?
+    .expect("runs without a stop step always finish");
+    print!("{}", eval::table(&summary.eval));
+    println!("wall clock {:.1} s", summary.wall_seconds);
+    Ok(())
+}
+
+/// `cdp-learner report`: the comparison table of the reports given.
+fn report(files: &[PathBuf]) -> Result<()> {
+    let mut runs = Vec::new();
+    for f in files {
+        let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an eval.json of cdp-learner train", f.display()))?;
+        // A run folder's eval.json is named by its folder, a copied report (NAME.json) by its file.
+        let named_by = if f.file_name().is_some_and(|n| n == "eval.json") { f.parent().and_then(|p| p.file_name()) } else { f.file_stem() };
+        let name = named_by.map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned());
+        runs.push((name, summary));
+    }
+    print!("{}", eval::comparison(&runs));
+    Ok(())
+}
+
+/// `cdp-learner region`: a Nav2D configuration's true region, with the null
+/// baselines' in_region on it, or (`--beta-under RULE`) the beta that gives
+/// the same region under the other rule.
+fn region(config: &std::path::Path, sets: &[String], beta_under: Option<String>) -> Result<()> {
+    let cfg = RunConfig::load_with(config, sets)?;
+    let cdp_shared::env::EnvConfig::Nav2d(nav) = &cfg.env else { anyhow::bail!("{} is not a Nav2D configuration: only Nav2D has a true region over a room", config.display()) };
+    let (beta, rule) = (cfg.preference.beta, cfg.preference.region);
+    let region = nav.task().region(beta, rule);
+    let name = |r: RegionRule| serde_json::to_value(r).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
+    let other = match rule {
+        RegionRule::Quantile => RegionRule::MinMax,
+        RegionRule::MinMax => RegionRule::Quantile,
+    };
+    match beta_under {
+        Some(name) => {
+            let r: RegionRule = serde_json::from_value(serde_json::Value::String(name.clone())).map_err(|_| anyhow::anyhow!("--beta-under {name}: the rules are quantile and min_max"))?;
+            println!("{:.4}", region.beta_under(r));
+        }
+        None => {
+            let (near, far) = eval::nav2d::reach(&region).unwrap_or((f64::NAN, f64::NAN));
+            let seed = eval::eval_seed(&cfg);
+            let share = |ps: &[[f64; 2]]| ps.iter().filter(|p| region.contains(p[0], p[1])).count() as f64 / ps.len() as f64;
+            let random = eval::nav2d::random_policy_finals(nav, seed)?;
+            let still = eval::nav2d::evaluation_starts(nav, seed)?;
+            println!(
+                "true region at beta {beta} ({}): {:.3} of the room; the start (0, 0) is {}; its cells lie {near:.2} to {far:.2} from the start; \
+                 in_region of a policy that never moves {:.3}, of uniform-random actions {:.3} ({} episodes from the evaluation's starts); the same region under {}: beta {:.4}",
+                name(rule),
+                region.area_fraction(cdp_shared::env::nav2d::REGION_GRID),
+                if region.contains(0.0, 0.0) { "INSIDE it (standing still scores in_region 1)" } else { "outside it" },
+                share(&still),
+                share(&random),
+                random.len(),
+                name(other),
+                region.beta_under(other)
+            );
         }
     }
     Ok(())
