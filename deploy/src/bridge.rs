@@ -658,6 +658,101 @@ impl Shared {
     }
 }
 
+impl Out {
+    /// A stream that leaves this host: its local subscriber and its Zenoh
+    /// publisher under `key` (a spoke's transitions: a lane per owned actor
+    /// id, with its credit under block backpressure).
+    #[allow(clippy::too_many_arguments)]
+    fn open(
+        stream: Stream,
+        key: &str,
+        keys: &Keys,
+        qos: Qos,
+        session: &zenoh::Session,
+        owned: Option<Arc<BTreeMap<u32, u32>>>,
+        ipc: &RunIpc,
+        node: &cdp_shared::ipc::Node<cdp_shared::ipc::Service>,
+    ) -> Result<Self> {
+    let local = match stream {
+        Stream::Transitions => Outgoing::Batches(ipc.batch_subscriber(node, &qos, None)?),
+        Stream::Policy => Outgoing::Policy(ipc.policy_subscriber(node, &qos)?),
+        s => Outgoing::Messages(ipc.messages(node, s, &qos)?.subscriber_builder().create().map_err(iox)?),
+    };
+    let congestion = match stream {
+        Stream::Transitions if qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest => CongestionControl::Drop,
+        // One stuck spoke must not hold every spoke's policy back; a dropped one is sent again.
+        Stream::Policy => CongestionControl::Drop,
+        _ => CongestionControl::Block,
+    };
+    // The small streams go ahead of the bulk ones on a shared link: a
+    // status, a label or a stop never waits behind a queue full of
+    // transitions held up by backpressure (seconds, measured).
+    let priority = match stream {
+        Stream::Transitions => Priority::DataLow,
+        Stream::Policy => Priority::Data,
+        _ => Priority::DataHigh,
+    };
+    let publisher = |key: String| {
+        session.declare_publisher(key.clone()).congestion_control(congestion).priority(priority).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))
+    };
+    let remote = publisher(key.to_string())?;
+    let (owned, lanes) = match (stream, owned) {
+        (Stream::Transitions, Some(owned)) => {
+            let lanes = owned.keys().map(|&a| Ok((a, publisher(keys.lane(a))?))).collect::<Result<BTreeMap<_, _>>>()?;
+            (Some(owned), lanes)
+        }
+        _ => (None, BTreeMap::new()),
+    };
+    let credit = match (&owned, qos.backpressure) {
+        (Some(owned), cdp_shared::ipc::Backpressure::Block) => Some(Credit {
+            acks: owned
+                .keys()
+                .map(|&a| Ok((a, session.declare_subscriber(keys.credit(a)).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {}: {e}", keys.credit(a)))?)))
+                .collect::<Result<_>>()?,
+            window: lane_window(&qos),
+            on_way: BTreeMap::new(),
+            held: None,
+        }),
+        _ => None,
+    };
+        Ok(Self { stream, local, owned, remote, lanes, credit, newest: None, repeats_seen: 0 })
+    }
+}
+
+impl In {
+    /// A stream that arrives on this host: its Zenoh subscriber under `key`
+    /// and its local publisher (the hub's lane of actor `lane`: with its
+    /// credit under block backpressure).
+    #[allow(clippy::too_many_arguments)]
+    fn open(
+        stream: Stream,
+        lane: Option<u32>,
+        key: &str,
+        keys: &Keys,
+        qos: Qos,
+        session: &zenoh::Session,
+        ipc: &RunIpc,
+        node: &cdp_shared::ipc::Node<cdp_shared::ipc::Service>,
+    ) -> Result<Self> {
+    let local = match stream {
+        Stream::Transitions => Incoming::Batches(ipc.batch_publisher(&ipc.transitions(node, &qos)?, &qos)?),
+        Stream::Policy => Incoming::Policy(ipc.policy_publisher(&ipc.policy(node, &qos)?, &qos)?),
+        s => Incoming::Messages(ipc.message_publisher(&ipc.messages(node, s, &qos)?)?),
+    };
+    let remote = session.declare_subscriber(key.to_string()).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {key}: {e}"))?;
+    // The hub's lane under block backpressure says what it took (`Credit`).
+    let credit = match (lane, qos.backpressure) {
+        (Some(actor), cdp_shared::ipc::Backpressure::Block) => {
+            let key = keys.credit(actor);
+            let publisher = session.declare_publisher(key.clone()).congestion_control(CongestionControl::Block).priority(Priority::DataHigh).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
+            Some(HubCredit { publisher, newest: None, since: 0, every: (lane_window(&qos) / 4).max(1) })
+        }
+        _ => None,
+    };
+        Ok(Self { stream, remote, local, credit })
+    }
+}
+
 /// One stream's thread (the hub's transitions: one remote actor id's lane):
 /// open its local end and its Zenoh end, say ready, then carry messages
 /// until the main loop ends.
@@ -682,50 +777,8 @@ fn carry(
     let index = Stream::ALL.iter().position(|s| *s == stream).expect("a stream of ALL");
     let leaves = stream.from_hub() == (side == Side::Hub);
     let mut pump: Box<dyn FnMut() -> Result<usize>> = if leaves {
-        let local = match stream {
-            Stream::Transitions => Outgoing::Batches(ipc.batch_subscriber(&node, &qos, None)?),
-            Stream::Policy => Outgoing::Policy(ipc.policy_subscriber(&node, &qos)?),
-            s => Outgoing::Messages(ipc.messages(&node, s, &qos)?.subscriber_builder().create().map_err(iox)?),
-        };
-        let congestion = match stream {
-            Stream::Transitions if qos.backpressure == cdp_shared::ipc::Backpressure::DropOldest => CongestionControl::Drop,
-            // One stuck spoke must not hold every spoke's policy back; a dropped one is sent again.
-            Stream::Policy => CongestionControl::Drop,
-            _ => CongestionControl::Block,
-        };
-        // The small streams go ahead of the bulk ones on a shared link: a
-        // status, a label or a stop never waits behind a queue full of
-        // transitions held up by backpressure (seconds, measured).
-        let priority = match stream {
-            Stream::Transitions => Priority::DataLow,
-            Stream::Policy => Priority::Data,
-            _ => Priority::DataHigh,
-        };
-        let publisher = |key: String| {
-            session.declare_publisher(key.clone()).congestion_control(congestion).priority(priority).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))
-        };
-        let remote = publisher(key.clone())?;
-        let (owned, lanes) = match (stream, owned) {
-            (Stream::Transitions, Some(owned)) => {
-                let lanes = owned.keys().map(|&a| Ok((a, publisher(keys.lane(a))?))).collect::<Result<BTreeMap<_, _>>>()?;
-                (Some(owned), lanes)
-            }
-            _ => (None, BTreeMap::new()),
-        };
-        let credit = match (&owned, qos.backpressure) {
-            (Some(owned), cdp_shared::ipc::Backpressure::Block) => Some(Credit {
-                acks: owned
-                    .keys()
-                    .map(|&a| Ok((a, session.declare_subscriber(keys.credit(a)).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {}: {e}", keys.credit(a)))?)))
-                    .collect::<Result<_>>()?,
-                window: lane_window(&qos),
-                on_way: BTreeMap::new(),
-                held: None,
-            }),
-            _ => None,
-        };
+        let mut out = Out::open(stream, &key, keys, qos, session, owned, &ipc, &node)?;
         let holds = stream == Stream::Transitions && side == Side::Spoke;
-        let mut out = Out { stream, local, owned, remote, lanes, credit, newest: None, repeats_seen: 0 };
         Box::new(move || {
             out.connect_local()?;
             let away = shared.hub_away.load(Ordering::SeqCst);
@@ -739,22 +792,7 @@ fn carry(
             }
         })
     } else {
-        let local = match stream {
-            Stream::Transitions => Incoming::Batches(ipc.batch_publisher(&ipc.transitions(&node, &qos)?, &qos)?),
-            Stream::Policy => Incoming::Policy(ipc.policy_publisher(&ipc.policy(&node, &qos)?, &qos)?),
-            s => Incoming::Messages(ipc.message_publisher(&ipc.messages(&node, s, &qos)?)?),
-        };
-        let remote = session.declare_subscriber(key.clone()).with(FifoChannel::new(256)).wait().map_err(|e| anyhow!("declaring the Zenoh subscriber {key}: {e}"))?;
-        // The hub's lane under block backpressure says what it took (`Credit`).
-        let credit = match (lane, qos.backpressure) {
-            (Some(actor), cdp_shared::ipc::Backpressure::Block) => {
-                let key = keys.credit(actor);
-                let publisher = session.declare_publisher(key.clone()).congestion_control(CongestionControl::Block).priority(Priority::DataHigh).wait().map_err(|e| anyhow!("declaring the Zenoh publisher {key}: {e}"))?;
-                Some(HubCredit { publisher, newest: None, since: 0, every: (lane_window(&qos) / 4).max(1) })
-            }
-            _ => None,
-        };
-        let mut into = In { stream, remote, local, credit };
+        let mut into = In::open(stream, lane, &key, keys, qos, session, &ipc, &node)?;
         Box::new(move || into.pump(shared))
     };
     let _ = ready.send(Ok(()));
