@@ -360,6 +360,13 @@ struct TestRun {
 }
 
 impl TestRun {
+    /// Replace `from` with `to` in the run's config file (it must be there).
+    fn edit_config(&self, from: &str, to: &str) {
+        let text = std::fs::read_to_string(&self.config).unwrap();
+        assert!(text.contains(from), "{from:?} is not in {}:\n{text}", self.config.display());
+        std::fs::write(&self.config, text.replace(from, to)).unwrap();
+    }
+
     /// The smoke config with `remote` in its [network] table and a password file.
     fn with_password(tag: &str, remote: &str) -> Self {
         let dir = scratch(tag);
@@ -522,8 +529,7 @@ fn a_learner_stopped_for_a_minute_loses_nothing_across_hosts() {
 fn a_bad_link_for_the_whole_run_heals_by_itself() {
     let run = TestRun::with_password("badlink", "remote_actors = [1]\nblock_timeout = 30.0");
     // The others dial the proxy (port 7448); the hub listens behind it.
-    let text = std::fs::read_to_string(&run.config).unwrap().replace("hub = \"tcp/10.201.0.1:7447\"", "hub = \"tcp/10.201.0.1:7448\"\nlisten = \"tcp/10.201.0.1:7447\"");
-    std::fs::write(&run.config, text).unwrap();
+    run.edit_config("hub = \"tcp/10.201.0.1:7447\"", "hub = \"tcp/10.201.0.1:7448\"\nlisten = \"tcp/10.201.0.1:7447\"");
     let hosts = Hosts::new("b", &["act"]).unwrap();
     let dir = &run.dir;
     let proxy_log = dir.join("proxy.txt");
@@ -643,8 +649,7 @@ fn a_labeler_cut_off_and_a_killed_learner_lose_no_label_across_hosts() {
 #[test]
 fn a_restarted_hub_bridge_takes_over_the_actor_of_a_host_that_died_meanwhile() {
     let run = TestRun::with_password("bridgekill", "remote_actors = [1]\nhost_timeout = 8.0");
-    let text = std::fs::read_to_string(&run.config).unwrap().replace("host_timeout = 15.0\n", "");
-    std::fs::write(&run.config, text).unwrap();
+    run.edit_config("host_timeout = 15.0\n", "");
     let hosts = Hosts::new("k", &["act"]).unwrap();
     let dir = &run.dir;
     let longer = strings(&["--set", "schedule.explore_steps=120000", "--set", "schedule.skill_steps=3000"]);
