@@ -232,7 +232,7 @@ fn wait_for_bridge(bridge: &mut Proc, run_id: &str, out: &std::path::Path, host_
             bail!("interrupted while joining");
         }
         // The hub's answer (host_timeout), then the claims, which wait out an id's last owner (host_timeout + slack).
-        let limit = 2.0 * host_timeout + crate::owners::TAKEOVER_SLACK_S + 30.0;
+        let limit = 2.0 * host_timeout + crate::bridge::owners::TAKEOVER_SLACK_S + 30.0;
         if start.elapsed().as_secs_f64() > limit {
             bridge.signal(libc::SIGKILL);
             bail!("the bridge did not join the hub within {limit:.0} s; see {}", bridge.log_path(out).display());

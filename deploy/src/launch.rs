@@ -209,7 +209,7 @@ impl Board {
 }
 
 /// The parts of a run on other hosts. An actor id whose owner the hub's
-/// bridge gave up on (`owners.rs`: its liveliness token gone for
+/// bridge gave up on (`bridge/owners.rs`: its liveliness token gone for
 /// `network.host_timeout` + 15 s, by which time the owner's bridge sends
 /// nothing of it) is started here, at the incarnation the book granted the
 /// hub, so the run completes; a silent labeler is reported (it may be a
@@ -229,7 +229,7 @@ impl Remote {
         Self {
             actors: net.remote_actors.clone(),
             labeler: net.remote_labeler,
-            gone_after: Duration::from_secs_f64(net.host_timeout + crate::owners::TAKEOVER_SLACK_S),
+            gone_after: Duration::from_secs_f64(net.host_timeout + crate::bridge::owners::TAKEOVER_SLACK_S),
             taken: Default::default(),
             labeler_reported: false,
         }
@@ -420,7 +420,7 @@ fn watch(
 
 /// The end of a run: the others stop on the learner's word (given a moment,
 /// then made sure; across hosts the hub's bridge repeats the stop until every
-/// spoke heard it, for up to network.host_timeout: `farewell.rs`), then
+/// spoke heard it, for up to network.host_timeout: `bridge/farewell.rs`), then
 /// processes.json with each one's last status, and runtime.json's hosts.
 fn wind_down(procs: &mut [Proc], board: &Board, finished: bool, net: &cdp_shared::network::NetworkConfig, out: &Path) -> Result<()> {
     let linger = if net.enabled() { net.host_timeout + 5.0 } else { 0.0 };

@@ -10,16 +10,14 @@
 //! - `cdp replay run.mcap`: a new learner trained offline from a run log.
 //! - `cdp join --config FILE --run-id ID`: this host's actors or labeler in a
 //!   run whose learner runs on another host (`join.rs`); `cdp bridge` carries
-//!   the streams between hosts over Zenoh (`bridge.rs`).
+//!   the streams between hosts over Zenoh (`bridge/`).
 
 mod bridge;
 mod certs;
 mod curves;
-mod farewell;
 mod hosts;
 mod join;
 mod launch;
-mod owners;
 mod procs;
 mod runlog;
 mod sweep;

@@ -202,7 +202,7 @@ impl Proc {
             args.extend(["--segment".into(), self.restarts.to_string()]);
         }
         if self.role == Role::Bridge && self.restarts > 0 {
-            // Its book of actor owners went with the process that failed (owners.rs).
+            // Its book of actor owners went with the process that failed (bridge/owners.rs).
             args.push("--restarted".into());
         }
         if self.role == Role::Learner && self.restarts > 0 {

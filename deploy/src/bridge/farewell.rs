@@ -16,7 +16,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
-use crate::owners::owner_of;
+use super::owners::owner_of;
 
 /// The spokes seen in this session, by host (`cdp join`'s name).
 #[derive(Default)]
