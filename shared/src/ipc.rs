@@ -313,6 +313,20 @@ impl Drop for RunFilesGuard {
     }
 }
 
+/// Set in every child's environment to the launcher's pid (`cdp run`,
+/// `join`, `replay`): a supervised process leaves the run's files to its
+/// launcher, which removes them once every child is reaped.
+pub const SUPERVISOR_ENV: &str = "CDP_SUPERVISOR_PID";
+
+/// For a process that may run alone (`cdp record`, `cdp bridge`): a guard
+/// that removes the run's iceoryx2 files when it ends as the run's last live
+/// process, or none under a launcher. A supervised one must not: between a
+/// child's exit and its restart, or before the others have made their nodes,
+/// it could find no live node and remove files the run goes on with.
+pub fn run_files_guard_if_alone(run_id: &str) -> Option<RunFilesGuard> {
+    std::env::var_os(SUPERVISOR_ENV).is_none().then(|| RunFilesGuard(run_id.to_string()))
+}
+
 impl RunIpc {
     /// The configuration of run `run`; its files live under `/tmp/cdp_iox2/<run>/`.
     pub fn new(run: &str) -> Result<Self> {
@@ -623,6 +637,18 @@ pub fn while_blocked(f: impl FnMut(Duration) + 'static) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_a_process_no_launcher_started_holds_the_run_files_guard() {
+        // Nothing else in this test binary reads the variable.
+        let run = format!("guard-test-{}", std::process::id());
+        std::env::remove_var(SUPERVISOR_ENV);
+        assert!(run_files_guard_if_alone(&run).is_some());
+        std::env::set_var(SUPERVISOR_ENV, "1");
+        assert!(run_files_guard_if_alone(&run).is_none());
+        std::env::remove_var(SUPERVISOR_ENV);
+        assert!(!std::path::Path::new("/tmp/cdp_iox2").join(&run).exists(), "the alone guard left the run's folder");
+    }
     use crate::wire::Phase;
 
     #[test]

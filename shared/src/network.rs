@@ -3,7 +3,7 @@
 //! The learner's host (the hub: learner, recorder, launcher) runs `cdp run`;
 //! every other host (a spoke: some actors, or the labeler) runs `cdp join`
 //! with the same configuration file and run id. On each host a bridge process
-//! carries the run's streams over Zenoh (`deploy/src/bridge/`); locally
+//! carries the run's streams over Zenoh (`deploy/bridge/src/`); locally
 //! everything stays iceoryx2 shared memory. Left empty (`hub = ""`), a run
 //! stays on one host and no bridge starts.
 

@@ -10,7 +10,7 @@ use super::{BatchHeader, PolicyHeader, WireError, MAX_POLICY_DIMS, PROTOCOL_VERS
 /// [`PROTOCOL_VERSION`] whenever [`BatchHeader`]'s fields change.
 pub const BATCH_LAYOUT_SINCE: u32 = 6;
 
-/// The headers as log records (MCAP, `deploy/src/runlog`): every field in
+/// The headers as log records (MCAP, `deploy/runlog`): every field in
 /// declaration order, little-endian, no padding, then the `[f32]` payload
 /// little-endian. [`LogRecord::FIELDS`] names them for the log's schema.
 pub trait LogRecord: Sized {

@@ -34,8 +34,8 @@ use cdp_shared::wire::{BatchHeader, FitReport, LogRecord, Phase, RegionSnapshot,
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::read::scan;
-use super::{Topic, RUN_METADATA};
+use cdp_runlog::read::scan;
+use cdp_runlog::{Topic, RUN_METADATA};
 
 const SIZE: (u32, u32) = (900, 800);
 

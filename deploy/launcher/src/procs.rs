@@ -12,6 +12,7 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
+use cdp_shared::ipc::SUPERVISOR_ENV;
 use serde::Serialize;
 
 /// The path of the cdp binary `name` (`cdp-actor`, `cdp-learner`, ...):
@@ -141,20 +142,6 @@ pub(crate) fn describe(status: ExitStatus) -> String {
 /// keeps the learner's priority: it serves a person, wakes rarely, and must
 /// be up before the first queries can expire.
 pub(crate) const HELPER_NICE: libc::c_int = 10;
-
-/// Set in every child's environment to the launcher's pid (`cdp run`,
-/// `join`, `replay`): a supervised process leaves the run's files to its
-/// launcher, which removes them once every child is reaped.
-const SUPERVISOR_ENV: &str = "CDP_SUPERVISOR_PID";
-
-/// For a process that may run alone (`cdp record`, `cdp bridge`): a guard
-/// that removes the run's iceoryx2 files when it ends as the run's last live
-/// process, or none under a launcher. A supervised one must not: between a
-/// child's exit and its restart, or before the others have made their nodes,
-/// it could find no live node and remove files the run goes on with.
-pub(crate) fn run_files_guard_if_alone(run_id: &str) -> Option<cdp_shared::ipc::RunFilesGuard> {
-    std::env::var_os(SUPERVISOR_ENV).is_none().then(|| cdp_shared::ipc::RunFilesGuard(run_id.to_string()))
-}
 
 /// Raise `pid`'s niceness by `by` (best effort: a failure is logged, the run goes on).
 fn lower_priority(pid: u32, by: libc::c_int) {
@@ -368,22 +355,5 @@ pub(crate) fn stop_all(procs: &mut [Proc], grace: Duration) -> Result<()> {
             }
         }
         std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn only_a_process_no_launcher_started_holds_the_run_files_guard() {
-        // Nothing else in this test binary reads the variable.
-        let run = format!("guard-test-{}", std::process::id());
-        std::env::remove_var(SUPERVISOR_ENV);
-        assert!(run_files_guard_if_alone(&run).is_some());
-        std::env::set_var(SUPERVISOR_ENV, "1");
-        assert!(run_files_guard_if_alone(&run).is_none());
-        std::env::remove_var(SUPERVISOR_ENV);
-        assert!(!Path::new("/tmp/cdp_iox2").join(&run).exists(), "the alone guard left the run's folder");
     }
 }

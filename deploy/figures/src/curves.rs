@@ -24,7 +24,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::runlog::plot::{chart, err, legend, place_legend, register_font};
+use crate::plot::{chart, err, legend, place_legend, register_font};
 use crate::sweep::{named_cases, read_reports, settings, stats};
 
 /// Episodes in the running mean of a return curve.

@@ -95,7 +95,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
 fn start_parts(args: &JoinArgs, settings: &ProcessSettings, common: &dyn Fn(&[&str]) -> Vec<String>) -> Result<Vec<Proc>> {
     let out = &args.out;
     let (actors, labeler) = parts(args, settings)?;
-    let host = crate::bridge::host_name();
+    let host = cdp_bridge::host_name();
     let grants_file = out.join("grants.json");
     let _ = std::fs::remove_file(&grants_file);
     let mut bridge_args = [common(&["bridge", "--side", "spoke"]), vec!["--host".into(), host.clone()]].concat();
@@ -168,7 +168,7 @@ impl BridgeRestarts {
     /// away (this host stops), else a link's trouble (it starts again, without
     /// using up runtime.max_restarts, unless it keeps failing as it starts).
     fn ended(&mut self, p: &mut Proc, exit: std::process::ExitStatus, settings: &ProcessSettings, out: &std::path::Path) -> Result<()> {
-        if exit.code() == Some(crate::bridge::OWNED_ELSEWHERE) {
+        if exit.code() == Some(cdp_bridge::OWNED_ELSEWHERE) {
             bail!(
                 "the hub refused this host one of its actor ids (another host runs it, or the hub took it over while this host was away); \
                  this host's processes are stopped so that no actor runs twice. The end of {}:\n{}",
@@ -176,7 +176,7 @@ impl BridgeRestarts {
                 p.log_tail(out, 10)
             );
         }
-        if exit.code() == Some(crate::bridge::HUB_GONE) {
+        if exit.code() == Some(cdp_bridge::HUB_GONE) {
             bail!(
                 "the hub {} stayed unreachable longer than network.host_timeout ({} s); this host's processes are stopped. The end of {}:\n{}",
                 settings.network.hub,
@@ -219,7 +219,7 @@ fn wait_for_bridge(bridge: &mut Proc, run_id: &str, out: &std::path::Path, host_
             return Ok(());
         }
         if let Some(exit) = bridge.poll()? {
-            if exit.code() == Some(crate::bridge::OWNED_ELSEWHERE) {
+            if exit.code() == Some(cdp_bridge::OWNED_ELSEWHERE) {
                 bail!(
                     "the hub refused this host an actor id: another host runs it (so starting it here would run it twice). The end of {}:\n{}",
                     bridge.log_path(out).display(),
@@ -232,7 +232,7 @@ fn wait_for_bridge(bridge: &mut Proc, run_id: &str, out: &std::path::Path, host_
             bail!("interrupted while joining");
         }
         // The hub's answer (host_timeout), then the claims, which wait out an id's last owner (host_timeout + slack).
-        let limit = 2.0 * host_timeout + crate::bridge::owners::TAKEOVER_SLACK_S + 30.0;
+        let limit = 2.0 * host_timeout + cdp_bridge::owners::TAKEOVER_SLACK_S + 30.0;
         if start.elapsed().as_secs_f64() > limit {
             bridge.signal(libc::SIGKILL);
             bail!("the bridge did not join the hub within {limit:.0} s; see {}", bridge.log_path(out).display());

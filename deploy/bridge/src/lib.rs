@@ -48,7 +48,8 @@
 //!   beats (`beat`, every 250 ms); a spoke that hears no beat for 3 s while
 //!   it still sees the hub opens a fresh Zenoh session (a half-open link).
 //!
-//! The code, by concern: `keys.rs` (the key space and token names),
+//! The code, by concern: `certs.rs` (`cdp certs`: the run's certificate
+//! authority and host certificates for mutual TLS), `keys.rs` (the key space and token names),
 //! `session.rs` (one Zenoh session from opening to end, and its main loop),
 //! `pumps.rs` (the stream threads and the lanes' credit), `liveliness.rs`
 //! (hosts, beats, actor claims and owners' tokens), `owners.rs` (the hub's
@@ -65,10 +66,11 @@ use cdp_shared::ipc::{Qos, RunIpc};
 use cdp_shared::runtime::ProcessSettings;
 use cdp_shared::wire::BatchLayout;
 
+pub mod certs;
 mod farewell;
 mod keys;
 mod liveliness;
-pub(crate) mod owners;
+pub mod owners;
 mod pumps;
 mod session;
 
@@ -151,7 +153,7 @@ pub fn serve(args: BridgeArgs) -> Result<()> {
     }
     let password = net.password()?;
     // Started alone, the bridge may be the run's last process on this machine: then nothing else removes the run's files.
-    let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
+    let _files = cdp_shared::ipc::run_files_guard_if_alone(&args.run_id);
     // The hub's book of actor owners outlives its sessions.
     let grace = Duration::from_secs_f64(net.host_timeout + owners::TAKEOVER_SLACK_S);
     let book = if args.restarted {

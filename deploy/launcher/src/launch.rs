@@ -229,7 +229,7 @@ impl Remote {
         Self {
             actors: net.remote_actors.clone(),
             labeler: net.remote_labeler,
-            gone_after: Duration::from_secs_f64(net.host_timeout + crate::bridge::owners::TAKEOVER_SLACK_S),
+            gone_after: Duration::from_secs_f64(net.host_timeout + cdp_bridge::owners::TAKEOVER_SLACK_S),
             taken: Default::default(),
             labeler_reported: false,
         }
@@ -331,7 +331,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if settings.runtime.record {
         // The recorder has finished the log (it stopped on the learner's word): draw it.
         let log = out.join("run.mcap");
-        match crate::runlog::plot::plot(&log, &out.join("plots")) {
+        match cdp_figures::plot::plot(&log, &out.join("plots")) {
             Ok(made) => tracing::info!(figures = made.len(), dir = %out.join("plots").display(), "figures drawn from the run log"),
             Err(e) => tracing::warn!("could not draw the figures from {}: {e:#}", log.display()),
         }
@@ -357,7 +357,7 @@ fn start_processes(settings: &ProcessSettings, common: &dyn Fn(&[&str]) -> Vec<S
     let net = &settings.network;
     if net.enabled() {
         // Across hosts: the hub's bridge, before the processes whose streams it carries.
-        procs.push(Proc::new(Role::Bridge, [common(&["bridge", "--side", "hub"]), vec!["--host".into(), crate::bridge::host_name()]].concat(), true));
+        procs.push(Proc::new(Role::Bridge, [common(&["bridge", "--side", "hub"]), vec!["--host".into(), cdp_bridge::host_name()]].concat(), true));
     }
     procs.push(Proc::new(Role::Learner, [common(&["serve"]), vec!["--out".into(), out.display().to_string()]].concat(), true));
     if !net.remote_labeler {

@@ -31,8 +31,8 @@ use cdp_shared::runtime::{stop_requested, ProcessSettings};
 use cdp_shared::wire::{BatchHeader, BatchLayout, Control, LabelerMsg, LogRecord, Phase, Query, Status};
 use cdp_shared::teacher::Answer;
 
-use super::read::scan;
-use super::{Topic, RUN_METADATA};
+use cdp_runlog::read::scan;
+use cdp_runlog::{Topic, RUN_METADATA};
 use crate::procs::{self, describe, Proc, Role};
 
 /// After the last batch, a learner that has taken every step fed to it in

@@ -4,23 +4,24 @@
 //!   actors), with live progress (`launch.rs`).
 //! - `cdp rollouts`: one actor process per environment stepping it with
 //!   random actions, and a table of their speed.
-//! - `cdp record`: the recorder process (every stream into run.mcap; `runlog/`).
+//! - `cdp record`: the recorder process (every stream into run.mcap; the `cdp-runlog` crate, `deploy/runlog`).
 //! - `cdp inspect run.mcap`: what a run log holds.
 //! - `cdp plot run.mcap --out DIR`: the paper's figures from a run log.
 //! - `cdp replay run.mcap`: a new learner trained offline from a run log.
 //! - `cdp join --config FILE --run-id ID`: this host's actors or labeler in a
 //!   run whose learner runs on another host (`join.rs`); `cdp bridge` carries
-//!   the streams between hosts over Zenoh (`bridge/`).
+//!   the streams between hosts over Zenoh (the `cdp-bridge` crate, `deploy/bridge`).
 
-mod bridge;
-mod certs;
-mod curves;
 mod hosts;
 mod join;
 mod launch;
 mod procs;
-mod runlog;
-mod sweep;
+mod replay;
+
+use cdp_bridge as bridge;
+use cdp_bridge::certs;
+use cdp_figures::{curves, plot, sweep};
+use cdp_runlog as runlog;
 
 use std::path::PathBuf;
 
@@ -216,7 +217,7 @@ enum Command {
         out: PathBuf,
         /// max: as fast as the learner takes them; recorded: at the recorded pace.
         #[arg(long, value_enum, default_value = "max")]
-        speed: runlog::replay::Speed,
+        speed: replay::Speed,
     },
     /// Take part in a run whose learner runs on another host: this host's actors and/or labeler.
     ///
@@ -379,7 +380,7 @@ fn run() -> Result<()> {
         }
         Command::Rollouts { envs, envs_per_actor, steps, seed } => rollouts(envs, envs_per_actor, steps, seed),
         Command::Plot { log, out } => {
-            for p in runlog::plot::plot(&log, &out)? {
+            for p in plot::plot(&log, &out)? {
                 println!("{}", p.display());
             }
             Ok(())
@@ -394,7 +395,7 @@ fn run() -> Result<()> {
             eprintln!("figure: {}", out.display());
             Ok(())
         }
-        Command::Replay { log, config, sets, out, speed } => runlog::replay::run(runlog::replay::ReplayArgs { log, config, sets, out, speed }),
+        Command::Replay { log, config, sets, out, speed } => replay::run(replay::ReplayArgs { log, config, sets, out, speed }),
         Command::Record { config, run_id, out, segment } => runlog::record::run(runlog::record::RecordArgs { config, run_id, out, segment }),
         Command::Inspect { log, config, json } => {
             let report = runlog::inspect::report(&log)?;

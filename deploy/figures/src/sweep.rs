@@ -20,7 +20,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::runlog::plot::{chart_named, err, legend, place_legend, register_font};
+use crate::plot::{chart_named, err, legend, place_legend, register_font};
 
 pub struct SweepArgs {
     pub reports: Vec<PathBuf>,

@@ -92,7 +92,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let config = std::fs::read_to_string(&args.config).with_context(|| format!("reading {}", args.config.display()))?;
     let qos = rt.qos(0, 0);
     // Started alone, the recorder may be the run's last process: then nothing else removes the run's files.
-    let _files = crate::procs::run_files_guard_if_alone(&args.run_id);
+    let _files = cdp_shared::ipc::run_files_guard_if_alone(&args.run_id);
     let ipc = RunIpc::new(&args.run_id)?;
     let node = ipc.node("recorder")?;
     let ends = Ends::open(&ipc, &node, &qos, rt.queue_batches)?;

@@ -36,14 +36,13 @@
 //! - [`read`]: reading a log back, also one whose recorder was killed.
 //! - [`record`]: the recorder process.
 //! - [`inspect`]: `cdp inspect`.
-//! - [`plot`]: `cdp plot`, the paper's figures as PNG.
-//! - [`replay`]: `cdp replay`, a new learner trained offline from a log.
+//!
+//! The figures from a log (`cdp plot`) are in the figures crate
+//! (`deploy/figures`); `cdp replay` is the launcher's (`deploy/launcher`).
 
 pub mod inspect;
-pub mod plot;
 pub mod read;
 pub mod record;
-pub mod replay;
 pub mod write;
 
 use cdp_shared::wire::{self, ActorStatus, BatchHeader, BridgeStatus, Control, DiscoveryRound, LabelerMsg, LabelerStatus, LearnerStatus, LogLine, LogRecord, PolicyHeader, QueriesExpired, Query, RecorderStatus, RegionSnapshot, RewardRound};
