@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use cdp_learner::config::{Method, RunConfig};
+use cdp_shared::schema::{Method, RunConfig};
 use cdp_learner::inproc::{run, RunOptions, RunSummary};
 use cdp_tests::tests_file;
 

@@ -23,7 +23,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use cdp_learner::cdp::{Learner, Phase};
-use cdp_learner::config::RunConfig;
+use cdp_shared::schema::RunConfig;
 use cdp_learner::density::Density;
 use cdp_learner::inproc::Rollout;
 use cdp_learner::profile::Part;

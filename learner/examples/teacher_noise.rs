@@ -17,7 +17,8 @@
 //! true region.
 
 use anyhow::{Context, Result};
-use cdp_learner::reward_model::{PreferenceData, RewardModel, RewardModelConfig};
+use cdp_learner::reward_model::{PreferenceData, RewardModel};
+use cdp_shared::schema::RewardModelConfig;
 use cdp_shared::env::nav2d::{Nav2dConfig, Nav2dRewardShape, Nav2dTask, REGION_GRID};
 use cdp_shared::region::RegionRule;
 use cdp_shared::teacher::{Teacher, TeacherConfig, TeacherKind};

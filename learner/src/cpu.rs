@@ -90,8 +90,8 @@ pub fn set_matmul_bf16(on: bool) -> bool {
 /// Apply the run's `matmul` setting for `device`; returns whether float32
 /// matmuls now run in bfloat16 on the CPU (and logs it). `bf16` without the
 /// hardware is an error that names the setting.
-pub fn apply_matmul(choice: crate::config::MatmulPrecision, device: tch::Device) -> anyhow::Result<bool> {
-    use crate::config::MatmulPrecision::*;
+pub fn apply_matmul(choice: cdp_shared::schema::MatmulPrecision, device: tch::Device) -> anyhow::Result<bool> {
+    use cdp_shared::schema::MatmulPrecision::*;
     let hardware = has_bf16_matmul();
     let on = match choice {
         Fp32 => false,

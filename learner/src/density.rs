@@ -19,43 +19,17 @@
 //! dL/dlv    = dL/dh * eps * sd / 2 + (e^lv - 1) / (2 B)  (0 where lv is clamped)
 //! ```
 
-use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
+use cdp_shared::schema::{DensityConfig};
 use std::collections::HashMap;
 
 use anyhow::Result;
 use rand::Rng;
-use serde::{Deserialize, Serialize};
+
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{load_trained, save_trained};
 use crate::nn::{gaussian, Activation, Mlp, Need};
-
-/// The `[density]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DensityConfig {
-    /// Hidden layer sizes of encoder and decoder.
-    pub hidden: Vec<i64>,
-    /// Size of the latent h.
-    pub latent: i64,
-    /// Adam learning rate.
-    pub lr: f64,
-}
-
-impl Default for DensityConfig {
-    fn default() -> Self {
-        Self { hidden: vec![150, 150], latent: 128, lr: 1e-2 }
-    }
-}
-
-impl DensityConfig {
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        ensure_layers("density.hidden", &self.hidden)?;
-        ensure(self.latent >= 1, "density.latent", self.latent, "must be at least 1")?;
-        ensure_positive("density.lr", self.lr)
-    }
-}
 
 pub struct Density {
     codes: i64,

@@ -4,47 +4,11 @@
 //! otherwise; `cpu`, `cuda` and `cuda:N` insist, and asking for a GPU that is
 //! not there is an error that says why (CPU-only libtorch, or no GPU visible).
 
-use std::fmt;
-use std::str::FromStr;
-
 use anyhow::{bail, Result};
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-/// The `device` setting of the learner, as written in configs and flags.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DeviceChoice {
-    /// GPU 0 if CUDA is available, else CPU.
-    Auto,
-    Cpu,
-    Cuda(usize),
-}
-
-impl FromStr for DeviceChoice {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "auto" => Ok(Self::Auto),
-            "cpu" => Ok(Self::Cpu),
-            "cuda" => Ok(Self::Cuda(0)),
-            _ => s
-                .strip_prefix("cuda:")
-                .and_then(|n| n.parse().ok())
-                .map(Self::Cuda)
-                .ok_or_else(|| format!("unknown device '{s}'; valid: auto, cpu, cuda, cuda:N")),
-        }
-    }
-}
-
-impl fmt::Display for DeviceChoice {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Auto => write!(f, "auto"),
-            Self::Cpu => write!(f, "cpu"),
-            Self::Cuda(n) => write!(f, "cuda:{n}"),
-        }
-    }
-}
+pub use cdp_shared::schema::DeviceChoice;
 
 /// The libtorch variant this binary was built against (`cpu` or `cuda`), as
 /// recorded by deploy/setup.sh.
@@ -56,21 +20,19 @@ pub const TORCH_VARIANT: &str = match option_env!("CDP_TORCH_VARIANT") {
 /// Whether libtorch_cuda.so was linked in (the CUDA libtorch was found at build time).
 pub const LINKED_TORCH_CUDA: bool = cfg!(cdp_torch_cuda);
 
-impl DeviceChoice {
-    /// The device to use, or why it cannot be had.
-    pub fn resolve(self) -> Result<Device> {
-        let gpus = if tch::Cuda::is_available() { tch::Cuda::device_count() as usize } else { 0 };
-        match self {
-            Self::Cpu => Ok(Device::Cpu),
-            Self::Auto if gpus > 0 => Ok(Device::Cuda(0)),
-            Self::Auto => Ok(Device::Cpu),
-            Self::Cuda(n) if n < gpus => Ok(Device::Cuda(n)),
-            Self::Cuda(n) if !LINKED_TORCH_CUDA => bail!(
-                "device cuda:{n} asked for, but this build links the CPU-only libtorch \
-                 (set up with `deploy/setup.sh --cuda` and rebuild)"
-            ),
-            Self::Cuda(n) => bail!("device cuda:{n} asked for, but libtorch sees {gpus} CUDA device(s)"),
-        }
+/// The device `choice` names, or why it cannot be had.
+pub fn resolve(choice: DeviceChoice) -> Result<Device> {
+    let gpus = if tch::Cuda::is_available() { tch::Cuda::device_count() as usize } else { 0 };
+    match choice {
+        DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Auto if gpus > 0 => Ok(Device::Cuda(0)),
+        DeviceChoice::Auto => Ok(Device::Cpu),
+        DeviceChoice::Cuda(n) if n < gpus => Ok(Device::Cuda(n)),
+        DeviceChoice::Cuda(n) if !LINKED_TORCH_CUDA => bail!(
+            "device cuda:{n} asked for, but this build links the CPU-only libtorch \
+             (set up with `deploy/setup.sh --cuda` and rebuild)"
+        ),
+        DeviceChoice::Cuda(n) => bail!("device cuda:{n} asked for, but libtorch sees {gpus} CUDA device(s)"),
     }
 }
 
@@ -91,15 +53,15 @@ pub struct DeviceReport {
 /// Probe libtorch and run one small computation on `choice`'s device.
 /// Set up libtorch for a run of `config`: CPU tuning, the device it names
 /// (refused if absent), and its matmul precision; returns (device, bf16 inputs).
-pub fn prepare(config: &crate::config::RunConfig) -> Result<(Device, bool)> {
+pub fn prepare(config: &cdp_shared::schema::RunConfig) -> Result<(Device, bool)> {
     crate::cpu::tune_for_tensors();
-    let device = config.device.parse::<DeviceChoice>().map_err(anyhow::Error::msg)?.resolve()?;
+    let device = resolve(config.device.parse::<DeviceChoice>().map_err(anyhow::Error::msg)?)?;
     let bf16 = crate::cpu::apply_matmul(config.matmul, device)?;
     Ok((device, bf16))
 }
 
 pub fn report(choice: DeviceChoice) -> Result<DeviceReport> {
-    let device = choice.resolve()?;
+    let device = resolve(choice)?;
     let a = Tensor::randn([256, 256], (Kind::Float, Device::Cpu));
     let expected = a.matmul(&a);
     let on_device = a.to_device(device);
@@ -127,7 +89,7 @@ mod tests {
         assert_eq!("cuda".parse::<DeviceChoice>(), Ok(DeviceChoice::Cuda(0)));
         let err = "gpu".parse::<DeviceChoice>().unwrap_err();
         assert!(err.contains("'gpu'") && err.contains("cuda:N"), "{err}");
-        assert_eq!(DeviceChoice::Cpu.resolve().unwrap(), Device::Cpu);
+        assert_eq!(resolve(DeviceChoice::Cpu).unwrap(), Device::Cpu);
     }
 
     #[test]
@@ -135,8 +97,8 @@ mod tests {
         if tch::Cuda::is_available() {
             return; // On a GPU machine cuda:0 exists; the check below is for CPU machines.
         }
-        let err = DeviceChoice::Cuda(0).resolve().unwrap_err().to_string();
+        let err = resolve(DeviceChoice::Cuda(0)).unwrap_err().to_string();
         assert!(err.contains("cuda:0"), "{err}");
-        assert_eq!(DeviceChoice::Auto.resolve().unwrap(), Device::Cpu);
+        assert_eq!(resolve(DeviceChoice::Auto).unwrap(), Device::Cpu);
     }
 }

@@ -21,7 +21,7 @@ use cdp_shared::teacher::Teacher;
 use serde::{Deserialize, Serialize};
 
 use crate::cdp::{Learner, Phase, Progress};
-use crate::config::RunConfig;
+use cdp_shared::schema::RunConfig;
 use crate::eval::{eval_seed, evaluate};
 pub use crate::eval::{RunSummary, TrainingReturns};
 use crate::replay::Transition;

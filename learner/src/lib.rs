@@ -29,7 +29,6 @@ pub mod balance;
 pub mod cpu;
 pub mod checkpoint;
 pub mod cdp;
-pub mod config;
 pub mod density;
 pub mod device;
 pub mod eval;

@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use cdp_learner::config::RunConfig;
+use cdp_shared::schema::RunConfig;
 use cdp_learner::device::{self, DeviceChoice};
 use cdp_learner::cdp::Phase;
 use cdp_learner::{eval, inproc};
@@ -155,8 +155,7 @@ fn run() -> Result<()> {
             println!("wall clock {:.1} s", summary.wall_seconds);
         }
         Command::Resolve { config, sets, write } => {
-            let cfg = RunConfig::load_with(&config, &sets)?;
-            let text = format!("# The whole configuration, resolved from {} by cdp-learner resolve.\n{}", config.display(), cfg.to_toml());
+            let (_, text) = RunConfig::resolve(&config, &sets)?;
             match write {
                 Some(path) => std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?,
                 None => print!("{text}"),

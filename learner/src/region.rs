@@ -39,19 +39,6 @@ pub use cdp_shared::region::RegionRule;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-/// The reference states R that `norm` is computed over.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RegionReference {
-    /// `uniform` where the env has an observation box (Nav2D), `buffer` otherwise.
-    #[default]
-    Auto,
-    /// The states in the exploration buffer (the paper's).
-    Buffer,
-    /// States drawn uniformly over the env's observation box (fixed for the run).
-    Uniform,
-}
-
 /// The reference values a quantile normaliser keeps at most (evenly spaced ranks).
 const KNOTS: usize = 4097;
 

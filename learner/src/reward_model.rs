@@ -26,74 +26,19 @@
 //! loss has not improved for `patience` epochs, keeping the best weights
 //! (early stopping; a teacher that never contradicts itself never meets it).
 
-use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
+use cdp_shared::schema::{LatentForm, QuerySelection, RewardModelConfig};
 pub use cdp_shared::wire::FitReport;
 use std::collections::HashMap;
 
 use anyhow::{ensure, Result};
 use rand::seq::SliceRandom;
 use rand::Rng;
-use serde::{Deserialize, Serialize};
+
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{load_trained, save_trained};
 use crate::nn::{Activation, EnsembleMlp};
-
-/// How queries are picked from a pool of random segment pairs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum QuerySelection {
-    /// The first pairs of the pool (random; the reference code's choice).
-    Uniform,
-    /// The pairs on which the members disagree most (std over members of P[sigma0 > sigma1]).
-    Disagreement,
-    /// The pairs whose mean P[sigma0 > sigma1] is closest to 0.5 (highest binary entropy).
-    Entropy,
-}
-
-/// The `[reward_model]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RewardModelConfig {
-    /// Members of the ensemble.
-    pub ensemble: usize,
-    /// Hidden layer sizes (LeakyReLU); the output is tanh.
-    pub hidden: Vec<i64>,
-    /// Adam learning rate.
-    pub lr: f64,
-    /// Labelled pairs per gradient step.
-    pub batch_size: usize,
-    /// Most passes over the labels per round.
-    pub max_epochs: usize,
-    /// Stop a round early once the mean training accuracy reaches this.
-    pub stop_accuracy: f64,
-    /// Fraction of the labels held out for early stopping once a fit has
-    /// failed to reach `stop_accuracy` (contradicting labels). 0 turns the
-    /// guard off: every fit runs to `stop_accuracy` or `max_epochs`.
-    pub holdout: f64,
-    /// Epochs without a lower held-out loss before a guarded fit stops.
-    pub patience: usize,
-}
-
-impl Default for RewardModelConfig {
-    fn default() -> Self {
-        Self { ensemble: 3, hidden: vec![256, 256, 256], lr: 3e-4, batch_size: 128, max_epochs: 200, stop_accuracy: 0.97, holdout: 0.1, patience: 10 }
-    }
-}
-
-impl RewardModelConfig {
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        ensure(self.ensemble >= 1, "reward_model.ensemble", self.ensemble, "must be at least 1")?;
-        ensure_layers("reward_model.hidden", &self.hidden)?;
-        ensure_positive("reward_model.lr", self.lr)?;
-        ensure(self.batch_size >= 1, "reward_model.batch_size", self.batch_size, "must be at least 1")?;
-        ensure(self.max_epochs >= 1, "reward_model.max_epochs", self.max_epochs, "must be at least 1")?;
-        ensure((0.0..=1.0).contains(&self.stop_accuracy), "reward_model.stop_accuracy", self.stop_accuracy, "must lie in [0, 1]")?;
-        ensure((0.0..0.5).contains(&self.holdout), "reward_model.holdout", self.holdout, "must lie in [0, 0.5)")?;
-        ensure(self.patience >= 1, "reward_model.patience", self.patience, "must be at least 1")
-    }
-}
 
 /// The Bradley-Terry loss of eq. 5 for segment returns `r0`, `r1` `[..., B]` and
 /// targets `y0` `[B]` (y1 = 1 - y0), averaged over the batch (and members).
@@ -146,20 +91,6 @@ pub struct RewardModel {
     members: EnsembleMlp,
     /// One Adam over all members: Adam is elementwise, so this is each member's own Adam.
     opt: Adam,
-}
-
-/// Which of the reward model's features the preferred latent f_psi is
-/// (`discovery.latent`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum LatentForm {
-    /// The last hidden layer, averaged over the ensemble's members (eq. 13).
-    #[default]
-    HiddenMean,
-    /// Each member's last hidden units times that member's output weights:
-    /// what each unit adds to r_m (before the tanh), the members side by
-    /// side. Units that do not bear on the preference weigh nothing.
-    Contributions,
 }
 
 impl RewardModel {

@@ -23,7 +23,7 @@
 //! bookkeeping was a large part of the update (README, SAC benchmark). A unit
 //! test checks them against autograd's gradients of the same losses.
 
-use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
+use cdp_shared::schema::{SacConfig};
 use std::collections::HashMap;
 
 use anyhow::Result;
@@ -35,59 +35,6 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 use crate::adam::Adam;
 use crate::checkpoint::{load_vars, save_vars};
 use crate::nn::{gaussian, Activation, EnsembleMlp, Mlp, Need, Tape};
-
-/// SAC settings (one `[sac]`-style table; two of them in a run: exploration and skills).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SacConfig {
-    /// Hidden layer sizes of the actor and of each Q network.
-    pub hidden: Vec<i64>,
-    /// Adam learning rate of actor, critics and temperature.
-    pub lr: f64,
-    /// Discount factor.
-    pub gamma: f64,
-    /// Polyak rate of the target critics.
-    pub tau: f64,
-    /// Initial temperature alpha.
-    pub alpha_init: f64,
-    /// Learn alpha towards the target entropy -dim(A) (else keep alpha_init).
-    pub learn_alpha: bool,
-    /// Bounds of the actor's log standard deviation.
-    pub log_std_min: f64,
-    pub log_std_max: f64,
-}
-
-impl SacConfig {
-    /// The skill-learning SAC of the reference settings.
-    pub fn skills() -> Self {
-        Self {
-            hidden: vec![300, 300],
-            lr: 3e-4,
-            gamma: 0.99,
-            tau: 0.005,
-            alpha_init: 1.0,
-            learn_alpha: true,
-            log_std_min: -5.0,
-            log_std_max: 2.0,
-        }
-    }
-
-    /// The exploration (SMM) SAC of the reference settings.
-    pub fn exploration() -> Self {
-        Self { lr: 3e-3, tau: 0.01, alpha_init: 0.2, ..Self::skills() }
-    }
-
-    /// Reject settings SAC cannot train with, naming the field under `table`.
-    pub fn validate(&self, table: &str) -> Result<(), ConfigError> {
-        let field = |name: &str| format!("{table}.{name}");
-        ensure_layers(&field("hidden"), &self.hidden)?;
-        ensure_positive(&field("lr"), self.lr)?;
-        ensure((0.0..1.0).contains(&self.gamma), &field("gamma"), self.gamma, "must lie in [0, 1)")?;
-        ensure(self.tau > 0.0 && self.tau <= 1.0, &field("tau"), self.tau, "must lie in (0, 1]")?;
-        ensure_positive(&field("alpha_init"), self.alpha_init)?;
-        ensure(self.log_std_min < self.log_std_max, &field("log_std_min"), self.log_std_min, &format!("must be below log_std_max {}", self.log_std_max))
-    }
-}
 
 /// One minibatch; `x` = s ++ onehot(z), rewards already computed for it.
 pub struct SacBatch {

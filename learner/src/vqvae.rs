@@ -29,7 +29,7 @@
 //! re-expressed, so that a code still decodes to the same state when the
 //! round's training begins.
 
-use cdp_shared::config::{ensure, ensure_layers, ensure_positive, ConfigError};
+use cdp_shared::schema::{QReward, UnitScale, VqVaeConfig};
 use std::collections::HashMap;
 
 use anyhow::{ensure, Result};
@@ -40,111 +40,6 @@ use tch::{nn::VarStore, Device, Kind, Tensor};
 use crate::adam::Adam;
 use crate::checkpoint::{get, load_trained, save_trained};
 use crate::nn::{Activation, Mlp};
-
-/// The `[discriminator]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct VqVaeConfig {
-    /// Length of a code vector.
-    pub code_dim: i64,
-    /// Hidden layer sizes of the encoder (the decoder mirrors them).
-    pub hidden: Vec<i64>,
-    /// beta of eq. 2, the commitment weight.
-    pub commitment: f64,
-    /// Adam learning rate.
-    pub lr: f64,
-    /// Gradient steps per discovery round.
-    pub iterations: usize,
-    /// Samples per gradient step.
-    pub batch_size: usize,
-    /// Normalised inputs are clamped to +- this.
-    pub clamp: f64,
-    /// Restart codes no sample used during the last 100 iterations.
-    pub restart_dead_codes: bool,
-    /// At each round after the first, re-express the encoder's input and the
-    /// decoder's output in the units of the round's normalisation, so each
-    /// code decodes to the same state as at the end of the last round
-    /// (false: the weights persist in normalised coordinates whose units the
-    /// new statistics change, as in the reference code).
-    pub keep_units: bool,
-    /// 0: the codes model the standardised input itself. n > 0: its top n
-    /// principal axes over each round's data, whitened: for a wide input
-    /// (f_psi's 256 units) whose variance a few directions hold.
-    pub project: i64,
-    /// What the rewards take of q: log_q, log_q_per_unit or log_posterior.
-    pub reward: QReward,
-    /// per_unit or shared: how the input's units are scaled before the codes
-    /// model them (`UnitScale`).
-    pub scale: UnitScale,
-}
-
-/// How the discriminator scales its input's units.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum UnitScale {
-    /// Each unit divided by its own standard deviation over the round's data
-    /// (the reference code): every unit weighs the same in log q.
-    #[default]
-    PerUnit,
-    /// Each unit clamped at +- clamp of its own standard deviations, then all
-    /// of them divided by one scale, the root mean square of those deviations:
-    /// the units keep their relative spread, so that in a wide input whose
-    /// units matter unequally (f_psi as `contributions`, where a unit's spread
-    /// is how much it moves the preference reward) the units that vary most
-    /// weigh most in log q, and the average unit still has variance 1.
-    Shared,
-}
-
-/// What the skill rewards (eq. 3, eq. 12 c) take of the discriminator.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum QReward {
-    /// log q(x|z) = -|| x_n - dec(e_z) ||^2, summed over x_n's units.
-    #[default]
-    LogQ,
-    /// log q(x|z) divided by x_n's units.
-    LogQPerUnit,
-    /// log q(z|x) - log p(z): log q(x|z) - log sum_z' q(x|z') + log K.
-    LogPosterior,
-}
-
-impl Default for VqVaeConfig {
-    fn default() -> Self {
-        Self {
-            code_dim: 10,
-            hidden: vec![32, 32],
-            commitment: 0.3,
-            lr: 1e-3,
-            iterations: 1000,
-            batch_size: 256,
-            clamp: 5.0,
-            restart_dead_codes: true,
-            keep_units: false,
-            project: 0,
-            reward: QReward::LogQ,
-            scale: UnitScale::PerUnit,
-        }
-    }
-}
-
-impl VqVaeConfig {
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        ensure(self.code_dim >= 1, "discriminator.code_dim", self.code_dim, "must be at least 1")?;
-        ensure_layers("discriminator.hidden", &self.hidden)?;
-        ensure_positive("discriminator.lr", self.lr)?;
-        ensure(self.commitment >= 0.0 && self.commitment.is_finite(), "discriminator.commitment", self.commitment, "must be a non-negative number")?;
-        ensure_positive("discriminator.clamp", self.clamp)?;
-        ensure(self.project >= 0, "discriminator.project", self.project, "must be 0 (no projection) or a number of principal axes")?;
-        ensure(!(self.keep_units && self.project > 0), "discriminator.keep_units", self.keep_units, "cannot be combined with discriminator.project (a new round's axes are not a change of units)")?;
-        ensure(
-            !(self.keep_units && self.scale == UnitScale::Shared),
-            "discriminator.keep_units",
-            self.keep_units,
-            "cannot be combined with discriminator.scale = \"shared\" (its clamp in each unit's own deviations is not a change of units)",
-        )?;
-        ensure(self.batch_size >= 1, "discriminator.batch_size", self.batch_size, "must be at least 1")
-    }
-}
 
 /// What one discovery round did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]

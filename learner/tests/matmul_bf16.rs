@@ -2,9 +2,10 @@
 //! the precision is process-wide, and the unit tests compare hand-written
 //! gradients with autograd's at float32 precision.
 
-use cdp_learner::config::MatmulPrecision;
+use cdp_shared::schema::MatmulPrecision;
 use cdp_learner::cpu;
-use cdp_learner::reward_model::{RewardModel, RewardModelConfig};
+use cdp_learner::reward_model::RewardModel;
+use cdp_shared::schema::RewardModelConfig;
 use cdp_learner::row_cache::{blocked, ROW_BLOCK};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -44,5 +44,6 @@ pub mod network;
 pub mod policy;
 pub mod region;
 pub mod runtime;
+pub mod schema;
 pub mod teacher;
 pub mod wire;

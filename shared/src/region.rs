@@ -27,3 +27,16 @@ pub enum RegionRule {
     /// Min-max normalisation over the reference states (the paper's eq. 6).
     MinMax,
 }
+
+/// The reference states R that the learner's S_hat normalises r_hat over (`preference.reference`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RegionReference {
+    /// `uniform` where the env has an observation box (Nav2D), `buffer` otherwise.
+    #[default]
+    Auto,
+    /// The states in the exploration buffer (the paper's).
+    Buffer,
+    /// States drawn uniformly over the env's observation box (fixed for the run).
+    Uniform,
+}

@@ -19,7 +19,8 @@
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use cdp_learner::sac::{Sac, SacBatch, SacConfig};
+use cdp_learner::sac::{Sac, SacBatch};
+use cdp_shared::schema::SacConfig;
 use cdp_shared::env::{EnvConfig, StepBatch};
 use cdp_shared::ipc::RunIpc;
 use cdp_shared::policy::Policy;

@@ -1,7 +1,7 @@
 //! `cdp join`: this host's part of a run whose learner runs elsewhere.
 //!
 //! ```text
-//! cdp-learner resolve -> OUT/config.toml (must equal the hub's: the bridge checks)
+//! resolve (schema)    -> OUT/config.toml (must equal the hub's: the bridge checks)
 //! start  cdp bridge --side spoke --actors IDS, and wait until it has joined the
 //!        hub and the hub granted it every id (refused: another host runs one; exit)
 //! start  cdp-actor run for each actor id of this host, at its granted incarnation,
@@ -67,8 +67,7 @@ pub fn run(args: JoinArgs) -> Result<()> {
     let started = Instant::now();
     let out = args.out.clone();
     std::fs::create_dir_all(out.join("logs")).map_err(|e| anyhow::anyhow!("creating {}: {e}", out.join("logs").display()))?;
-    let config = procs::resolve_config(&args.config, &args.sets, &out)?;
-    let settings = ProcessSettings::from_file(&config)?;
+    let (config, settings) = procs::resolve_config(&args.config, &args.sets, &out)?;
     if !settings.network.enabled() {
         bail!("{} has no [network] hub: nothing to join (set network.hub to the learner's host, tcp/HOST:PORT)", args.config.display());
     }

@@ -2,7 +2,7 @@
 //! restart what fails and can be restarted, and stop everything at the end.
 //!
 //! ```text
-//! cdp-learner resolve  -> OUT/config.toml (the whole configuration, checked)
+//! resolve (schema)     -> OUT/config.toml (the whole configuration, checked)
 //! start  cdp record -> OUT/run.mcap (runtime.record), and wait until it listens
 //!        (restarted, it continues the log in OUT/run.1.mcap, run.2.mcap, ...)
 //! start  cdp-learner serve, cdp-labeler run, cdp-actor run x N   (logs in OUT/logs/)
@@ -302,8 +302,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if let Some(n) = args.actors {
         sets.push(format!("runtime.actors={n}"));
     }
-    let config = resolve_config(&args.config, &sets, &out)?;
-    let settings = ProcessSettings::from_file(&config)?;
+    let (config, settings) = resolve_config(&args.config, &sets, &out)?;
     let run_id = args.run_id.clone().unwrap_or_else(default_run_id);
     cdp_shared::ipc::check_run_id(&run_id)?;
     // The run's files go on every way out, an early error included (the end removes them too).

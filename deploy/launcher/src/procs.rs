@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use cdp_shared::ipc::SUPERVISOR_ENV;
+use cdp_shared::runtime::ProcessSettings;
 use serde::Serialize;
 
 /// The path of the cdp binary `name` (`cdp-actor`, `cdp-learner`, ...):
@@ -317,20 +318,13 @@ pub(crate) fn default_run_id() -> String {
 }
 
 /// Write the checked, whole configuration of `config` (with `sets` applied)
-/// to `out/config.toml`, through the learner, which owns its schema.
-pub fn resolve_config(config: &Path, sets: &[String], out: &Path) -> Result<PathBuf> {
+/// to `out/config.toml` (`schema::RunConfig::resolve`, the one check every process agrees on).
+/// Returns its path and the tables the launcher itself reads.
+pub fn resolve_config(config: &Path, sets: &[String], out: &Path) -> Result<(PathBuf, ProcessSettings)> {
     let path = out.join("config.toml");
-    let mut cmd = command("cdp-learner")?;
-    cmd.args(["resolve", "--config"]).arg(config).arg("--write").arg(&path).stderr(Stdio::piped());
-    for s in sets {
-        cmd.args(["--set", s]);
-    }
-    let output = cmd.output().context("running cdp-learner resolve")?;
-    if !output.status.success() {
-        let err = String::from_utf8_lossy(&output.stderr);
-        bail!("the configuration was refused: {}", err.trim().trim_start_matches("error: "));
-    }
-    Ok(path)
+    let (config, text) = cdp_shared::schema::RunConfig::resolve(config, sets).context("the configuration was refused")?;
+    std::fs::write(&path, text).with_context(|| format!("writing the resolved configuration {}", path.display()))?;
+    Ok((path, config.process_settings()))
 }
 
 /// Stop every child still running: SIGTERM, then SIGKILL after `grace`.

@@ -1,7 +1,7 @@
 //! `cdp replay run.mcap`: train a new learner offline from a run log.
 //!
 //! ```text
-//! the recorded configuration (or --config, with --set) -> cdp-learner resolve -> OUT/config.toml
+//! the recorded configuration (or --config, with --set) -> resolved (schema) -> OUT/config.toml
 //! refuse it if it cannot learn from these transitions: [env] or skills differ (named)
 //! start cdp-learner serve on a fresh run id
 //! loop over /transitions in file order:
@@ -172,12 +172,11 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     // The learner's configuration, checked against the recorded one.
     let recorded_path = args.out.join("recorded_config.toml");
     std::fs::write(&recorded_path, &recorded_text).with_context(|| format!("writing {}", recorded_path.display()))?;
-    let config = procs::resolve_config(args.config.as_deref().unwrap_or(&recorded_path), &args.sets, &args.out)?;
+    let (config, settings) = procs::resolve_config(args.config.as_deref().unwrap_or(&recorded_path), &args.sets, &args.out)?;
     let config_text = std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?;
     let table = |text: &str, what: &str| -> Result<toml::Table> { toml::from_str(text).with_context(|| format!("parsing {what}")) };
     check_compatible(&table(&recorded_text, "the recorded configuration")?, &table(&config_text, "the learner's configuration")?)?;
     let recorded = ProcessSettings::from_toml(&recorded_text, "the recorded configuration")?;
-    let settings = ProcessSettings::from_file(&config)?;
 
     // The run's services, then the learner.
     let run_id = procs::default_run_id();

@@ -5,7 +5,8 @@
 
 use std::time::Instant;
 
-use cdp_learner::sac::{Sac, SacBatch, SacConfig};
+use cdp_learner::sac::{Sac, SacBatch};
+use cdp_shared::schema::SacConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};

@@ -31,12 +31,13 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::checkpoint;
-use crate::config::{DiscoveryConfig, DiscriminatorInput, Method, RunConfig};
+use cdp_shared::schema::{DiscoveryConfig, DiscriminatorInput, Method, RunConfig};
 use crate::density::Density;
 use crate::profile::{Part, Profile};
 use crate::query_book::QueryBook;
 use crate::row_cache::RowCache;
-use crate::region::{preferred_region, uniform_states, Normaliser, RegionReference};
+use crate::region::{preferred_region, uniform_states, Normaliser};
+use cdp_shared::region::RegionReference;
 use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef};
 use crate::reward_scale::RunningScale;
 use crate::reward_model::{FitReport, PreferenceData, RewardModel};

@@ -36,7 +36,7 @@ impl Learner {
             bail!(
                 "checkpoint {} was written by a run with another configuration (the number of threads may differ; these may not):\n{}",
                 dir.display(),
-                crate::config::diff(&same_threads, &self.config)
+                cdp_shared::schema::diff(&same_threads, &self.config)
             );
         }
         if saved.threads != self.config.threads {

@@ -16,7 +16,7 @@ impl Learner {
         let n = self.st.queries.room(p.queries_per_round);
         let h = p.segment_len;
         let pool = match p.selection {
-            crate::reward_model::QuerySelection::Uniform => n,
+            cdp_shared::schema::QuerySelection::Uniform => n,
             _ => n * p.pool_factor,
         };
         let mut pairs = Vec::with_capacity(pool);

@@ -19,12 +19,12 @@ fn walk(l: &mut Learner, ids: std::ops::Range<u64>) {
 
 /// A small learner with 4 Nav2D episodes of walk stored and both r_hat and q
 /// fitted; its exploration buffer holds `explore_steps + 100` steps.
-fn fitted_learner_holding(method: crate::config::Method, explore_steps: u64) -> Learner {
+fn fitted_learner_holding(method: cdp_shared::schema::Method, explore_steps: u64) -> Learner {
     fitted_learner_with(method, explore_steps, |_| {})
 }
 
 /// [`fitted_learner_holding`] with `tweak` applied to its configuration.
-fn fitted_learner_with(method: crate::config::Method, explore_steps: u64, tweak: impl FnOnce(&mut RunConfig)) -> Learner {
+fn fitted_learner_with(method: cdp_shared::schema::Method, explore_steps: u64, tweak: impl FnOnce(&mut RunConfig)) -> Learner {
     let mut c = RunConfig::defaults(EnvConfig::Nav2d(Nav2dConfig::default()));
     c.method = method;
     c.schedule.explore_steps = explore_steps;
@@ -35,8 +35,8 @@ fn fitted_learner_with(method: crate::config::Method, explore_steps: u64, tweak:
     c.discriminator.iterations = 20;
     c.preference.segment_len = 10;
     // The walk covers a corner of the room: normalise over its own states, so that S_hat is not empty.
-    c.preference.reference = crate::region::RegionReference::Buffer;
-    c.reward = crate::config::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0, normalise: false };
+    c.preference.reference = cdp_shared::region::RegionReference::Buffer;
+    c.reward = cdp_shared::schema::RewardCoefficients { c_pref: 2.0, c_dens: 0.0, c_div: 3.0, normalise: false };
     tweak(&mut c);
     let env = cdp_shared::env::Nav2d::new(Nav2dConfig::default(), 1).unwrap();
     let mut l = Learner::new(c, env.spec().clone(), Device::Cpu).unwrap();
@@ -50,7 +50,7 @@ fn fitted_learner_with(method: crate::config::Method, explore_steps: u64, tweak:
     l
 }
 
-fn fitted_learner(method: crate::config::Method) -> Learner {
+fn fitted_learner(method: cdp_shared::schema::Method) -> Learner {
     fitted_learner_holding(method, 50_000)
 }
 
@@ -64,7 +64,7 @@ fn bits(v: &[f32]) -> Vec<u32> {
 /// the buffer wraps. Skill learning's eq. 3 likewise.
 #[test]
 fn cached_terms_equal_a_fresh_evaluation_bit_for_bit() {
-    let mut l = fitted_learner_holding(crate::config::Method::Cdp, 500); // 6 episode slots
+    let mut l = fitted_learner_holding(cdp_shared::schema::Method::Cdp, 500); // 6 episode slots
     for round in 0..3u64 {
         let (rhat_before, logq_before) = (l.rhat_rows.computed(), l.logq_rows.computed());
         for _ in 0..5 {
@@ -101,7 +101,7 @@ fn cached_terms_equal_a_fresh_evaluation_bit_for_bit() {
 /// models as they are when the batch is drawn, and follows them when they change.
 #[test]
 fn rewards_are_computed_per_row_from_the_current_models() {
-    let mut l = fitted_learner(crate::config::Method::Cdp);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Cdp);
     for round in 0..2 {
         let batch = l.replay.sample(&mut l.st.rng, 64, Device::Cpu).unwrap();
         let r: Vec<f32> = Vec::try_from(l.exploration_reward(&batch).unwrap()).unwrap();
@@ -123,7 +123,7 @@ fn rewards_are_computed_per_row_from_the_current_models() {
 /// With `reward.normalise`, each term is divided by its running std before its coefficient.
 #[test]
 fn normalised_terms_are_divided_by_their_running_std() {
-    let mut l = fitted_learner(crate::config::Method::Cdp);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Cdp);
     l.config.reward.normalise = true;
     for _ in 0..3 {
         let batch = l.replay.sample(&mut l.st.rng, 64, Device::Cpu).unwrap();
@@ -141,7 +141,7 @@ fn normalised_terms_are_divided_by_their_running_std() {
 
 #[test]
 fn methods_compose_the_terms_of_eq_12() {
-    use crate::config::Method;
+    use cdp_shared::schema::Method;
     for (method, pref, div) in [(Method::Cdp, true, true), (Method::Edl, false, true), (Method::SmmPrior, true, true), (Method::Smm, false, true)] {
         let mut l = fitted_learner(method);
         // Every exploring method trains q: cdp on S_hat, the others on every visited state.
@@ -176,7 +176,7 @@ fn methods_compose_the_terms_of_eq_12() {
 #[test]
 fn skill_targets_are_where_each_skills_reward_peaks() {
     // EDL's q sees all four walks; trained long enough to tell them apart.
-    let mut l = fitted_learner(crate::config::Method::Edl);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Edl);
     l.config.discriminator.iterations = 400;
     l.discover().unwrap();
     let targets = l.skill_targets().expect("the discriminator was trained");
@@ -203,7 +203,7 @@ fn exploration_goes_on_while_the_region_holds_fewer_states_than_skills() {
         c.schedule.discovery_every = 600;
         c.schedule.max_explore_extension = 0.5;
     };
-    let mut l = fitted_learner_with(crate::config::Method::Cdp, 2000, many_skills);
+    let mut l = fitted_learner_with(cdp_shared::schema::Method::Cdp, 2000, many_skills);
     assert!(!l.st.disc_fitted);
     l.st.explore_steps = 2000;
     l.finish_exploration().unwrap();
@@ -217,7 +217,7 @@ fn exploration_goes_on_while_the_region_holds_fewer_states_than_skills() {
     assert_eq!(l.phase(), Phase::SkillLearning);
 
     // Without new states: 600 + 400 more steps (half of 2000), then an error that says why.
-    let mut l = fitted_learner_with(crate::config::Method::Cdp, 2000, many_skills);
+    let mut l = fitted_learner_with(cdp_shared::schema::Method::Cdp, 2000, many_skills);
     for to_step in [2600, 3000] {
         l.st.explore_steps = to_step - if to_step == 2600 { 600 } else { 400 };
         l.finish_exploration().unwrap();
@@ -228,7 +228,7 @@ fn exploration_goes_on_while_the_region_holds_fewer_states_than_skills() {
     assert!(e.contains(" of 400 explored states") && e.contains("300 skills") && e.contains("1000 of them beyond explore_steps"), "{e}");
 
     // max_explore_extension = 0: the error at once.
-    let mut l = fitted_learner_with(crate::config::Method::Cdp, 2000, |c| {
+    let mut l = fitted_learner_with(cdp_shared::schema::Method::Cdp, 2000, |c| {
         many_skills(c);
         c.schedule.max_explore_extension = 0.0;
     });
@@ -238,7 +238,7 @@ fn exploration_goes_on_while_the_region_holds_fewer_states_than_skills() {
 
 #[test]
 fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
-    let mut l = fitted_learner(crate::config::Method::Cdp);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Cdp);
     l.ask_queries().unwrap();
     let qs = l.take_queries();
     assert_eq!(qs.len(), 128);
@@ -258,7 +258,7 @@ fn answers_count_against_the_budget_and_unknown_ids_are_refused() {
 
 #[test]
 fn unanswered_queries_expire_and_free_their_budget() {
-    let mut l = fitted_learner(crate::config::Method::Cdp);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Cdp);
     l.config.preference.expire_after = 100;
     l.st.queries.set_terms(l.config.preference.budget, 100);
     l.ask_queries().unwrap();
@@ -281,7 +281,7 @@ fn unanswered_queries_expire_and_free_their_budget() {
 #[test]
 fn the_journal_brings_back_answers_and_waiting_queries() {
     use crate::journal::Entry;
-    let mut l = fitted_learner(crate::config::Method::Cdp);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Cdp);
     let dir = std::env::temp_dir().join(format!("cdp-journal-learner-{}", std::process::id()));
     l.st.next_reward_round = 40; // the round at step 40 is the one after the checkpoint
     l.save(&dir, serde_json::Value::Null).unwrap();
@@ -298,7 +298,7 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
         Entry::Expired { query: qs[3].id },
         Entry::Answered { query: qs[0].id, answer: Answer::Right }, // a duplicate: not taken twice
     ]);
-    let mut back = fitted_learner(crate::config::Method::Cdp);
+    let mut back = fitted_learner(cdp_shared::schema::Method::Cdp);
     back.restore(&dir).unwrap();
     assert_eq!(back.replay_journal(&journal).unwrap(), 3);
     assert_eq!((back.st.queries.labels_used(), back.prefs.len()), (labels + 3, prefs + 2));
@@ -311,7 +311,7 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
     assert_eq!(again.iter().map(|q| q.id).collect::<Vec<_>>(), qs[4..].iter().map(|q| q.id).collect::<Vec<_>>());
     assert_eq!(again[0].left.obs, qs[4].left.obs, "a waiting query came back changed");
     // The same journal again (a second crash before any news): nothing changes.
-    let mut twice = fitted_learner(crate::config::Method::Cdp);
+    let mut twice = fitted_learner(cdp_shared::schema::Method::Cdp);
     twice.restore(&dir).unwrap();
     twice.replay_journal(&journal).unwrap();
     twice.replay_journal(&journal).unwrap();
@@ -322,12 +322,12 @@ fn the_journal_brings_back_answers_and_waiting_queries() {
 /// A resumed run's wall clock goes on from its checkpoint's, not from zero.
 #[test]
 fn the_wall_clock_is_kept_across_a_checkpoint() {
-    let mut l = fitted_learner(crate::config::Method::Cdp);
+    let mut l = fitted_learner(cdp_shared::schema::Method::Cdp);
     l.wall_before = 3600.0; // as if the run had trained an hour before this process
     let dir = std::env::temp_dir().join(format!("cdp-wall-clock-{}", std::process::id()));
     l.save(&dir, serde_json::Value::Null).unwrap();
     let saved = l.wall_seconds();
-    let mut back = fitted_learner(crate::config::Method::Cdp);
+    let mut back = fitted_learner(cdp_shared::schema::Method::Cdp);
     assert!(back.wall_seconds() < 3600.0);
     back.restore(&dir).unwrap();
     let resumed = back.wall_seconds();
@@ -339,7 +339,7 @@ fn the_wall_clock_is_kept_across_a_checkpoint() {
 /// each sampled row, and keeps every episode's return for its learning curve.
 #[test]
 fn plain_sac_trains_on_the_envs_reward_from_the_start() {
-    use crate::config::Method;
+    use cdp_shared::schema::Method;
     let mut c = RunConfig::defaults(EnvConfig::Nav2d(Nav2dConfig::default()));
     c.method = Method::Sac;
     let err = format!("{:#}", c.validate().unwrap_err());

@@ -19,7 +19,7 @@ pub struct RunSummary {
     #[serde(default)]
     pub returns: TrainingReturns,
     /// The resolved configuration the run trained with, every field explicit
-    /// (TOML, the text `cdp-learner resolve` writes: save it to rerun). Absent
+    /// (TOML, the text `RunConfig::resolve` writes: save it to rerun). Absent
     /// in reports of older versions.
     #[serde(default)]
     pub config: Option<String>,
@@ -80,7 +80,7 @@ impl RunSummary {
 
 /// The seed of the evaluation's episodes: the run's seed, moved away from
 /// the seeds its training envs use.
-pub fn eval_seed(config: &crate::config::RunConfig) -> u64 {
+pub fn eval_seed(config: &cdp_shared::schema::RunConfig) -> u64 {
     config.seed.wrapping_add(1_000_003)
 }
 

@@ -14,7 +14,7 @@ use cdp_shared::env::EnvConfig;
 
 use super::nav2d::{random_policy_finals, score, Nav2dEpisodes};
 use super::{eval_seed, RunSummary};
-use crate::config::{diff, RunConfig};
+use cdp_shared::schema::{diff, RunConfig};
 
 /// The fields a rescore may change: the task, not what the skills learned.
 pub const TASK_FIELDS: [&str; 5] = ["env.goal", "env.reward", "env.sigma", "preference.beta", "preference.region"];

@@ -50,7 +50,7 @@ use ports::Ports;
 use status::Since;
 
 use crate::cdp::Learner;
-use crate::config::RunConfig;
+use cdp_shared::schema::RunConfig;
 use crate::eval;
 use crate::eval::RunSummary;
 use crate::journal::{Entry, Journal};

@@ -3,8 +3,8 @@
 //! machine's memory ([`RunConfig::check_memory`]). Each refusal is one
 //! [`ConfigError`] naming the field, its value and the rule.
 
-use cdp_shared::config::{ensure, ensure_range, ConfigError};
-use cdp_shared::env::EnvConfig;
+use crate::config::{ensure, ensure_range, ConfigError};
+use crate::env::EnvConfig;
 
 use super::{DiscriminatorInput, RunConfig};
 
@@ -50,7 +50,7 @@ impl RunConfig {
         ensure(input != DiscriminatorInput::PreferredLatent || self.method.uses_preferences(), "discovery.input", "preferred_latent", &latent_rule)?;
         let prior_rule = format!("needs an env with a prior feature (half_cheetah); {} has none", self.env.name());
         ensure(input != DiscriminatorInput::Prior || matches!(self.env, EnvConfig::HalfCheetah(_)), "discovery.input", "prior", &prior_rule)?;
-        self.device.parse::<crate::device::DeviceChoice>().map_err(|e| ConfigError::new("device", format!("{:?}", self.device), e))?;
+        self.device.parse::<super::DeviceChoice>().map_err(|e| ConfigError::new("device", format!("{:?}", self.device), e))?;
         self.reward_model.validate()?;
         self.discriminator.validate()?;
         self.density.validate()?;
@@ -82,7 +82,7 @@ impl RunConfig {
             dims.push(output);
             16.0 * dims.windows(2).map(|w| (w[0] + 1.0) * w[1]).sum::<f64>()
         };
-        let sac = |c: &crate::sac::SacConfig, input: f64| net(input, &c.hidden, 2.0 * act) + 4.0 * net(input + act, &c.hidden, 1.0);
+        let sac = |c: &super::SacConfig, input: f64| net(input, &c.hidden, 2.0 * act) + 4.0 * net(input + act, &c.hidden, 1.0);
         let needs = [
             ("schedule.replay_capacity", format!("{} (the replay buffers, at most the phase's steps)", s.replay_capacity), (replay(s.explore_steps) + replay(s.skill_steps)) * row),
             ("explore_sac.hidden", format!("{:?}", self.explore_sac.hidden), sac(&self.explore_sac, obs)),

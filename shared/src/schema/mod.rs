@@ -6,21 +6,57 @@
 //! CI-sized `configs/nav2d_ci.toml`).
 
 mod checks;
+mod networks;
 
+pub use networks::{DensityConfig, LatentForm, QReward, QuerySelection, RewardModelConfig, SacConfig, UnitScale, VqVaeConfig};
+
+use std::fmt;
 use std::path::Path;
+use std::str::FromStr;
 
 use anyhow::{bail, Context, Result};
-use cdp_shared::config::overlay;
-use cdp_shared::env::EnvConfig;
-use cdp_shared::runtime::{ProcessSettings, RuntimeConfig};
-use cdp_shared::teacher::TeacherConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::density::DensityConfig;
+use crate::config::overlay;
+use crate::env::EnvConfig;
 use crate::region::{RegionReference, RegionRule};
-use crate::reward_model::{QuerySelection, RewardModelConfig};
-use crate::sac::SacConfig;
-use crate::vqvae::VqVaeConfig;
+use crate::runtime::{ProcessSettings, RuntimeConfig};
+use crate::teacher::TeacherConfig;
+
+/// The `device` setting of the learner, as written in configs and flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// GPU 0 if CUDA is available, else CPU.
+    Auto,
+    Cpu,
+    Cuda(usize),
+}
+
+impl FromStr for DeviceChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(|| format!("unknown device '{s}'; valid: auto, cpu, cuda, cuda:N")),
+        }
+    }
+}
+
+impl fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Auto => write!(f, "auto"),
+            Self::Cpu => write!(f, "cpu"),
+            Self::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
 
 /// The precision of libtorch's float32 matmuls on the CPU (`crate::cpu`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -197,7 +233,7 @@ pub struct DiscoveryConfig {
     /// averaged over the ensemble, eq. 13) or contributions (each member's
     /// hidden units times its output weights, the members side by side).
     #[serde(default)]
-    pub latent: crate::reward_model::LatentForm,
+    pub latent: LatentForm,
 }
 
 /// A whole run. Every table may be left out to take its defaults; the
@@ -237,7 +273,7 @@ pub struct RunConfig {
     /// Processes and queues of a multi-process run (`cdp run`); unused in process.
     pub runtime: RuntimeConfig,
     /// `[network]`: the run across hosts (`cdp run` on the learner's host, `cdp join` on the others).
-    pub network: cdp_shared::network::NetworkConfig,
+    pub network: crate::network::NetworkConfig,
 }
 
 /// The learner's own keys with every field optional: what a file may say
@@ -439,6 +475,28 @@ impl RunConfig {
         toml::to_string(self).expect("a RunConfig always serialises")
     }
 
+    /// The tables every process reads (`ProcessSettings`), as this configuration holds them.
+    pub fn process_settings(&self) -> ProcessSettings {
+        ProcessSettings {
+            env: self.env.clone(),
+            skills: self.skills,
+            seed: self.seed,
+            runtime: self.runtime.clone(),
+            teacher: self.teacher.clone(),
+            network: self.network.clone(),
+        }
+    }
+
+    /// The file every process of a run reads: `path` with the `sets`
+    /// overrides, checked (`load_with`) and written out whole, every field
+    /// given, under a header that names where it came from. A refusal names
+    /// the field, its value and the rule.
+    pub fn resolve(path: &Path, sets: &[String]) -> Result<(Self, String)> {
+        let config = Self::load_with(path, sets)?;
+        let text = format!("# The whole configuration, resolved from {}.\n{}", path.display(), config.to_toml());
+        Ok((config, text))
+    }
+
     /// Env steps of the whole run: exploration (for methods that explore) and skill learning.
     pub fn total_steps(&self) -> u64 {
         if self.method.explores() { self.schedule.explore_steps + self.schedule.skill_steps } else { self.schedule.skill_steps }
@@ -516,7 +574,7 @@ mod tests {
     /// Every process reads the shared tables with the learner's defaults and rules.
     #[test]
     fn every_process_reads_the_shared_tables_as_the_learner_does() {
-        let dir = cdp_shared::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let dir = crate::assets::package_dir(env!("CARGO_MANIFEST_DIR")).join("../configs");
         let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
         files.sort();
         let mut texts: Vec<(String, String)> = files.iter().map(|f| (f.display().to_string(), std::fs::read_to_string(f).unwrap())).collect();
