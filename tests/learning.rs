@@ -5,7 +5,8 @@
 use std::path::PathBuf;
 
 use cdp_shared::schema::{Method, RunConfig};
-use cdp_learner::inproc::{run, RunOptions, RunSummary};
+use cdp_learner::inproc::{run, RunOptions};
+use cdp_shared::schema::report::RunSummary;
 use cdp_tests::tests_file;
 
 fn ci_config() -> RunConfig {
@@ -81,7 +82,7 @@ fn check_rescore(edl: &RunSummary, cdp: &RunSummary, task: &str) {
 /// path, and the figures `cdp plot` makes of the report alone.
 fn check_report_of(summary: &RunSummary, dir: &std::path::Path, task: &str) {
     let last = summary.events.iter().rev().find_map(|e| match e {
-        cdp_learner::cdp::Event::RewardFitted { true_accuracy, labels_used, .. } => Some((*true_accuracy, *labels_used)),
+        cdp_shared::schema::report::Event::RewardFitted { true_accuracy, labels_used, .. } => Some((*true_accuracy, *labels_used)),
         _ => None,
     });
     let (accuracy, labels) = last.expect("a reward fit");

@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::cdp::{Learner, Phase, Progress};
 use cdp_shared::schema::RunConfig;
 use crate::eval::{eval_seed, evaluate};
-pub use crate::eval::{RunSummary, TrainingReturns};
+use cdp_shared::schema::report::RunSummary;
 use crate::replay::Transition;
 
 /// How to run, besides the configuration.
@@ -178,7 +178,7 @@ pub fn run(config: RunConfig, options: &RunOptions, mut progress: impl FnMut(&Pr
         }
     }
     let eval = evaluate(&learner, eval_seed(&config))?;
-    let summary = RunSummary::of(&learner, eval, crate::eval::Machine::here(device, bf16));
+    let summary = crate::eval::summary(&learner, eval, crate::eval::machine_here(device, bf16));
     if let Some(dir) = &options.out_dir {
         summary.write(dir)?;
     }

@@ -165,7 +165,7 @@ fn run() -> Result<()> {
         Command::Rescore { report, sets, out } => {
             let source = report.display().to_string();
             let text = std::fs::read_to_string(&report).with_context(|| format!("reading {source}"))?;
-            let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{source} is not an eval.json of cdp-learner train"))?;
+            let summary: cdp_shared::schema::report::RunSummary = serde_json::from_str(&text).with_context(|| format!("{source} is not an eval.json of cdp-learner train"))?;
             let rescored = eval::rescore(&summary, &source, &sets)?;
             let json = serde_json::to_string_pretty(&rescored)?;
             std::fs::write(&out, json).with_context(|| format!("writing {}", out.display()))?;
@@ -211,7 +211,7 @@ fn report(files: &[PathBuf]) -> Result<()> {
     let mut runs = Vec::new();
     for f in files {
         let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
-        let summary: inproc::RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an eval.json of cdp-learner train", f.display()))?;
+        let summary: cdp_shared::schema::report::RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an eval.json of cdp-learner train", f.display()))?;
         // A run folder's eval.json is named by its folder, a copied report (NAME.json) by its file.
         let named_by = if f.file_name().is_some_and(|n| n == "eval.json") { f.parent().and_then(|p| p.file_name()) } else { f.file_stem() };
         let name = named_by.map_or_else(|| f.display().to_string(), |n| n.to_string_lossy().into_owned());

@@ -29,7 +29,7 @@ use std::collections::HashMap;
 use anyhow::Result;
 use rand::Rng;
 use cdp_shared::wire::PolicyShape;
-use serde::{Deserialize, Serialize};
+pub use cdp_shared::schema::report::SacStats;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
@@ -56,17 +56,6 @@ impl SacBatch {
             next_x: Tensor::randn([b, in_dim], opts),
         }
     }
-}
-
-/// What one update measured.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct SacStats {
-    pub critic_loss: f64,
-    pub actor_loss: f64,
-    pub alpha: f64,
-    pub q_mean: f64,
-    /// Mean of -log pi(a|x) over the batch.
-    pub entropy: f64,
 }
 
 /// The TD target `r + gamma * (min(q1, q2) - alpha * logp)`, every tensor `[B]`.

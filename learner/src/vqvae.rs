@@ -34,22 +34,12 @@ use std::collections::HashMap;
 
 use anyhow::{ensure, Result};
 use rand::Rng;
-use serde::{Deserialize, Serialize};
+pub use cdp_shared::schema::report::VqReport;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint::{get, load_trained, save_trained};
 use crate::nn::{Activation, Mlp};
-
-/// What one discovery round did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct VqReport {
-    pub samples: usize,
-    pub recon_loss: f64,
-    /// Codes that at least one training sample maps to, after the round.
-    pub codes_used: usize,
-    pub restarts: usize,
-}
 
 const DEAD_CODE_WINDOW: usize = 100;
 

@@ -30,7 +30,9 @@ use anyhow::{anyhow, bail, Context, Result};
 use cdp_shared::env::{EnvConfig, EnvSpec};
 use cdp_shared::region::RegionRule;
 use cdp_shared::runtime::ProcessSettings;
-use cdp_shared::wire::{BatchHeader, FitReport, LogRecord, Phase, RegionSnapshot, RewardRound};
+use cdp_shared::schema::report::{Event, RunSummary};
+use cdp_shared::schema::RunConfig;
+use cdp_shared::wire::{BatchHeader, LogRecord, Phase, RegionSnapshot, RewardRound};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -190,45 +192,23 @@ impl Data {
 /// The figures' data from an evaluation report.
 fn from_report(path: &Path) -> Result<Data> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let report: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-    let config = report["config"].as_str().with_context(|| format!("{} has no `config` (the resolved configuration): not an evaluation report, or one of an older version", path.display()))?;
-    let settings = ProcessSettings::from_toml(config, &format!("the configuration in {}", path.display()))?;
+    let report: RunSummary = serde_json::from_str(&text).with_context(|| format!("{} is not an evaluation report (eval.json of cdp-learner)", path.display()))?;
+    let config = report.config.as_deref().with_context(|| format!("{} has no `config` (the resolved configuration): a report of an older version", path.display()))?;
+    let run = RunConfig::from_toml(config, &format!("the configuration in {}", path.display()))?;
+    let settings = run.process_settings();
     let spec = settings.env.spec().context("the report's env's shapes")?;
-    let table: toml::Table = config.parse().with_context(|| format!("the configuration in {}", path.display()))?;
-    let pref = table.get("preference");
-    let beta = pref.and_then(|p| p.get("beta")).and_then(toml::Value::as_float).unwrap_or(0.75);
-    let rule = pref.and_then(|p| p.get("region")).map(|r| r.clone().try_into::<RegionRule>()).transpose().with_context(|| format!("preference.region in {}", path.display()))?.unwrap_or_default();
     let mut eval = BTreeMap::new();
-    for (i, s) in report["eval"]["per_skill"].as_array().into_iter().flatten().enumerate() {
-        let Some(path) = s.get("path").filter(|p| !p.is_null()) else { continue };
-        let states: Vec<Vec<f32>> = serde_json::from_value(path.clone()).with_context(|| format!("eval.per_skill[{i}].path"))?;
-        eval.insert((0, 0, i as u64), Episode { z: s["skill"].as_u64().unwrap_or(i as u64) as u32, states });
+    for (i, s) in report.eval.per_skill.iter().enumerate() {
+        let Some(states) = &s.path else { continue };
+        eval.insert((0, 0, i as u64), Episode { z: s.skill as u32, states: states.clone() });
     }
-    let explore: Vec<(u64, f64)> = serde_json::from_value(report["returns"]["exploration"].clone()).unwrap_or_default();
+    let explore = report.returns.exploration.clone();
     let mut rounds = Vec::new();
     let mut asked_at = 0;
-    for e in report["events"].as_array().into_iter().flatten() {
-        match e["event"].as_str() {
-            Some("queries_asked") => asked_at = e["at_step"].as_u64().unwrap_or(0),
-            Some("reward_fitted") => {
-                let round = e["round"].as_u64().unwrap_or(0);
-                let fit: FitReport = serde_json::from_value(e["report"].clone()).with_context(|| format!("the report of reward round {round} in {}", path.display()))?;
-                rounds.push(RewardRound {
-                    round: round as usize,
-                    at_step: asked_at,
-                    labels_used: e["labels_used"].as_u64().unwrap_or(0) as usize,
-                    accuracy: fit.accuracy,
-                    loss: fit.loss,
-                    epochs: fit.epochs,
-                    region_states: e["region_states"].as_u64().unwrap_or(0) as usize,
-                    region_fraction: e["region_fraction"].as_f64().unwrap_or(f64::NAN),
-                    true_accuracy: e["true_accuracy"].as_f64(),
-                    guarded: fit.guarded(),
-                    held_out: fit.held_out,
-                    held_out_loss: fit.held_out_loss,
-                });
-            }
-            _ => {}
+    for e in &report.events {
+        match e {
+            Event::QueriesAsked { at_step, .. } => asked_at = *at_step,
+            e => rounds.extend(e.reward_round(asked_at)),
         }
     }
     Ok(Data {
@@ -242,7 +222,7 @@ fn from_report(path: &Path) -> Result<Data> {
         rounds,
         region: None,
         assignment: None,
-        preference: Some((beta, rule)),
+        preference: Some((run.preference.beta, run.preference.region)),
     })
 }
 

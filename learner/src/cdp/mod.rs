@@ -41,63 +41,15 @@ use cdp_shared::region::RegionReference;
 use crate::replay::{Replay, ReplayBatch, ReplayShape, SegmentRef};
 use crate::reward_scale::RunningScale;
 use crate::reward_model::{FitReport, PreferenceData, RewardModel};
-use crate::sac::{Sac, SacBatch, SacStats};
-use crate::vqvae::{VqReport, VqVae};
+use crate::sac::{Sac, SacBatch};
+use cdp_shared::schema::report::SacStats;
+pub use cdp_shared::schema::report::{Event, Progress};
+use crate::vqvae::VqVae;
 
 /// Uniform reference states of the preferred region, where the env has an observation box.
 const REFERENCE_STATES: usize = 4096;
 
 pub use cdp_shared::wire::{Phase, Query, Segment};
-
-/// Something the learner did, for logs, progress and the recorder.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "event", rename_all = "snake_case")]
-pub enum Event {
-    QueriesAsked { round: usize, count: usize, at_step: u64 },
-    RewardFitted {
-        round: usize,
-        report: FitReport,
-        labels_used: usize,
-        region_states: usize,
-        region_fraction: f64,
-        /// r_hat against the env's true reward on random buffer segment pairs (rounds.rs).
-        #[serde(default)]
-        true_accuracy: Option<f64>,
-    },
-    Discovered { report: VqReport, at_step: u64, on: String },
-    PhaseChanged { phase: Phase, at_step: u64 },
-    /// Queries unanswered for `preference.expire_after` env steps, dropped.
-    QueriesExpired { ids: Vec<u64>, at_step: u64 },
-    /// Exploration ended with S_hat too small for a discriminator; it goes on to `to_step`.
-    ExplorationExtended { at_step: u64, to_step: u64, region_states: usize },
-}
-
-/// Counters a progress line shows.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Progress {
-    pub explore_steps: u64,
-    pub skill_steps: u64,
-    pub updates: u64,
-    pub labels_used: usize,
-    pub pending_queries: usize,
-    pub reward_rounds: usize,
-    pub discovery_rounds: usize,
-    /// Mean true return of the exploration episodes finished so far (NaN before the first).
-    #[serde(deserialize_with = "nan_if_null")]
-    pub explore_oracle_return: f64,
-    /// Mean true return of the last 10 skill-learning episodes (plain SAC's
-    /// progress; NaN before the first, and in exploration-only runs).
-    #[serde(default, deserialize_with = "nan_if_null")]
-    pub skill_return: f64,
-    pub last_sac: SacStats,
-}
-
-/// serde: a number JSON wrote as `null` reads back as NaN. serde_json writes
-/// a NaN as `null`, so a report with a figure that does not exist yet (an
-/// exploration-only run's skill return) reads back as it was.
-pub(crate) fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
-}
 
 /// The small state of a [`Learner`]: serialised whole into a checkpoint.
 #[derive(Serialize, Deserialize)]

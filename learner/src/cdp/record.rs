@@ -37,24 +37,11 @@ impl Learner {
     /// The learner's events as the run log records them (with a region
     /// snapshot after each reward fit and each discovery).
     pub fn record_of(&self, event: &Event) -> Result<Vec<cdp_shared::wire::Event>> {
-        use cdp_shared::wire::{DiscoveryRound, Event as W, RewardRound};
+        use cdp_shared::wire::{DiscoveryRound, Event as W};
         const SNAPSHOT_STATES: usize = 1000;
         Ok(match event {
-            Event::RewardFitted { round, report, labels_used, region_states, region_fraction, true_accuracy } => vec![
-                W::RewardRound(RewardRound {
-                    round: *round,
-                    at_step: self.st.explore_steps,
-                    labels_used: *labels_used,
-                    accuracy: report.accuracy,
-                    loss: report.loss,
-                    epochs: report.epochs,
-                    region_states: *region_states,
-                    region_fraction: *region_fraction,
-                    true_accuracy: *true_accuracy,
-                    guarded: report.guarded(),
-                    held_out: report.held_out,
-                    held_out_loss: report.held_out_loss,
-                }),
+            Event::RewardFitted { .. } => vec![
+                W::RewardRound(event.reward_round(self.st.explore_steps).expect("a reward fit")),
                 W::Region(self.region_snapshot(SNAPSHOT_STATES, "reward")?),
             ],
             Event::Discovered { report, at_step, on } => vec![

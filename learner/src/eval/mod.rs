@@ -51,7 +51,8 @@ mod rescore;
 pub mod skill_reward;
 mod table;
 
-pub use report::*;
+pub use report::{eval_seed, machine_here, summary};
+pub use cdp_shared::schema::report::{CheetahMetrics, EvalReport, Machine, Nav2dMetrics, RunSummary, SkillEval, SkillRewardFigures};
 pub use rescore::{rescore, TASK_FIELDS};
 pub use table::{comparison, table};
 
@@ -258,7 +259,7 @@ fn nav2d_figures(learner: &Learner, c: &cdp_shared::env::Nav2dConfig, rollouts: 
     let (mut metrics, skills) = nav2d::score(&episodes, &region, &random);
     for (s, figures) in per_skill.iter_mut().zip(&skills) {
         let rows = s.skill * e..(s.skill + 1) * e;
-        s.take_nav2d(figures);
+        figures.put_into(s);
         s.starts = Some(episodes.starts[rows.clone()].to_vec());
         s.finals = Some(episodes.finals[rows].to_vec());
     }

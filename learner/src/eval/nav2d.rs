@@ -54,6 +54,14 @@ pub struct Nav2dSkill {
     pub distance_moved: (f64, f64),
 }
 
+impl Nav2dSkill {
+    /// Put these figures (in-region fraction, distance moved) into the skill's report.
+    pub fn put_into(&self, skill: &mut super::SkillEval) {
+        skill.in_region = Some(self.in_region);
+        skill.distance_moved = Some(self.distance_moved);
+    }
+}
+
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }

@@ -53,7 +53,7 @@ pub fn rescore(summary: &RunSummary, source: &str, sets: &[String]) -> Result<Ru
     out.eval.eval_return = None;
     out.eval.explore_oracle_return = f64::NAN;
     for (s, figures) in out.eval.per_skill.iter_mut().zip(&skills) {
-        s.take_nav2d(figures);
+        figures.put_into(s);
         s.mean_return = None;
     }
     out.config = Some(new.to_toml());

@@ -7,27 +7,7 @@
 //! skills collapse onto one behaviour. These figures measure that on the
 //! evaluation's states, each with the skill that visited it.
 
-use serde::{Deserialize, Serialize};
-
-/// The decomposition of log q(s|z) over states and skills.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct SkillRewardFigures {
-    /// Units of the space log q is a squared distance in: the
-    /// discriminator's input, or its principal axes (`discriminator.project`).
-    pub units: usize,
-    /// Evaluation states the figures are over, each with its own skill.
-    pub states: usize,
-    /// -log q(s|z) under the state's own skill, per unit: the decoder's
-    /// squared error in standardised units (1: no better than the data's mean).
-    pub recon_per_unit: f64,
-    /// Mean over the states of the sd of log q(s|z') across the K skills z'.
-    pub spread_across_skills: f64,
-    /// The sd over the states of m(s) = mean_z' log q(s|z').
-    pub spread_across_states: f64,
-    /// Var m(s) / (Var m(s) + Var d(s, z)) over the states with their own z:
-    /// the share of the reward's variation that every skill gets alike.
-    pub z_independent_share: f64,
-}
+pub use cdp_shared::schema::report::SkillRewardFigures;
 
 /// The figures of `log_q` (`[N][K]`: log q(s_i|z') for every skill z') at
 /// states whose own skills are `own` (`[N]`), over `units` units; none for

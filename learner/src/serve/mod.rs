@@ -161,7 +161,7 @@ impl<'a> Served<'a> {
             eval_seed: eval::eval_seed(&config),
             phase: learner.phase(),
             last_checkpoint: p.explore_steps + p.skill_steps,
-            machine: crate::eval::Machine::here(device, bf16),
+            machine: crate::eval::machine_here(device, bf16),
             published: (None, 0),
             last_status: Since { at: Instant::now(), steps: 0, updates: 0 },
             config,
@@ -309,7 +309,7 @@ impl<'a> Served<'a> {
     fn finish(mut self) -> Result<RunSummary> {
         let rollouts = self.collector.rollouts(self.spec.obs_dim, self.spec.state_dim);
         let report = eval::score(&self.learner, &rollouts)?;
-        let summary = RunSummary::of(&self.learner, report, self.machine.clone());
+        let summary = crate::eval::summary(&self.learner, report, self.machine.clone());
         let text = summary.write(&self.options.out_dir)?;
         self.ports.report.event(&wire::Event::Evaluation(wire::EvaluationReport { json: text }))?;
         self.intake.status.done = true;

@@ -7,6 +7,7 @@
 
 mod checks;
 mod networks;
+pub mod report;
 
 pub use networks::{DensityConfig, LatentForm, QReward, QuerySelection, RewardModelConfig, SacConfig, UnitScale, VqVaeConfig};
 
