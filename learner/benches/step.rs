@@ -163,6 +163,28 @@ fn drive(config: RunConfig, alone: &mut Alone, quick: bool) -> Result<Run> {
     Ok(Run { learner, alone: windows, limit, step_seconds, env_steps, acting_seconds: acting, eval_seconds: start.elapsed().as_secs_f64() })
 }
 
+/// Where each phase's time went, per env step, beside what is not the learner's.
+fn print_profile(p: &cdp_learner::profile::Profile, run: &Run) {
+    println!("  profile, ms per env step (rounds amortised over the phase's steps):");
+    println!("  {:<32} {:>12} {:>12}", "part", "exploration", "skills");
+    for part in Part::ALL {
+        let (e, k) = (p.get(Phase::Exploration, part), p.get(Phase::SkillLearning, part));
+        if e.calls + k.calls == 0 {
+            continue;
+        }
+        let ms = |t: f64, i: usize| 1e3 * t / run.env_steps[i].max(1) as f64;
+        println!("  {:<32} {:>12.3} {:>12.3}", part.name(), ms(e.seconds, 0), ms(k.seconds, 1));
+    }
+    let other = |i: usize, phase: Phase| 1e3 * (run.step_seconds[i] - p.total(phase)) / run.env_steps[i].max(1) as f64;
+    println!("  {:<32} {:>12.3} {:>12.3}", "other (loop, rounds' bookkeeping)", other(0, Phase::Exploration), other(1, Phase::SkillLearning));
+    println!("  {:<32} {:>12.3} {:>12.3}", "whole learner step", 1e3 * run.step_seconds[0] / run.env_steps[0] as f64, 1e3 * run.step_seconds[1] / run.env_steps[1] as f64);
+    println!(
+        "  not the learner's: acting + env steps {:.3} ms per env step (the actors' work in a served run); evaluation {:.2} s",
+        1e3 * run.acting_seconds / (run.env_steps[0] + run.env_steps[1]) as f64,
+        run.eval_seconds
+    );
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
@@ -222,24 +244,7 @@ fn main() -> Result<()> {
         run.alone[0].len()
     );
 
-    println!("  profile, ms per env step (rounds amortised over the phase's steps):");
-    println!("  {:<32} {:>12} {:>12}", "part", "exploration", "skills");
-    for part in Part::ALL {
-        let (e, k) = (p.get(Phase::Exploration, part), p.get(Phase::SkillLearning, part));
-        if e.calls + k.calls == 0 {
-            continue;
-        }
-        let ms = |t: f64, i: usize| 1e3 * t / run.env_steps[i].max(1) as f64;
-        println!("  {:<32} {:>12.3} {:>12.3}", part.name(), ms(e.seconds, 0), ms(k.seconds, 1));
-    }
-    let other = |i: usize, phase: Phase| 1e3 * (run.step_seconds[i] - p.total(phase)) / run.env_steps[i].max(1) as f64;
-    println!("  {:<32} {:>12.3} {:>12.3}", "other (loop, rounds' bookkeeping)", other(0, Phase::Exploration), other(1, Phase::SkillLearning));
-    println!("  {:<32} {:>12.3} {:>12.3}", "whole learner step", 1e3 * run.step_seconds[0] / run.env_steps[0] as f64, 1e3 * run.step_seconds[1] / run.env_steps[1] as f64);
-    println!(
-        "  not the learner's: acting + env steps {:.3} ms per env step (the actors' work in a served run); evaluation {:.2} s",
-        1e3 * run.acting_seconds / (run.env_steps[0] + run.env_steps[1]) as f64,
-        run.eval_seconds
-    );
+    print_profile(p, &run);
 
     // The limit is the matmuls at their best: the fastest of the interleaved windows.
     let limit = run.limit.iter().copied().fold(f64::INFINITY, f64::min);

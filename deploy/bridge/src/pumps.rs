@@ -173,25 +173,34 @@ impl Out {
         .with_context(|| format!("connecting {} to new local publishers", self.stream.name()))
     }
 
+    /// Under a lane's credit: take in what the hub took, then send the batch
+    /// held for credit if its lane has room now. `false`: it still waits, so
+    /// nothing more is read this turn.
+    fn send_held(&mut self, shared: &Shared) -> Result<bool> {
+        let Some(credit) = &mut self.credit else { return Ok(true) };
+        credit.hear(None)?;
+        if shared.forgive.swap(false, Ordering::SeqCst) {
+            credit.forgive();
+        }
+        if let Some(&(actor, _, _)) = credit.held.as_ref() {
+            if !credit.allows(actor) {
+                credit.hear(Some(actor))?;
+            }
+            if !credit.allows(actor) {
+                return Ok(false);
+            }
+            let (actor, batch, bytes) = credit.held.take().expect("held");
+            self.lanes[&actor].put(bytes).wait().map_err(|e| anyhow!("sending transitions over Zenoh: {e}"))?;
+            credit.sent(actor, batch);
+        }
+        Ok(true)
+    }
+
     /// Forward what waits locally, at most [`TURN`] messages; repeat the
     /// newest first if a host joined since (control: or the stop is due again).
     fn pump(&mut self, shared: &Shared) -> Result<usize> {
-        if let Some(credit) = &mut self.credit {
-            credit.hear(None)?;
-            if shared.forgive.swap(false, Ordering::SeqCst) {
-                credit.forgive();
-            }
-            if let Some(&(actor, _, _)) = credit.held.as_ref() {
-                if !credit.allows(actor) {
-                    credit.hear(Some(actor))?;
-                }
-                if !credit.allows(actor) {
-                    return Ok(0);
-                }
-                let (actor, batch, bytes) = credit.held.take().expect("held");
-                self.lanes[&actor].put(bytes).wait().map_err(|e| anyhow!("sending transitions over Zenoh: {e}"))?;
-                credit.sent(actor, batch);
-            }
+        if !self.send_held(shared)? {
+            return Ok(0);
         }
         let repeats = shared.repeats_for(self.stream);
         if repeats != self.repeats_seen {

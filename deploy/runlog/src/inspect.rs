@@ -124,28 +124,7 @@ pub fn print(r: &Report, with_config: bool) {
     }
     if let Some(config) = r.run.get("config") {
         println!();
-        if with_config {
-            println!("configuration:\n{config}");
-        } else {
-            let table: toml::Table = toml::from_str(config).unwrap_or_default();
-            let pick = |path: &[&str]| -> String {
-                let mut v: Option<&toml::Value> = None;
-                for (i, k) in path.iter().enumerate() {
-                    v = if i == 0 { table.get(*k) } else { v.and_then(|t| t.get(*k)) };
-                }
-                v.map_or("-".into(), |v| v.to_string().trim_matches('"').to_string())
-            };
-            println!(
-                "configuration: env {}, method {}, skills {}, seed {}, {} exploration + {} skill steps, {} actors (--config prints it whole)",
-                pick(&["env", "name"]),
-                pick(&["method"]),
-                pick(&["skills"]),
-                pick(&["seed"]),
-                pick(&["schedule", "explore_steps"]),
-                pick(&["schedule", "skill_steps"]),
-                pick(&["runtime", "actors"])
-            );
-        }
+        print_config(config, with_config);
     }
     if let Some(l) = r.last_status.get(Topic::StatusLearner.name()) {
         println!();
@@ -186,6 +165,32 @@ pub fn print(r: &Report, with_config: bool) {
     if let Some(rec) = r.last_status.get(Topic::StatusRecorder.name()) {
         let n = |k: &str| rec.get(k).map_or("-".to_string(), |v| v.to_string());
         println!("recorder: {} messages, transition batches missed {}, undecodable {}", n("messages"), n("batches_missed"), n("undecodable"));
+    }
+}
+
+/// The run's configuration: whole, or its main settings on one line.
+fn print_config(config: &str, whole: bool) {
+    if whole {
+        println!("configuration:\n{config}");
+    } else {
+        let table: toml::Table = toml::from_str(config).unwrap_or_default();
+        let pick = |path: &[&str]| -> String {
+            let mut v: Option<&toml::Value> = None;
+            for (i, k) in path.iter().enumerate() {
+                v = if i == 0 { table.get(*k) } else { v.and_then(|t| t.get(*k)) };
+            }
+            v.map_or("-".into(), |v| v.to_string().trim_matches('"').to_string())
+        };
+        println!(
+            "configuration: env {}, method {}, skills {}, seed {}, {} exploration + {} skill steps, {} actors (--config prints it whole)",
+            pick(&["env", "name"]),
+            pick(&["method"]),
+            pick(&["skills"]),
+            pick(&["seed"]),
+            pick(&["schedule", "explore_steps"]),
+            pick(&["schedule", "skill_steps"]),
+            pick(&["runtime", "actors"])
+        );
     }
 }
 

@@ -115,8 +115,10 @@ pub fn scan(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogE
     Ok(total)
 }
 
-/// [`scan`] of one file.
-fn scan_file(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogEnd> {
+/// Open `path` as an MCAP file (refused with what it starts with if it is
+/// none) and a reader that checks every CRC and refuses a record longer
+/// than the file; with the file's length.
+fn open_log(path: &Path) -> Result<(File, u64, LinearReader)> {
     let mut file = File::open(path).with_context(|| format!("opening the run log {}", path.display()))?;
     let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
     let mut head = [0u8; 8];
@@ -135,7 +137,12 @@ fn scan_file(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<Log
         .with_validate_summary_section_crc(true)
         // No record is longer than the file: a damaged length is refused, not allocated.
         .with_record_length_limit(usize::try_from(file_bytes).unwrap_or(usize::MAX));
-    let mut reader = LinearReader::new_with_options(options);
+    Ok((file, file_bytes, LinearReader::new_with_options(options)))
+}
+
+/// [`scan`] of one file.
+fn scan_file(path: &Path, mut on: impl FnMut(Msg) -> Result<bool>) -> Result<LogEnd> {
+    let (mut file, file_bytes, mut reader) = open_log(path)?;
     let mut end = LogEnd { file_bytes, ..LogEnd::default() };
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
     let mut schemas: BTreeMap<u16, String> = BTreeMap::new();

@@ -1,7 +1,7 @@
 //! The evaluation as text: one run's table, and the comparison of many
 //! runs that `cdp-learner report` prints.
 
-use super::{EvalReport, RunSummary, DISTINCT, DISTINCT_SPEED, STANDING};
+use super::{CheetahMetrics, EvalReport, Nav2dMetrics, RunSummary, DISTINCT, DISTINCT_SPEED, STANDING};
 
 /// The report as a human-readable table.
 pub fn table(r: &EvalReport) -> String {
@@ -15,7 +15,6 @@ pub fn table(r: &EvalReport) -> String {
         if r.skill_steps == 0 { " (untrained skill policy: exploration-only run)" } else { "" }
     );
     s += &format!("{:>5} {:>22} {:>22} {:>12} {:>10} {:>10}\n", "skill", "final centroid", "discriminator centre", "discrim acc", "in region", "mean v_x");
-    let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     let first_two = |v: &[f64]| v.iter().take(2).map(|v| format!("{v:+.3}")).collect::<Vec<_>>().join(", ");
     for k in &r.per_skill {
         let target = k.target.as_deref().map_or("-".to_string(), first_two);
@@ -34,56 +33,10 @@ pub fn table(r: &EvalReport) -> String {
         s += &format!("evaluation return (the env's reward, mean over every episode) {ret:.3}\n");
     }
     if let Some(n) = &r.nav2d {
-        let inside = r.per_skill.iter().filter(|k| k.in_region == Some(1.0)).count();
-        let start = match n.start_in_region {
-            Some(true) => "the start lies INSIDE it, so standing still also scores 1",
-            Some(false) => "the start lies outside it",
-            None => "start not recorded",
-        };
-        s += &format!(
-            "in_region {:.3}: {inside} of {} skills end in the true region on every episode; the region covers {:.3} of the room, {start}\n",
-            n.in_region, r.skills, n.true_region_fraction
-        );
-        s += &format!(
-            "null baselines' in_region: standing still {}, uniform-random actions {}\n",
-            opt(n.null_still_in_region),
-            opt(n.null_random_in_region)
-        );
-        s += &format!(
-            "coverage of the region {} (K points spread greedily: {}; standing still {}, random {}); distinct skills inside it {}\n",
-            opt(n.coverage),
-            opt(n.coverage_ideal),
-            opt(n.null_still_coverage),
-            opt(n.null_random_coverage),
-            n.distinct_in_region.map_or("-".to_string(), |v| v.to_string())
-        );
-        s += &format!(
-            "skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}; mean distance from the start {}; mean distance moved {}\n",
-            n.skill_spread,
-            n.distinct_skills,
-            opt(n.mean_distance_from_start),
-            opt(n.mean_distance_moved)
-        );
-        s += &format!(
-            "region precision {} recall {} F1 {}; r_hat's rank correlation with the true reward over the room {}\n",
-            opt(n.region_precision),
-            opt(n.region_recall),
-            opt(n.region_f1),
-            opt(n.reward_rank_correlation)
-        );
+        s += &nav2d_lines(r, n);
     }
     if let Some(c) = &r.half_cheetah {
-        let opt_n = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
-        s += &format!(
-            "velocity_var {:.3}; of {} skills: {} backwards, {} forwards (|v_x| > {STANDING} m/s), {} in the task's direction; distinct speeds (> {DISTINCT_SPEED} m/s apart) {}; mean distance covered {} m\n",
-            c.velocity_var,
-            r.skills,
-            c.skills_backwards,
-            opt_n(c.skills_forwards),
-            opt_n(c.skills_preferred_direction),
-            opt_n(c.distinct_speeds),
-            c.mean_distance_covered.map_or("-".to_string(), |d| format!("{d:.1}"))
-        );
+        s += &cheetah_line(r, c);
     }
     if let Some(q) = &r.skill_reward {
         s += &format!(
@@ -91,6 +44,71 @@ pub fn table(r: &EvalReport) -> String {
             q.states, q.units, q.recon_per_unit, q.spread_across_skills, q.spread_across_states, q.z_independent_share
         );
     }
+    s
+}
+
+/// Optional figures as the table writes them: 3 decimals, `-` when absent.
+fn opt(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |v| format!("{v:.3}"))
+}
+
+/// The Nav2D lines of the table: the region, the null baselines, coverage, spread, the region estimate.
+fn nav2d_lines(r: &EvalReport, n: &Nav2dMetrics) -> String {
+    let mut s = String::new();
+    let inside = r.per_skill.iter().filter(|k| k.in_region == Some(1.0)).count();
+    let start = match n.start_in_region {
+        Some(true) => "the start lies INSIDE it, so standing still also scores 1",
+        Some(false) => "the start lies outside it",
+        None => "start not recorded",
+    };
+    s += &format!(
+        "in_region {:.3}: {inside} of {} skills end in the true region on every episode; the region covers {:.3} of the room, {start}\n",
+        n.in_region, r.skills, n.true_region_fraction
+    );
+    s += &format!(
+        "null baselines' in_region: standing still {}, uniform-random actions {}\n",
+        opt(n.null_still_in_region),
+        opt(n.null_random_in_region)
+    );
+    s += &format!(
+        "coverage of the region {} (K points spread greedily: {}; standing still {}, random {}); distinct skills inside it {}\n",
+        opt(n.coverage),
+        opt(n.coverage_ideal),
+        opt(n.null_still_coverage),
+        opt(n.null_random_coverage),
+        n.distinct_in_region.map_or("-".to_string(), |v| v.to_string())
+    );
+    s += &format!(
+        "skill_spread {:.3}; distinct skills (> {DISTINCT} apart) {}; mean distance from the start {}; mean distance moved {}\n",
+        n.skill_spread,
+        n.distinct_skills,
+        opt(n.mean_distance_from_start),
+        opt(n.mean_distance_moved)
+    );
+    s += &format!(
+        "region precision {} recall {} F1 {}; r_hat's rank correlation with the true reward over the room {}\n",
+        opt(n.region_precision),
+        opt(n.region_recall),
+        opt(n.region_f1),
+        opt(n.reward_rank_correlation)
+    );
+    s
+}
+
+/// The HalfCheetah line of the table: speeds and directions.
+fn cheetah_line(r: &EvalReport, c: &CheetahMetrics) -> String {
+    let mut s = String::new();
+    let opt_n = |v: Option<usize>| v.map_or("-".to_string(), |v| v.to_string());
+    s += &format!(
+        "velocity_var {:.3}; of {} skills: {} backwards, {} forwards (|v_x| > {STANDING} m/s), {} in the task's direction; distinct speeds (> {DISTINCT_SPEED} m/s apart) {}; mean distance covered {} m\n",
+        c.velocity_var,
+        r.skills,
+        c.skills_backwards,
+        opt_n(c.skills_forwards),
+        opt_n(c.skills_preferred_direction),
+        opt_n(c.distinct_speeds),
+        c.mean_distance_covered.map_or("-".to_string(), |d| format!("{d:.1}"))
+    );
     s
 }
 
