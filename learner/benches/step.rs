@@ -22,7 +22,7 @@ mod common;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use cdp_learner::cdp::{Learner, Phase};
+use cdp_learner::algorithm::{Learner, Phase};
 use cdp_shared::schema::RunConfig;
 use cdp_learner::density::Density;
 use cdp_learner::inproc::Rollout;

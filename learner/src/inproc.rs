@@ -20,7 +20,7 @@ use cdp_shared::env::{Episodes, Slots, Starts};
 use cdp_shared::teacher::Teacher;
 use serde::{Deserialize, Serialize};
 
-use crate::cdp::{Learner, Phase, Progress};
+use crate::algorithm::{Learner, Phase, Progress};
 use cdp_shared::schema::RunConfig;
 use crate::eval::{eval_seed, evaluate};
 use cdp_shared::schema::report::RunSummary;

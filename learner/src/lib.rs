@@ -1,5 +1,6 @@
 //! The cdp learner: everything that trains networks.
 //!
+//! - [`algorithm`]: the learning core, the paper's Algorithm 1: the EDL phases with preference-guided exploration.
 //! - [`density`]: the SMM density rho(s | z), a conditional VAE.
 //! - [`device`]: which libtorch device to compute on.
 //! - [`eval`]: deterministic skill rollouts and its metrics.
@@ -9,9 +10,7 @@
 //! - [`adam`]: Adam with saveable state.
 //! - [`balance`]: discovery's balanced draws of states (`discovery.balance`).
 //! - [`cpu`]: process-wide CPU settings for libtorch (subnormals flushed to zero, glibc malloc tuned).
-//! - [`cdp`]: the learning core: the EDL phases with preference-guided exploration.
 //! - [`checkpoint`]: named-tensor state and checkpoint files.
-//! - [`config`]: the run configuration file.
 //! - [`profile`]: where the learner's time goes, per phase and part.
 //! - [`query_book`]: the preference queries out with a teacher, their ids, budget and expiry.
 //! - [`row_cache`]: r_hat and log q per buffer row, computed once per model version.
@@ -26,9 +25,9 @@
 
 pub mod adam;
 pub mod balance;
+pub mod algorithm;
 pub mod cpu;
 pub mod checkpoint;
-pub mod cdp;
 pub mod density;
 pub mod device;
 pub mod eval;

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use cdp_shared::schema::RunConfig;
 use cdp_learner::device::{self, DeviceChoice};
-use cdp_learner::cdp::Phase;
+use cdp_learner::algorithm::Phase;
 use cdp_learner::{eval, inproc};
 use cdp_shared::region::RegionRule;
 use clap::{Parser, Subcommand};

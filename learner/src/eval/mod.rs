@@ -32,7 +32,7 @@ use cdp_shared::env::nav2d::{TrueRegion, REGION_GRID};
 use cdp_shared::env::{EnvConfig, Episodes, Nav2dTask, Starts};
 use tch::{Device, Kind, Tensor};
 
-use crate::cdp::Learner;
+use crate::algorithm::Learner;
 
 /// Centroids at least this far apart count as distinct skills.
 const DISTINCT: f64 = 0.1;
@@ -383,7 +383,7 @@ fn pearson(a: &[f64], b: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cdp::Progress;
+    use crate::algorithm::Progress;
 
     /// A figure that does not exist yet (NaN, written as null) reads back as NaN.
     #[test]

@@ -3,7 +3,7 @@
 
 use cdp_shared::schema::report::{EvalReport, Machine, RunSummary, TrainingReturns};
 
-use crate::cdp::Learner;
+use crate::algorithm::Learner;
 
 /// This machine, training on `device` with bfloat16 matmuls on or off.
 pub fn machine_here(device: tch::Device, bf16_matmul: bool) -> Machine {

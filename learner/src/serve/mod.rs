@@ -49,7 +49,7 @@ use intake::{Intake, Taken};
 use ports::Ports;
 use status::Since;
 
-use crate::cdp::Learner;
+use crate::algorithm::Learner;
 use cdp_shared::schema::RunConfig;
 use crate::eval;
 use crate::eval::RunSummary;
@@ -248,7 +248,7 @@ impl<'a> Served<'a> {
     fn train(&mut self) -> Result<()> {
         for event in self.learner.train()? {
             tracing::info!(?event, "learner");
-            if let crate::cdp::Event::QueriesExpired { ids, .. } = &event {
+            if let crate::algorithm::Event::QueriesExpired { ids, .. } = &event {
                 ids.iter().try_for_each(|&query| self.journal.write(&Entry::Expired { query }))?;
             }
             for record in self.learner.record_of(&event)? {

@@ -7,7 +7,7 @@ use cdp_shared::ipc::{BatchIn, Inbox, Node, Outbox, PolicyOut, Qos, RunIpc, Serv
 use cdp_shared::runtime::Reporter;
 use cdp_shared::wire::{Control, LabelerMsg, Phase, Query, Status};
 
-use crate::cdp::Learner;
+use crate::algorithm::Learner;
 use crate::profile::Part;
 
 pub(super) struct Ports {

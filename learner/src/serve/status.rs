@@ -8,7 +8,7 @@ use cdp_shared::wire::{LearnerStatus, Phase};
 
 use super::collect::EvalCollector;
 use super::intake::Intake;
-use crate::cdp::Progress;
+use crate::algorithm::Progress;
 use crate::threads::ThreadPlan;
 
 /// The previous status: when, at which env step and update count.
