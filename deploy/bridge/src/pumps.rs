@@ -297,7 +297,7 @@ impl In {
                     }
                 }).map(|_| ()),
                 Incoming::Policy(p) => send_record(p, &bytes).map(|_| ()),
-                Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).map_err(Into::into).map_err(Carry::Local),
+                Incoming::Messages(p) => cdp_shared::ipc::send_bytes(p, &bytes).map_err(Carry::Local),
             };
             match sent {
                 Ok(()) => {}

@@ -1,7 +1,7 @@
 //! One Zenoh session of a bridge, from its opening to its end: the spoke's
 //! check of the hub and claim of its actors, a thread per stream
 //! (`pumps.rs`), the hub's answers (its configuration, the claims), and the
-//! main loop that watches the hosts (`liveliness.rs`), repeats the stop,
+//! main loop that watches the hosts' tokens (`Hosts`), repeats the stop,
 //! reports this host's status and decides when the session ends or must be
 //! redialled.
 
@@ -16,12 +16,14 @@ use cdp_shared::ipc::{Inbox, Outbox, RunIpc, Stream};
 use cdp_shared::network::NetworkConfig;
 use cdp_shared::runtime::stop_requested;
 use cdp_shared::wire::{ActorOwner, BridgeStatus, Status};
+use zenoh::sample::{Sample, SampleKind};
 use zenoh::Wait;
 
-use super::keys::{session_host_name, Keys};
-use super::liveliness::{claim_actors, owner_tokens, watch_hosts, Beat, Claims, Hosts, Tokens, BEAT_STALE};
+use super::farewell::Farewell;
+use super::keys::{is_this_bridge, parse_token, session_host_name, Keys};
+use super::liveliness::{claim_actors, owner_tokens, watch_hosts, Beat, Claims, Tokens, BEAT_STALE};
 use super::pumps::{carry, Shared};
-use super::{run_qos, Bridge, HubSilent, Side, HUB_GONE};
+use super::{run_qos, Bridge, HubSilent, OwnedElsewhere, Side, HUB_GONE};
 
 /// How one Zenoh session of a bridge ended.
 pub(super) enum SessionEnd {
@@ -254,6 +256,102 @@ impl Ends {
         let status_in = if side == Side::Hub { Some(ipc.subscribe::<Status>(&node, &qos_small)?) } else { None };
         let hosts = watch_hosts(&link.session)?;
         Ok(Self { hosts, claims, _config: config, _token: token, status_out, status_in, _node: node })
+    }
+}
+
+/// The other hosts of the run, as this session sees their tokens.
+#[derive(Default)]
+struct Hosts {
+    /// Each host's token up, since when.
+    joined: BTreeMap<String, Instant>,
+    /// The hub: the spokes that may not have heard the stop yet (`farewell.rs`).
+    farewell: Farewell,
+    /// A spoke: since when the hub's token is gone.
+    hub_away: Option<Instant>,
+    /// A spoke: whether this session sees the hub's token.
+    hub_here: bool,
+}
+
+impl Hosts {
+    /// Take in what changed; `Ok(true)`: the session must be redialled (the
+    /// hub came back on a link that carries nothing down).
+    fn hear(&mut self, link: &Link, tokens: &Tokens, shared: &Shared) -> Result<bool> {
+        while let Some(s) = tokens.try_recv().map_err(|e| anyhow!("host liveliness: {e}"))? {
+            if self.hear_one(link, &s, shared)? {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    fn hear_one(&mut self, link: &Link, s: &Sample, shared: &Shared) -> Result<bool> {
+        let args = &link.bridge.args;
+        let key = s.key_expr().as_str().to_string();
+        let Some((run, version, kind, side, name)) = parse_token(&key) else { return Ok(false) };
+        if run != args.run_id || version != format!("v{}", args.protocol) {
+            if s.kind() == SampleKind::Put && kind == "knock" {
+                tracing::error!(
+                    host = name,
+                    "refused a {side} of run {run:?} protocol {version}: this bridge serves run {:?} protocol v{}; nothing of it crosses",
+                    args.run_id,
+                    args.protocol
+                );
+            }
+            return Ok(false);
+        }
+        // This process's own sessions, the old ones included, are not other hosts.
+        if kind == "knock" || (side == args.side.name() && is_this_bridge(name, &args.host, std::process::id())) {
+            return Ok(false);
+        }
+        if side == Side::Spoke.name() {
+            match (kind, s.kind()) {
+                ("stopped", SampleKind::Put) => self.farewell.acknowledged(name),
+                ("host", up) => self.farewell.host(name, up == SampleKind::Put, Instant::now()),
+                _ => {}
+            }
+        }
+        if kind != "host" {
+            return Ok(false);
+        }
+        if side == Side::Hub.name() {
+            if let (SampleKind::Put, Some(_), Some(grants)) = (s.kind(), self.hub_away, &link.owned) {
+                // Back after its link was down: this host may have been taken
+                // over meanwhile. Nothing leaves (hub_away still holds the
+                // threads) until the hub grants every id again, as it was.
+                // A link that came back carrying nothing down (no answer
+                // within BEAT_STALE) is redialled, and the fresh session claims.
+                let ids: Vec<u32> = grants.keys().copied().collect();
+                match claim_actors(&link.session, &link.keys, &args.host, &ids, &link.bridge.settings.network.hub, BEAT_STALE, Instant::now()) {
+                    Ok(again) if again == **grants => {}
+                    Ok(again) => bail!(OwnedElsewhere(format!("the hub granted this host's actors as {again:?} after its link came back, not as {grants:?}"))),
+                    Err(e) if e.is::<HubSilent>() => {
+                        tracing::warn!("{e:#} after its link came back: redialling with a fresh session");
+                        return Ok(true);
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
+            if s.kind() == SampleKind::Put && self.hub_away.is_some() {
+                // What was on the way while the link was down arrived or is lost.
+                shared.forgive.store(true, Ordering::SeqCst);
+            }
+            self.hub_away = (s.kind() == SampleKind::Delete).then(Instant::now);
+            self.hub_here = s.kind() == SampleKind::Put;
+            shared.hub_away.store(self.hub_away.is_some(), Ordering::SeqCst);
+        }
+        match s.kind() {
+            SampleKind::Put => {
+                tracing::info!(host = name, side, "a host joined the run");
+                self.joined.insert(key, Instant::now());
+                // History does not cross hosts: the newcomer gets the newest policy and control now.
+                shared.joins.fetch_add(1, Ordering::SeqCst);
+            }
+            SampleKind::Delete => {
+                tracing::warn!(host = name, side, "a host left the run (or its link is down)");
+                self.joined.remove(&key);
+            }
+        }
+        Ok(false)
     }
 }
 
